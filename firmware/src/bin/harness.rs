@@ -1,0 +1,2 @@
+//! The qemu-user harness (std): filled in by the firmware work.
+fn main() {}

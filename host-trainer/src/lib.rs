@@ -1,0 +1,7 @@
+//! # robocluster-trainer
+//!
+//! The host side of robocluster: runs the shared mission model, trains the learned
+//! auctioneers with burn, evaluates every method, exports int8 weights and reproduces the
+//! paper's experiments. The `robocluster` binary is a thin CLI over this library.
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# robocluster's one test command: installs what is missing, then runs every check.
+#   scripts/test.sh            # everything (what CI runs)
+# Each step prints a header; the first failure stops the run with its name.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+step() { printf '\n\033[1m==> %s\033[0m\n' "$*"; }
+fail() { printf '\n\033[31mFAILED: %s\033[0m\n' "$*" >&2; exit 1; }
+run() { local name=$1; shift; step "$name"; "$@" || fail "$name ($*)"; }
+
+sudo_if_needed() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+# --- 1. What the checks need -------------------------------------------------------------
+step "toolchain: rust targets and components"
+installed_targets=$(rustup target list --installed)
+for t in aarch64-unknown-linux-gnu aarch64-unknown-none; do
+  grep -qx "$t" <<<"$installed_targets" || rustup target add "$t" || fail "rustup target add $t"
+done
+for c in rustfmt clippy; do
+  rustup component list --installed | grep -q "^$c" || rustup component add "$c" || fail "rustup component add $c"
+done
+
+step "toolchain: aarch64 cross gcc and qemu-user (Debian packages)"
+if ! command -v aarch64-linux-gnu-gcc >/dev/null || ! command -v qemu-aarch64 >/dev/null \
+   || [ ! -d /usr/aarch64-linux-gnu/lib ]; then
+  export DEBIAN_FRONTEND=noninteractive
+  sudo_if_needed apt-get update -qq || fail "apt-get update"
+  sudo_if_needed apt-get install -y -qq gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user \
+    >/dev/null || fail "apt-get install gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user"
+fi
+aarch64-linux-gnu-gcc --version | head -1
+qemu-aarch64 --version | head -1
+
+export CARGO_TERM_COLOR=${CARGO_TERM_COLOR:-never}
+# Keep property tests to a size two cores finish quickly; override for longer runs.
+export PROPTEST_CASES=${PROPTEST_CASES:-64}
+
+# --- 2. Style and lints -------------------------------------------------------------------
+run "cargo fmt --check" cargo fmt --all -- --check
+run "cargo clippy (all targets, -D warnings)" cargo clippy --workspace --all-targets -- -D warnings
+
+# --- 3. Host tests ------------------------------------------------------------------------
+run "cargo test --workspace (host, x86-64)" cargo test --workspace
+
+# --- 4. The no_std proof: no std exists for aarch64-unknown-none ---------------------------
+run "cargo build --target aarch64-unknown-none (shared, firmware)" \
+  cargo build -p robocluster-shared -p robocluster-firmware --target aarch64-unknown-none
+
+# --- 5. The no_std crates' unit tests executed on aarch64 under qemu-user ------------------
+run "cargo test --target aarch64-unknown-linux-gnu under qemu-user (shared, firmware)" \
+  cargo test -p robocluster-shared -p robocluster-firmware --target aarch64-unknown-linux-gnu
+
+[ -x scripts/extra-tests.sh ] && run "extra checks (scripts/extra-tests.sh)" scripts/extra-tests.sh
+
+printf '\n\033[32mall checks passed\033[0m\n'

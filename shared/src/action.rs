@@ -1,0 +1,190 @@
+//! The auctioneer's action (IV-B): for one auction, a minimum battery level for each of the
+//! two listings and how many tasks of each of the five types to keep.
+//!
+//! Seven dimensions with `9 x 9 x 7 x 7 x 7 x 7 x 6 = 1 166 886` joint actions, the count the
+//! paper gives. The order of the dimensions is fixed here, once, for every learner and for the
+//! firmware:
+//!
+//! | dim | meaning | levels | level `k` means |
+//! |---|---|---|---|
+//! | 0 | battery threshold, listing of moving jobs (exploration, rescue) | 9 | bids need `battery >= k/10` of capacity |
+//! | 1 | battery threshold, listing of static jobs (search, path planning, merging) | 9 | idem |
+//! | 2 | exploration tasks kept | 7 | keep at most `k`; the top level keeps all |
+//! | 3 | search tasks kept | 7 | idem |
+//! | 4 | rescue tasks kept | 7 | idem |
+//! | 5 | path-planning tasks kept | 7 | idem |
+//! | 6 | merging tasks kept | 6 | idem |
+//!
+//! The top level of a count means "keep every task of that type", so that the static Market
+//! auction (keep everything, no threshold) is a point of the same grid (docs/model.md).
+
+use crate::task::TaskType;
+
+/// Number of action dimensions (branches of the BDQ).
+pub const DIMS: usize = 7;
+
+/// Sub-actions per dimension, in dimension order.
+pub const SUB_ACTIONS: [usize; DIMS] = [9, 9, 7, 7, 7, 7, 6];
+
+/// Number of joint actions: the product of [`SUB_ACTIONS`] (1 166 886).
+pub const JOINT_ACTIONS: usize = {
+    let mut p = 1;
+    let mut i = 0;
+    while i < DIMS {
+        p *= SUB_ACTIONS[i];
+        i += 1;
+    }
+    p
+};
+
+/// Battery-threshold step per level, as a fraction of the battery capacity.
+pub const THRESHOLD_STEP: f64 = 0.1;
+
+/// The two listings of the auction: jobs that make their USV follow a specific path, and
+/// jobs that do not.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub enum Listing {
+    /// Exploration and rescue jobs (the USV moves on a specific path).
+    Moving = 0,
+    /// Search, path-planning and merging jobs.
+    Static = 1,
+}
+
+/// Error for an action level outside its dimension's range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ActionOutOfRange {
+    /// The dimension.
+    pub dim: u8,
+    /// The offending level.
+    pub level: u8,
+}
+
+/// One point of the action grid: a level per dimension, each `< SUB_ACTIONS[d]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Action {
+    levels: [u8; DIMS],
+}
+
+impl Action {
+    /// The static Market auction: no battery threshold, keep every task.
+    pub const KEEP_ALL: Action = Action { levels: [0, 0, 6, 6, 6, 6, 5] };
+
+    /// An action from its levels, checked against [`SUB_ACTIONS`].
+    pub fn new(levels: [u8; DIMS]) -> Result<Self, ActionOutOfRange> {
+        for (d, (&l, &n)) in levels.iter().zip(SUB_ACTIONS.iter()).enumerate() {
+            if l as usize >= n {
+                return Err(ActionOutOfRange { dim: d as u8, level: l });
+            }
+        }
+        Ok(Action { levels })
+    }
+
+    /// An action from per-dimension indices (as produced by an argmax), checked.
+    pub fn from_indices(indices: &[usize]) -> Result<Self, ActionOutOfRange> {
+        let mut levels = [0u8; DIMS];
+        if indices.len() != DIMS {
+            return Err(ActionOutOfRange { dim: DIMS as u8, level: indices.len() as u8 });
+        }
+        for (d, &i) in indices.iter().enumerate() {
+            if i >= SUB_ACTIONS[d] {
+                return Err(ActionOutOfRange { dim: d as u8, level: i.min(255) as u8 });
+            }
+            levels[d] = i as u8;
+        }
+        Ok(Action { levels })
+    }
+
+    /// The level of each dimension.
+    pub const fn levels(&self) -> [u8; DIMS] {
+        self.levels
+    }
+
+    /// Minimum battery fraction (of capacity) a bid needs to enter `listing`.
+    pub fn battery_threshold(&self, listing: Listing) -> f64 {
+        self.levels[listing as usize] as f64 * THRESHOLD_STEP
+    }
+
+    /// How many tasks of type `t` the auction keeps; `None` means all of them.
+    pub fn keep(&self, t: TaskType) -> Option<usize> {
+        let d = 2 + t as usize;
+        let level = self.levels[d] as usize;
+        if level + 1 == SUB_ACTIONS[d] {
+            None
+        } else {
+            Some(level)
+        }
+    }
+
+    /// The joint index of this action in `0..JOINT_ACTIONS` (mixed radix, dim 0 slowest).
+    pub fn joint_index(&self) -> usize {
+        let mut idx = 0;
+        for d in 0..DIMS {
+            idx = idx * SUB_ACTIONS[d] + self.levels[d] as usize;
+        }
+        idx
+    }
+
+    /// The action at joint index `idx` (the inverse of [`Action::joint_index`]).
+    pub fn from_joint_index(mut idx: usize) -> Option<Self> {
+        if idx >= JOINT_ACTIONS {
+            return None;
+        }
+        let mut levels = [0u8; DIMS];
+        for d in (0..DIMS).rev() {
+            levels[d] = (idx % SUB_ACTIONS[d]) as u8;
+            idx /= SUB_ACTIONS[d];
+        }
+        Some(Action { levels })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_has_the_papers_count() {
+        assert_eq!(JOINT_ACTIONS, 1_166_886);
+        assert_eq!(9 * 9 * 7 * 7 * 7 * 7 * 6, JOINT_ACTIONS);
+    }
+
+    #[test]
+    fn levels_are_checked() {
+        assert!(Action::new([8, 8, 6, 6, 6, 6, 5]).is_ok());
+        assert_eq!(
+            Action::new([9, 0, 0, 0, 0, 0, 0]),
+            Err(ActionOutOfRange { dim: 0, level: 9 })
+        );
+        assert_eq!(
+            Action::new([0, 0, 0, 0, 0, 0, 6]),
+            Err(ActionOutOfRange { dim: 6, level: 6 })
+        );
+        assert!(Action::from_indices(&[0, 0, 0]).is_err());
+    }
+
+    #[test]
+    fn joint_index_round_trips() {
+        for idx in [0, 1, 17, 123_456, JOINT_ACTIONS - 1] {
+            let a = Action::from_joint_index(idx).unwrap();
+            assert_eq!(a.joint_index(), idx);
+        }
+        assert!(Action::from_joint_index(JOINT_ACTIONS).is_none());
+        // Last dimension fastest: index 1 is merging level 1.
+        assert_eq!(Action::from_joint_index(1).unwrap().levels(), [0, 0, 0, 0, 0, 0, 1]);
+    }
+
+    #[test]
+    fn meaning_of_levels() {
+        let a = Action::new([3, 8, 0, 2, 6, 1, 5]).unwrap();
+        assert!((a.battery_threshold(Listing::Moving) - 0.3).abs() < 1e-12);
+        assert!((a.battery_threshold(Listing::Static) - 0.8).abs() < 1e-12);
+        assert_eq!(a.keep(TaskType::Exploration), Some(0));
+        assert_eq!(a.keep(TaskType::Search), Some(2));
+        assert_eq!(a.keep(TaskType::Rescue), None);
+        assert_eq!(a.keep(TaskType::PathPlanning), Some(1));
+        assert_eq!(a.keep(TaskType::Merging), None);
+        assert_eq!(Action::KEEP_ALL.keep(TaskType::Merging), None);
+    }
+}

@@ -1,0 +1,22 @@
+//! # robocluster-shared
+//!
+//! The mission model of Gautier, Laurent and Diguet, *Deep Q-Learning-based Dynamic
+//! Management of a Robotic Cluster* (IEEE T-ASE, 2022), as one `no_std` crate that the host
+//! trainer and the on-board firmware both build. One model, two targets.
+//!
+//! The layers, bottom up (each module names the table or equation it implements):
+//!
+//! | module | paper | what |
+//! |---|---|---|
+//! | [`rng`] | — | a seeded generator with the same bits on every target |
+//! | [`action`] | IV-B | the 7-dimension action grid (9 x 9 x 7 x 7 x 7 x 7 x 6) |
+//!
+//! Nothing here allocates, panics on input, or uses floating-point functions from `std`:
+//! transcendental functions come from `libm`, so x86-64 and aarch64 give the same bits.
+#![no_std]
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+pub mod action;
+pub mod rng;
+pub mod task;
