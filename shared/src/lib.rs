@@ -9,7 +9,13 @@
 //! | module | paper | what |
 //! |---|---|---|
 //! | [`rng`] | — | a seeded generator with the same bits on every target |
+//! | [`settings`] | Tables VI, VIII | fixed parameters, task sets, and every open choice |
+//! | [`area`] | Table I, eqs. 8-10 | the area, the needs Np and Nm, the penalty |
+//! | [`task`] | Tables III, IV | task types, which task a USV starts, what a task does |
+//! | [`energy`] | eqs. 11, 12 | power of a USV |
 //! | [`action`] | IV-B | the 7-dimension action grid (9 x 9 x 7 x 7 x 7 x 7 x 6) |
+//! | [`auction`] | IV-A | the book, the filter, the double-auction matching |
+//! | [`mission`] | III-A-3, VI | the iteration loop, the Market and Local baselines, metrics |
 //!
 //! Nothing here allocates, panics on input, or uses floating-point functions from `std`:
 //! transcendental functions come from `libm`, so x86-64 and aarch64 give the same bits.
@@ -18,5 +24,10 @@
 #![deny(missing_docs)]
 
 pub mod action;
+pub mod area;
+pub mod auction;
+pub mod energy;
+pub mod mission;
 pub mod rng;
+pub mod settings;
 pub mod task;

@@ -1,0 +1,394 @@
+//! The double auction (IV-A): the book of worker-job offers and capacity bids, the filter the
+//! auctioneer's [`Action`] applies to it, and the matching.
+//!
+//! The matching lives here, once: the host's simulator and the firmware's auctioneer run this
+//! very code. Every function takes any [`Book`] without panicking; [`Book::validate`] says
+//! whether a book received from elsewhere is well formed.
+//!
+//! One auction, in order:
+//! 1. **Filter** ([`Action`]): a task whose server's battery is below its listing's threshold
+//!    is disqualified; then, per type, only the first `keep(type)` tasks in book order stay.
+//! 2. **Sort**: worker-job offers by price (the job's computational need, CPU + RAM)
+//!    descending; capacity bids by value (free CPU + free RAM) descending, so the least
+//!    loaded USVs are served first (load balancing, IV-A-2).
+//! 3. **Match**: each offer takes the first bid whose owner passes the listing's battery
+//!    threshold, is not the task's server nor already one of its workers, still has room for
+//!    the job, and, when worker jobs of moving tasks follow the task's path
+//!    ([`Book::workers_follow_path`]), follows no specific path yet (one path at a time).
+//! 4. **Cancel**: a task with fewer than `min_workers` workers is cancelled (Fig. 5).
+
+use heapless::Vec;
+
+use crate::action::{Action, Listing};
+use crate::area::Area;
+use crate::settings::{Needs, MAX_USVS, MAX_WORKERS};
+use crate::task::TaskType;
+
+/// At most one new task per USV per auction.
+pub const MAX_TASKS: usize = MAX_USVS;
+/// At most `MAX_WORKERS` worker-job offers per task.
+pub const MAX_OFFERS: usize = MAX_TASKS * MAX_WORKERS;
+/// At most this many capacity bids per USV.
+pub const MAX_BIDS_PER_USV: usize = 5;
+/// At most this many capacity bids in a book.
+pub const MAX_BIDS: usize = MAX_USVS * MAX_BIDS_PER_USV;
+/// Tolerance when checking that a job fits in the capacity left (sums of tenths in binary64).
+pub const FIT_EPS: f64 = 1e-9;
+
+/// What the auctioneer knows of one USV at auction time (Table II, as broadcast with its bids).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct UsvStatus {
+    /// Battery left, as a fraction of capacity.
+    pub battery: f64,
+    /// CPU share in use (including a server job it just opened).
+    pub cpu_used: f64,
+    /// Memory share in use.
+    pub mem_used: f64,
+    /// Whether it follows a specific path.
+    pub on_path: bool,
+}
+
+/// A task a USV has just started: its server job is open and it asks for workers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct TaskRequest {
+    /// The task's type.
+    pub kind: TaskType,
+    /// Index of the USV running the server job.
+    pub server: u8,
+    /// What one worker job needs (Table VIII).
+    pub needs: Needs,
+}
+
+impl TaskRequest {
+    /// The listing the task's jobs are offered in.
+    pub const fn listing(&self) -> Listing {
+        if self.kind.moves() {
+            Listing::Moving
+        } else {
+            Listing::Static
+        }
+    }
+}
+
+/// One worker-job offer: "an offer is published for each possible worker job", its price the
+/// job's computational need.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Offer {
+    /// Index of the task in [`Book::tasks`].
+    pub task: u8,
+    /// Price: CPU + RAM the job needs.
+    pub price: f64,
+}
+
+/// One capacity bid: a USV's `rank`-th bid, valued by the resources it would still have
+/// after `rank` average jobs, and carrying its battery level.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Bid {
+    /// Index of the bidding USV.
+    pub usv: u8,
+    /// 0 for its first bid, then 1, 2, ... with decreasing values.
+    pub rank: u8,
+    /// CPU share offered.
+    pub cpu: f64,
+    /// Memory share offered.
+    pub mem: f64,
+    /// The owner's battery fraction (the bid's second valuation).
+    pub battery: f64,
+}
+
+impl Bid {
+    /// The bid's value for sorting: free CPU plus free memory.
+    pub fn value(&self) -> f64 {
+        self.cpu + self.mem
+    }
+}
+
+/// One auction's book: what the auctioneer sees and matches.
+#[derive(Clone, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Book {
+    /// The area as known at this auction.
+    pub area: Area,
+    /// Iterations elapsed in the mission.
+    pub iteration: u32,
+    /// The mission's iteration cap.
+    pub max_iterations: u32,
+    /// Fewest workers a task needs.
+    pub min_workers: u8,
+    /// Every USV of the fleet.
+    pub usvs: Vec<UsvStatus, MAX_USVS>,
+    /// The tasks started at this auction.
+    pub tasks: Vec<TaskRequest, MAX_TASKS>,
+    /// The worker-job offers.
+    pub offers: Vec<Offer, MAX_OFFERS>,
+    /// The capacity bids.
+    pub bids: Vec<Bid, MAX_BIDS>,
+    /// Tasks of each type running from earlier auctions (for the observation).
+    pub running: [u8; 5],
+    /// Whether worker jobs of moving tasks follow the task's path (then a USV already on a
+    /// path cannot take one).
+    pub workers_follow_path: bool,
+}
+
+/// Why a book is malformed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BookError {
+    /// No USV in the book.
+    NoUsv,
+    /// A number is NaN, infinite, or outside `[0, 1]`.
+    OutOfRange,
+    /// A task, offer or bid names a USV or task that is not in the book.
+    BadIndex,
+    /// A task has more offers than `MAX_WORKERS`.
+    TooManyOffers,
+    /// `min_workers` is above `MAX_WORKERS`.
+    BadMinWorkers,
+}
+
+fn fraction_ok(x: f64) -> bool {
+    (0.0..=1.0).contains(&x)
+}
+
+impl Book {
+    /// An empty book for `area`.
+    pub fn new(area: Area, iteration: u32, max_iterations: u32, min_workers: u8) -> Self {
+        Book {
+            area,
+            iteration,
+            max_iterations,
+            min_workers,
+            usvs: Vec::new(),
+            tasks: Vec::new(),
+            offers: Vec::new(),
+            bids: Vec::new(),
+            running: [0; 5],
+            workers_follow_path: false,
+        }
+    }
+
+    /// Check that every index points into the book and every value is in range.
+    pub fn validate(&self) -> Result<(), BookError> {
+        if self.usvs.is_empty() {
+            return Err(BookError::NoUsv);
+        }
+        if self.min_workers as usize > MAX_WORKERS {
+            return Err(BookError::BadMinWorkers);
+        }
+        let a = &self.area;
+        let area_ok = [a.hazard, a.density, a.exploration, a.search, a.rescue, a.path_need, a.merge_need]
+            .iter()
+            .all(|&x| fraction_ok(x));
+        if !area_ok {
+            return Err(BookError::OutOfRange);
+        }
+        for u in &self.usvs {
+            if !(fraction_ok(u.battery) && fraction_ok(u.cpu_used) && fraction_ok(u.mem_used)) {
+                return Err(BookError::OutOfRange);
+            }
+        }
+        for t in &self.tasks {
+            if t.server as usize >= self.usvs.len() {
+                return Err(BookError::BadIndex);
+            }
+            if !(fraction_ok(t.needs.cpu) && fraction_ok(t.needs.mem)) {
+                return Err(BookError::OutOfRange);
+            }
+        }
+        let mut per_task = [0u8; MAX_TASKS];
+        for o in &self.offers {
+            let count = per_task.get_mut(o.task as usize).ok_or(BookError::BadIndex)?;
+            if o.task as usize >= self.tasks.len() {
+                return Err(BookError::BadIndex);
+            }
+            *count += 1;
+            if *count as usize > MAX_WORKERS {
+                return Err(BookError::TooManyOffers);
+            }
+            if !(o.price.is_finite() && (0.0..=2.0).contains(&o.price)) {
+                return Err(BookError::OutOfRange);
+            }
+        }
+        for b in &self.bids {
+            if b.usv as usize >= self.usvs.len() {
+                return Err(BookError::BadIndex);
+            }
+            if !(fraction_ok(b.cpu) && fraction_ok(b.mem) && fraction_ok(b.battery)) {
+                return Err(BookError::OutOfRange);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The capacity bids of one USV (IV-A-1): "several bids with decreasing values in order to
+/// ensure that it is still able to execute the job". Bid `k` offers the free resources minus
+/// `k` average jobs (`step`), and is published while it still covers the smallest job
+/// (`smallest`), at most [`MAX_BIDS_PER_USV`].
+pub fn capacity_bids(
+    usv: u8,
+    status: &UsvStatus,
+    step: Needs,
+    smallest: Needs,
+) -> Vec<Bid, MAX_BIDS_PER_USV> {
+    let mut bids = Vec::new();
+    let free_cpu = 1.0 - status.cpu_used;
+    let free_mem = 1.0 - status.mem_used;
+    for k in 0..MAX_BIDS_PER_USV {
+        let cpu = free_cpu - k as f64 * step.cpu;
+        let mem = free_mem - k as f64 * step.mem;
+        if cpu + FIT_EPS < smallest.cpu || mem + FIT_EPS < smallest.mem {
+            break;
+        }
+        let bid = Bid { usv, rank: k as u8, cpu: clamp(cpu), mem: clamp(mem), battery: status.battery };
+        if bids.push(bid).is_err() {
+            break;
+        }
+    }
+    bids
+}
+
+fn clamp(x: f64) -> f64 {
+    crate::area::clamp01(x)
+}
+
+/// What became of one task of the book.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub enum TaskStatus {
+    /// Kept and staffed: it runs.
+    Staffed,
+    /// Kept but left with fewer than `min_workers` workers: cancelled.
+    Cancelled,
+    /// Removed by the action's count for its type.
+    DisqualifiedCount,
+    /// Removed because its server's battery is below its listing's threshold.
+    DisqualifiedBattery,
+}
+
+/// The result for one task.
+#[derive(Clone, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct TaskOutcome {
+    /// What happened to it.
+    pub status: TaskStatus,
+    /// The USVs that run its worker jobs (empty unless staffed).
+    pub workers: Vec<u8, MAX_WORKERS>,
+}
+
+/// The auction's result: one outcome per task of the book, in book order.
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Allocation {
+    /// Outcome of `book.tasks[i]`.
+    pub tasks: Vec<TaskOutcome, MAX_TASKS>,
+}
+
+impl Allocation {
+    /// How many tasks ended with `status`.
+    pub fn count(&self, status: TaskStatus) -> usize {
+        self.tasks.iter().filter(|t| t.status == status).count()
+    }
+}
+
+/// Run the auction on `book` under `action`: filter, sort, match, cancel (module docs).
+///
+/// Never panics; indices that do not point into the book are skipped (a validated book has
+/// none).
+pub fn run_auction(book: &Book, action: &Action) -> Allocation {
+    let mut alloc = Allocation::default();
+    // 1. Filter.
+    let mut kept_of_type = [0usize; 5];
+    for t in &book.tasks {
+        let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
+        let status = if server_battery + FIT_EPS < action.battery_threshold(t.listing()) {
+            TaskStatus::DisqualifiedBattery
+        } else {
+            let k = &mut kept_of_type[t.kind as usize];
+            match action.keep(t.kind) {
+                Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
+                _ => {
+                    *k += 1;
+                    TaskStatus::Cancelled // until staffed
+                }
+            }
+        };
+        // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
+        let _ = alloc.tasks.push(TaskOutcome { status, workers: Vec::new() });
+    }
+
+    // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank).
+    let mut offers: Vec<(u8, f64, u16), MAX_OFFERS> = Vec::new();
+    for (i, o) in book.offers.iter().enumerate() {
+        let live = alloc.tasks.get(o.task as usize).is_some_and(|t| t.status == TaskStatus::Cancelled);
+        if live {
+            let _ = offers.push((o.task, o.price, i as u16));
+        }
+    }
+    offers.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)).then(a.2.cmp(&b.2)));
+    // (value, usv, rank, index in book.bids)
+    let mut bids: Vec<(f64, u8, u8, usize), MAX_BIDS> = Vec::new();
+    for (i, b) in book.bids.iter().enumerate() {
+        let _ = bids.push((b.value(), b.usv, b.rank, i));
+    }
+    bids.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+
+    // 3. Match.
+    let mut free: [(f64, f64); MAX_USVS] = [(0.0, 0.0); MAX_USVS];
+    for (f, u) in free.iter_mut().zip(book.usvs.iter()) {
+        *f = (1.0 - u.cpu_used, 1.0 - u.mem_used);
+    }
+    let mut on_path = [false; MAX_USVS];
+    for (p, u) in on_path.iter_mut().zip(book.usvs.iter()) {
+        *p = u.on_path;
+    }
+    let mut used = [false; MAX_BIDS];
+    for &(task, _, _) in &offers {
+        let Some(req) = book.tasks.get(task as usize) else { continue };
+        let threshold = action.battery_threshold(req.listing());
+        let moves = req.kind.moves() && book.workers_follow_path;
+        let Some(outcome) = alloc.tasks.get_mut(task as usize) else { continue };
+        if outcome.workers.is_full() {
+            continue;
+        }
+        for &(_, _, _, bi) in bids.iter() {
+            let (Some(b), Some(taken)) = (book.bids.get(bi), used.get_mut(bi)) else { continue };
+            if *taken
+                || b.battery + FIT_EPS < threshold
+                || b.usv == req.server
+                || outcome.workers.contains(&b.usv)
+            {
+                continue;
+            }
+            let Some(path) = on_path.get_mut(b.usv as usize) else { continue };
+            if moves && *path {
+                continue;
+            }
+            let Some(room) = free.get_mut(b.usv as usize) else { continue };
+            if room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem {
+                continue;
+            }
+            room.0 -= req.needs.cpu;
+            room.1 -= req.needs.mem;
+            *path |= moves;
+            *taken = true;
+            let _ = outcome.workers.push(b.usv);
+            break;
+        }
+    }
+
+    // 4. Cancel what is understaffed.
+    for t in alloc.tasks.iter_mut() {
+        if t.status == TaskStatus::Cancelled {
+            if t.workers.len() >= book.min_workers as usize && !t.workers.is_empty() {
+                t.status = TaskStatus::Staffed;
+            } else {
+                t.workers.clear();
+            }
+        }
+    }
+    alloc
+}

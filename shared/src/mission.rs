@@ -1,0 +1,642 @@
+//! The mission: the iteration loop of III-A-3 over the area, the fleet and the running tasks,
+//! with auctions every `auction_every` iterations, and the per-mission metrics.
+//!
+//! One auction round, as every policy sees it:
+//! ```text
+//! open_auction()          USVs start tasks (Table III) and open server jobs; the book is built
+//!   policy(&book) -> a    any policy: Market, a learner, the firmware
+//! close_auction(&a)       filter + match (auction::run_auction); staffed tasks run;
+//!                         then `auction_every` iterations: tasks, robots, area, in that order
+//! ```
+//! The Local method skips the auction: [`Mission::local_round`].
+//!
+//! Loads are kept in integer thousandths of a USV's resources, so that adding and removing
+//! jobs never drifts and every target computes the same bits.
+
+use heapless::Vec;
+
+use crate::action::Action;
+use crate::area::Area;
+use crate::auction::{capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus};
+use crate::energy::{energy_wh, power_mw};
+use crate::rng::Rng;
+use crate::settings::{Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
+use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
+
+/// Compile-time capacity: tasks running at once. A running task holds at least one server
+/// and one worker job of at least 0.1 CPU each, so a fleet of `MAX_USVS` runs at most
+/// `5 * MAX_USVS` of them.
+pub const MAX_ACTIVE: usize = 5 * MAX_USVS;
+
+/// How the fleet runs its tasks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub enum Mode {
+    /// The robotic cluster: tasks are distributed by double auction.
+    Distributed,
+    /// No distribution (VI-A): each USV runs its own tasks on its own resources, with as
+    /// many local worker jobs as fit, no server job and no communication.
+    Local,
+}
+
+/// How a mission ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub enum Outcome {
+    /// R reached 1 before any battery emptied.
+    Success,
+    /// A USV's battery emptied first.
+    BatteryEmpty,
+    /// The iteration cap was reached first.
+    Timeout,
+}
+
+impl Outcome {
+    /// The snake_case name used in CSV and JSON output.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::BatteryEmpty => "battery_empty",
+            Outcome::Timeout => "timeout",
+        }
+    }
+}
+
+/// Everything measured over one mission.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Metrics {
+    /// Iterations run.
+    pub iterations: u32,
+    /// Auctions held (or local rounds).
+    pub auctions: u32,
+    /// How it ended (`None` while running).
+    pub outcome: Option<Outcome>,
+    /// Tasks completed, per type (Table IX).
+    pub tasks_executed: [u32; 5],
+    /// Tasks that started running, per type.
+    pub tasks_started: [u32; 5],
+    /// Tasks cancelled for want of workers.
+    pub tasks_cancelled: u32,
+    /// Tasks removed by the action (count or battery threshold).
+    pub tasks_disqualified: u32,
+    /// Sum over iterations of the fleet's mean CPU load.
+    pub cpu_load_sum: f64,
+    /// Sum over iterations of the fleet's mean memory load.
+    pub mem_load_sum: f64,
+    /// Energy drawn by the whole fleet, Wh.
+    pub energy_used_wh: f64,
+    /// Final battery, Wh: lowest, mean, highest over the fleet.
+    pub final_battery_wh: [f64; 3],
+    /// A digest of the whole trace (area and batteries after every iteration).
+    pub trace_digest: u64,
+}
+
+impl Metrics {
+    /// Mean CPU load of the fleet over the mission, in `[0, 1]`.
+    pub fn mean_cpu_load(&self) -> f64 {
+        if self.iterations == 0 { 0.0 } else { self.cpu_load_sum / self.iterations as f64 }
+    }
+    /// Mean memory load of the fleet over the mission, in `[0, 1]`.
+    pub fn mean_mem_load(&self) -> f64 {
+        if self.iterations == 0 { 0.0 } else { self.mem_load_sum / self.iterations as f64 }
+    }
+    /// Whether the mission succeeded.
+    pub fn success(&self) -> bool {
+        self.outcome == Some(Outcome::Success)
+    }
+}
+
+/// What one auction round (or local round) did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepReport {
+    /// Iterations run in this round.
+    pub iterations: u32,
+    /// Mission progress (mean of E, S, R) before and after.
+    pub progress: (f64, f64),
+    /// Lowest battery fraction in the fleet before and after.
+    pub min_battery: (f64, f64),
+    /// Tasks staffed, cancelled, disqualified at this auction.
+    pub staffed: u32,
+    /// Tasks cancelled for want of workers.
+    pub cancelled: u32,
+    /// Tasks disqualified by the action.
+    pub disqualified: u32,
+    /// Set when the mission ended in this round.
+    pub outcome: Option<Outcome>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+struct UsvState {
+    battery_wh: f64,
+    cpu_milli: u32,
+    mem_milli: u32,
+    jobs: u32,
+    /// Speed of the specific path it follows, if any.
+    path_speed: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct ActiveTask {
+    kind: TaskType,
+    server: u8,
+    /// Worker USVs (distributed), or empty for a local task.
+    workers: Vec<u8, MAX_WORKERS>,
+    /// Worker jobs on the server itself (local tasks).
+    local_workers: u32,
+    needs: (u32, u32),
+    remaining: u32,
+    start: StartSnapshot,
+}
+
+impl ActiveTask {
+    fn worker_count(&self) -> usize {
+        self.workers.len() + self.local_workers as usize
+    }
+}
+
+fn milli(x: f64) -> u32 {
+    let m = libm::round(x * 1000.0);
+    if m > 0.0 { m as u32 } else { 0 }
+}
+
+/// A mission in progress.
+#[derive(Clone, Debug)]
+pub struct Mission {
+    settings: Settings,
+    mode: Mode,
+    rng: Rng,
+    area: Area,
+    usvs: Vec<UsvState, MAX_USVS>,
+    active: Vec<ActiveTask, MAX_ACTIVE>,
+    iteration: u32,
+    metrics: Metrics,
+    book: Book,
+    book_open: bool,
+    moving_jobs_this_cycle: usize,
+    server_milli: (u32, u32),
+}
+
+impl Mission {
+    /// A new mission with `settings`, every random draw from `seed`. H and D are drawn first.
+    pub fn new(settings: &Settings, seed: u64, mode: Mode) -> Result<Self, SettingsError> {
+        settings.validate()?;
+        let mut rng = Rng::new(seed);
+        let hazard = rng.uniform(settings.hazard_min, settings.hazard_max);
+        let density = rng.uniform(settings.density_min, settings.density_max);
+        let area = Area::new(hazard, density);
+        let mut usvs = Vec::new();
+        for _ in 0..settings.usvs {
+            let _ = usvs.push(UsvState { battery_wh: settings.battery_wh, ..UsvState::default() });
+        }
+        Ok(Mission {
+            settings: *settings,
+            mode,
+            rng,
+            area,
+            usvs,
+            active: Vec::new(),
+            iteration: 0,
+            metrics: Metrics { trace_digest: 0xCBF2_9CE4_8422_2325, ..Metrics::default() },
+            book: Book::new(area, 0, settings.max_iterations, settings.min_workers as u8),
+            book_open: false,
+            moving_jobs_this_cycle: 0,
+            server_milli: (milli(settings.server_cpu), milli(settings.server_mem)),
+        })
+    }
+
+    /// The settings in force.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+    /// The distribution mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+    /// The area now.
+    pub fn area(&self) -> &Area {
+        &self.area
+    }
+    /// Iterations elapsed.
+    pub fn iteration(&self) -> u32 {
+        self.iteration
+    }
+    /// The metrics so far (final once [`Mission::is_done`]).
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+    /// Whether the mission has ended.
+    pub fn is_done(&self) -> bool {
+        self.metrics.outcome.is_some()
+    }
+    /// The book of the auction in progress (empty before the first one).
+    pub fn book(&self) -> &Book {
+        &self.book
+    }
+    /// Every USV's battery in Wh.
+    pub fn batteries_wh(&self) -> impl Iterator<Item = f64> + '_ {
+        self.usvs.iter().map(|u| u.battery_wh)
+    }
+    /// Lowest battery fraction in the fleet.
+    pub fn min_battery_fraction(&self) -> f64 {
+        self.usvs.iter().map(|u| u.battery_wh).fold(f64::INFINITY, f64::min).max(0.0)
+            / self.settings.battery_wh
+    }
+    /// Each USV's (CPU, memory) load in `[0, 1]`.
+    pub fn loads(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
+        self.usvs.iter().map(|u| (u.cpu_milli as f64 / 1000.0, u.mem_milli as f64 / 1000.0))
+    }
+
+    fn status(&self, u: &UsvState) -> UsvStatus {
+        UsvStatus {
+            battery: crate::area::clamp01(u.battery_wh / self.settings.battery_wh),
+            cpu_used: (u.cpu_milli as f64 / 1000.0).min(1.0),
+            mem_used: (u.mem_milli as f64 / 1000.0).min(1.0),
+            on_path: u.path_speed.is_some(),
+        }
+    }
+
+    fn needs_milli(&self, t: TaskType) -> (u32, u32) {
+        let n = self.settings.task_set.worker_needs(t);
+        (milli(n.cpu), milli(n.mem))
+    }
+
+    fn smallest_needs(&self) -> Needs {
+        let mut s = Needs { cpu: 1.0, mem: 1.0 };
+        for t in TaskType::ALL {
+            let n = self.settings.task_set.worker_needs(t);
+            s.cpu = s.cpu.min(n.cpu);
+            s.mem = s.mem.min(n.mem);
+        }
+        s
+    }
+
+    /// A random order of the fleet: the order USVs start tasks in (and so the book order).
+    fn shuffled_fleet(&mut self) -> Vec<u8, MAX_USVS> {
+        let mut order: Vec<u8, MAX_USVS> = (0..self.usvs.len() as u8).collect();
+        self.rng.shuffle(&mut order);
+        order
+    }
+
+    /// Open an auction: every USV with room for a server job draws a task (Table III, from
+    /// the area as broadcast at this auction; no exploration or rescue while it already
+    /// follows a specific path), opens its server job, and publishes its
+    /// worker-job offers; every USV publishes its capacity bids. Returns the book.
+    pub fn open_auction(&mut self) -> &Book {
+        let mut book = Book::new(self.area, self.iteration, self.settings.max_iterations, self.settings.min_workers as u8);
+        book.workers_follow_path = self.settings.workers_follow_path;
+        if self.is_done() {
+            self.book = book;
+            self.book_open = false;
+            return &self.book;
+        }
+        let order = self.shuffled_fleet();
+        let (scpu, smem) = self.server_milli;
+        // A USV that opened a moving task is on its path as far as this auction goes.
+        let mut tentative_path = [false; MAX_USVS];
+        for &i in &order {
+            let Some(u) = self.usvs.get(i as usize).copied() else { continue };
+            if u.cpu_milli + scpu > 1000 || u.mem_milli + smem > 1000 {
+                continue;
+            }
+            let Some(kind) = choose_task(&mut self.rng, &self.area, u.path_speed.is_some(), self.settings.p_none) else {
+                continue;
+            };
+            if let Some(u) = self.usvs.get_mut(i as usize) {
+                u.cpu_milli += scpu;
+                u.mem_milli += smem;
+                u.jobs += 1;
+            }
+            if kind.moves() {
+                if let Some(p) = tentative_path.get_mut(i as usize) {
+                    *p = true;
+                }
+            }
+            let needs = self.settings.task_set.worker_needs(kind);
+            let task = book.tasks.len() as u8;
+            if book.tasks.push(TaskRequest { kind, server: i, needs }).is_err() {
+                break;
+            }
+            for _ in 0..self.settings.max_workers {
+                let _ = book.offers.push(Offer { task, price: needs.cpu + needs.mem });
+            }
+        }
+        let step = self.settings.task_set.mean_worker_needs();
+        let smallest = self.smallest_needs();
+        for (i, u) in self.usvs.iter().enumerate() {
+            let mut status = self.status(u);
+            status.on_path |= tentative_path.get(i).copied().unwrap_or(false);
+            let _ = book.usvs.push(status);
+            for b in capacity_bids(i as u8, &status, step, smallest) {
+                let _ = book.bids.push(b);
+            }
+        }
+        for t in &self.active {
+            book.running[t.kind as usize] += 1;
+        }
+        self.book = book;
+        self.book_open = true;
+        &self.book
+    }
+
+    /// Close the open auction under `action`: run the matching, start the staffed tasks,
+    /// release the rest, then run the iterations until the next auction.
+    pub fn close_auction(&mut self, action: &Action) -> StepReport {
+        let before = (self.area.progress(), self.min_battery_fraction());
+        if !self.book_open || self.is_done() {
+            return self.report(before, 0, (0, 0, 0));
+        }
+        self.book_open = false;
+        let alloc = run_auction(&self.book, action);
+        let counts = self.apply_allocation(&alloc);
+        self.metrics.auctions += 1;
+        let ran = self.run_iterations();
+        self.report(before, ran, counts)
+    }
+
+    fn apply_allocation(&mut self, alloc: &Allocation) -> (u32, u32, u32) {
+        let (scpu, smem) = self.server_milli;
+        let (mut staffed, mut cancelled, mut disq) = (0, 0, 0);
+        let tasks = self.book.tasks.clone();
+        for (req, out) in tasks.iter().zip(alloc.tasks.iter()) {
+            if out.status == TaskStatus::Staffed && !self.active.is_full() {
+                staffed += 1;
+                let needs = self.needs_milli(req.kind);
+                for &w in &out.workers {
+                    if let Some(u) = self.usvs.get_mut(w as usize) {
+                        u.cpu_milli += needs.0;
+                        u.mem_milli += needs.1;
+                        u.jobs += 1;
+                    }
+                }
+                self.start_task(req.kind, req.server, out.workers.clone(), 0, needs);
+            } else {
+                if out.status == TaskStatus::Cancelled {
+                    cancelled += 1;
+                } else {
+                    disq += 1;
+                }
+                if let Some(u) = self.usvs.get_mut(req.server as usize) {
+                    u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
+                    u.mem_milli = u.mem_milli.saturating_sub(smem);
+                    u.jobs = u.jobs.saturating_sub(1);
+                }
+            }
+        }
+        self.metrics.tasks_cancelled += cancelled;
+        self.metrics.tasks_disqualified += disq;
+        (staffed, cancelled, disq)
+    }
+
+    fn start_task(&mut self, kind: TaskType, server: u8, workers: Vec<u8, MAX_WORKERS>, local_workers: u32, needs: (u32, u32)) {
+        let speed = match kind {
+            TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
+            TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
+            _ => None,
+        };
+        if speed.is_some() {
+            // The server job of a moving task follows its specific path, and so do its worker
+            // jobs when the settings say so (Table IV).
+            let movers = if self.settings.workers_follow_path { workers.len() } else { 0 };
+            for &i in core::iter::once(&server).chain(workers.iter().take(movers)) {
+                if let Some(u) = self.usvs.get_mut(i as usize) {
+                    u.path_speed = speed;
+                    self.moving_jobs_this_cycle += 1;
+                }
+            }
+        }
+        self.metrics.tasks_started[kind as usize] += 1;
+        let task = ActiveTask {
+            kind,
+            server,
+            workers,
+            local_workers,
+            needs,
+            remaining: self.settings.task_iterations,
+            start: StartSnapshot::of(&self.area),
+        };
+        let _ = self.active.push(task);
+    }
+
+    /// The Local method's round (VI-A): each USV draws a task (Table III) and runs it alone, with as many local worker jobs as fit in its resources (at most
+    /// `max_workers`), no server job and no communication; then the iterations until the next
+    /// round.
+    pub fn local_round(&mut self) -> StepReport {
+        let before = (self.area.progress(), self.min_battery_fraction());
+        if self.is_done() {
+            return self.report(before, 0, (0, 0, 0));
+        }
+        let order = self.shuffled_fleet();
+        let mut staffed = 0;
+        for &i in &order {
+            let Some(u) = self.usvs.get(i as usize).copied() else { continue };
+            let Some(kind) = choose_task(&mut self.rng, &self.area, u.path_speed.is_some(), self.settings.p_none) else {
+                continue;
+            };
+            let needs = self.needs_milli(kind);
+            let fit_cpu = (1000 - u.cpu_milli.min(1000)) / needs.0.max(1);
+            let fit_mem = (1000 - u.mem_milli.min(1000)) / needs.1.max(1);
+            let w = fit_cpu.min(fit_mem).min(self.settings.max_workers as u32);
+            if w == 0 || self.active.is_full() {
+                continue;
+            }
+            if let Some(u) = self.usvs.get_mut(i as usize) {
+                u.cpu_milli += w * needs.0;
+                u.mem_milli += w * needs.1;
+            }
+            self.start_task(kind, i, Vec::new(), w, needs);
+            staffed += 1;
+        }
+        self.metrics.auctions += 1;
+        let ran = self.run_iterations();
+        self.report(before, ran, (staffed, 0, 0))
+    }
+
+    fn report(&self, before: (f64, f64), iterations: u32, counts: (u32, u32, u32)) -> StepReport {
+        StepReport {
+            iterations,
+            progress: (before.0, self.area.progress()),
+            min_battery: (before.1, self.min_battery_fraction()),
+            staffed: counts.0,
+            cancelled: counts.1,
+            disqualified: counts.2,
+            outcome: self.metrics.outcome,
+        }
+    }
+
+    fn run_iterations(&mut self) -> u32 {
+        let mut ran = 0;
+        while ran < self.settings.auction_every && !self.is_done() {
+            self.iterate();
+            ran += 1;
+        }
+        ran
+    }
+
+    /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
+    fn iterate(&mut self) {
+        let s = self.settings;
+        // Loads during this iteration, for the energy and the metrics.
+        let n = self.usvs.len().max(1) as f64;
+        let mut power: Vec<f64, MAX_USVS> = Vec::new();
+        let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
+        for u in &self.usvs {
+            let rho = (u.cpu_milli.min(1000) as f64) / 10.0; // percent
+            let omega = if self.mode == Mode::Local { 0.0 } else { u.jobs as f64 };
+            let nu = u.path_speed.unwrap_or(s.speed_cruise_kmh);
+            let _ = power.push(power_mw(rho, omega, nu));
+            cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
+            mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
+        }
+        self.metrics.cpu_load_sum += cpu_sum / n;
+        self.metrics.mem_load_sum += mem_sum / n;
+
+        // 1. Tasks: advance; the completed ones release their jobs.
+        let (scpu, smem) = self.server_milli;
+        let local = self.mode == Mode::Local;
+        let mut completed: Vec<(TaskType, usize, StartSnapshot), MAX_ACTIVE> = Vec::new();
+        let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
+        for mut t in core::mem::take(&mut self.active) {
+            t.remaining = t.remaining.saturating_sub(1);
+            if t.remaining > 0 {
+                let _ = still.push(t);
+                continue;
+            }
+            let (c, m) = t.needs;
+            if let Some(u) = self.usvs.get_mut(t.server as usize) {
+                if local {
+                    u.cpu_milli = u.cpu_milli.saturating_sub(t.local_workers * c);
+                    u.mem_milli = u.mem_milli.saturating_sub(t.local_workers * m);
+                } else {
+                    u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
+                    u.mem_milli = u.mem_milli.saturating_sub(smem);
+                    u.jobs = u.jobs.saturating_sub(1);
+                }
+                if t.kind.moves() {
+                    u.path_speed = None;
+                }
+            }
+            for &w in &t.workers {
+                if let Some(u) = self.usvs.get_mut(w as usize) {
+                    u.cpu_milli = u.cpu_milli.saturating_sub(c);
+                    u.mem_milli = u.mem_milli.saturating_sub(m);
+                    u.jobs = u.jobs.saturating_sub(1);
+                    if t.kind.moves() && self.settings.workers_follow_path {
+                        u.path_speed = None;
+                    }
+                }
+            }
+            let _ = completed.push((t.kind, t.worker_count(), t.start));
+        }
+        self.active = still;
+
+        // 2. Robots: energy for the iteration.
+        let mut empty = false;
+        for (u, p) in self.usvs.iter_mut().zip(power.iter()) {
+            let e = energy_wh(*p, s.iteration_minutes);
+            u.battery_wh -= e;
+            self.metrics.energy_used_wh += e;
+            if u.battery_wh <= 0.0 {
+                u.battery_wh = 0.0;
+                empty = true;
+            }
+        }
+
+        // 3. Area: task effects (Table III), then the needs (eqs. 8, 9).
+        let mut mission_done = 0;
+        for (kind, workers, start) in &completed {
+            apply_effect(&s, &mut self.area, *kind, *workers, start);
+            self.metrics.tasks_executed[*kind as usize] += 1;
+            if kind.is_mission() {
+                mission_done += 1;
+            }
+        }
+        self.area.add_merge_need(s.lambda_m, mission_done, s.merge_need_per_task);
+        self.area.add_path_need(s.lambda_p, self.moving_jobs_this_cycle, s.path_need_per_job);
+        self.moving_jobs_this_cycle = 0;
+
+        self.iteration += 1;
+        self.metrics.iterations = self.iteration;
+        self.digest();
+        self.metrics.outcome = if empty {
+            Some(Outcome::BatteryEmpty)
+        } else if self.area.is_complete() {
+            Some(Outcome::Success)
+        } else if self.iteration >= s.max_iterations {
+            Some(Outcome::Timeout)
+        } else {
+            None
+        };
+        if self.is_done() {
+            let mut fb = [f64::INFINITY, 0.0, f64::NEG_INFINITY];
+            for u in &self.usvs {
+                fb[0] = fb[0].min(u.battery_wh);
+                fb[1] += u.battery_wh / n;
+                fb[2] = fb[2].max(u.battery_wh);
+            }
+            self.metrics.final_battery_wh = fb;
+        }
+    }
+
+    fn digest(&mut self) {
+        let a = &self.area;
+        let mut h = self.metrics.trace_digest;
+        let mut mix = |x: u64| {
+            h ^= x;
+            h = h.wrapping_mul(0x0000_0100_0000_01B3);
+        };
+        for v in [a.exploration, a.search, a.rescue, a.path_need, a.merge_need] {
+            mix(v.to_bits());
+        }
+        for u in &self.usvs {
+            mix(u.battery_wh.to_bits());
+            mix(((u.cpu_milli as u64) << 32) | u.mem_milli as u64);
+        }
+        self.metrics.trace_digest = h;
+    }
+}
+
+/// Anything that decides an auction: Market, the learners, the firmware.
+pub trait Policy {
+    /// Decide the action for this book.
+    fn decide(&mut self, book: &Book) -> Action;
+}
+
+/// The static Market auction (VI): one fixed action at every auction; by default keep every
+/// task and set no battery threshold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Market {
+    /// The fixed action.
+    pub action: Action,
+}
+
+impl Default for Market {
+    fn default() -> Self {
+        Market { action: Action::KEEP_ALL }
+    }
+}
+
+impl Policy for Market {
+    fn decide(&mut self, _book: &Book) -> Action {
+        self.action
+    }
+}
+
+/// Run a whole distributed mission with `policy` deciding every auction.
+pub fn run_mission<P: Policy + ?Sized>(settings: &Settings, seed: u64, policy: &mut P) -> Result<Metrics, SettingsError> {
+    let mut m = Mission::new(settings, seed, Mode::Distributed)?;
+    while !m.is_done() {
+        let action = policy.decide(m.open_auction());
+        m.close_auction(&action);
+    }
+    Ok(*m.metrics())
+}
+
+/// Run a whole mission with the Local method.
+pub fn run_local_mission(settings: &Settings, seed: u64) -> Result<Metrics, SettingsError> {
+    let mut m = Mission::new(settings, seed, Mode::Local)?;
+    while !m.is_done() {
+        m.local_round();
+    }
+    Ok(*m.metrics())
+}

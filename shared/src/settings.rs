@@ -1,0 +1,379 @@
+//! Settings: the paper's fixed parameters (Table VI), the task sets (Table VIII), and every
+//! value the paper leaves open (docs/model.md gives the reason for each default).
+
+use crate::task::TaskType;
+
+/// Compile-time capacity: the largest fleet the model (and the firmware's auction book)
+/// accepts.
+pub const MAX_USVS: usize = 32;
+/// Compile-time capacity: the most workers a task may ask for.
+pub const MAX_WORKERS: usize = 8;
+
+/// The three task sets of Table VIII.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub enum TaskSet {
+    /// Set 1: every job 0.3 CPU, 0.3 RAM (balanced).
+    Set1 = 1,
+    /// Set 2: mildly unbalanced.
+    Set2 = 2,
+    /// Set 3: strongly unbalanced.
+    Set3 = 3,
+}
+
+/// A job's needs, as fractions of one USV's distributed computing resources.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Needs {
+    /// CPU (+GPU) share.
+    pub cpu: f64,
+    /// Memory share.
+    pub mem: f64,
+}
+
+impl TaskSet {
+    /// The set from its number (1, 2 or 3).
+    pub fn from_number(n: u8) -> Result<Self, SettingsError> {
+        match n {
+            1 => Ok(TaskSet::Set1),
+            2 => Ok(TaskSet::Set2),
+            3 => Ok(TaskSet::Set3),
+            _ => Err(SettingsError { field: "task_set", problem: Problem::UnknownTaskSet }),
+        }
+    }
+
+    /// The set's number (1, 2 or 3).
+    pub const fn number(self) -> u8 {
+        self as u8
+    }
+
+    /// Table VIII: the CPU and RAM one worker job of type `t` needs in this set.
+    pub const fn worker_needs(self, t: TaskType) -> Needs {
+        let (cpu, mem) = match (self, t) {
+            (TaskSet::Set1, _) => (0.3, 0.3),
+            (TaskSet::Set2, TaskType::Exploration) => (0.2, 0.4),
+            (TaskSet::Set2, TaskType::Search) => (0.4, 0.2),
+            (TaskSet::Set2, TaskType::Rescue) => (0.3, 0.3),
+            (TaskSet::Set2, TaskType::PathPlanning) => (0.35, 0.25),
+            (TaskSet::Set2, TaskType::Merging) => (0.25, 0.35),
+            (TaskSet::Set3, TaskType::Exploration) => (0.1, 0.5),
+            (TaskSet::Set3, TaskType::Search) => (0.5, 0.1),
+            (TaskSet::Set3, TaskType::Rescue) => (0.3, 0.3),
+            (TaskSet::Set3, TaskType::PathPlanning) => (0.4, 0.2),
+            (TaskSet::Set3, TaskType::Merging) => (0.2, 0.4),
+        };
+        Needs { cpu, mem }
+    }
+
+    /// The mean worker-job needs over the five types (0.3, 0.3 in every set): the decrement
+    /// between a USV's successive capacity bids.
+    pub fn mean_worker_needs(self) -> Needs {
+        let mut cpu = 0.0;
+        let mut mem = 0.0;
+        for t in TaskType::ALL {
+            let n = self.worker_needs(t);
+            cpu += n.cpu;
+            mem += n.mem;
+        }
+        Needs { cpu: cpu / 5.0, mem: mem / 5.0 }
+    }
+}
+
+/// Why a setting was rejected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Problem {
+    /// Must be a finite number above zero.
+    NotPositive,
+    /// Must be finite and at least zero.
+    Negative,
+    /// Must lie in `[0, 1]`.
+    NotAFraction,
+    /// Above the compile-time capacity or the allowed range.
+    TooLarge,
+    /// A range whose low end is above its high end.
+    EmptyRange,
+    /// Not 1, 2 or 3.
+    UnknownTaskSet,
+    /// More workers per task than USVs that could host them.
+    MoreWorkersThanUsvs,
+    /// The minimum number of workers exceeds the maximum.
+    MinAboveMax,
+}
+
+/// A rejected setting: the field's name and what is wrong with it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SettingsError {
+    /// The field, as named in the TOML settings file.
+    pub field: &'static str,
+    /// What is wrong.
+    pub problem: Problem,
+}
+
+impl core::fmt::Display for SettingsError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let what = match self.problem {
+            Problem::NotPositive => "must be a finite number greater than 0",
+            Problem::Negative => "must be a finite number >= 0",
+            Problem::NotAFraction => "must lie in [0, 1]",
+            Problem::TooLarge => "is above the allowed maximum",
+            Problem::EmptyRange => "is an empty range (low > high)",
+            Problem::UnknownTaskSet => "must be 1, 2 or 3",
+            Problem::MoreWorkersThanUsvs => "asks for more workers than the fleet has USVs",
+            Problem::MinAboveMax => "is larger than max_workers",
+        };
+        write!(f, "setting `{}` {}", self.field, what)
+    }
+}
+
+/// Every parameter of a mission. [`Settings::paper`] gives the paper's values (Table VI) and
+/// this project's documented choices where the paper is silent.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
+pub struct Settings {
+    /// Table VI: MRS size (20).
+    pub usvs: usize,
+    /// Table VI: battery capacity per USV, Wh (325).
+    pub battery_wh: f64,
+    /// Table VI: duration of one iteration, minutes (3).
+    pub iteration_minutes: f64,
+    /// Table VI: maximum number of workers per task (5).
+    pub max_workers: usize,
+    /// Table VI: iterations a task lasts (4).
+    pub task_iterations: u32,
+    /// Table VI: iterations between auctions (2).
+    pub auction_every: u32,
+    /// Table VI: gain of mission tasks, mu_1 (0.01).
+    pub mu1: f64,
+    /// Table VI: gain of regular tasks, mu_2 (0.025).
+    pub mu2: f64,
+    /// Table VI: lambda_P of eq. 8 (1).
+    pub lambda_p: f64,
+    /// Table VI: lambda_M of eq. 9 (1).
+    pub lambda_m: f64,
+    /// Table VIII: which task set.
+    pub task_set: TaskSet,
+    /// Table VIII note: a server job's CPU share (0.10).
+    pub server_cpu: f64,
+    /// Table VIII note: a server job's memory share (0.10).
+    pub server_mem: f64,
+    /// III-B-2: weight of starting no task (0.1).
+    pub p_none: f64,
+    /// Choice: fewest workers a task needs to run; fewer and it is cancelled (IV-A).
+    pub min_workers: usize,
+    /// Choice: `j_i` of eq. 8, path-planning need added per new job that moves.
+    pub path_need_per_job: f64,
+    /// Choice: `T_i` of eq. 9, merging need added per completed mission task.
+    pub merge_need_per_task: f64,
+    /// Choice: the scale of Table III's mission-task gain, fixed by the paper's one figure
+    /// (40 ideal tasks per mission type): gain = scale * mu1 * w * P / (1 + K).
+    pub effect_scale: f64,
+    /// Choice: hazard `H` is drawn uniformly in `[hazard_min, hazard_max]` per mission.
+    pub hazard_min: f64,
+    /// Upper end of the hazard draw.
+    pub hazard_max: f64,
+    /// Choice: ROI density `D` is drawn uniformly in `[density_min, density_max]`.
+    pub density_min: f64,
+    /// Upper end of the density draw.
+    pub density_max: f64,
+    /// Choice: speed (km/h) of a USV whose server job explores (a specific path).
+    pub speed_exploration_kmh: f64,
+    /// Choice: speed (km/h) of a USV whose server job rescues (circling the target).
+    pub speed_rescue_kmh: f64,
+    /// Choice: speed (km/h) of a USV on no specific path (holding station, drifting with
+    /// the search pattern).
+    pub speed_cruise_kmh: f64,
+    /// Choice: a mission not complete after this many iterations fails (cause: timeout).
+    pub max_iterations: u32,
+    /// Choice: whether the worker jobs of a moving task (exploration, rescue) follow its
+    /// specific path too (Table IV's flag read for workers), or only its server job does.
+    pub workers_follow_path: bool,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings::paper(TaskSet::Set1)
+    }
+}
+
+impl Settings {
+    /// The paper's settings (Table VI) for `task_set`, with this project's documented choices.
+    pub const fn paper(task_set: TaskSet) -> Self {
+        Settings {
+            usvs: 20,
+            battery_wh: 325.0,
+            iteration_minutes: 3.0,
+            max_workers: 5,
+            task_iterations: 4,
+            auction_every: 2,
+            mu1: 0.01,
+            mu2: 0.025,
+            lambda_p: 1.0,
+            lambda_m: 1.0,
+            task_set,
+            server_cpu: 0.10,
+            server_mem: 0.10,
+            p_none: 0.1,
+            min_workers: 3,
+            path_need_per_job: 0.05,
+            merge_need_per_task: 0.05,
+            effect_scale: 0.25,
+            hazard_min: 0.0,
+            hazard_max: 0.25,
+            density_min: 0.0,
+            density_max: 0.25,
+            speed_exploration_kmh: 7.5,
+            speed_rescue_kmh: 7.5,
+            speed_cruise_kmh: 5.0,
+            max_iterations: 1000,
+            workers_follow_path: false,
+        }
+    }
+
+    /// Check every field; the error names the first field that is out of range.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        fn err(field: &'static str, problem: Problem) -> Result<(), SettingsError> {
+            Err(SettingsError { field, problem })
+        }
+        fn positive(field: &'static str, x: f64) -> Result<(), SettingsError> {
+            if x.is_finite() && x > 0.0 { Ok(()) } else { err(field, Problem::NotPositive) }
+        }
+        fn non_negative(field: &'static str, x: f64) -> Result<(), SettingsError> {
+            if x.is_finite() && x >= 0.0 { Ok(()) } else { err(field, Problem::Negative) }
+        }
+        fn fraction(field: &'static str, x: f64) -> Result<(), SettingsError> {
+            if (0.0..=1.0).contains(&x) { Ok(()) } else { err(field, Problem::NotAFraction) }
+        }
+        if self.usvs == 0 {
+            return err("usvs", Problem::NotPositive);
+        }
+        if self.usvs > MAX_USVS {
+            return err("usvs", Problem::TooLarge);
+        }
+        positive("battery_wh", self.battery_wh)?;
+        positive("iteration_minutes", self.iteration_minutes)?;
+        if self.max_workers == 0 {
+            return err("max_workers", Problem::NotPositive);
+        }
+        if self.max_workers > MAX_WORKERS {
+            return err("max_workers", Problem::TooLarge);
+        }
+        if self.max_workers > self.usvs {
+            return err("max_workers", Problem::MoreWorkersThanUsvs);
+        }
+        if self.min_workers > self.max_workers {
+            return err("min_workers", Problem::MinAboveMax);
+        }
+        if self.task_iterations == 0 {
+            return err("task_iterations", Problem::NotPositive);
+        }
+        if self.auction_every == 0 {
+            return err("auction_every", Problem::NotPositive);
+        }
+        non_negative("mu1", self.mu1)?;
+        non_negative("mu2", self.mu2)?;
+        non_negative("lambda_p", self.lambda_p)?;
+        non_negative("lambda_m", self.lambda_m)?;
+        fraction("server_cpu", self.server_cpu)?;
+        fraction("server_mem", self.server_mem)?;
+        non_negative("p_none", self.p_none)?;
+        non_negative("path_need_per_job", self.path_need_per_job)?;
+        non_negative("merge_need_per_task", self.merge_need_per_task)?;
+        positive("effect_scale", self.effect_scale)?;
+        fraction("hazard_min", self.hazard_min)?;
+        fraction("hazard_max", self.hazard_max)?;
+        if self.hazard_min > self.hazard_max {
+            return err("hazard_max", Problem::EmptyRange);
+        }
+        fraction("density_min", self.density_min)?;
+        fraction("density_max", self.density_max)?;
+        if self.density_min > self.density_max {
+            return err("density_max", Problem::EmptyRange);
+        }
+        for (field, v) in [
+            ("speed_exploration_kmh", self.speed_exploration_kmh),
+            ("speed_rescue_kmh", self.speed_rescue_kmh),
+            ("speed_cruise_kmh", self.speed_cruise_kmh),
+        ] {
+            non_negative(field, v)?;
+            if v > 20.0 {
+                return err(field, Problem::TooLarge);
+            }
+        }
+        if self.max_iterations == 0 {
+            return err("max_iterations", Problem::NotPositive);
+        }
+        if self.max_iterations > 1_000_000 {
+            return err("max_iterations", Problem::TooLarge);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_vi_defaults() {
+        let s = Settings::paper(TaskSet::Set1);
+        assert_eq!(s.usvs, 20);
+        assert_eq!(s.battery_wh, 325.0);
+        assert_eq!(s.iteration_minutes, 3.0);
+        assert_eq!(s.max_workers, 5);
+        assert_eq!(s.task_iterations, 4);
+        assert_eq!(s.auction_every, 2);
+        assert_eq!((s.mu1, s.mu2, s.lambda_p, s.lambda_m), (0.01, 0.025, 1.0, 1.0));
+        assert_eq!((s.server_cpu, s.server_mem, s.p_none), (0.1, 0.1, 0.1));
+        assert!(s.validate().is_ok());
+    }
+
+    #[test]
+    fn table_viii_rows() {
+        use TaskType::*;
+        let n = |set: TaskSet, t| {
+            let x = set.worker_needs(t);
+            (x.cpu, x.mem)
+        };
+        for t in TaskType::ALL {
+            assert_eq!(n(TaskSet::Set1, t), (0.3, 0.3));
+        }
+        assert_eq!(n(TaskSet::Set2, Exploration), (0.2, 0.4));
+        assert_eq!(n(TaskSet::Set2, Search), (0.4, 0.2));
+        assert_eq!(n(TaskSet::Set2, Rescue), (0.3, 0.3));
+        assert_eq!(n(TaskSet::Set2, PathPlanning), (0.35, 0.25));
+        assert_eq!(n(TaskSet::Set2, Merging), (0.25, 0.35));
+        assert_eq!(n(TaskSet::Set3, Exploration), (0.1, 0.5));
+        assert_eq!(n(TaskSet::Set3, Search), (0.5, 0.1));
+        assert_eq!(n(TaskSet::Set3, Rescue), (0.3, 0.3));
+        assert_eq!(n(TaskSet::Set3, PathPlanning), (0.4, 0.2));
+        assert_eq!(n(TaskSet::Set3, Merging), (0.2, 0.4));
+        // Each set needs as much CPU as memory on average (V-C).
+        for set in [TaskSet::Set1, TaskSet::Set2, TaskSet::Set3] {
+            let m = set.mean_worker_needs();
+            assert!((m.cpu - 0.3).abs() < 1e-12 && (m.mem - 0.3).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let base = Settings::paper(TaskSet::Set1);
+        let bad = |f: fn(&mut Settings)| {
+            let mut s = base;
+            f(&mut s);
+            s.validate().unwrap_err()
+        };
+        assert_eq!(bad(|s| s.battery_wh = -1.0).field, "battery_wh");
+        assert_eq!(bad(|s| s.battery_wh = f64::NAN).field, "battery_wh");
+        let e = bad(|s| {
+            s.usvs = 4;
+        });
+        assert_eq!(e, SettingsError { field: "max_workers", problem: Problem::MoreWorkersThanUsvs });
+        assert_eq!(bad(|s| s.usvs = 0).field, "usvs");
+        assert_eq!(bad(|s| s.usvs = MAX_USVS + 1).problem, Problem::TooLarge);
+        assert_eq!(bad(|s| s.min_workers = 6).field, "min_workers");
+        assert_eq!(bad(|s| s.hazard_min = 0.9).field, "hazard_max");
+        assert_eq!(TaskSet::from_number(4).unwrap_err().field, "task_set");
+        assert_eq!(TaskSet::from_number(2), Ok(TaskSet::Set2));
+    }
+}
