@@ -1,0 +1,863 @@
+//! The BDQ learner (paper IV-B-1, eqs. 13 and 14, Table VII), CleanRL style: everything a
+//! training step does is in this file, in the order it happens.
+//!
+//! # One iteration
+//!
+//! An *iteration* is one environment step, i.e. one auction of the mission simulator. Every
+//! count below (target update period, exploration schedule, learning start) is in iterations.
+//!
+//! 1. **Act** ([`Bdq::act`]): epsilon-greedy *per branch*. Each branch `d` independently
+//!    explores with probability `epsilon` (a uniform sub-action of `0..n_d`) and otherwise
+//!    takes `argmax_a Q_d(s, a)` of the online network (one forward pass at batch 1, skipped
+//!    when every branch explores). `epsilon` decays linearly from `epsilon.start` to
+//!    `epsilon.end` over `epsilon.decay_steps` iterations, then stays at `epsilon.end`
+//!    ([`EpsilonSchedule`]).
+//! 2. **Store** the transition `(s, a, r, s', done)` in the ring replay memory (256).
+//! 3. **Learn** ([`Bdq::learn_step`]), every `train_every` iterations once the memory holds at
+//!    least `max(learning_starts, batch_size)` transitions:
+//!    1. draw a batch of 32 uniformly with replacement;
+//!    2. **TD target, eq. 14** ([`mean_td_target`]), double Q with the 'mean' operator:
+//!       `y = r + gamma * (1 - done) * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))` — the
+//!       online network chooses each branch's next sub-action, the target network evaluates
+//!       it, and the N branches' values are averaged into one shared target;
+//!    3. **Q-values, eq. 13**: `Q_d(s, ·) = V(s) + (A_d(s, ·) - mean A_d(s, ·))`
+//!       ([`dueling_aggregate`]), computed with the trunk's gradient scaled by `1/(N+1)`
+//!       (one share per stream: N advantage branches and the value stream), by the identity
+//!       `h * s + detach(h) * (1 - s)` on the trunk output ([`scale_gradient`]);
+//!    4. **loss** ([`branch_loss`]): per branch, the mean over the batch of the squared TD
+//!       error `(Q_d(s, a_d) - y)^2` for the sub-action taken, then the mean over branches.
+//!       Squared error is the BDQ reference's default; [`TdLoss::Huber`] is available;
+//!    5. **step**: backward, each parameter tensor's gradient clipped to norm 10 (burn's
+//!       `GradientClipping::Norm`, applied per parameter tensor like the reference's
+//!       `clip_by_norm` per variable), Adam with learning rate `1e-3`.
+//! 4. **Target update**: every 40 iterations the target network becomes a copy of the online
+//!    network.
+//!
+//! Table VII fixes the learning rate (1e-3), gamma (0.95 for BDQ; 0.90 for the multi-agent
+//! learners, a setting here), the target period (40), the memory (256) and the batch (32). The
+//! exploration schedule, the network sizes (the BDQ reference's 512-256 trunk and 128-unit
+//! heads) and Adam's epsilon (1e-8, TensorFlow's default, as the reference used) are ours.
+//!
+//! # Determinism
+//!
+//! Everything follows from [`BdqConfig::seed`]: the network's parameters (drawn by
+//! [`BranchingNetConfig::init`] from our generator), the exploration stream, the replay
+//! sampling stream and the seed of every episode. The Flex backend computes on one thread in
+//! a fixed order, so two runs with the same seed give the same bits.
+//!
+//! # Checkpoints
+//!
+//! [`Bdq::save`] writes the online network with burn's recorder (burnpack, f32) to the given
+//! path and the configuration and counters as JSON next to it (same path, extension
+//! `.json`), each atomically. [`Bdq::load`] restores the network (the target becomes a copy of
+//! it) and the counters; the replay memory starts empty and Adam's moments start at zero.
+//! [`BranchingQNet::load`] reads the same files as a bare network, for evaluation or export.
+
+use std::path::Path;
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::{grad_clipping::GradientClippingConfig, module::Module};
+use robocluster_shared::rng::{derive_seed, Rng};
+use serde::{Deserialize, Serialize};
+
+use super::env::Env;
+use super::net::{self, BranchingNetConfig, BranchingQNet, NetError};
+pub use super::net::{dueling_aggregate, scale_gradient};
+use super::replay::{Batch, ReplayMemory};
+
+/// Linear epsilon decay, in iterations (environment steps).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpsilonSchedule {
+    /// Epsilon at iteration 0.
+    pub start: f32,
+    /// Epsilon from iteration `decay_steps` on.
+    pub end: f32,
+    /// Length of the linear decay, in iterations (0: `end` from the start).
+    pub decay_steps: u64,
+}
+
+impl EpsilonSchedule {
+    /// Epsilon after `step` iterations: `start + (end - start) * min(1, step / decay_steps)`.
+    pub fn at(&self, step: u64) -> f32 {
+        if self.decay_steps == 0 || step >= self.decay_steps {
+            return self.end;
+        }
+        let f = step as f32 / self.decay_steps as f32;
+        self.start + (self.end - self.start) * f
+    }
+}
+
+impl Default for EpsilonSchedule {
+    /// 1.0 to 0.05 over 4000 iterations (about 40 missions of 100 auctions: ours, not the
+    /// paper's).
+    fn default() -> Self {
+        EpsilonSchedule {
+            start: 1.0,
+            end: 0.05,
+            decay_steps: 4000,
+        }
+    }
+}
+
+/// The per-sample TD loss.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum TdLoss {
+    /// `e^2` (the BDQ reference's default).
+    Squared,
+    /// Huber with threshold `delta`: `e^2 / 2` for `|e| <= delta`, else
+    /// `delta * (|e| - delta / 2)`.
+    Huber(f32),
+}
+
+/// Settings of the BDQ learner, with Table VII's values as defaults. Serialisable (TOML or
+/// JSON settings files); missing fields take their defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BdqConfig {
+    /// Seed of everything random (parameters, exploration, replay, episodes).
+    pub seed: u64,
+    /// Adam's learning rate (Table VII: 1e-3).
+    pub learning_rate: f64,
+    /// Adam's epsilon (1e-8, TensorFlow's default, used by the BDQ reference).
+    pub adam_epsilon: f32,
+    /// Discount factor (Table VII: 0.95 for BDQ, 0.90 for the multi-agent learners).
+    pub gamma: f32,
+    /// Target network copied every this many iterations (Table VII: 40).
+    pub target_update_every: u64,
+    /// Replay memory capacity (Table VII: 256).
+    pub memory_capacity: usize,
+    /// Minibatch size (Table VII: 32).
+    pub batch_size: usize,
+    /// Learning starts once the memory holds at least this many transitions (and at least a
+    /// batch). Default 32: one batch.
+    pub learning_starts: usize,
+    /// One learning step every this many iterations (default 1).
+    pub train_every: u64,
+    /// Per-parameter gradient norm clipping (default 10; `None`: no clipping).
+    pub grad_clip_norm: Option<f32>,
+    /// Scale the trunk's gradient by `1/(N+1)` (default true, as the BDQ reference).
+    pub scale_trunk_gradient: bool,
+    /// The TD loss (default squared error).
+    pub loss: TdLoss,
+    /// Exploration schedule.
+    pub epsilon: EpsilonSchedule,
+    /// An episode is cut after this many iterations (0: never); a cut is not a terminal
+    /// state (the last transition still bootstraps).
+    pub max_episode_steps: usize,
+    /// Trunk widths (default `[512, 256]`).
+    pub trunk: Vec<usize>,
+    /// Value-stream hidden width (default 128).
+    pub value_hidden: usize,
+    /// Branch hidden width (default 128).
+    pub branch_hidden: usize,
+}
+
+impl Default for BdqConfig {
+    fn default() -> Self {
+        BdqConfig {
+            seed: 0,
+            learning_rate: 1e-3,
+            adam_epsilon: 1e-8,
+            gamma: 0.95,
+            target_update_every: 40,
+            memory_capacity: 256,
+            batch_size: 32,
+            learning_starts: 32,
+            train_every: 1,
+            grad_clip_norm: Some(10.0),
+            scale_trunk_gradient: true,
+            loss: TdLoss::Squared,
+            epsilon: EpsilonSchedule::default(),
+            max_episode_steps: 0,
+            trunk: vec![512, 256],
+            value_hidden: 128,
+            branch_hidden: 128,
+        }
+    }
+}
+
+impl BdqConfig {
+    /// The network these settings describe for `inputs` state features and the given
+    /// sub-actions per branch.
+    pub fn net_config(&self, inputs: usize, sub_actions: &[usize]) -> BranchingNetConfig {
+        BranchingNetConfig::new(inputs, sub_actions.to_vec())
+            .with_trunk(self.trunk.clone())
+            .with_value_hidden(self.value_hidden)
+            .with_branch_hidden(self.branch_hidden)
+    }
+}
+
+/// What one training episode did, passed to the per-episode callback of [`Bdq::train`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    /// Index of the episode over the learner's life (0-based).
+    pub episode: u64,
+    /// Iterations in this episode.
+    pub steps: usize,
+    /// Iterations over the learner's life, at the end of this episode.
+    pub total_steps: u64,
+    /// Undiscounted sum of the episode's rewards.
+    pub episode_return: f32,
+    /// Exploration rate at the end of the episode.
+    pub epsilon: f32,
+    /// Mean loss of the learning steps of this episode (`None` if none ran).
+    pub mean_loss: Option<f32>,
+    /// Learning steps in this episode.
+    pub updates: usize,
+}
+
+/// Eq. 14, the 'mean' TD target with double Q:
+/// `y = r + gamma * not_done * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))`.
+///
+/// `reward` and `not_done` (`1 - done`) are `[B, 1]`; `online_next[d]` and `target_next[d]`
+/// are the online and target networks' `Q_d(s', ·)`, `[B, n_d]`. Returns `[B, 1]`. The inputs
+/// should carry no gradient (the target is a constant of the loss).
+pub fn mean_td_target(
+    reward: Tensor<2>,
+    not_done: Tensor<2>,
+    gamma: f32,
+    online_next: &[Tensor<2>],
+    target_next: &[Tensor<2>],
+) -> Tensor<2> {
+    assert_eq!(
+        online_next.len(),
+        target_next.len(),
+        "one target per branch"
+    );
+    assert!(!online_next.is_empty(), "at least one branch");
+    let n = online_next.len() as f32;
+    let sum = online_next
+        .iter()
+        .zip(target_next)
+        .map(|(online, target)| {
+            let best = online.clone().argmax(1);
+            target.clone().gather(1, best)
+        })
+        .reduce(|a, b| a + b)
+        .expect("at least one branch");
+    reward + not_done * sum.mul_scalar(gamma / n)
+}
+
+/// The BDQ loss: `(1/N) sum_d mean_b l(Q_d(s_b, a_{b,d}) - y_b)` with `l` the squared error or
+/// Huber.
+///
+/// `q[d]` is `[B, n_d]`, `actions` is `[B, N]` (sub-action indices), `y` is `[B, 1]`. Returns a
+/// one-element tensor.
+pub fn branch_loss(
+    q: &[Tensor<2>],
+    actions: Tensor<2, Int>,
+    y: Tensor<2>,
+    loss: TdLoss,
+) -> Tensor<1> {
+    let n = q.len();
+    let total = q
+        .iter()
+        .enumerate()
+        .map(|(d, q_d)| {
+            let taken = q_d.clone().gather(1, actions.clone().narrow(1, d, 1));
+            let e = taken - y.clone();
+            let per_sample = match loss {
+                TdLoss::Squared => e.square(),
+                TdLoss::Huber(delta) => {
+                    let abs = e.abs();
+                    let quad = abs.clone().clamp_max(delta);
+                    quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+                }
+            };
+            per_sample.mean()
+        })
+        .reduce(|a, b| a + b)
+        .expect("at least one branch");
+    total.div_scalar(n as f32)
+}
+
+/// JSON written next to a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct BdqMeta {
+    format: String,
+    net: BranchingNetConfig,
+    bdq: BdqConfig,
+    steps: u64,
+    episodes: u64,
+    updates: u64,
+}
+
+const META_FORMAT: &str = "robocluster-bdq/1";
+
+/// The BDQ learner: online and target branching dueling networks, Adam, replay memory and the
+/// exploration state. See the module documentation for the algorithm.
+pub struct Bdq {
+    config: BdqConfig,
+    net_config: BranchingNetConfig,
+    /// Autodiff device the online network trains on.
+    device: Device,
+    /// The same device without autodiff (target network, acting, targets).
+    plain: Device,
+    online: BranchingQNet,
+    /// A no-autodiff snapshot of `online` for acting and for the online argmax of eq. 14;
+    /// `None` after each optimizer step until needed.
+    acting: Option<BranchingQNet>,
+    target: BranchingQNet,
+    optim: ModuleOptimizer,
+    memory: ReplayMemory,
+    batch: Batch,
+    explore_rng: Rng,
+    replay_rng: Rng,
+    explore: Vec<bool>,
+    greedy: Vec<usize>,
+    steps: u64,
+    episodes: u64,
+    updates: u64,
+}
+
+impl std::fmt::Debug for Bdq {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bdq")
+            .field("config", &self.config)
+            .field("net", &self.net_config)
+            .field("steps", &self.steps)
+            .field("episodes", &self.episodes)
+            .field("updates", &self.updates)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Bdq {
+    /// A learner for states of `state_len` values and the given sub-actions per dimension, on
+    /// `device` (autodiff is enabled on it if it is not already; `Device::flex()` is the
+    /// pure-Rust CPU device).
+    pub fn new(
+        config: BdqConfig,
+        state_len: usize,
+        sub_actions: &[usize],
+        device: &Device,
+    ) -> Result<Self, NetError> {
+        if config.batch_size == 0 || config.memory_capacity == 0 {
+            return Err(NetError::Invalid(
+                "batch_size and memory_capacity must be >= 1".into(),
+            ));
+        }
+        let net_config = config.net_config(state_len, sub_actions);
+        let device = device.clone().autodiff();
+        let plain = device.clone().without_autodiff();
+        let online = net_config.init(derive_seed(config.seed, 0), &device)?;
+        let target = online.valid();
+        let mut adam = AdamConfig::new().with_epsilon(config.adam_epsilon);
+        if let Some(norm) = config.grad_clip_norm {
+            adam = adam.with_grad_clipping(Some(GradientClippingConfig::Norm(norm)));
+        }
+        let dims = sub_actions.len();
+        Ok(Bdq {
+            memory: ReplayMemory::new(config.memory_capacity, state_len, dims),
+            batch: Batch::new(config.batch_size, state_len, dims),
+            explore_rng: Rng::new(derive_seed(config.seed, 1)),
+            replay_rng: Rng::new(derive_seed(config.seed, 2)),
+            explore: vec![false; dims],
+            greedy: vec![0; dims],
+            optim: adam.init(),
+            online,
+            acting: None,
+            target,
+            device,
+            plain,
+            net_config,
+            config,
+            steps: 0,
+            episodes: 0,
+            updates: 0,
+        })
+    }
+
+    /// A learner sized for `env`, on the Flex (pure-Rust CPU) device.
+    pub fn for_env<E: Env + ?Sized>(config: BdqConfig, env: &E) -> Result<Self, NetError> {
+        Self::new(config, env.state_len(), env.sub_actions(), &Device::flex())
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &BdqConfig {
+        &self.config
+    }
+
+    /// The network sizes.
+    pub fn net_config(&self) -> &BranchingNetConfig {
+        &self.net_config
+    }
+
+    /// Iterations (environment steps) observed so far.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Episodes completed by [`train`](Self::train) so far.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    /// Learning steps taken so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The replay memory.
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    /// The current exploration rate.
+    pub fn epsilon(&self) -> f32 {
+        self.config.epsilon.at(self.steps)
+    }
+
+    /// The online network, on the autodiff device.
+    pub fn online(&self) -> &BranchingQNet {
+        &self.online
+    }
+
+    /// The target network (no autodiff).
+    pub fn target(&self) -> &BranchingQNet {
+        &self.target
+    }
+
+    /// The online network without autodiff: what acts, what is evaluated and exported
+    /// ([`BranchingQNet::layers`]). Cached until the next learning step.
+    pub fn policy(&mut self) -> &BranchingQNet {
+        self.acting.get_or_insert_with(|| self.online.valid())
+    }
+
+    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)`.
+    pub fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        self.policy().greedy(state, action);
+    }
+
+    /// Epsilon-greedy action for `state` at the current epsilon, each branch exploring
+    /// independently (step 1 of the module documentation).
+    pub fn act(&mut self, state: &[f32], action: &mut [usize]) {
+        let eps = self.epsilon() as f64;
+        let mut any_greedy = false;
+        for e in self.explore.iter_mut() {
+            *e = self.explore_rng.chance(eps);
+            any_greedy |= !*e;
+        }
+        if any_greedy {
+            let mut greedy = std::mem::take(&mut self.greedy);
+            self.policy().greedy(state, &mut greedy);
+            self.greedy = greedy;
+        }
+        let sub_actions = &self.net_config.sub_actions;
+        for d in 0..action.len() {
+            action[d] = if self.explore[d] {
+                self.explore_rng.below(sub_actions[d] as u64) as usize
+            } else {
+                self.greedy[d]
+            };
+        }
+    }
+
+    /// Record one iteration's transition (steps 2 to 4 of the module documentation): store
+    /// it, learn if due, copy the target network if due. Returns the loss if a learning step
+    /// ran.
+    pub fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[usize],
+        reward: f32,
+        next_state: &[f32],
+        done: bool,
+    ) -> Option<f32> {
+        self.memory.push(state, action, reward, next_state, done);
+        self.steps += 1;
+        let ready = self.memory.len() >= self.config.learning_starts.max(self.config.batch_size);
+        let loss =
+            (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
+        if self.steps % self.config.target_update_every.max(1) == 0 {
+            self.target = self.online.valid();
+        }
+        loss
+    }
+
+    /// One learning step on a batch drawn from the replay memory (step 3 of the module
+    /// documentation). Returns the loss before the update.
+    ///
+    /// # Panics
+    ///
+    /// If the replay memory is empty.
+    pub fn learn_step(&mut self) -> f32 {
+        let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
+        // 3.1 a batch, copied into the preallocated host buffers.
+        self.memory
+            .sample_into(&mut self.replay_rng, &mut self.batch);
+        let plain = self.plain.clone();
+        let host = |v: &[f32], shape: [usize; 2], device: &Device| {
+            Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
+        };
+
+        // 3.2 eq. 14: online argmax, target evaluation, mean over branches (no gradient).
+        let next = host(&self.batch.next_states, [b, sl], &plain);
+        let online_next = self.policy().forward(next.clone());
+        let target_next = self.target.forward(next);
+        let reward = host(&self.batch.rewards, [b, 1], &plain);
+        let not_done = host(&self.batch.not_done, [b, 1], &plain);
+        let y = mean_td_target(
+            reward,
+            not_done,
+            self.config.gamma,
+            &online_next,
+            &target_next,
+        );
+
+        // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1).
+        let scale = if self.config.scale_trunk_gradient {
+            1.0 / (dims as f32 + 1.0)
+        } else {
+            1.0
+        };
+        let states = host(&self.batch.states, [b, sl], &self.device);
+        let q = self.online.forward_scaled(states, scale);
+
+        // 3.4 the loss of the sub-actions taken, mean over the batch then over branches.
+        let actions = Tensor::<2, Int>::from_data(
+            TensorData::new(self.batch.actions.clone(), [b, dims]),
+            &self.device,
+        );
+        let loss = branch_loss(&q, actions, y, self.config.loss);
+
+        // 3.5 backward, per-parameter norm clipping and Adam (inside the optimizer).
+        let grads = GradientsParams::from_grads(loss.backward(), &self.online);
+        let online = std::mem::replace(&mut self.online, self.target.clone());
+        self.online = self.optim.step(self.config.learning_rate, online, grads);
+        self.acting = None;
+        self.updates += 1;
+        loss.into_scalar::<f32>()
+    }
+
+    /// Train for `episodes` episodes on `env`, calling `on_episode` after each. Episode `k`
+    /// of the learner's life is reset with seed `derive_seed(derive_seed(seed, 3), k)`.
+    ///
+    /// # Panics
+    ///
+    /// If `env`'s sizes are not the learner's.
+    pub fn train<E: Env + ?Sized>(
+        &mut self,
+        env: &mut E,
+        episodes: usize,
+        mut on_episode: impl FnMut(&EpisodeStats),
+    ) -> Vec<EpisodeStats> {
+        assert_eq!(env.state_len(), self.net_config.inputs, "state length");
+        assert_eq!(
+            env.sub_actions(),
+            &self.net_config.sub_actions[..],
+            "sub-actions"
+        );
+        let episode_seeds = derive_seed(self.config.seed, 3);
+        let mut state = Vec::with_capacity(self.net_config.inputs);
+        let mut next = Vec::with_capacity(self.net_config.inputs);
+        let mut action = vec![0; self.net_config.branches()];
+        let mut all = Vec::with_capacity(episodes);
+        for _ in 0..episodes {
+            env.reset(derive_seed(episode_seeds, self.episodes), &mut state);
+            let (mut steps, mut ret, mut loss_sum, mut updates) = (0usize, 0.0f32, 0.0f64, 0usize);
+            loop {
+                self.act(&state, &mut action);
+                let step = env.step(&action, &mut next);
+                if let Some(l) = self.observe(&state, &action, step.reward, &next, step.done) {
+                    loss_sum += l as f64;
+                    updates += 1;
+                }
+                ret += step.reward;
+                steps += 1;
+                let cut =
+                    self.config.max_episode_steps > 0 && steps >= self.config.max_episode_steps;
+                if step.done || cut {
+                    break;
+                }
+                std::mem::swap(&mut state, &mut next);
+            }
+            let stats = EpisodeStats {
+                episode: self.episodes,
+                steps,
+                total_steps: self.steps,
+                episode_return: ret,
+                epsilon: self.epsilon(),
+                mean_loss: (updates > 0).then(|| (loss_sum / updates as f64) as f32),
+                updates,
+            };
+            self.episodes += 1;
+            on_episode(&stats);
+            all.push(stats);
+        }
+        all
+    }
+
+    /// Save a checkpoint: the online network with burn's recorder (burnpack, f32) at `path`,
+    /// the configuration and counters as JSON at `path` with extension `.json`, each written
+    /// atomically.
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        net::save_record(self.online.valid(), path)?;
+        let meta = BdqMeta {
+            format: META_FORMAT.to_string(),
+            net: self.net_config.clone(),
+            bdq: self.config.clone(),
+            steps: self.steps,
+            episodes: self.episodes,
+            updates: self.updates,
+        };
+        net::write_atomic(
+            &path.with_extension("json"),
+            &serde_json::to_vec_pretty(&meta)?,
+        )
+    }
+
+    /// Load a checkpoint written by [`save`](Self::save) onto `device`: the network and the
+    /// counters; the target network is a copy of the loaded network, the replay memory is
+    /// empty and Adam starts afresh.
+    pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
+        let meta_path = path.with_extension("json");
+        let bytes = std::fs::read(&meta_path).map_err(|source| NetError::Io {
+            path: meta_path.display().to_string(),
+            source,
+        })?;
+        let meta: BdqMeta = serde_json::from_slice(&bytes)?;
+        if meta.format != META_FORMAT {
+            return Err(NetError::Invalid(format!(
+                "{}: format {:?}, expected {META_FORMAT:?}",
+                meta_path.display(),
+                meta.format
+            )));
+        }
+        let mut bdq = Bdq::new(meta.bdq, meta.net.inputs, &meta.net.sub_actions, device)?;
+        if bdq.net_config != meta.net {
+            return Err(NetError::Invalid(
+                "network sizes in the metadata disagree with the settings".into(),
+            ));
+        }
+        bdq.online = net::load_record(bdq.online.clone(), path)?;
+        bdq.target = bdq.online.valid();
+        bdq.acting = None;
+        bdq.steps = meta.steps;
+        bdq.episodes = meta.episodes;
+        bdq.updates = meta.updates;
+        Ok(bdq)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rl::net::tests::tiny;
+    use crate::rl::net::{tensor_to_vec, LayerWeights};
+    use crate::rl::synthetic::SyntheticBandits;
+
+    fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
+        Tensor::from_data(TensorData::new(v.to_vec(), shape), d)
+    }
+
+    /// The tiny network of the net tests (the online network here) and a variant (the target
+    /// network): value out `1 * v + 0`, branch 1 out `[g, 2g]`.
+    fn tiny_pair(d: &Device) -> (BranchingQNet, BranchingQNet) {
+        let (config, layers) = tiny();
+        let online = BranchingQNet::from_layers(config.clone(), &layers, d).unwrap();
+        let mut t: Vec<LayerWeights> = layers;
+        t[2].weight = vec![1.0];
+        t[2].bias = vec![0.0];
+        t[4].weight = vec![1.0, 2.0];
+        let target = BranchingQNet::from_layers(config, &t, d).unwrap();
+        (online, target)
+    }
+
+    /// Eq. 14 by hand. Next states s'_0 = [1, 2], s'_1 = [3, 0].
+    ///
+    /// Online: s'_0 -> Q_1 = [10, 4], Q_2 = [6, 6, 9]: argmax (0, 2);
+    ///         s'_1 -> h = [3, 3.5], V = 14, Q_1 = [17, 11], Q_2 = [13, 16.5, 12.5]: (0, 1).
+    /// Target: s'_0 -> h = [3, 0], V = 3, A_1 = [3, 6] -> Q_1 = [1.5, 4.5],
+    ///                A_2 = [0, 0, 3] -> Q_2 = [2, 2, 5];  picks 1.5 and 5: mean 3.25
+    ///         s'_1 -> V = 6.5, A_1 = [3, 6] -> Q_1 = [5, 8],
+    ///                A_2 = [3.5, 7, 3] -> Q_2 = [5.5, 9, 5]; picks 5 and 9: mean 7.
+    /// (Double Q matters: the target's own max in branch 1 would give 4.5 and 8.)
+    /// r = [1, -1], gamma = 0.5: y = [1 + 0.5 * 3.25, -1 + 0.5 * 7] = [2.625, 2.5];
+    /// with s'_1 terminal, y_1 = -1.
+    #[test]
+    fn eq14_mean_double_q_target_by_hand() {
+        let d = Device::flex();
+        let (online, target) = tiny_pair(&d);
+        let next = t2(&[1.0, 2.0, 3.0, 0.0], [2, 2], &d);
+        let on = online.forward(next.clone());
+        let tg = target.forward(next);
+        assert_eq!(
+            tensor_to_vec(tg[0].clone().into_data()),
+            vec![1.5, 4.5, 5.0, 8.0]
+        );
+        let r = t2(&[1.0, -1.0], [2, 1], &d);
+        let y = mean_td_target(r.clone(), t2(&[1.0, 1.0], [2, 1], &d), 0.5, &on, &tg);
+        assert_eq!(tensor_to_vec(y.into_data()), vec![2.625, 2.5]);
+        let y = mean_td_target(r, t2(&[1.0, 0.0], [2, 1], &d), 0.5, &on, &tg);
+        assert_eq!(tensor_to_vec(y.into_data()), vec![2.625, -1.0]);
+    }
+
+    /// The loss by hand, on the online tiny network. s_0 = [1, 2]: Q_1 = [10, 4],
+    /// Q_2 = [6, 6, 9], actions (1, 0) -> 4, 6; s_1 = [3, 0]: Q_1 = [17, 11],
+    /// Q_2 = [13, 16.5, 12.5], actions (0, 2) -> 17, 12.5; y = [2.625, 2.5].
+    /// Errors: branch 1 [1.375, 14.5], branch 2 [3.375, 10].
+    /// Squared: branch means (1.890625 + 210.25) / 2 = 106.0703125 and
+    /// (11.390625 + 100) / 2 = 55.6953125, mean 80.8828125.
+    /// Huber(2): branch 1 (0.9453125 + 2 * 13.5) / 2 = 13.97265625, branch 2
+    /// (2 * 2.375 + 2 * 9) / 2 = 11.375, mean 12.673828125.
+    #[test]
+    fn loss_by_hand() {
+        let d = Device::flex();
+        let (online, _) = tiny_pair(&d);
+        let q = online.forward(t2(&[1.0, 2.0, 3.0, 0.0], [2, 2], &d));
+        let actions = Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0, 0, 2], [2, 2]), &d);
+        let y = t2(&[2.625, 2.5], [2, 1], &d);
+        let l = branch_loss(&q, actions.clone(), y.clone(), TdLoss::Squared).into_scalar::<f32>();
+        assert!((l - 80.882_81).abs() < 1e-4, "{l}");
+        let l = branch_loss(&q, actions, y, TdLoss::Huber(2.0)).into_scalar::<f32>();
+        assert!((l - 12.673_828).abs() < 1e-5, "{l}");
+    }
+
+    /// The trunk's gradient is scaled by the given factor; the heads' are not.
+    #[test]
+    fn trunk_gradient_is_scaled() {
+        let d = Device::flex().autodiff();
+        let (config, layers) = tiny();
+        let grads_for = |scale: f32| {
+            let net = BranchingQNet::from_layers(config.clone(), &layers, &d).unwrap();
+            let q = net.forward_scaled(t2(&[1.0, 2.0, 3.0, 0.0], [2, 2], &d), scale);
+            let actions =
+                Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0, 0, 2], [2, 2]), &d);
+            let y = t2(&[2.625, 2.5], [2, 1], &d);
+            let mut g = branch_loss(&q, actions, y, TdLoss::Squared).backward();
+            let gp = GradientsParams::from_module(&mut g, &net);
+            let trunk = gp.get::<2>(net.trunk_param_id(0)).unwrap();
+            let head = gp.get::<2>(net.value_out_param_id()).unwrap();
+            (
+                tensor_to_vec(trunk.into_data()),
+                tensor_to_vec(head.into_data()),
+            )
+        };
+        let (t1, h1) = grads_for(1.0);
+        let (t3, h3) = grads_for(1.0 / 3.0);
+        assert!(t1.iter().any(|&g| g.abs() > 1e-3), "{t1:?}");
+        for (a, b) in t1.iter().zip(&t3) {
+            assert!((a / 3.0 - b).abs() < 1e-5, "{t1:?} {t3:?}");
+        }
+        assert_eq!(h1, h3);
+    }
+
+    #[test]
+    fn epsilon_schedule_is_linear_then_flat() {
+        let e = EpsilonSchedule {
+            start: 1.0,
+            end: 0.1,
+            decay_steps: 100,
+        };
+        assert_eq!(e.at(0), 1.0);
+        assert!((e.at(50) - 0.55).abs() < 1e-6);
+        assert_eq!(e.at(100), 0.1);
+        assert_eq!(e.at(1000), 0.1);
+    }
+
+    #[test]
+    fn config_defaults_are_table_vii_and_serialise() {
+        let c = BdqConfig::default();
+        assert_eq!(
+            (
+                c.learning_rate,
+                c.gamma,
+                c.target_update_every,
+                c.memory_capacity,
+                c.batch_size
+            ),
+            (1e-3, 0.95, 40, 256, 32)
+        );
+        let json = serde_json::to_string(&c).unwrap();
+        assert_eq!(serde_json::from_str::<BdqConfig>(&json).unwrap(), c);
+        let partial: BdqConfig = serde_json::from_str(r#"{"gamma": 0.9, "seed": 4}"#).unwrap();
+        assert_eq!(
+            (partial.gamma, partial.seed, partial.batch_size),
+            (0.9, 4, 32)
+        );
+    }
+
+    fn small_config(seed: u64) -> BdqConfig {
+        BdqConfig {
+            seed,
+            trunk: vec![64],
+            value_hidden: 32,
+            branch_hidden: 32,
+            epsilon: EpsilonSchedule {
+                start: 1.0,
+                end: 0.05,
+                decay_steps: 1500,
+            },
+            ..BdqConfig::default()
+        }
+    }
+
+    /// BDQ learns 7 independent contextual bandits ([9, 9, 7, 7, 7, 7, 6] arms, 4 contexts,
+    /// the best arm of each dimension different in every context): after 2500 one-step
+    /// episodes its greedy policy picks the best arm in every branch for every context.
+    /// Random play is right 1/n_d of the time (about 13 %).
+    #[test]
+    fn learns_independent_contextual_bandits() {
+        let mut env = SyntheticBandits::new(vec![9, 9, 7, 7, 7, 7, 6], 4, 1, 21);
+        let mut bdq = Bdq::for_env(small_config(5), &env).unwrap();
+        let before = env.accuracy(|s, a| bdq.act_greedy(s, a));
+        let stats = bdq.train(&mut env, 2500, |_| {});
+        let after = env.accuracy(|s, a| bdq.act_greedy(s, a));
+        let late: f32 = stats[2400..].iter().map(|s| s.episode_return).sum::<f32>() / 100.0;
+        assert!(before < 0.5, "accuracy before training {before}");
+        assert_eq!(after, 1.0, "greedy accuracy after training");
+        assert!(late > 0.85, "mean return of the last 100 episodes {late}");
+        assert_eq!(bdq.steps(), 2500);
+        assert!(stats.last().unwrap().mean_loss.is_some());
+    }
+
+    /// Same seed, same run, bit for bit.
+    #[test]
+    fn training_is_deterministic() {
+        let run = || {
+            let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+            let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
+            let stats = bdq.train(&mut env, 60, |_| {});
+            (stats, bdq.policy().layers())
+        };
+        assert_eq!(run(), run());
+    }
+
+    /// Save, load, same Q-values (bit for bit) and counters.
+    #[test]
+    fn checkpoint_round_trip() {
+        let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+        let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
+        let mut seen = 0;
+        bdq.train(&mut env, 40, |_| seen += 1);
+        assert_eq!(seen, 40);
+        assert!(bdq.updates() > 0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bdq.bpk");
+        bdq.save(&path).unwrap();
+        assert!(path.with_extension("json").exists());
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "no temporary file left: {names:?}");
+
+        let states = [
+            1.0f32, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.3, -0.2, 0.9, 0.1,
+        ];
+        let q0 = bdq.policy().q_values(&states, 3);
+        let mut loaded = Bdq::load(&path, &Device::flex()).unwrap();
+        assert_eq!(loaded.policy().q_values(&states, 3), q0);
+        assert_eq!(loaded.target().q_values(&states, 3), q0);
+        assert_eq!(
+            (loaded.steps(), loaded.episodes(), loaded.updates()),
+            (bdq.steps(), bdq.episodes(), bdq.updates())
+        );
+        assert_eq!(loaded.config(), bdq.config());
+        let bare = BranchingQNet::load(&path, &Device::flex()).unwrap();
+        assert_eq!(bare.q_values(&states, 3), q0);
+        assert_eq!(bare.layers(), bdq.policy().layers());
+    }
+}

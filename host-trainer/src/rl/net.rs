@@ -1,0 +1,652 @@
+//! The branching dueling Q-network (paper IV-B-1, Fig. 6; Tavakoli et al., AAAI 2018).
+//!
+//! One network type serves every learner: BDQ uses it with 7 branches, and a dueling DQN (one
+//! sub-agent of MA-S or MA-T) is the same network with a single branch.
+//!
+//! ```text
+//! state ─► trunk (Linear+ReLU, default 512, 256) ─► h ─┬─► value hidden (128, ReLU) ─► V(s)      [B, 1]
+//!                                                      ├─► branch 1 hidden (128, ReLU) ─► A_1(s, ·) [B, n_1]
+//!                                                      ├─► ...
+//!                                                      └─► branch N hidden (128, ReLU) ─► A_N(s, ·) [B, n_N]
+//!
+//! Q_d(s, a_d) = V(s) + (A_d(s, a_d) - mean_{a'} A_d(s, a'))         (eq. 13, "reduceLocalMean")
+//! ```
+//!
+//! The heads are linear. The learner may scale the gradient that flows back into the trunk
+//! (BDQ scales it by `1/(N+1)`, one share per stream) with [`scale_gradient`], which leaves the
+//! forward value unchanged.
+//!
+//! Parameters are initialised from our own seeded generator ([`Rng`]), not from burn's device
+//! RNG: the Flex backend keeps one process-wide seed, so two learners built on parallel threads
+//! would otherwise race for it. Each weight and bias is drawn from `U(-k, k)` with
+//! `k = 1/sqrt(fan_in)` (burn's and PyTorch's default for linear layers).
+//!
+//! [`BranchingQNet::layers`] exports every layer as `f32` vectors (weights row-major
+//! `[out][in]`) in a fixed order, for the int8 exporter; [`BranchingQNet::from_layers`] is its
+//! inverse.
+
+use std::path::Path;
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::store::ModuleRecord;
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor, TensorData};
+use robocluster_shared::rng::{derive_seed, Rng};
+use serde::{Deserialize, Serialize};
+
+/// Errors of network construction and of checkpoint reading and writing.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    /// The configuration or the supplied weights are inconsistent.
+    #[error("invalid network: {0}")]
+    Invalid(String),
+    /// A file could not be read or written.
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The JSON metadata next to a checkpoint could not be (de)serialised.
+    #[error("checkpoint metadata: {0}")]
+    Json(#[from] serde_json::Error),
+    /// burn's record (burnpack) could not be written, read or applied.
+    #[error("checkpoint record: {0}")]
+    Record(String),
+}
+
+fn default_trunk() -> Vec<usize> {
+    vec![512, 256]
+}
+fn default_hidden() -> usize {
+    128
+}
+
+/// Sizes of a [`BranchingQNet`]. Serialisable, so it can live in a settings file and next to a
+/// checkpoint.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BranchingNetConfig {
+    /// Length of the state vector.
+    pub inputs: usize,
+    /// Widths of the shared trunk's ReLU layers, input side first (default `[512, 256]`).
+    #[serde(default = "default_trunk")]
+    pub trunk: Vec<usize>,
+    /// Width of the value stream's hidden ReLU layer (default 128).
+    #[serde(default = "default_hidden")]
+    pub value_hidden: usize,
+    /// Width of each branch's hidden ReLU layer (default 128).
+    #[serde(default = "default_hidden")]
+    pub branch_hidden: usize,
+    /// Sub-actions per branch (one entry per action dimension).
+    pub sub_actions: Vec<usize>,
+}
+
+impl BranchingNetConfig {
+    /// The reference sizes (trunk `[512, 256]`, value and branch hidden layers of 128) for
+    /// `inputs` state features and the given sub-actions per branch.
+    pub fn new(inputs: usize, sub_actions: Vec<usize>) -> Self {
+        BranchingNetConfig {
+            inputs,
+            trunk: default_trunk(),
+            value_hidden: default_hidden(),
+            branch_hidden: default_hidden(),
+            sub_actions,
+        }
+    }
+
+    /// The same configuration with other trunk widths.
+    pub fn with_trunk(mut self, trunk: Vec<usize>) -> Self {
+        self.trunk = trunk;
+        self
+    }
+
+    /// The same configuration with another value-stream hidden width.
+    pub fn with_value_hidden(mut self, width: usize) -> Self {
+        self.value_hidden = width;
+        self
+    }
+
+    /// The same configuration with another branch hidden width.
+    pub fn with_branch_hidden(mut self, width: usize) -> Self {
+        self.branch_hidden = width;
+        self
+    }
+
+    /// Number of branches (action dimensions).
+    pub fn branches(&self) -> usize {
+        self.sub_actions.len()
+    }
+
+    /// Total number of outputs, `sum_d n_d`.
+    pub fn total_sub_actions(&self) -> usize {
+        self.sub_actions.iter().sum()
+    }
+
+    /// Width of the trunk's output (the input width if the trunk is empty).
+    pub fn trunk_out(&self) -> usize {
+        self.trunk.last().copied().unwrap_or(self.inputs)
+    }
+
+    /// Check that every size is positive and that there is at least one branch.
+    pub fn validate(&self) -> Result<(), NetError> {
+        let bad = |what: &str| Err(NetError::Invalid(what.to_string()));
+        if self.inputs == 0 {
+            return bad("inputs must be >= 1");
+        }
+        if self.trunk.contains(&0) {
+            return bad("trunk widths must be >= 1");
+        }
+        if self.value_hidden == 0 || self.branch_hidden == 0 {
+            return bad("hidden widths must be >= 1");
+        }
+        if self.sub_actions.is_empty() {
+            return bad("at least one branch is needed");
+        }
+        if self.sub_actions.contains(&0) {
+            return bad("every branch needs at least one sub-action");
+        }
+        Ok(())
+    }
+
+    /// `(inputs, outputs)` of every linear layer, in the canonical order of
+    /// [`BranchingQNet::layers`]: trunk layers input side first, value hidden, value out, then
+    /// for each branch its hidden layer and its output layer.
+    pub fn layer_shapes(&self) -> Vec<(usize, usize)> {
+        let mut shapes = Vec::new();
+        let mut width = self.inputs;
+        for &w in &self.trunk {
+            shapes.push((width, w));
+            width = w;
+        }
+        shapes.push((width, self.value_hidden));
+        shapes.push((self.value_hidden, 1));
+        for &n in &self.sub_actions {
+            shapes.push((width, self.branch_hidden));
+            shapes.push((self.branch_hidden, n));
+        }
+        shapes
+    }
+
+    /// Build the network on `device` with parameters drawn from `seed` (see the module doc).
+    /// On an autodiff device the parameters are trainable.
+    pub fn init(&self, seed: u64, device: &Device) -> Result<BranchingQNet, NetError> {
+        self.validate()?;
+        let layers: Vec<LayerWeights> = self
+            .layer_shapes()
+            .into_iter()
+            .enumerate()
+            .map(|(i, (inputs, outputs))| {
+                let mut rng = Rng::new(derive_seed(seed, i as u64));
+                let k = 1.0 / (inputs as f64).sqrt();
+                let mut draw =
+                    |n: usize| -> Vec<f32> { (0..n).map(|_| rng.uniform(-k, k) as f32).collect() };
+                let weight = draw(inputs * outputs);
+                let bias = draw(outputs);
+                LayerWeights {
+                    inputs,
+                    outputs,
+                    weight,
+                    bias,
+                }
+            })
+            .collect();
+        BranchingQNet::from_layers(self.clone(), &layers, device)
+    }
+}
+
+/// One linear layer as plain `f32` vectors: `y = W x + b` with `weight` row-major
+/// `[outputs][inputs]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerWeights {
+    /// Input width.
+    pub inputs: usize,
+    /// Output width.
+    pub outputs: usize,
+    /// `outputs * inputs` weights, row-major `[out][in]`: `weight[o * inputs + i]`.
+    pub weight: Vec<f32>,
+    /// `outputs` biases.
+    pub bias: Vec<f32>,
+}
+
+/// The branching dueling Q-network. See the module documentation for its shape.
+#[derive(Module, Debug)]
+pub struct BranchingQNet {
+    trunk: Vec<Linear>,
+    value_hidden: Linear,
+    value_out: Linear,
+    branch_hidden: Vec<Linear>,
+    branch_out: Vec<Linear>,
+    #[module(skip)]
+    config: BranchingNetConfig,
+}
+
+/// Eq. 13: `Q_d(s, a) = V(s) + (A_d(s, a) - (1/n_d) sum_{a'} A_d(s, a'))`.
+///
+/// `value` is `[B, 1]`, `advantages` is `[B, n_d]`; the result is `[B, n_d]`.
+pub fn dueling_aggregate(value: Tensor<2>, advantages: Tensor<2>) -> Tensor<2> {
+    let mean = advantages.clone().mean_dim(1);
+    advantages - mean + value
+}
+
+/// The gradient-scaling identity `x * s + detach(x) * (1 - s)`: the same value as `x` in the
+/// forward pass, `s` times the gradient in the backward pass. A no-op (returns `x`) for
+/// `s == 1` and for tensors without autodiff.
+pub fn scale_gradient(x: Tensor<2>, scale: f32) -> Tensor<2> {
+    if scale == 1.0 || !x.is_autodiff() {
+        return x;
+    }
+    x.clone().mul_scalar(scale) + x.detach().mul_scalar(1.0 - scale)
+}
+
+fn linear_from(w: &LayerWeights, device: &Device) -> Linear {
+    // burn stores a linear weight as [in, out] (y = x W + b): transpose our [out][in].
+    let mut t = vec![0.0f32; w.inputs * w.outputs];
+    for o in 0..w.outputs {
+        for i in 0..w.inputs {
+            t[i * w.outputs + o] = w.weight[o * w.inputs + i];
+        }
+    }
+    let weight = Tensor::<2>::from_data(TensorData::new(t, [w.inputs, w.outputs]), device);
+    let bias = Tensor::<1>::from_data(TensorData::new(w.bias.clone(), [w.outputs]), device);
+    Linear {
+        weight: Param::from_tensor(weight),
+        bias: Some(Param::from_tensor(bias)),
+    }
+}
+
+fn linear_to(layer: &Linear) -> LayerWeights {
+    let w = layer.weight.val();
+    let [inputs, outputs] = w.dims();
+    let t = tensor_to_vec(w.into_data());
+    let mut weight = vec![0.0f32; inputs * outputs];
+    for i in 0..inputs {
+        for o in 0..outputs {
+            weight[o * inputs + i] = t[i * outputs + o];
+        }
+    }
+    let bias = match &layer.bias {
+        Some(b) => tensor_to_vec(b.val().into_data()),
+        None => vec![0.0; outputs],
+    };
+    LayerWeights {
+        inputs,
+        outputs,
+        weight,
+        bias,
+    }
+}
+
+/// Read float tensor data as `f32`, whatever its stored float type.
+pub(crate) fn tensor_to_vec(data: TensorData) -> Vec<f32> {
+    data.try_into_vec_as::<f32>()
+        .expect("float tensor data converts to f32")
+}
+
+/// Metadata written next to a network checkpoint (`<file>.json`). Other fields (those a BDQ
+/// checkpoint adds) are ignored when loading a bare network.
+#[derive(Serialize, Deserialize)]
+struct NetMeta {
+    net: BranchingNetConfig,
+}
+
+impl BranchingQNet {
+    /// Build a network from explicit layers in the order of
+    /// [`BranchingNetConfig::layer_shapes`] (what [`layers`](Self::layers) returns).
+    pub fn from_layers(
+        config: BranchingNetConfig,
+        layers: &[LayerWeights],
+        device: &Device,
+    ) -> Result<Self, NetError> {
+        config.validate()?;
+        let shapes = config.layer_shapes();
+        if layers.len() != shapes.len() {
+            return Err(NetError::Invalid(format!(
+                "{} layers given, {} expected",
+                layers.len(),
+                shapes.len()
+            )));
+        }
+        for (k, (l, &(i, o))) in layers.iter().zip(&shapes).enumerate() {
+            if l.inputs != i || l.outputs != o || l.weight.len() != i * o || l.bias.len() != o {
+                return Err(NetError::Invalid(format!(
+                    "layer {k}: expected {i} -> {o}, got {} -> {} with {} weights and {} biases",
+                    l.inputs,
+                    l.outputs,
+                    l.weight.len(),
+                    l.bias.len()
+                )));
+            }
+        }
+        let mut it = layers.iter().map(|l| linear_from(l, device));
+        let trunk = (0..config.trunk.len())
+            .map(|_| it.next().unwrap())
+            .collect();
+        let value_hidden = it.next().unwrap();
+        let value_out = it.next().unwrap();
+        let mut branch_hidden = Vec::new();
+        let mut branch_out = Vec::new();
+        for _ in 0..config.branches() {
+            branch_hidden.push(it.next().unwrap());
+            branch_out.push(it.next().unwrap());
+        }
+        Ok(BranchingQNet {
+            trunk,
+            value_hidden,
+            value_out,
+            branch_hidden,
+            branch_out,
+            config,
+        })
+    }
+
+    /// The network's sizes.
+    pub fn config(&self) -> &BranchingNetConfig {
+        &self.config
+    }
+
+    /// Sub-actions per branch.
+    pub fn sub_actions(&self) -> &[usize] {
+        &self.config.sub_actions
+    }
+
+    /// Every layer as `f32` vectors (weights row-major `[out][in]`), in the order input →
+    /// trunk → value hidden → value out → for each branch: hidden, out (the order of
+    /// [`BranchingNetConfig::layer_shapes`]).
+    pub fn layers(&self) -> Vec<LayerWeights> {
+        let mut out: Vec<LayerWeights> = self.trunk.iter().map(linear_to).collect();
+        out.push(linear_to(&self.value_hidden));
+        out.push(linear_to(&self.value_out));
+        for (h, o) in self.branch_hidden.iter().zip(&self.branch_out) {
+            out.push(linear_to(h));
+            out.push(linear_to(o));
+        }
+        out
+    }
+
+    /// The trunk's output `h` for states `x` (`[B, inputs]`), after its last ReLU.
+    pub fn trunk(&self, x: Tensor<2>) -> Tensor<2> {
+        self.trunk.iter().fold(x, |h, layer| relu(layer.forward(h)))
+    }
+
+    /// The streams before aggregation: `V(s)` (`[B, 1]`) and one `A_d(s, ·)` (`[B, n_d]`) per
+    /// branch, with the trunk's gradient scaled by `trunk_grad_scale` (1.0: unscaled).
+    pub fn heads(&self, x: Tensor<2>, trunk_grad_scale: f32) -> (Tensor<2>, Vec<Tensor<2>>) {
+        let h = scale_gradient(self.trunk(x), trunk_grad_scale);
+        let value = self
+            .value_out
+            .forward(relu(self.value_hidden.forward(h.clone())));
+        let advantages = self
+            .branch_hidden
+            .iter()
+            .zip(&self.branch_out)
+            .map(|(hid, out)| out.forward(relu(hid.forward(h.clone()))))
+            .collect();
+        (value, advantages)
+    }
+
+    /// Per-branch Q-values `Q_d(s, ·)` (`[B, n_d]` each), aggregated by eq. 13, with the
+    /// trunk's gradient scaled by `trunk_grad_scale` (1.0: unscaled).
+    pub fn forward_scaled(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Vec<Tensor<2>> {
+        let (value, advantages) = self.heads(x, trunk_grad_scale);
+        advantages
+            .into_iter()
+            .map(|a| dueling_aggregate(value.clone(), a))
+            .collect()
+    }
+
+    /// Per-branch Q-values `Q_d(s, ·)` (`[B, n_d]` each), aggregated by eq. 13.
+    pub fn forward(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
+        self.forward_scaled(x, 1.0)
+    }
+
+    /// Id of the weight of trunk layer `i` (for inspecting gradients).
+    #[cfg(test)]
+    pub(crate) fn trunk_param_id(&self, i: usize) -> burn::module::ParamId {
+        self.trunk[i].weight.id
+    }
+
+    /// Id of the value head's weight (for inspecting gradients).
+    #[cfg(test)]
+    pub(crate) fn value_out_param_id(&self) -> burn::module::ParamId {
+        self.value_out.weight.id
+    }
+
+    /// The device of the parameters.
+    pub fn device(&self) -> Device {
+        self.value_out.weight.val().device()
+    }
+
+    /// Q-values of `batch` states (`states` row-major `[batch][inputs]`) read back to the host,
+    /// row-major `[batch][sum_d n_d]` with the branches side by side in order.
+    pub fn q_values(&self, states: &[f32], batch: usize) -> Vec<f32> {
+        assert_eq!(
+            states.len(),
+            batch * self.config.inputs,
+            "state buffer size"
+        );
+        let device = self.device();
+        let x = Tensor::<2>::from_data(
+            TensorData::new(states.to_vec(), [batch, self.config.inputs]),
+            &device,
+        );
+        let q = Tensor::cat(self.forward(x), 1);
+        tensor_to_vec(q.into_data())
+    }
+
+    /// The greedy sub-action of each branch for one state: `out[d] = argmax_a Q_d(state, a)`
+    /// (the lowest index on ties). One forward pass at batch 1 and one read-back.
+    pub fn greedy(&self, state: &[f32], out: &mut [usize]) {
+        let q = self.q_values(state, 1);
+        greedy_from_q(&q, &self.config.sub_actions, out);
+    }
+
+    /// Save the parameters with burn's recorder (burnpack, full precision) to `path`, and the
+    /// sizes as JSON to `path` with extension `.json`, each atomically (written to a temporary
+    /// file in the same directory, then renamed).
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        let meta = serde_json::to_vec_pretty(&NetMeta {
+            net: self.config.clone(),
+        })?;
+        write_atomic(&path.with_extension("json"), &meta)?;
+        save_record(self.clone(), path)
+    }
+
+    /// Load a network saved by [`save`](Self::save) (or a BDQ checkpoint) onto `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
+        let meta_path = path.with_extension("json");
+        let meta = std::fs::read(&meta_path).map_err(|source| NetError::Io {
+            path: meta_path.display().to_string(),
+            source,
+        })?;
+        let meta: NetMeta = serde_json::from_slice(&meta)?;
+        let net = meta.net.init(0, device)?;
+        load_record(net, path)
+    }
+}
+
+/// Per-branch argmax of a flat row of Q-values (`[sum_d n_d]`, branches in order), lowest
+/// index on ties.
+pub fn greedy_from_q(q: &[f32], sub_actions: &[usize], out: &mut [usize]) {
+    assert_eq!(out.len(), sub_actions.len(), "one output per branch");
+    let mut offset = 0;
+    for (d, &n) in sub_actions.iter().enumerate() {
+        let row = &q[offset..offset + n];
+        let mut best = 0;
+        for (a, &v) in row.iter().enumerate() {
+            if v > row[best] {
+                best = a;
+            }
+        }
+        out[d] = best;
+        offset += n;
+    }
+}
+
+/// Write `bytes` to `path` atomically: to a temporary file in the same directory, synced,
+/// then renamed over `path`.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
+    use std::io::Write;
+    let io = |p: &Path| {
+        let p = p.display().to_string();
+        move |source| NetError::Io { path: p, source }
+    };
+    let tmp = temp_path(path);
+    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+    f.write_all(bytes).map_err(io(&tmp))?;
+    f.sync_all().map_err(io(&tmp))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+fn temp_path(path: &Path) -> std::path::PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+}
+
+/// Save a module's record (burnpack, full precision: the parameters' own f32) atomically.
+pub(crate) fn save_record<M: Module>(module: M, path: &Path) -> Result<(), NetError> {
+    let bytes = module
+        .into_record()
+        .into_bytes()
+        .map_err(|e| NetError::Record(e.to_string()))?;
+    write_atomic(path, &bytes)
+}
+
+/// Load a record saved by [`save_record`] into `module` (same structure).
+pub(crate) fn load_record<M: Module>(module: M, path: &Path) -> Result<M, NetError> {
+    let record = ModuleRecord::load(path).map_err(|e| NetError::Record(e.to_string()))?;
+    module
+        .try_load_record(record)
+        .map_err(|e| NetError::Record(e.to_string()))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    fn device() -> Device {
+        Device::flex()
+    }
+
+    /// A tiny network with hand-set weights: 2 inputs, trunk [2], value hidden 1, branch
+    /// hidden 1, branches with 2 and 3 sub-actions.
+    pub(crate) fn tiny() -> (BranchingNetConfig, Vec<LayerWeights>) {
+        let config = BranchingNetConfig::new(2, vec![2, 3])
+            .with_trunk(vec![2])
+            .with_value_hidden(1)
+            .with_branch_hidden(1);
+        let l = |inputs, outputs, weight: Vec<f32>, bias: Vec<f32>| LayerWeights {
+            inputs,
+            outputs,
+            weight,
+            bias,
+        };
+        let layers = vec![
+            // trunk: h = relu([x0 + x1, x0 - x1] + [0, 0.5])
+            l(2, 2, vec![1.0, 1.0, 1.0, -1.0], vec![0.0, 0.5]),
+            // value hidden: relu(h0 + h1), value out: 2 * v + 1
+            l(2, 1, vec![1.0, 1.0], vec![0.0]),
+            l(1, 1, vec![2.0], vec![1.0]),
+            // branch 1 hidden: relu(h0), out: [g, -g]
+            l(2, 1, vec![1.0, 0.0], vec![0.0]),
+            l(1, 2, vec![1.0, -1.0], vec![0.0, 0.0]),
+            // branch 2 hidden: relu(h1), out: [g, 2g, 0] + [0, 0, 3]
+            l(2, 1, vec![0.0, 1.0], vec![0.0]),
+            l(1, 3, vec![1.0, 2.0, 0.0], vec![0.0, 0.0, 3.0]),
+        ];
+        (config, layers)
+    }
+
+    /// Eq. 13 on the tiny network, worked by hand for x = [1, 2]:
+    /// h = relu([3, -1 + 0.5]) = [3, 0]; V = 2 * relu(3) + 1 = 7;
+    /// A_1 = [3, -3], mean 0 -> Q_1 = [10, 4];
+    /// A_2 = [0, 0, 3], mean 1 -> Q_2 = [6, 6, 9].
+    /// For x = [2, 1]: h = [3, 1.5]; V = 2 * 4.5 + 1 = 10;
+    /// A_1 = [3, -3] -> Q_1 = [13, 7]; A_2 = [1.5, 3, 3], mean 2.5 -> Q_2 = [9, 10.5, 10.5].
+    #[test]
+    fn eq13_aggregation_by_hand() {
+        let (config, layers) = tiny();
+        let net = BranchingQNet::from_layers(config, &layers, &device()).unwrap();
+        let q = net.q_values(&[1.0, 2.0, 2.0, 1.0], 2);
+        let expected = [
+            10.0, 4.0, 6.0, 6.0, 9.0, //
+            13.0, 7.0, 9.0, 10.5, 10.5,
+        ];
+        for (a, b) in q.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-5, "{q:?} vs {expected:?}");
+        }
+        let mut g = [0; 2];
+        net.greedy(&[2.0, 1.0], &mut g);
+        assert_eq!(g, [0, 1], "lowest index on ties");
+    }
+
+    #[test]
+    fn dueling_aggregate_pure() {
+        let d = device();
+        let v = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, -2.0], [2, 1]), &d);
+        let a = Tensor::<2>::from_data(
+            TensorData::new(vec![1.0f32, 2.0, 6.0, 0.0, 0.0, 3.0], [2, 3]),
+            &d,
+        );
+        let q = tensor_to_vec(dueling_aggregate(v, a).into_data());
+        // row 0: mean 3 -> 1 + [-2, -1, 3]; row 1: mean 1 -> -2 + [-1, -1, 2]
+        assert_eq!(q, vec![-1.0, 0.0, 4.0, -3.0, -3.0, 0.0]);
+    }
+
+    #[test]
+    fn layers_round_trip_and_order() {
+        let config = BranchingNetConfig::new(5, vec![3, 4])
+            .with_trunk(vec![8, 6])
+            .with_value_hidden(4)
+            .with_branch_hidden(3);
+        let net = config.init(7, &device()).unwrap();
+        let layers = net.layers();
+        let shapes: Vec<_> = layers.iter().map(|l| (l.inputs, l.outputs)).collect();
+        assert_eq!(
+            shapes,
+            vec![
+                (5, 8),
+                (8, 6),
+                (6, 4),
+                (4, 1),
+                (6, 3),
+                (3, 3),
+                (6, 3),
+                (3, 4)
+            ]
+        );
+        assert_eq!(shapes, config.layer_shapes());
+        let again = BranchingQNet::from_layers(config.clone(), &layers, &device()).unwrap();
+        assert_eq!(again.layers(), layers);
+        // Same seed, same parameters; another seed, others.
+        assert_eq!(config.init(7, &device()).unwrap().layers(), layers);
+        assert_ne!(config.init(8, &device()).unwrap().layers(), layers);
+        // Row-major [out][in]: check one output against a host computation.
+        let x = [0.3f32, -0.2, 0.5, 1.0, -1.0];
+        let t0 = &layers[0];
+        let h0: f32 = (0..5).map(|i| t0.weight[i] * x[i]).sum::<f32>() + t0.bias[0];
+        let first = net.trunk[0].forward(Tensor::<2>::from_data(
+            TensorData::new(x.to_vec(), [1, 5]),
+            &device(),
+        ));
+        let first = tensor_to_vec(first.into_data());
+        assert!((first[0] - h0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn scale_gradient_keeps_value_and_scales_gradient() {
+        let d = device().autodiff();
+        let x =
+            Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 2]), &d).require_grad();
+        let y = scale_gradient(x.clone(), 0.25);
+        assert_eq!(tensor_to_vec(y.clone().into_data()), vec![1.0, 2.0]);
+        let grads = y.mul_scalar(3.0).sum().backward();
+        let g = tensor_to_vec(x.grad(&grads).unwrap().into_data());
+        assert_eq!(g, vec![0.75, 0.75]);
+    }
+}

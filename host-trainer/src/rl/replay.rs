@@ -1,0 +1,217 @@
+//! Ring replay memory (Table VII: 256 transitions) with uniform sampling.
+//!
+//! Transitions `(s, a, r, s', done)` live in flat, preallocated arrays; once full, the oldest
+//! transition is overwritten. [`ReplayMemory::sample_into`] draws a batch uniformly *with
+//! replacement* (as the OpenAI-baselines buffer the BDQ reference builds on) from a caller's
+//! seeded [`Rng`] and copies it into a preallocated [`Batch`], so a learning step allocates
+//! nothing on the host side.
+
+use robocluster_shared::rng::Rng;
+
+/// A fixed-capacity ring of transitions.
+#[derive(Clone, Debug)]
+pub struct ReplayMemory {
+    capacity: usize,
+    state_len: usize,
+    dims: usize,
+    states: Vec<f32>,
+    next_states: Vec<f32>,
+    actions: Vec<u32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    len: usize,
+    next: usize,
+}
+
+impl ReplayMemory {
+    /// An empty memory for `capacity` transitions of states of `state_len` values and actions
+    /// of `dims` sub-actions. All storage is allocated here.
+    pub fn new(capacity: usize, state_len: usize, dims: usize) -> Self {
+        assert!(capacity > 0, "replay capacity must be >= 1");
+        ReplayMemory {
+            capacity,
+            state_len,
+            dims,
+            states: vec![0.0; capacity * state_len],
+            next_states: vec![0.0; capacity * state_len],
+            actions: vec![0; capacity * dims],
+            rewards: vec![0.0; capacity],
+            dones: vec![false; capacity],
+            len: 0,
+            next: 0,
+        }
+    }
+
+    /// Maximum number of transitions held.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Number of transitions held (at most the capacity).
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// `true` before the first [`push`](Self::push).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Store a transition, overwriting the oldest one when full.
+    pub fn push(
+        &mut self,
+        state: &[f32],
+        action: &[usize],
+        reward: f32,
+        next_state: &[f32],
+        done: bool,
+    ) {
+        assert_eq!(state.len(), self.state_len, "state length");
+        assert_eq!(next_state.len(), self.state_len, "next state length");
+        assert_eq!(action.len(), self.dims, "action dimensions");
+        let i = self.next;
+        let s = i * self.state_len..(i + 1) * self.state_len;
+        self.states[s.clone()].copy_from_slice(state);
+        self.next_states[s].copy_from_slice(next_state);
+        for (dst, &a) in self.actions[i * self.dims..(i + 1) * self.dims]
+            .iter_mut()
+            .zip(action)
+        {
+            *dst = a as u32;
+        }
+        self.rewards[i] = reward;
+        self.dones[i] = done;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    /// Transition `i` (`0 <= i < len`, in storage order): `(state, action, reward, next_state,
+    /// done)`.
+    pub fn get(&self, i: usize) -> (&[f32], &[u32], f32, &[f32], bool) {
+        assert!(i < self.len, "index {i} out of {} transitions", self.len);
+        let s = i * self.state_len..(i + 1) * self.state_len;
+        (
+            &self.states[s.clone()],
+            &self.actions[i * self.dims..(i + 1) * self.dims],
+            self.rewards[i],
+            &self.next_states[s],
+            self.dones[i],
+        )
+    }
+
+    /// Fill `batch` with `batch.size()` transitions drawn uniformly with replacement.
+    ///
+    /// # Panics
+    ///
+    /// If the memory is empty or the batch was made for other sizes.
+    pub fn sample_into(&self, rng: &mut Rng, batch: &mut Batch) {
+        assert!(!self.is_empty(), "cannot sample an empty replay memory");
+        assert_eq!(batch.state_len, self.state_len, "batch state length");
+        assert_eq!(batch.dims, self.dims, "batch action dimensions");
+        let (sl, dims) = (self.state_len, self.dims);
+        for b in 0..batch.size {
+            let i = rng.below(self.len as u64) as usize;
+            batch.indices[b] = i;
+            batch.states[b * sl..(b + 1) * sl].copy_from_slice(&self.states[i * sl..(i + 1) * sl]);
+            batch.next_states[b * sl..(b + 1) * sl]
+                .copy_from_slice(&self.next_states[i * sl..(i + 1) * sl]);
+            for d in 0..dims {
+                batch.actions[b * dims + d] = self.actions[i * dims + d] as i64;
+            }
+            batch.rewards[b] = self.rewards[i];
+            batch.not_done[b] = if self.dones[i] { 0.0 } else { 1.0 };
+        }
+    }
+}
+
+/// A preallocated minibatch, row-major, ready to become tensors.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    size: usize,
+    state_len: usize,
+    dims: usize,
+    /// Which stored transitions were drawn (`[size]`).
+    pub indices: Vec<usize>,
+    /// States, `[size][state_len]`.
+    pub states: Vec<f32>,
+    /// Next states, `[size][state_len]`.
+    pub next_states: Vec<f32>,
+    /// Sub-action indices, `[size][dims]` (i64, burn's index element).
+    pub actions: Vec<i64>,
+    /// Rewards, `[size]`.
+    pub rewards: Vec<f32>,
+    /// `1 - done`, `[size]`: the bootstrap mask.
+    pub not_done: Vec<f32>,
+}
+
+impl Batch {
+    /// A batch of `size` transitions for the given state length and action dimensions.
+    pub fn new(size: usize, state_len: usize, dims: usize) -> Self {
+        Batch {
+            size,
+            state_len,
+            dims,
+            indices: vec![0; size],
+            states: vec![0.0; size * state_len],
+            next_states: vec![0.0; size * state_len],
+            actions: vec![0; size * dims],
+            rewards: vec![0.0; size],
+            not_done: vec![0.0; size],
+        }
+    }
+
+    /// Number of transitions.
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// State length.
+    pub fn state_len(&self) -> usize {
+        self.state_len
+    }
+
+    /// Action dimensions.
+    pub fn dims(&self) -> usize {
+        self.dims
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ring_overwrites_oldest_and_samples_uniformly() {
+        let mut m = ReplayMemory::new(4, 2, 1);
+        assert!(m.is_empty());
+        for k in 0..6 {
+            let s = [k as f32, 0.0];
+            let s2 = [k as f32 + 0.5, 0.0];
+            m.push(&s, &[k], k as f32, &s2, k % 2 == 1);
+        }
+        assert_eq!(m.len(), 4);
+        // slots 0 and 1 were overwritten by transitions 4 and 5
+        let rewards: Vec<f32> = (0..4).map(|i| m.get(i).2).collect();
+        assert_eq!(rewards, vec![4.0, 5.0, 2.0, 3.0]);
+
+        let mut rng = Rng::new(3);
+        let mut batch = Batch::new(8, 2, 1);
+        let mut counts = [0usize; 4];
+        for _ in 0..2000 {
+            m.sample_into(&mut rng, &mut batch);
+            for b in 0..8 {
+                let i = batch.indices[b];
+                counts[i] += 1;
+                let (s, a, r, s2, done) = m.get(i);
+                assert_eq!(&batch.states[b * 2..b * 2 + 2], s);
+                assert_eq!(&batch.next_states[b * 2..b * 2 + 2], s2);
+                assert_eq!(batch.actions[b], a[0] as i64);
+                assert_eq!(batch.rewards[b], r);
+                assert_eq!(batch.not_done[b], if done { 0.0 } else { 1.0 });
+            }
+        }
+        for c in counts {
+            assert!((3600..4400).contains(&c), "{counts:?}");
+        }
+    }
+}
