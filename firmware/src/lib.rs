@@ -1,10 +1,49 @@
 //! # robocluster-firmware
 //!
 //! The learned auctioneer of robocluster as `no_std`, allocation-free firmware for a Jetson TX2
-//! class aarch64 CPU.
+//! class aarch64 CPU: the branching dueling Q-network (BDQ, eq. 13 of Gautier et al.) trained
+//! on the host, quantized to int8 and run on fixed buffers.
+//!
+//! The layers, bottom up:
+//!
+//! | module | what |
+//! |---|---|
+//! | [`quant`] | the int8 scheme: per-channel symmetric weights, int32 bias, asymmetric activations, Q31 requantization (shared with the host exporter) |
+//! | [`kernel`] | the int8 dot product (auto-vectorized) and the two fully connected layer kinds |
+//! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
+//! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
+//!
+//! A typical use (a host test with a `Box`; firmware keeps the model in a `static`):
+//!
+//! ```no_run
+//! use robocluster_firmware::{Model, Scratch};
+//! # fn weights() -> &'static [u8] { &[] }
+//! # fn state() -> [f32; 64] { [0.0; 64] }
+//! let mut model = Box::new(Model::new()); // or a `static`, never the stack
+//! model.load_into(weights())?;
+//! let mut scratch = Scratch::new();
+//! let decision = model.forward(&state(), &mut scratch)?;
+//! let action = decision.action(); // robocluster_shared::action::Action
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! Nothing here allocates, nothing panics on any input (files, states, buffers), and there is
+//! no `unsafe`. The integer forward pass gives the same bits on x86-64 and aarch64; the tests
+//! check it with a digest that must be equal on both (`cargo test --target
+//! aarch64-unknown-linux-gnu` runs them under qemu). `docs/firmware.md` gives the file format,
+//! the RAM and the stack the firmware needs.
 #![no_std]
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
+
+pub mod format;
+pub mod kernel;
+pub mod model;
+pub mod quant;
+
+pub use format::{FormatError, Topology};
+pub use model::{Decision, ForwardError, Model, Scratch};
+pub use quant::{QuantError, QuantParams};
 
 #[cfg(test)]
 mod tests {
@@ -14,9 +53,14 @@ mod tests {
     fn int8_accumulation_is_target_independent() {
         let a: [i8; 8] = [127, -128, 5, -7, 100, -100, 1, 0];
         let b: [i8; 8] = [-128, 127, 3, 9, 50, 50, -1, 77];
-        let acc: i32 = a.iter().zip(b.iter()).map(|(&x, &y)| x as i32 * y as i32).sum();
+        let acc: i32 = a
+            .iter()
+            .zip(b.iter())
+            .map(|(&x, &y)| x as i32 * y as i32)
+            .sum();
         assert_eq!(acc, -16256 - 16256 + 15 - 63 + 5000 - 5000 - 1);
         let rounded = (acc + (1 << 3)) >> 4;
         assert_eq!(rounded, -2035);
+        assert_eq!(crate::kernel::dot_i8(&a, &b), acc);
     }
 }

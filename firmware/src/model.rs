@@ -1,0 +1,543 @@
+//! The int8 branching dueling Q-network on fixed buffers: capacities, the [`Model`], its
+//! [`Scratch`] activations and the [`Decision`] a forward pass returns.
+//!
+//! # Capacities
+//!
+//! The largest network the firmware accepts is fixed at compile time, smoltcp style. A file
+//! whose topology exceeds any of these is rejected with
+//! [`FormatError::TooLarge`](crate::format::FormatError::TooLarge):
+//!
+//! | constant | value | bounds |
+//! |---|---|---|
+//! | [`MAX_INPUTS`] | 128 | length of the state vector |
+//! | [`MAX_WIDTH`] | 512 | width of a trunk layer |
+//! | [`MAX_TRUNK_LAYERS`] | 3 | trunk depth (0 to 3) |
+//! | [`MAX_HIDDEN`] | 128 | hidden width of the value head and of each branch |
+//! | [`MAX_BRANCHES`] | 8 | action dimensions |
+//! | [`MAX_SUB_ACTIONS`] | 16 | sub-actions of one branch |
+//! | [`MAX_WEIGHTS`] | 524 288 | int8 weights of the whole network (512 KiB) |
+//! | [`MAX_CHANNELS`] | 2 817 | output channels of the whole network (derived) |
+//!
+//! Weights live in one pool of [`MAX_WEIGHTS`] bytes laid out layer after layer (the
+//! per-dimension limits alone would allow 1.2 M weights; the pool bounds the total), the
+//! per-channel bias, multiplier and shift in pools of [`MAX_CHANNELS`]. A [`Model`] is
+//! [`MODEL_BYTES`] (about 537 KiB): keep it in a `static` (`Model::new` is `const`) or a
+//! `Box`, never on the stack. The reference network (inputs 64, trunk 512-256, heads of 128,
+//! branches 9-9-7-7-7-7-6) uses 432 768 of the pool's weights.
+//!
+//! # The forward pass
+//!
+//! Integer only after the input quantization: every layer is `i8 x i8` products summed in
+//! `i32` with an `i32` bias (the input zero point folded into it at load time), requantized
+//! per output channel by a Q31 multiplier and shift ([`crate::quant`]). Hidden layers clamp
+//! to `[z_out, 127]`, which is the ReLU. The value head and every branch end on `i32` values
+//! on the one Q scale of the file, so eq. 13 of the paper is integer arithmetic:
+//!
+//! `Q_d(a) = V + A_d(a) - round(sum_a' A_d(a') / n_d)` (the mean rounded half away from
+//! zero, computed in `i64`, the result saturated to `i32`).
+//!
+//! The decision of branch `d` is the argmax of `Q_d`, lowest index on ties. It is taken on
+//! `A_d`, which has the same argmax as the exact (unrounded) `Q_d`: `V` and the mean are
+//! constant within a branch, so neither their rounding nor a saturation can change it.
+
+use core::fmt;
+
+use robocluster_shared::action::{Action, ActionOutOfRange, DIMS};
+
+use crate::format::{self, FormatError, LayerPlan, Topology};
+use crate::kernel::{self, LayerTensors};
+use crate::quant::QuantParams;
+
+/// Largest input (state) vector.
+pub const MAX_INPUTS: usize = 128;
+/// Largest width of a trunk layer.
+pub const MAX_WIDTH: usize = 512;
+/// Most trunk layers.
+pub const MAX_TRUNK_LAYERS: usize = 3;
+/// Largest hidden width of the value head and of a branch.
+pub const MAX_HIDDEN: usize = 128;
+/// Most branches (action dimensions).
+pub const MAX_BRANCHES: usize = 8;
+/// Most sub-actions of a branch.
+pub const MAX_SUB_ACTIONS: usize = 16;
+/// Size of the weight pool: int8 weights of the whole network (512 KiB).
+pub const MAX_WEIGHTS: usize = 512 * 1024;
+/// Output channels of the largest network the per-dimension limits allow: the size of the
+/// bias, multiplier and shift pools.
+pub const MAX_CHANNELS: usize =
+    MAX_TRUNK_LAYERS * MAX_WIDTH + MAX_HIDDEN + 1 + MAX_BRANCHES * (MAX_HIDDEN + MAX_SUB_ACTIONS);
+/// Layers of the largest network: the trunk, then two per head.
+pub const MAX_LAYERS: usize = MAX_TRUNK_LAYERS + 2 + 2 * MAX_BRANCHES;
+
+/// Bytes of a [`Model`] (weights, channel pools, layer table).
+pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
+/// Bytes of a [`Scratch`].
+pub const SCRATCH_BYTES: usize = core::mem::size_of::<Scratch>();
+
+// The input is quantized into a trunk activation buffer.
+const _: () = assert!(MAX_INPUTS <= MAX_WIDTH);
+// The shared crate's action grid fits the capacities.
+const _: () = assert!(DIMS <= MAX_BRANCHES);
+
+/// Why a forward pass did not run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ForwardError {
+    /// No network has been loaded (or the last load failed after validation).
+    NotLoaded,
+    /// The input vector's length is not the topology's `inputs`.
+    InputLength {
+        /// What the network expects.
+        expected: usize,
+        /// What was given.
+        got: usize,
+    },
+    /// An input is NaN or infinite.
+    NonFiniteInput {
+        /// Index of the first such input.
+        index: usize,
+    },
+    /// The model's internal tables are inconsistent. Cannot happen for a model filled by
+    /// [`Model::load_into`]; reported instead of panicking.
+    Corrupt,
+}
+
+impl fmt::Display for ForwardError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ForwardError::NotLoaded => f.write_str("no network loaded"),
+            ForwardError::InputLength { expected, got } => {
+                write!(f, "input has {got} values, the network expects {expected}")
+            }
+            ForwardError::NonFiniteInput { index } => write!(f, "input {index} is not finite"),
+            ForwardError::Corrupt => f.write_str("model tables are inconsistent"),
+        }
+    }
+}
+
+impl core::error::Error for ForwardError {}
+
+impl From<kernel::ShapeError> for ForwardError {
+    fn from(_: kernel::ShapeError) -> Self {
+        ForwardError::Corrupt
+    }
+}
+
+/// The activation buffers of a forward pass (about 1.2 KiB): two trunk buffers used in turn
+/// and one for a head's hidden layer. Reuse one across calls; it holds no state between them.
+#[derive(Clone)]
+pub struct Scratch {
+    a: [i8; MAX_WIDTH],
+    b: [i8; MAX_WIDTH],
+    hidden: [i8; MAX_HIDDEN],
+}
+
+impl Scratch {
+    /// Zeroed buffers.
+    pub const fn new() -> Self {
+        Scratch {
+            a: [0; MAX_WIDTH],
+            b: [0; MAX_WIDTH],
+            hidden: [0; MAX_HIDDEN],
+        }
+    }
+}
+
+impl Default for Scratch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl fmt::Debug for Scratch {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("Scratch")
+    }
+}
+
+/// The result of a forward pass: the argmax of every branch and the integer Q-values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Decision {
+    branches: usize,
+    sub_actions: [usize; MAX_BRANCHES],
+    argmax: [usize; MAX_BRANCHES],
+    q: [[i32; MAX_SUB_ACTIONS]; MAX_BRANCHES],
+    value: i32,
+    q_scale: f32,
+}
+
+impl Decision {
+    const EMPTY: Decision = Decision {
+        branches: 0,
+        sub_actions: [0; MAX_BRANCHES],
+        argmax: [0; MAX_BRANCHES],
+        q: [[0; MAX_SUB_ACTIONS]; MAX_BRANCHES],
+        value: 0,
+        q_scale: 0.0,
+    };
+
+    /// Number of branches.
+    pub fn branches(&self) -> usize {
+        self.branches
+    }
+
+    /// The chosen sub-action of each branch (`argmax_a Q_d(a)`, lowest index on ties).
+    pub fn indices(&self) -> &[usize] {
+        self.argmax.get(..self.branches).unwrap_or(&[])
+    }
+
+    /// The chosen sub-actions as the auction's seven dimensions, if the network has
+    /// exactly [`DIMS`] branches.
+    pub fn action_indices(&self) -> Option<[usize; DIMS]> {
+        self.indices().try_into().ok()
+    }
+
+    /// The chosen sub-actions as an auction [`Action`]; an error if the network's branches
+    /// are not the action grid.
+    pub fn action(&self) -> Result<Action, ActionOutOfRange> {
+        Action::from_indices(self.indices())
+    }
+
+    /// Integer Q-values `Q_d(a)` of branch `d` on the Q scale, or `None` past the last
+    /// branch.
+    pub fn q_values(&self, d: usize) -> Option<&[i32]> {
+        let n = *self.sub_actions.get(..self.branches)?.get(d)?;
+        self.q.get(d)?.get(..n)
+    }
+
+    /// The integer state value `V` on the Q scale.
+    pub fn value(&self) -> i32 {
+        self.value
+    }
+
+    /// The real value of one unit of the integer Q-values.
+    pub fn q_scale(&self) -> f32 {
+        self.q_scale
+    }
+
+    /// The dequantized Q-values of branch `d`: `q_scale * Q_d(a)` (empty past the last
+    /// branch).
+    pub fn q_values_f32(&self, d: usize) -> impl Iterator<Item = f32> + '_ {
+        let s = self.q_scale;
+        self.q_values(d)
+            .unwrap_or(&[])
+            .iter()
+            .map(move |&q| q as f32 * s)
+    }
+
+    /// The dequantized state value `q_scale * V`.
+    pub fn value_f32(&self) -> f32 {
+        self.value as f32 * self.q_scale
+    }
+}
+
+/// `round(sum / n)`, ties away from zero (`n > 0`).
+fn div_round_half_away(sum: i64, n: i64) -> i64 {
+    if n <= 0 {
+        return 0;
+    }
+    let q = sum / n;
+    let r = sum % n;
+    if 2 * r.abs() >= n {
+        q + sum.signum()
+    } else {
+        q
+    }
+}
+
+/// The int8 BDQ network in fixed buffers, loaded from a weight file.
+///
+/// [`MODEL_BYTES`] large: create it in place, `static MODEL: ... = Model::new()` (it goes to
+/// `.bss`) or `Box::new(Model::new())`, then [`load_into`](Model::load_into).
+pub struct Model {
+    weights: [i8; MAX_WEIGHTS],
+    bias: [i32; MAX_CHANNELS],
+    multiplier: [i32; MAX_CHANNELS],
+    shift: [i8; MAX_CHANNELS],
+    layers: [LayerPlan; MAX_LAYERS],
+    topology: Topology,
+    input: QuantParams,
+    q_scale: f32,
+    loaded: bool,
+}
+
+impl Default for Model {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl fmt::Debug for Model {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Model")
+            .field("loaded", &self.loaded)
+            .field("topology", &self.topology)
+            .field("input", &self.input)
+            .field("q_scale", &self.q_scale)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Model {
+    /// An empty model (nothing loaded); `const`, so it can initialise a `static`.
+    pub const fn new() -> Self {
+        Model {
+            weights: [0; MAX_WEIGHTS],
+            bias: [0; MAX_CHANNELS],
+            multiplier: [0; MAX_CHANNELS],
+            shift: [0; MAX_CHANNELS],
+            layers: [LayerPlan::EMPTY; MAX_LAYERS],
+            topology: Topology::EMPTY,
+            input: QuantParams {
+                scale: 1.0,
+                zero_point: 0,
+            },
+            q_scale: 1.0,
+            loaded: false,
+        }
+    }
+
+    /// Loads a weight file into this model's buffers, in place.
+    ///
+    /// The file is fully validated first ([`crate::format`] lists the checks); if it is
+    /// rejected, the model is unchanged (a running model survives a bad update). Nothing is
+    /// allocated; the stack holds the decoded table of borrowed tensor slices (about 2 KiB).
+    pub fn load_into(&mut self, bytes: &[u8]) -> Result<(), FormatError> {
+        let wire = format::decode(bytes)?;
+        let plan = format::validate(&wire)?;
+        // Past this point nothing can fail for a validated plan; should it, the model is left
+        // unloaded rather than half-loaded.
+        self.loaded = false;
+        for (p, l) in plan.layers.iter().zip(wire.layers()) {
+            let n = p.rows * p.cols;
+            let dst = self
+                .weights
+                .get_mut(p.weights_at..p.weights_at + n)
+                .ok_or(FormatError::TooLarge)?;
+            for (d, &s) in dst.iter_mut().zip(l.weights) {
+                *d = i8::from_le_bytes([s]);
+            }
+            let at = p.channels_at..p.channels_at + p.rows;
+            let bias = self.bias.get_mut(at.clone()).ok_or(FormatError::TooLarge)?;
+            let mult = self
+                .multiplier
+                .get_mut(at.clone())
+                .ok_or(FormatError::TooLarge)?;
+            let shift = self.shift.get_mut(at).ok_or(FormatError::TooLarge)?;
+            for ((((b, m), s), (wb, wm, ws)), row) in bias
+                .iter_mut()
+                .zip(mult.iter_mut())
+                .zip(shift.iter_mut())
+                .zip(format::wire_channels(l))
+                .zip(l.weights.chunks_exact(p.cols.max(1)))
+            {
+                *b =
+                    format::fold_bias(wb, p.in_zero_point, row).ok_or(FormatError::BiasOverflow)?;
+                *m = wm;
+                *s = ws;
+            }
+        }
+        self.layers = plan.layers;
+        self.topology = plan.topology;
+        self.input = plan.input;
+        self.q_scale = plan.q_scale;
+        self.loaded = true;
+        Ok(())
+    }
+
+    /// Forgets the loaded network.
+    pub fn unload(&mut self) {
+        self.loaded = false;
+        self.topology = Topology::EMPTY;
+    }
+
+    /// `true` once a file has been loaded.
+    pub fn is_loaded(&self) -> bool {
+        self.loaded
+    }
+
+    /// The loaded network's topology ([`Topology::EMPTY`] if none).
+    pub fn topology(&self) -> &Topology {
+        &self.topology
+    }
+
+    /// The quantization of the `f32` input vector.
+    pub fn input_params(&self) -> QuantParams {
+        self.input
+    }
+
+    /// The real value of one unit of the integer Q-values.
+    pub fn q_scale(&self) -> f32 {
+        self.q_scale
+    }
+
+    /// Quantizes `state` with the file's input scale and zero point, then runs
+    /// [`forward_quantized`](Model::forward_quantized).
+    ///
+    /// Each input is `clamp(round(x / scale) + zero_point, -128, 127)`, one IEEE division and
+    /// a hand-written round half away from zero: the same bits on every target.
+    pub fn forward(&self, state: &[f32], scratch: &mut Scratch) -> Result<Decision, ForwardError> {
+        let n = self.check_input(state.len())?;
+        let buf = scratch.a.get_mut(..n).ok_or(ForwardError::Corrupt)?;
+        for (i, (q, &x)) in buf.iter_mut().zip(state).enumerate() {
+            if !x.is_finite() {
+                return Err(ForwardError::NonFiniteInput { index: i });
+            }
+            *q = self.input.quantize(x);
+        }
+        self.run(scratch)
+    }
+
+    /// Runs the network on an already quantized input (`inputs` values on the input scale).
+    pub fn forward_quantized(
+        &self,
+        input: &[i8],
+        scratch: &mut Scratch,
+    ) -> Result<Decision, ForwardError> {
+        let n = self.check_input(input.len())?;
+        scratch
+            .a
+            .get_mut(..n)
+            .ok_or(ForwardError::Corrupt)?
+            .copy_from_slice(input);
+        self.run(scratch)
+    }
+
+    fn check_input(&self, got: usize) -> Result<usize, ForwardError> {
+        if !self.loaded {
+            return Err(ForwardError::NotLoaded);
+        }
+        let expected = self.topology.inputs();
+        if got != expected {
+            return Err(ForwardError::InputLength { expected, got });
+        }
+        Ok(expected)
+    }
+
+    fn tensors(&self, i: usize) -> Result<(LayerTensors<'_>, &LayerPlan), ForwardError> {
+        let p = self.layers.get(i).ok_or(ForwardError::Corrupt)?;
+        let w = p.weights_at..p.weights_at + p.rows * p.cols;
+        let c = p.channels_at..p.channels_at + p.rows;
+        let t = LayerTensors {
+            weights: self.weights.get(w).ok_or(ForwardError::Corrupt)?,
+            bias: self.bias.get(c.clone()).ok_or(ForwardError::Corrupt)?,
+            multiplier: self
+                .multiplier
+                .get(c.clone())
+                .ok_or(ForwardError::Corrupt)?,
+            shift: self.shift.get(c).ok_or(ForwardError::Corrupt)?,
+            cols: p.cols,
+        };
+        Ok((t, p))
+    }
+
+    /// The network on the quantized input in `scratch.a`.
+    fn run(&self, scratch: &mut Scratch) -> Result<Decision, ForwardError> {
+        let Scratch { a, b, hidden } = scratch;
+        let mut cur: &mut [i8; MAX_WIDTH] = a;
+        let mut next: &mut [i8; MAX_WIDTH] = b;
+        let mut width = self.topology.inputs();
+        let trunk = self.topology.trunk().len();
+        for i in 0..trunk {
+            let (t, p) = self.tensors(i)?;
+            let input = cur.get(..width).ok_or(ForwardError::Corrupt)?;
+            let out = next.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+            kernel::fully_connected_relu_i8(&t, input, p.out_zero_point, out)?;
+            core::mem::swap(&mut cur, &mut next);
+            width = p.rows;
+        }
+        let features = cur.get(..width).ok_or(ForwardError::Corrupt)?;
+
+        let mut d = Decision::EMPTY;
+        d.q_scale = self.q_scale;
+        d.branches = self.topology.branches();
+
+        // Value stream.
+        let (t, p) = self.tensors(trunk)?;
+        let h = hidden.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+        kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
+        let (t, _) = self.tensors(trunk + 1)?;
+        let mut v = [0i32; 1];
+        kernel::fully_connected_i32(&t, h, &mut v)?;
+        d.value = v[0];
+        let value = i64::from(d.value);
+
+        // Advantage branches and eq. 13.
+        for (k, (((q, argmax), subs), &n)) in
+            d.q.iter_mut()
+                .zip(d.argmax.iter_mut())
+                .zip(d.sub_actions.iter_mut())
+                .zip(self.topology.sub_actions())
+                .enumerate()
+        {
+            let (t, p) = self.tensors(trunk + 2 + 2 * k)?;
+            let h = hidden.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+            kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
+            let (t, _) = self.tensors(trunk + 3 + 2 * k)?;
+            let adv = q.get_mut(..n).ok_or(ForwardError::Corrupt)?;
+            kernel::fully_connected_i32(&t, h, adv)?;
+            // argmax of A_d = argmax of the exact Q_d; lowest index on ties.
+            let mut best = 0usize;
+            let mut best_a = i32::MIN;
+            for (j, &x) in adv.iter().enumerate() {
+                if x > best_a {
+                    best_a = x;
+                    best = j;
+                }
+            }
+            let sum: i64 = adv.iter().map(|&x| i64::from(x)).sum();
+            let mean = div_round_half_away(sum, n as i64);
+            for x in adv.iter_mut() {
+                let qv = value + i64::from(*x) - mean;
+                *x = qv.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
+            }
+            *argmax = best;
+            *subs = n;
+        }
+        Ok(d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+
+    #[test]
+    fn mean_rounds_half_away_from_zero() {
+        assert_eq!(div_round_half_away(7, 2), 4);
+        assert_eq!(div_round_half_away(-7, 2), -4);
+        assert_eq!(div_round_half_away(5, 3), 2);
+        assert_eq!(div_round_half_away(-5, 3), -2);
+        assert_eq!(div_round_half_away(4, 3), 1);
+        assert_eq!(div_round_half_away(-4, 3), -1);
+        assert_eq!(div_round_half_away(0, 3), 0);
+        assert_eq!(div_round_half_away(9, 0), 0);
+    }
+
+    #[test]
+    fn sizes_are_what_the_docs_say() {
+        assert_eq!(MAX_CHANNELS, 2817);
+        assert_eq!(MAX_LAYERS, 21);
+        // weights + 9 bytes per channel + the layer table and a few scalars.
+        let pools = MAX_WEIGHTS + 9 * MAX_CHANNELS;
+        assert!(
+            MODEL_BYTES >= pools && MODEL_BYTES < pools + 2048,
+            "{MODEL_BYTES}"
+        );
+        assert_eq!(SCRATCH_BYTES, 2 * MAX_WIDTH + MAX_HIDDEN);
+        assert!(core::mem::size_of::<Decision>() <= 768);
+    }
+
+    #[test]
+    fn an_empty_model_refuses_to_run() {
+        let m = std::boxed::Box::new(Model::new());
+        let mut s = Scratch::new();
+        assert_eq!(m.forward(&[0.0], &mut s), Err(ForwardError::NotLoaded));
+        assert_eq!(
+            m.forward_quantized(&[0], &mut s),
+            Err(ForwardError::NotLoaded)
+        );
+        assert!(!m.is_loaded());
+        assert_eq!(m.topology(), &Topology::EMPTY);
+    }
+}
