@@ -69,13 +69,18 @@ pub struct Action {
 
 impl Action {
     /// The static Market auction: no battery threshold, keep every task.
-    pub const KEEP_ALL: Action = Action { levels: [0, 0, 6, 6, 6, 6, 5] };
+    pub const KEEP_ALL: Action = Action {
+        levels: [0, 0, 6, 6, 6, 6, 5],
+    };
 
     /// An action from its levels, checked against [`SUB_ACTIONS`].
     pub fn new(levels: [u8; DIMS]) -> Result<Self, ActionOutOfRange> {
         for (d, (&l, &n)) in levels.iter().zip(SUB_ACTIONS.iter()).enumerate() {
             if l as usize >= n {
-                return Err(ActionOutOfRange { dim: d as u8, level: l });
+                return Err(ActionOutOfRange {
+                    dim: d as u8,
+                    level: l,
+                });
             }
         }
         Ok(Action { levels })
@@ -85,11 +90,17 @@ impl Action {
     pub fn from_indices(indices: &[usize]) -> Result<Self, ActionOutOfRange> {
         let mut levels = [0u8; DIMS];
         if indices.len() != DIMS {
-            return Err(ActionOutOfRange { dim: DIMS as u8, level: indices.len() as u8 });
+            return Err(ActionOutOfRange {
+                dim: DIMS as u8,
+                level: indices.len() as u8,
+            });
         }
         for (d, &i) in indices.iter().enumerate() {
             if i >= SUB_ACTIONS[d] {
-                return Err(ActionOutOfRange { dim: d as u8, level: i.min(255) as u8 });
+                return Err(ActionOutOfRange {
+                    dim: d as u8,
+                    level: i.min(255) as u8,
+                });
             }
             levels[d] = i as u8;
         }
@@ -119,11 +130,10 @@ impl Action {
 
     /// The joint index of this action in `0..JOINT_ACTIONS` (mixed radix, dim 0 slowest).
     pub fn joint_index(&self) -> usize {
-        let mut idx = 0;
-        for d in 0..DIMS {
-            idx = idx * SUB_ACTIONS[d] + self.levels[d] as usize;
-        }
-        idx
+        self.levels
+            .iter()
+            .zip(SUB_ACTIONS.iter())
+            .fold(0, |idx, (&l, &n)| idx * n + l as usize)
     }
 
     /// The action at joint index `idx` (the inverse of [`Action::joint_index`]).
@@ -132,9 +142,9 @@ impl Action {
             return None;
         }
         let mut levels = [0u8; DIMS];
-        for d in (0..DIMS).rev() {
-            levels[d] = (idx % SUB_ACTIONS[d]) as u8;
-            idx /= SUB_ACTIONS[d];
+        for (l, &n) in levels.iter_mut().zip(SUB_ACTIONS.iter()).rev() {
+            *l = (idx % n) as u8;
+            idx /= n;
         }
         Some(Action { levels })
     }
@@ -172,7 +182,10 @@ mod tests {
         }
         assert!(Action::from_joint_index(JOINT_ACTIONS).is_none());
         // Last dimension fastest: index 1 is merging level 1.
-        assert_eq!(Action::from_joint_index(1).unwrap().levels(), [0, 0, 0, 0, 0, 0, 1]);
+        assert_eq!(
+            Action::from_joint_index(1).unwrap().levels(),
+            [0, 0, 0, 0, 0, 0, 1]
+        );
     }
 
     #[test]

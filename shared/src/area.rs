@@ -47,7 +47,8 @@ impl Area {
     /// Eq. 8: `Np_t = Np_{t-1} + lambda_P * sum_{i in omega_t} j_i` over the new jobs of this
     /// cycle that require movement, each adding `j_i = path_need_per_job`. Clamped to 1.
     pub fn add_path_need(&mut self, lambda_p: f64, moving_jobs: usize, path_need_per_job: f64) {
-        self.path_need = clamp01(self.path_need + lambda_p * moving_jobs as f64 * path_need_per_job);
+        self.path_need =
+            clamp01(self.path_need + lambda_p * moving_jobs as f64 * path_need_per_job);
     }
 
     /// Eq. 9: `Nm_t = Nm_{t-1} + lambda_M * sum_{i in Gamma_t} T_i` over the mission tasks

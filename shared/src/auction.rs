@@ -179,9 +179,17 @@ impl Book {
             return Err(BookError::BadMinWorkers);
         }
         let a = &self.area;
-        let area_ok = [a.hazard, a.density, a.exploration, a.search, a.rescue, a.path_need, a.merge_need]
-            .iter()
-            .all(|&x| fraction_ok(x));
+        let area_ok = [
+            a.hazard,
+            a.density,
+            a.exploration,
+            a.search,
+            a.rescue,
+            a.path_need,
+            a.merge_need,
+        ]
+        .iter()
+        .all(|&x| fraction_ok(x));
         if !area_ok {
             return Err(BookError::OutOfRange);
         }
@@ -200,7 +208,9 @@ impl Book {
         }
         let mut per_task = [0u8; MAX_TASKS];
         for o in &self.offers {
-            let count = per_task.get_mut(o.task as usize).ok_or(BookError::BadIndex)?;
+            let count = per_task
+                .get_mut(o.task as usize)
+                .ok_or(BookError::BadIndex)?;
             if o.task as usize >= self.tasks.len() {
                 return Err(BookError::BadIndex);
             }
@@ -243,7 +253,13 @@ pub fn capacity_bids(
         if cpu + FIT_EPS < smallest.cpu || mem + FIT_EPS < smallest.mem {
             break;
         }
-        let bid = Bid { usv, rank: k as u8, cpu: clamp(cpu), mem: clamp(mem), battery: status.battery };
+        let bid = Bid {
+            usv,
+            rank: k as u8,
+            cpu: clamp(cpu),
+            mem: clamp(mem),
+            battery: status.battery,
+        };
         if bids.push(bid).is_err() {
             break;
         }
@@ -317,13 +333,19 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             }
         };
         // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
-        let _ = alloc.tasks.push(TaskOutcome { status, workers: Vec::new() });
+        let _ = alloc.tasks.push(TaskOutcome {
+            status,
+            workers: Vec::new(),
+        });
     }
 
     // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank).
     let mut offers: Vec<(u8, f64, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
-        let live = alloc.tasks.get(o.task as usize).is_some_and(|t| t.status == TaskStatus::Cancelled);
+        let live = alloc
+            .tasks
+            .get(o.task as usize)
+            .is_some_and(|t| t.status == TaskStatus::Cancelled);
         if live {
             let _ = offers.push((o.task, o.price, i as u16));
         }
@@ -347,15 +369,21 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     }
     let mut used = [false; MAX_BIDS];
     for &(task, _, _) in &offers {
-        let Some(req) = book.tasks.get(task as usize) else { continue };
+        let Some(req) = book.tasks.get(task as usize) else {
+            continue;
+        };
         let threshold = action.battery_threshold(req.listing());
         let moves = req.kind.moves() && book.workers_follow_path;
-        let Some(outcome) = alloc.tasks.get_mut(task as usize) else { continue };
+        let Some(outcome) = alloc.tasks.get_mut(task as usize) else {
+            continue;
+        };
         if outcome.workers.is_full() {
             continue;
         }
         for &(_, _, _, bi) in bids.iter() {
-            let (Some(b), Some(taken)) = (book.bids.get(bi), used.get_mut(bi)) else { continue };
+            let (Some(b), Some(taken)) = (book.bids.get(bi), used.get_mut(bi)) else {
+                continue;
+            };
             if *taken
                 || b.battery + FIT_EPS < threshold
                 || b.usv == req.server
@@ -363,11 +391,15 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             {
                 continue;
             }
-            let Some(path) = on_path.get_mut(b.usv as usize) else { continue };
+            let Some(path) = on_path.get_mut(b.usv as usize) else {
+                continue;
+            };
             if moves && *path {
                 continue;
             }
-            let Some(room) = free.get_mut(b.usv as usize) else { continue };
+            let Some(room) = free.get_mut(b.usv as usize) else {
+                continue;
+            };
             if room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem {
                 continue;
             }
@@ -391,4 +423,148 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
         }
     }
     alloc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn usv(battery: f64, cpu: f64) -> UsvStatus {
+        UsvStatus {
+            battery,
+            cpu_used: cpu,
+            mem_used: cpu,
+            on_path: false,
+        }
+    }
+
+    fn book_with(usvs: &[UsvStatus], tasks: &[(TaskType, u8)], min_workers: u8) -> Book {
+        let mut b = Book::new(Area::new(0.0, 0.0), 0, 100, min_workers);
+        let step = Needs { cpu: 0.3, mem: 0.3 };
+        for (i, u) in usvs.iter().enumerate() {
+            b.usvs.push(*u).unwrap();
+            for bid in capacity_bids(i as u8, u, step, step) {
+                b.bids.push(bid).unwrap();
+            }
+        }
+        for (k, &(kind, server)) in tasks.iter().enumerate() {
+            b.tasks
+                .push(TaskRequest {
+                    kind,
+                    server,
+                    needs: step,
+                })
+                .unwrap();
+            for _ in 0..5 {
+                b.offers
+                    .push(Offer {
+                        task: k as u8,
+                        price: 0.6,
+                    })
+                    .unwrap();
+            }
+        }
+        b
+    }
+
+    #[test]
+    fn bids_decrease_by_the_mean_job() {
+        // Free 0.9 / 0.9 with steps of 0.3: bids 0.9, 0.6, 0.3 (a fourth, 0.0, covers nothing).
+        let bids = capacity_bids(
+            4,
+            &usv(0.5, 0.1),
+            Needs { cpu: 0.3, mem: 0.3 },
+            Needs { cpu: 0.3, mem: 0.3 },
+        );
+        let values: [f64; 3] = [bids[0].cpu, bids[1].cpu, bids[2].cpu];
+        assert_eq!(bids.len(), 3);
+        assert!(
+            (values[0] - 0.9).abs() < 1e-12
+                && (values[1] - 0.6).abs() < 1e-12
+                && (values[2] - 0.3).abs() < 1e-12
+        );
+        assert!(bids.iter().all(|b| b.usv == 4 && b.battery == 0.5));
+    }
+
+    #[test]
+    fn matching_by_hand() {
+        // USV 0 serves a search task; USVs 1..3 are free (3 bids each of 0.3-jobs), USV 0 has
+        // 0.1 in use. Offers: 5 jobs. Sorted bids: USV 1, 2, 3 rank 0 (value 2.0), USV 0 rank 0
+        // (1.8), ... The task takes one job from each of USVs 1, 2, 3 (a USV works at most once
+        // per task) and none from its own server: 3 workers.
+        let usvs = [usv(1.0, 0.1), usv(1.0, 0.0), usv(1.0, 0.0), usv(1.0, 0.0)];
+        let book = book_with(&usvs, &[(TaskType::Search, 0)], 3);
+        book.validate().unwrap();
+        let alloc = run_auction(&book, &Action::KEEP_ALL);
+        assert_eq!(alloc.tasks[0].status, TaskStatus::Staffed);
+        assert_eq!(&alloc.tasks[0].workers[..], &[1, 2, 3]);
+        // With min_workers = 4 the same task is cancelled.
+        let book = book_with(&usvs, &[(TaskType::Search, 0)], 4);
+        let alloc = run_auction(&book, &Action::KEEP_ALL);
+        assert_eq!(alloc.tasks[0].status, TaskStatus::Cancelled);
+        assert!(alloc.tasks[0].workers.is_empty());
+    }
+
+    #[test]
+    fn filter_by_count_and_battery() {
+        let usvs = [
+            usv(0.15, 0.1),
+            usv(0.9, 0.1),
+            usv(0.9, 0.1),
+            usv(0.9, 0.0),
+            usv(0.9, 0.0),
+            usv(0.25, 0.0),
+        ];
+        let tasks = [
+            (TaskType::Exploration, 0),
+            (TaskType::Exploration, 1),
+            (TaskType::Exploration, 2),
+        ];
+        let book = book_with(&usvs, &tasks, 1);
+        // Moving threshold 0.2: the task of USV 0 (battery 0.15) is out. Keep one exploration:
+        // the task of USV 1 stays, USV 2's is disqualified by count.
+        let action = Action::new([2, 0, 1, 6, 6, 6, 5]).unwrap();
+        let alloc = run_auction(&book, &action);
+        let st: [TaskStatus; 3] = [
+            alloc.tasks[0].status,
+            alloc.tasks[1].status,
+            alloc.tasks[2].status,
+        ];
+        assert_eq!(
+            st,
+            [
+                TaskStatus::DisqualifiedBattery,
+                TaskStatus::Staffed,
+                TaskStatus::DisqualifiedCount
+            ]
+        );
+        // Workers of the kept task pass the threshold too: USV 0 (0.15) never works it, and
+        // USV 5 (0.25) does.
+        let w = &alloc.tasks[1].workers;
+        assert!(
+            !w.contains(&0) && !w.contains(&1) && w.contains(&5),
+            "{w:?}"
+        );
+        assert_eq!(alloc.count(TaskStatus::Staffed), 1);
+    }
+
+    #[test]
+    fn malformed_books_are_rejected_not_panicked_on() {
+        let usvs = [usv(1.0, 0.0), usv(1.0, 0.0)];
+        let mut book = book_with(&usvs, &[(TaskType::Search, 0)], 1);
+        book.offers[0].task = 9;
+        assert_eq!(book.validate(), Err(BookError::BadIndex));
+        let _ = run_auction(&book, &Action::KEEP_ALL); // still no panic
+        let mut book = book_with(&usvs, &[(TaskType::Search, 0)], 1);
+        book.bids[0].usv = 7;
+        assert_eq!(book.validate(), Err(BookError::BadIndex));
+        let _ = run_auction(&book, &Action::KEEP_ALL);
+        let mut book = book_with(&usvs, &[(TaskType::Search, 0)], 1);
+        book.usvs[1].battery = f64::NAN;
+        assert_eq!(book.validate(), Err(BookError::OutOfRange));
+        let _ = run_auction(&book, &Action::KEEP_ALL);
+        let empty = Book::new(Area::new(0.0, 0.0), 0, 1, 1);
+        assert_eq!(empty.validate(), Err(BookError::NoUsv));
+        assert!(run_auction(&empty, &Action::KEEP_ALL).tasks.is_empty());
+    }
 }

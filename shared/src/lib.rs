@@ -16,6 +16,7 @@
 //! | [`action`] | IV-B | the 7-dimension action grid (9 x 9 x 7 x 7 x 7 x 7 x 6) |
 //! | [`auction`] | IV-A | the book, the filter, the double-auction matching |
 //! | [`mission`] | III-A-3, VI | the iteration loop, the Market and Local baselines, metrics |
+//! | [`observation`] | IV-B | the state vector, built from the auction book |
 //!
 //! Nothing here allocates, panics on input, or uses floating-point functions from `std`:
 //! transcendental functions come from `libm`, so x86-64 and aarch64 give the same bits.
@@ -28,6 +29,7 @@ pub mod area;
 pub mod auction;
 pub mod energy;
 pub mod mission;
+pub mod observation;
 pub mod rng;
 pub mod settings;
 pub mod task;

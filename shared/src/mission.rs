@@ -17,7 +17,9 @@ use heapless::Vec;
 
 use crate::action::Action;
 use crate::area::Area;
-use crate::auction::{capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus};
+use crate::auction::{
+    capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus,
+};
 use crate::energy::{energy_wh, power_mw};
 use crate::rng::Rng;
 use crate::settings::{Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
@@ -95,11 +97,19 @@ pub struct Metrics {
 impl Metrics {
     /// Mean CPU load of the fleet over the mission, in `[0, 1]`.
     pub fn mean_cpu_load(&self) -> f64 {
-        if self.iterations == 0 { 0.0 } else { self.cpu_load_sum / self.iterations as f64 }
+        if self.iterations == 0 {
+            0.0
+        } else {
+            self.cpu_load_sum / self.iterations as f64
+        }
     }
     /// Mean memory load of the fleet over the mission, in `[0, 1]`.
     pub fn mean_mem_load(&self) -> f64 {
-        if self.iterations == 0 { 0.0 } else { self.mem_load_sum / self.iterations as f64 }
+        if self.iterations == 0 {
+            0.0
+        } else {
+            self.mem_load_sum / self.iterations as f64
+        }
     }
     /// Whether the mission succeeded.
     pub fn success(&self) -> bool {
@@ -157,7 +167,11 @@ impl ActiveTask {
 
 fn milli(x: f64) -> u32 {
     let m = libm::round(x * 1000.0);
-    if m > 0.0 { m as u32 } else { 0 }
+    if m > 0.0 {
+        m as u32
+    } else {
+        0
+    }
 }
 
 /// A mission in progress.
@@ -187,7 +201,10 @@ impl Mission {
         let area = Area::new(hazard, density);
         let mut usvs = Vec::new();
         for _ in 0..settings.usvs {
-            let _ = usvs.push(UsvState { battery_wh: settings.battery_wh, ..UsvState::default() });
+            let _ = usvs.push(UsvState {
+                battery_wh: settings.battery_wh,
+                ..UsvState::default()
+            });
         }
         Ok(Mission {
             settings: *settings,
@@ -197,7 +214,10 @@ impl Mission {
             usvs,
             active: Vec::new(),
             iteration: 0,
-            metrics: Metrics { trace_digest: 0xCBF2_9CE4_8422_2325, ..Metrics::default() },
+            metrics: Metrics {
+                trace_digest: 0xCBF2_9CE4_8422_2325,
+                ..Metrics::default()
+            },
             book: Book::new(area, 0, settings.max_iterations, settings.min_workers as u8),
             book_open: false,
             moving_jobs_this_cycle: 0,
@@ -239,12 +259,18 @@ impl Mission {
     }
     /// Lowest battery fraction in the fleet.
     pub fn min_battery_fraction(&self) -> f64 {
-        self.usvs.iter().map(|u| u.battery_wh).fold(f64::INFINITY, f64::min).max(0.0)
+        self.usvs
+            .iter()
+            .map(|u| u.battery_wh)
+            .fold(f64::INFINITY, f64::min)
+            .max(0.0)
             / self.settings.battery_wh
     }
     /// Each USV's (CPU, memory) load in `[0, 1]`.
     pub fn loads(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
-        self.usvs.iter().map(|u| (u.cpu_milli as f64 / 1000.0, u.mem_milli as f64 / 1000.0))
+        self.usvs
+            .iter()
+            .map(|u| (u.cpu_milli as f64 / 1000.0, u.mem_milli as f64 / 1000.0))
     }
 
     fn status(&self, u: &UsvState) -> UsvStatus {
@@ -283,7 +309,12 @@ impl Mission {
     /// follows a specific path), opens its server job, and publishes its
     /// worker-job offers; every USV publishes its capacity bids. Returns the book.
     pub fn open_auction(&mut self) -> &Book {
-        let mut book = Book::new(self.area, self.iteration, self.settings.max_iterations, self.settings.min_workers as u8);
+        let mut book = Book::new(
+            self.area,
+            self.iteration,
+            self.settings.max_iterations,
+            self.settings.min_workers as u8,
+        );
         book.workers_follow_path = self.settings.workers_follow_path;
         if self.is_done() {
             self.book = book;
@@ -295,11 +326,18 @@ impl Mission {
         // A USV that opened a moving task is on its path as far as this auction goes.
         let mut tentative_path = [false; MAX_USVS];
         for &i in &order {
-            let Some(u) = self.usvs.get(i as usize).copied() else { continue };
+            let Some(u) = self.usvs.get(i as usize).copied() else {
+                continue;
+            };
             if u.cpu_milli + scpu > 1000 || u.mem_milli + smem > 1000 {
                 continue;
             }
-            let Some(kind) = choose_task(&mut self.rng, &self.area, u.path_speed.is_some(), self.settings.p_none) else {
+            let Some(kind) = choose_task(
+                &mut self.rng,
+                &self.area,
+                u.path_speed.is_some(),
+                self.settings.p_none,
+            ) else {
                 continue;
             };
             if let Some(u) = self.usvs.get_mut(i as usize) {
@@ -314,11 +352,22 @@ impl Mission {
             }
             let needs = self.settings.task_set.worker_needs(kind);
             let task = book.tasks.len() as u8;
-            if book.tasks.push(TaskRequest { kind, server: i, needs }).is_err() {
+            if book
+                .tasks
+                .push(TaskRequest {
+                    kind,
+                    server: i,
+                    needs,
+                })
+                .is_err()
+            {
                 break;
             }
             for _ in 0..self.settings.max_workers {
-                let _ = book.offers.push(Offer { task, price: needs.cpu + needs.mem });
+                let _ = book.offers.push(Offer {
+                    task,
+                    price: needs.cpu + needs.mem,
+                });
             }
         }
         let step = self.settings.task_set.mean_worker_needs();
@@ -388,7 +437,14 @@ impl Mission {
         (staffed, cancelled, disq)
     }
 
-    fn start_task(&mut self, kind: TaskType, server: u8, workers: Vec<u8, MAX_WORKERS>, local_workers: u32, needs: (u32, u32)) {
+    fn start_task(
+        &mut self,
+        kind: TaskType,
+        server: u8,
+        workers: Vec<u8, MAX_WORKERS>,
+        local_workers: u32,
+        needs: (u32, u32),
+    ) {
         let speed = match kind {
             TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
             TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
@@ -397,7 +453,11 @@ impl Mission {
         if speed.is_some() {
             // The server job of a moving task follows its specific path, and so do its worker
             // jobs when the settings say so (Table IV).
-            let movers = if self.settings.workers_follow_path { workers.len() } else { 0 };
+            let movers = if self.settings.workers_follow_path {
+                workers.len()
+            } else {
+                0
+            };
             for &i in core::iter::once(&server).chain(workers.iter().take(movers)) {
                 if let Some(u) = self.usvs.get_mut(i as usize) {
                     u.path_speed = speed;
@@ -429,8 +489,15 @@ impl Mission {
         let order = self.shuffled_fleet();
         let mut staffed = 0;
         for &i in &order {
-            let Some(u) = self.usvs.get(i as usize).copied() else { continue };
-            let Some(kind) = choose_task(&mut self.rng, &self.area, u.path_speed.is_some(), self.settings.p_none) else {
+            let Some(u) = self.usvs.get(i as usize).copied() else {
+                continue;
+            };
+            let Some(kind) = choose_task(
+                &mut self.rng,
+                &self.area,
+                u.path_speed.is_some(),
+                self.settings.p_none,
+            ) else {
                 continue;
             };
             let needs = self.needs_milli(kind);
@@ -482,7 +549,11 @@ impl Mission {
         let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
         for u in &self.usvs {
             let rho = (u.cpu_milli.min(1000) as f64) / 10.0; // percent
-            let omega = if self.mode == Mode::Local { 0.0 } else { u.jobs as f64 };
+            let omega = if self.mode == Mode::Local {
+                0.0
+            } else {
+                u.jobs as f64
+            };
             let nu = u.path_speed.unwrap_or(s.speed_cruise_kmh);
             let _ = power.push(power_mw(rho, omega, nu));
             cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
@@ -551,8 +622,10 @@ impl Mission {
                 mission_done += 1;
             }
         }
-        self.area.add_merge_need(s.lambda_m, mission_done, s.merge_need_per_task);
-        self.area.add_path_need(s.lambda_p, self.moving_jobs_this_cycle, s.path_need_per_job);
+        self.area
+            .add_merge_need(s.lambda_m, mission_done, s.merge_need_per_task);
+        self.area
+            .add_path_need(s.lambda_p, self.moving_jobs_this_cycle, s.path_need_per_job);
         self.moving_jobs_this_cycle = 0;
 
         self.iteration += 1;
@@ -612,7 +685,9 @@ pub struct Market {
 
 impl Default for Market {
     fn default() -> Self {
-        Market { action: Action::KEEP_ALL }
+        Market {
+            action: Action::KEEP_ALL,
+        }
     }
 }
 
@@ -623,7 +698,11 @@ impl Policy for Market {
 }
 
 /// Run a whole distributed mission with `policy` deciding every auction.
-pub fn run_mission<P: Policy + ?Sized>(settings: &Settings, seed: u64, policy: &mut P) -> Result<Metrics, SettingsError> {
+pub fn run_mission<P: Policy + ?Sized>(
+    settings: &Settings,
+    seed: u64,
+    policy: &mut P,
+) -> Result<Metrics, SettingsError> {
     let mut m = Mission::new(settings, seed, Mode::Distributed)?;
     while !m.is_done() {
         let action = policy.decide(m.open_auction());
@@ -639,4 +718,96 @@ pub fn run_local_mission(settings: &Settings, seed: u64) -> Result<Metrics, Sett
         m.local_round();
     }
     Ok(*m.metrics())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::settings::TaskSet;
+
+    /// The same seed gives the same mission, bit for bit. The literal was computed on x86-64;
+    /// this test runs on aarch64 under qemu too and must give the same value.
+    #[test]
+    fn market_trace_digest_is_fixed() {
+        let s = Settings::paper(TaskSet::Set1);
+        let m = run_mission(&s, 7, &mut Market::default()).unwrap();
+        let again = run_mission(&s, 7, &mut Market::default()).unwrap();
+        assert_eq!(m, again);
+        assert_eq!(
+            (m.trace_digest, m.iterations, m.outcome),
+            (DIGEST_SET1_SEED7, ITERS_SET1_SEED7, OUTCOME_SET1_SEED7)
+        );
+    }
+
+    const DIGEST_SET1_SEED7: u64 = 3_746_346_068_156_784_731;
+    const ITERS_SET1_SEED7: u32 = 103;
+    const OUTCOME_SET1_SEED7: Option<Outcome> = Some(Outcome::BatteryEmpty);
+
+    #[test]
+    fn local_trace_digest_is_fixed() {
+        let s = Settings {
+            battery_wh: 3250.0,
+            ..Settings::paper(TaskSet::Set2)
+        };
+        let m = run_local_mission(&s, 11).unwrap();
+        assert_eq!(
+            (m.trace_digest, m.iterations, m.outcome),
+            (DIGEST_LOCAL, ITERS_LOCAL, Some(Outcome::Success))
+        );
+    }
+
+    const DIGEST_LOCAL: u64 = 13_024_014_045_285_322_455;
+    const ITERS_LOCAL: u32 = 354;
+
+    #[test]
+    fn different_seeds_differ() {
+        let s = Settings::paper(TaskSet::Set1);
+        let a = run_mission(&s, 1, &mut Market::default()).unwrap();
+        let b = run_mission(&s, 2, &mut Market::default()).unwrap();
+        assert_ne!(a.trace_digest, b.trace_digest);
+    }
+
+    #[test]
+    fn bad_settings_are_rejected() {
+        let s = Settings {
+            battery_wh: -5.0,
+            ..Settings::default()
+        };
+        assert_eq!(
+            Mission::new(&s, 0, Mode::Distributed).unwrap_err().field,
+            "battery_wh"
+        );
+    }
+
+    #[test]
+    fn a_mission_ends_and_accounts_for_its_tasks() {
+        let s = Settings::paper(TaskSet::Set1);
+        let mut m = Mission::new(&s, 3, Mode::Distributed).unwrap();
+        let mut rounds = 0;
+        while !m.is_done() {
+            let book = m.open_auction().clone();
+            assert!(book.validate().is_ok());
+            let r = m.close_auction(&Action::KEEP_ALL);
+            assert_eq!(
+                r.staffed + r.cancelled + r.disqualified,
+                book.tasks.len() as u32
+            );
+            rounds += 1;
+        }
+        let mt = m.metrics();
+        assert_eq!(mt.auctions, rounds);
+        assert!(mt.outcome.is_some());
+        let started: u32 = mt.tasks_started.iter().sum();
+        let executed: u32 = mt.tasks_executed.iter().sum();
+        assert!(executed <= started && started - executed <= MAX_ACTIVE as u32);
+        assert!(
+            mt.final_battery_wh[0] <= mt.final_battery_wh[1]
+                && mt.final_battery_wh[1] <= mt.final_battery_wh[2]
+        );
+        // Energy drawn adds up to what the batteries lost.
+        let lost: f64 = m.batteries_wh().map(|b| s.battery_wh - b).sum();
+        if mt.outcome == Some(Outcome::Success) {
+            assert!((lost - mt.energy_used_wh).abs() < 1e-6);
+        }
+    }
 }

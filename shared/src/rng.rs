@@ -98,7 +98,14 @@ mod tests {
         let mut r = Rng::new(42);
         let first: [u64; 3] = [r.next_u64(), r.next_u64(), r.next_u64()];
         // Worked independently from the algorithm's definition (a Python model of it).
-        assert_eq!(first, [0x1578_0B2E_0C2E_C716, 0x6104_D986_6D11_3A7E, 0xAE17_5332_39E4_99A1]);
+        assert_eq!(
+            first,
+            [
+                0x1578_0B2E_0C2E_C716,
+                0x6104_D986_6D11_3A7E,
+                0xAE17_5332_39E4_99A1
+            ]
+        );
     }
 
     #[test]

@@ -38,7 +38,10 @@ impl TaskSet {
             1 => Ok(TaskSet::Set1),
             2 => Ok(TaskSet::Set2),
             3 => Ok(TaskSet::Set3),
-            _ => Err(SettingsError { field: "task_set", problem: Problem::UnknownTaskSet }),
+            _ => Err(SettingsError {
+                field: "task_set",
+                problem: Problem::UnknownTaskSet,
+            }),
         }
     }
 
@@ -75,7 +78,10 @@ impl TaskSet {
             cpu += n.cpu;
             mem += n.mem;
         }
-        Needs { cpu: cpu / 5.0, mem: mem / 5.0 }
+        Needs {
+            cpu: cpu / 5.0,
+            mem: mem / 5.0,
+        }
     }
 }
 
@@ -236,13 +242,25 @@ impl Settings {
             Err(SettingsError { field, problem })
         }
         fn positive(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if x.is_finite() && x > 0.0 { Ok(()) } else { err(field, Problem::NotPositive) }
+            if x.is_finite() && x > 0.0 {
+                Ok(())
+            } else {
+                err(field, Problem::NotPositive)
+            }
         }
         fn non_negative(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if x.is_finite() && x >= 0.0 { Ok(()) } else { err(field, Problem::Negative) }
+            if x.is_finite() && x >= 0.0 {
+                Ok(())
+            } else {
+                err(field, Problem::Negative)
+            }
         }
         fn fraction(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if (0.0..=1.0).contains(&x) { Ok(()) } else { err(field, Problem::NotAFraction) }
+            if (0.0..=1.0).contains(&x) {
+                Ok(())
+            } else {
+                err(field, Problem::NotAFraction)
+            }
         }
         if self.usvs == 0 {
             return err("usvs", Problem::NotPositive);
@@ -323,7 +341,10 @@ mod tests {
         assert_eq!(s.max_workers, 5);
         assert_eq!(s.task_iterations, 4);
         assert_eq!(s.auction_every, 2);
-        assert_eq!((s.mu1, s.mu2, s.lambda_p, s.lambda_m), (0.01, 0.025, 1.0, 1.0));
+        assert_eq!(
+            (s.mu1, s.mu2, s.lambda_p, s.lambda_m),
+            (0.01, 0.025, 1.0, 1.0)
+        );
         assert_eq!((s.server_cpu, s.server_mem, s.p_none), (0.1, 0.1, 0.1));
         assert!(s.validate().is_ok());
     }
@@ -368,7 +389,13 @@ mod tests {
         let e = bad(|s| {
             s.usvs = 4;
         });
-        assert_eq!(e, SettingsError { field: "max_workers", problem: Problem::MoreWorkersThanUsvs });
+        assert_eq!(
+            e,
+            SettingsError {
+                field: "max_workers",
+                problem: Problem::MoreWorkersThanUsvs
+            }
+        );
         assert_eq!(bad(|s| s.usvs = 0).field, "usvs");
         assert_eq!(bad(|s| s.usvs = MAX_USVS + 1).problem, Problem::TooLarge);
         assert_eq!(bad(|s| s.min_workers = 6).field, "min_workers");

@@ -46,7 +46,10 @@ impl TaskType {
     /// Mission tasks (exploration, search, rescue) drive the mission; regular tasks
     /// (path planning, merging) lower the needs behind the penalty.
     pub const fn is_mission(self) -> bool {
-        matches!(self, TaskType::Exploration | TaskType::Search | TaskType::Rescue)
+        matches!(
+            self,
+            TaskType::Exploration | TaskType::Search | TaskType::Rescue
+        )
     }
 
     /// Whether the task's server job makes its USV follow a specific path (Table IV):
@@ -77,9 +80,17 @@ impl TaskType {
 pub fn table_iii_weights(area: &Area, on_path: bool) -> [f64; 5] {
     let nonneg = |x: f64| if x > 0.0 { x } else { 0.0 };
     [
-        if on_path { 0.0 } else { nonneg(1.0 - area.exploration) },
+        if on_path {
+            0.0
+        } else {
+            nonneg(1.0 - area.exploration)
+        },
         nonneg(area.exploration - area.search),
-        if on_path { 0.0 } else { nonneg(area.search - area.rescue) },
+        if on_path {
+            0.0
+        } else {
+            nonneg(area.search - area.rescue)
+        },
         nonneg(area.path_need),
         nonneg(area.merge_need),
     ]
@@ -117,7 +128,10 @@ pub struct StartSnapshot {
 impl StartSnapshot {
     /// The snapshot of `area` now.
     pub const fn of(area: &Area) -> Self {
-        StartSnapshot { exploration: area.exploration, search: area.search }
+        StartSnapshot {
+            exploration: area.exploration,
+            search: area.search,
+        }
     }
 }
 
@@ -170,7 +184,11 @@ pub fn apply_effect(
 }
 
 fn min(a: f64, b: f64) -> f64 {
-    if a < b { a } else { b }
+    if a < b {
+        a
+    } else {
+        b
+    }
 }
 
 #[cfg(test)]
@@ -179,7 +197,14 @@ mod tests {
     use crate::settings::TaskSet;
 
     fn area(e: f64, s: f64, r: f64, np: f64, nm: f64) -> Area {
-        Area { exploration: e, search: s, rescue: r, path_need: np, merge_need: nm, ..Area::new(0.0, 0.0) }
+        Area {
+            exploration: e,
+            search: s,
+            rescue: r,
+            path_need: np,
+            merge_need: nm,
+            ..Area::new(0.0, 0.0)
+        }
     }
 
     #[test]
@@ -227,12 +252,20 @@ mod tests {
         assert!((a.exploration - 0.025).abs() < 1e-15);
         // H = 0.25, 4 workers, Np = 0.5 (P = 0.75 + 1 = 1.75):
         // 0.25 * 0.01 * 4 * 1.75 / 1.25 = 0.014.
-        let mut a = Area { path_need: 0.5, ..Area::new(0.25, 0.0) };
+        let mut a = Area {
+            path_need: 0.5,
+            ..Area::new(0.25, 0.0)
+        };
         let st = StartSnapshot::of(&a);
         apply_effect(&s, &mut a, TaskType::Exploration, 4, &st);
         assert!((a.exploration - 0.014).abs() < 1e-15);
         // Rescue with H + D = 0.5, 5 workers: 0.025 / 1.5 = 0.016666..., capped by S at start.
-        let mut a = Area { exploration: 1.0, search: 0.5, rescue: 0.49, ..Area::new(0.25, 0.25) };
+        let mut a = Area {
+            exploration: 1.0,
+            search: 0.5,
+            rescue: 0.49,
+            ..Area::new(0.25, 0.25)
+        };
         let start = StartSnapshot::of(&a);
         apply_effect(&s, &mut a, TaskType::Rescue, 5, &start);
         assert!((a.rescue - 0.5).abs() < 1e-15, "capped at S_start = 0.5");
@@ -251,7 +284,10 @@ mod tests {
         // A search task started when E was 0.2 completes after S has reached 0.3: S falls
         // back to 0.2, and R (0.25) follows it down to keep R <= S.
         let mut a = area(0.5, 0.3, 0.25, 0.0, 0.0);
-        let start = StartSnapshot { exploration: 0.2, search: 0.1 };
+        let start = StartSnapshot {
+            exploration: 0.2,
+            search: 0.1,
+        };
         apply_effect(&s, &mut a, TaskType::Search, 5, &start);
         assert_eq!(a.search, 0.2);
         assert_eq!(a.rescue, 0.2);
@@ -264,7 +300,10 @@ mod tests {
         let s = Settings::paper(TaskSet::Set1);
         let mut a = Area::new(0.0, 0.0);
         let mut counts = [0; 3];
-        for (i, t) in [TaskType::Exploration, TaskType::Search, TaskType::Rescue].into_iter().enumerate() {
+        for (i, t) in [TaskType::Exploration, TaskType::Search, TaskType::Rescue]
+            .into_iter()
+            .enumerate()
+        {
             let target = |a: &Area| match t {
                 TaskType::Exploration => a.exploration,
                 TaskType::Search => a.search,
