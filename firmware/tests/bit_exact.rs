@@ -1,0 +1,109 @@
+//! The integer forward pass gives the same bits on every target.
+//!
+//! Pseudo-random networks are built from fixed seeds, encoded, loaded and run on fixed
+//! states; a digest of every Q-value, value, decision and dequantized value must equal a
+//! literal computed once on x86-64. The same tests run on aarch64 under qemu
+//! (`cargo test -p robocluster-firmware --target aarch64-unknown-linux-gnu`), where the
+//! auto-vectorized NEON dot product must land on the same literal.
+
+mod common;
+
+use common::{load, random_int8_net, Lcg};
+use robocluster_firmware::format;
+use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES};
+use robocluster_firmware::{Decision, Model, Scratch};
+use robocluster_shared::action::SUB_ACTIONS;
+
+/// FNV-1a, 64 bits.
+struct Digest(u64);
+
+impl Digest {
+    fn new() -> Self {
+        Digest(0xcbf2_9ce4_8422_2325)
+    }
+    fn bytes(&mut self, b: &[u8]) {
+        for &x in b {
+            self.0 = (self.0 ^ u64::from(x)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    fn decision(&mut self, d: &Decision) {
+        self.bytes(&d.value().to_le_bytes());
+        self.bytes(&d.value_f32().to_bits().to_le_bytes());
+        for k in 0..d.branches() {
+            for &q in d.q_values(k).unwrap() {
+                self.bytes(&q.to_le_bytes());
+            }
+            for f in d.q_values_f32(k) {
+                self.bytes(&f.to_bits().to_le_bytes());
+            }
+        }
+        for &i in d.indices() {
+            self.bytes(&(i as u32).to_le_bytes());
+        }
+    }
+}
+
+/// Runs `states` float states and as many raw int8 inputs through `model`.
+fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
+    let n = model.topology().inputs();
+    let mut g = Lcg(seed);
+    let mut s = Scratch::new();
+    let mut dg = Digest::new();
+    let mut decisions = Vec::new();
+    for k in 0..states {
+        // Mostly within the input range (scale 1/64 covers [-2, 2)), some beyond it.
+        let spread = if k % 4 == 3 { 4.0 } else { 1.5 };
+        let x: Vec<f32> = (0..n).map(|_| g.unit() * spread).collect();
+        let d = model.forward(&x, &mut s).unwrap();
+        dg.decision(&d);
+        decisions.push(d.action_indices().unwrap());
+        let xq: Vec<i8> = (0..n).map(|_| g.i8()).collect();
+        let d = model.forward_quantized(&xq, &mut s).unwrap();
+        dg.decision(&d);
+    }
+    (dg.0, decisions)
+}
+
+#[test]
+fn medium_network_digest_is_target_independent() {
+    // 40 inputs (a tail of 8 after two 16-lane chunks), trunk 96-64, heads of 32.
+    let net = random_int8_net(0x5eed_0001, 40, &[96, 64], 32, 32, &SUB_ACTIONS);
+    let file = net.encode();
+    let model = load(&file);
+    assert!(model.topology().fits_action_grid());
+    // The file itself is the same bytes everywhere.
+    let mut fd = Digest::new();
+    fd.bytes(&file);
+    let (digest, decisions) = run(&model, 42, 64);
+    // Decisions are spread over the grid (the network is not degenerate).
+    for b in 0..7 {
+        let distinct: std::collections::BTreeSet<_> = decisions.iter().map(|d| d[b]).collect();
+        assert!(distinct.len() >= 2, "branch {b} always picks {distinct:?}");
+    }
+    println!("file {:#018x} forward {:#018x}", fd.0, digest);
+    assert_eq!((fd.0, digest), (FILE_DIGEST, FORWARD_DIGEST));
+}
+
+const FILE_DIGEST: u64 = 0x75c1_41c9_79d2_3b31;
+const FORWARD_DIGEST: u64 = 0x349a_248a_0a6b_8cf7;
+
+#[test]
+fn reference_network_fits_and_is_target_independent() {
+    // The paper's reference sizes: trunk 512-256, heads of 128, the 7 branches of the action
+    // grid; 64 inputs.
+    let net = random_int8_net(0x5eed_0002, 64, &[512, 256], 128, 128, &SUB_ACTIONS);
+    let file = net.encode();
+    let t = format::check(&file).unwrap();
+    assert_eq!(t.weight_count(), 432_768);
+    assert!(t.weight_count() <= MAX_WEIGHTS);
+    assert!(MODEL_BYTES < 560 * 1024);
+    let model = load(&file);
+    let (digest, decisions) = run(&model, 43, 4);
+    for d in &decisions {
+        robocluster_shared::action::Action::from_indices(d).unwrap();
+    }
+    println!("reference forward {digest:#018x}");
+    assert_eq!(digest, REFERENCE_DIGEST);
+}
+
+const REFERENCE_DIGEST: u64 = 0xe6d5_aa98_ff8a_b054;

@@ -1,0 +1,530 @@
+//! Helpers of the firmware's integration tests: owned networks (what the host trainer holds)
+//! and their borrowed views, a seeded generator, a float BDQ with its reference forward pass
+//! and a post-training quantizer built on `robocluster_firmware::quant` (a worked example of
+//! the exporter).
+#![allow(dead_code)]
+
+use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::Model;
+
+/// A quantized layer in owned buffers.
+#[derive(Clone, Debug)]
+pub struct Layer {
+    pub rows: usize,
+    pub cols: usize,
+    pub weights: Vec<i8>,
+    pub bias: Vec<i32>,
+    pub multiplier: Vec<i32>,
+    pub shift: Vec<i8>,
+    pub output: QuantParams,
+}
+
+impl Layer {
+    pub fn view(&self) -> LayerRef<'_> {
+        LayerRef {
+            weights: &self.weights,
+            bias: &self.bias,
+            multiplier: &self.multiplier,
+            shift: &self.shift,
+            output: self.output,
+        }
+    }
+
+    /// All channels with the same multiplier and shift.
+    pub fn new(
+        rows: usize,
+        cols: usize,
+        weights: &[i8],
+        bias: &[i32],
+        (m, s): (i32, i8),
+        output: QuantParams,
+    ) -> Layer {
+        assert_eq!(weights.len(), rows * cols);
+        assert_eq!(bias.len(), rows);
+        Layer {
+            rows,
+            cols,
+            weights: weights.to_vec(),
+            bias: bias.to_vec(),
+            multiplier: vec![m; rows],
+            shift: vec![s; rows],
+            output,
+        }
+    }
+}
+
+/// A quantized network in owned buffers, as the host trainer holds it.
+#[derive(Clone, Debug)]
+pub struct Net {
+    pub inputs: usize,
+    pub trunk_widths: Vec<usize>,
+    pub value_hidden: usize,
+    pub branch_hidden: usize,
+    pub sub_actions: Vec<usize>,
+    pub input: QuantParams,
+    pub trunk: Vec<Layer>,
+    pub value: (Layer, Layer),
+    pub branches: Vec<(Layer, Layer)>,
+}
+
+impl Net {
+    /// Encodes through the borrowed views, as the trainer will.
+    pub fn encode(&self) -> Vec<u8> {
+        let trunk: Vec<LayerRef<'_>> = self.trunk.iter().map(Layer::view).collect();
+        let branches: Vec<HeadRef<'_>> = self
+            .branches
+            .iter()
+            .map(|(h, o)| HeadRef {
+                hidden: h.view(),
+                out: o.view(),
+            })
+            .collect();
+        let net = NetworkRef {
+            topology: TopologyRef {
+                inputs: self.inputs,
+                trunk: &self.trunk_widths,
+                value_hidden: self.value_hidden,
+                branch_hidden: self.branch_hidden,
+                sub_actions: &self.sub_actions,
+            },
+            input: self.input,
+            trunk: &trunk,
+            value: HeadRef {
+                hidden: self.value.0.view(),
+                out: self.value.1.view(),
+            },
+            branches: &branches,
+        };
+        let n = format::encoded_len(&net).unwrap();
+        let mut out = vec![0u8; n];
+        assert_eq!(format::encode(&net, &mut out), Ok(n));
+        out
+    }
+
+    /// Every layer, in file order.
+    pub fn layers_mut(&mut self) -> Vec<&mut Layer> {
+        let mut v: Vec<&mut Layer> = self.trunk.iter_mut().collect();
+        v.push(&mut self.value.0);
+        v.push(&mut self.value.1);
+        for (h, o) in self.branches.iter_mut() {
+            v.push(h);
+            v.push(o);
+        }
+        v
+    }
+}
+
+/// A model on the heap, loaded.
+pub fn load(bytes: &[u8]) -> Box<Model> {
+    let mut m = Box::new(Model::new());
+    m.load_into(bytes).unwrap();
+    m
+}
+
+/// Re-wraps a payload with a header of `version` and a correct CRC.
+pub fn seal(payload: &[u8], version: u16) -> Vec<u8> {
+    let mut f = Vec::with_capacity(payload.len() + 14);
+    f.extend_from_slice(&format::MAGIC);
+    f.extend_from_slice(&version.to_le_bytes());
+    f.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    f.extend_from_slice(payload);
+    let crc = format::crc32(&f);
+    f.extend_from_slice(&crc.to_le_bytes());
+    f
+}
+
+/// The payload of a well-formed file.
+pub fn payload(file: &[u8]) -> &[u8] {
+    &file[format::HEADER_LEN..file.len() - format::CRC_LEN]
+}
+
+/// Knuth's MMIX linear congruential generator: the same numbers everywhere.
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    pub fn next_u32(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 32) as u32
+    }
+    /// Uniform in `lo..=hi`.
+    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
+        let span = (hi - lo + 1) as u64;
+        lo + (u64::from(self.next_u32()) % span) as i64
+    }
+    pub fn i8(&mut self) -> i8 {
+        (self.next_u32() >> 24) as u8 as i8
+    }
+    /// Uniform in `[-1, 1)`, exact multiples of 2^-23.
+    pub fn unit(&mut self) -> f32 {
+        (self.next_u32() >> 8) as f32 / 8_388_608.0 - 1.0
+    }
+}
+
+/// A random (but well-scaled) int8 layer.
+fn random_layer(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Layer {
+    let weights: Vec<i8> = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
+    let bias: Vec<i32> = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
+    // A product of two uniform int8 values has a standard deviation near 74 * 74; aim the
+    // requantized output at a spread of some tens of units.
+    let target = 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
+    let mut multiplier = Vec::with_capacity(rows);
+    let mut shift = Vec::with_capacity(rows);
+    for _ in 0..rows {
+        let real = target * (0.5 + f64::from(g.next_u32() % 1000) / 1000.0);
+        let (m, s) = quant::quantize_multiplier(real).unwrap();
+        multiplier.push(m);
+        shift.push(s as i8);
+    }
+    Layer {
+        rows,
+        cols,
+        weights,
+        bias,
+        multiplier,
+        shift,
+        output,
+    }
+}
+
+/// A random int8 network of the given topology, from a seed.
+pub fn random_int8_net(
+    seed: u64,
+    inputs: usize,
+    trunk: &[usize],
+    value_hidden: usize,
+    branch_hidden: usize,
+    sub_actions: &[usize],
+) -> Net {
+    let mut g = Lcg(seed);
+    let q_scale = 0.001953125; // 2^-9
+    let act = |g: &mut Lcg| QuantParams {
+        scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
+        zero_point: g.int(-128, -100) as i8,
+    };
+    let input = QuantParams {
+        scale: 1.0 / 64.0,
+        zero_point: g.int(-5, 5) as i8,
+    };
+    let mut cols = inputs;
+    let mut layers = Vec::new();
+    for &w in trunk {
+        let out = act(&mut g);
+        layers.push(random_layer(&mut g, w, cols, out));
+        cols = w;
+    }
+    let out = QuantParams {
+        scale: q_scale,
+        zero_point: 0,
+    };
+    let vh = act(&mut g);
+    let value = (
+        random_layer(&mut g, value_hidden, cols, vh),
+        random_layer(&mut g, 1, value_hidden, out),
+    );
+    let branches = sub_actions
+        .iter()
+        .map(|&n| {
+            let bh = act(&mut g);
+            (
+                random_layer(&mut g, branch_hidden, cols, bh),
+                random_layer(&mut g, n, branch_hidden, out),
+            )
+        })
+        .collect();
+    Net {
+        inputs,
+        trunk_widths: trunk.to_vec(),
+        value_hidden,
+        branch_hidden,
+        sub_actions: sub_actions.to_vec(),
+        input,
+        trunk: layers,
+        value,
+        branches,
+    }
+}
+
+// ------------------------------------------------------------------------------------------
+// Float BDQ and post-training quantization
+// ------------------------------------------------------------------------------------------
+
+/// A float linear layer `y = W x + b`, `W` row-major `[rows][cols]`.
+#[derive(Clone, Debug)]
+pub struct FLayer {
+    pub rows: usize,
+    pub cols: usize,
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+impl FLayer {
+    pub fn random(g: &mut Lcg, rows: usize, cols: usize) -> FLayer {
+        // Uniform He-style initialisation keeps activations of similar size through depth.
+        let a = (6.0 / cols as f32).sqrt();
+        FLayer {
+            rows,
+            cols,
+            w: (0..rows * cols).map(|_| g.unit() * a).collect(),
+            b: (0..rows).map(|_| g.unit() * 0.1).collect(),
+        }
+    }
+
+    pub fn apply(&self, x: &[f32], relu: bool) -> Vec<f32> {
+        self.w
+            .chunks_exact(self.cols)
+            .zip(&self.b)
+            .map(|(row, &b)| {
+                let y = row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + b;
+                if relu {
+                    y.max(0.0)
+                } else {
+                    y
+                }
+            })
+            .collect()
+    }
+}
+
+/// A float branching dueling Q-network (eq. 13).
+#[derive(Clone, Debug)]
+pub struct FNet {
+    pub inputs: usize,
+    pub trunk: Vec<FLayer>,
+    pub value: (FLayer, FLayer),
+    pub branches: Vec<(FLayer, FLayer)>,
+}
+
+/// Everything a float forward pass computes: the activations (for calibration) and Q.
+pub struct FOut {
+    pub trunk: Vec<Vec<f32>>,
+    pub value_hidden: Vec<f32>,
+    pub value: f32,
+    pub branch_hidden: Vec<Vec<f32>>,
+    pub advantages: Vec<Vec<f32>>,
+    pub q: Vec<Vec<f32>>,
+}
+
+impl FNet {
+    pub fn random(
+        seed: u64,
+        inputs: usize,
+        trunk: &[usize],
+        hidden: usize,
+        sub_actions: &[usize],
+    ) -> FNet {
+        let mut g = Lcg(seed);
+        let mut cols = inputs;
+        let mut layers = Vec::new();
+        for &w in trunk {
+            layers.push(FLayer::random(&mut g, w, cols));
+            cols = w;
+        }
+        let value = (
+            FLayer::random(&mut g, hidden, cols),
+            FLayer::random(&mut g, 1, hidden),
+        );
+        let branches = sub_actions
+            .iter()
+            .map(|&n| {
+                (
+                    FLayer::random(&mut g, hidden, cols),
+                    FLayer::random(&mut g, n, hidden),
+                )
+            })
+            .collect();
+        FNet {
+            inputs,
+            trunk: layers,
+            value,
+            branches,
+        }
+    }
+
+    /// The reference forward pass, plain f32 loops.
+    pub fn forward(&self, x: &[f32]) -> FOut {
+        let mut trunk = Vec::new();
+        let mut h = x.to_vec();
+        for l in &self.trunk {
+            h = l.apply(&h, true);
+            trunk.push(h.clone());
+        }
+        let value_hidden = self.value.0.apply(&h, true);
+        let value = self.value.1.apply(&value_hidden, false)[0];
+        let mut branch_hidden = Vec::new();
+        let mut advantages = Vec::new();
+        let mut q = Vec::new();
+        for (hl, ol) in &self.branches {
+            let bh = hl.apply(&h, true);
+            let a = ol.apply(&bh, false);
+            let mean = a.iter().sum::<f32>() / a.len() as f32;
+            q.push(a.iter().map(|&a| value + a - mean).collect());
+            branch_hidden.push(bh);
+            advantages.push(a);
+        }
+        FOut {
+            trunk,
+            value_hidden,
+            value,
+            branch_hidden,
+            advantages,
+            q,
+        }
+    }
+}
+
+/// `argmax`, lowest index on ties.
+pub fn argmax<T: PartialOrd + Copy>(v: &[T]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn quantize_layer(l: &FLayer, s_in: f32, output: QuantParams) -> Layer {
+    let mut weights = vec![0i8; l.rows * l.cols];
+    let mut s_w = vec![0f32; l.rows];
+    quant::quantize_weights_per_channel(&l.w, l.rows, l.cols, &mut weights, &mut s_w).unwrap();
+    let mut bias = vec![0i32; l.rows];
+    quant::quantize_bias(&l.b, s_in, &s_w, &mut bias).unwrap();
+    let mut multiplier = vec![0i32; l.rows];
+    let mut shift = vec![0i8; l.rows];
+    quant::requantize_multipliers(s_in, &s_w, output.scale, &mut multiplier, &mut shift).unwrap();
+    Layer {
+        rows: l.rows,
+        cols: l.cols,
+        weights,
+        bias,
+        multiplier,
+        shift,
+        output,
+    }
+}
+
+/// Post-training quantization of a float BDQ, calibrated on `states`: the exporter recipe.
+///
+/// Input: one asymmetric int8 scale over the range of all inputs. Every ReLU output: the
+/// calibrated `[0, max]`, zero point -128. Heads: one shared `q_scale = max |V|, |A_d| / 2^20`.
+pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>]) -> Net {
+    let (mut lo, mut hi) = (0f32, 0f32);
+    let mut trunk_max = vec![0f32; f.trunk.len()];
+    let mut vh_max = 0f32;
+    let mut bh_max = vec![0f32; f.branches.len()];
+    let mut out_max = 0f32;
+    let vmax = |m: &mut f32, v: &[f32]| v.iter().for_each(|&x| *m = m.max(x.abs()));
+    for s in states {
+        for &x in s {
+            lo = lo.min(x);
+            hi = hi.max(x);
+        }
+        let o = f.forward(s);
+        for (m, t) in trunk_max.iter_mut().zip(&o.trunk) {
+            vmax(m, t);
+        }
+        vmax(&mut vh_max, &o.value_hidden);
+        out_max = out_max.max(o.value.abs());
+        for ((m, h), a) in bh_max.iter_mut().zip(&o.branch_hidden).zip(&o.advantages) {
+            vmax(m, h);
+            vmax(&mut out_max, a);
+        }
+    }
+    let input = QuantParams::from_min_max(lo, hi).unwrap();
+    let q = QuantParams {
+        scale: out_max / 1_048_576.0,
+        zero_point: 0,
+    };
+    let mut s_in = input.scale;
+    let mut trunk = Vec::new();
+    for (l, &m) in f.trunk.iter().zip(&trunk_max) {
+        let out = QuantParams::from_min_max(0.0, m).unwrap();
+        trunk.push(quantize_layer(l, s_in, out));
+        s_in = out.scale;
+    }
+    let vh = QuantParams::from_min_max(0.0, vh_max).unwrap();
+    let value = (
+        quantize_layer(&f.value.0, s_in, vh),
+        quantize_layer(&f.value.1, vh.scale, q),
+    );
+    let branches = f
+        .branches
+        .iter()
+        .zip(&bh_max)
+        .map(|((hl, ol), &m)| {
+            let bh = QuantParams::from_min_max(0.0, m).unwrap();
+            (
+                quantize_layer(hl, s_in, bh),
+                quantize_layer(ol, bh.scale, q),
+            )
+        })
+        .collect();
+    Net {
+        inputs: f.inputs,
+        trunk_widths: f.trunk.iter().map(|l| l.rows).collect(),
+        value_hidden: f.value.0.rows,
+        branch_hidden: f.branches[0].0.rows,
+        sub_actions: f.branches.iter().map(|(_, o)| o.rows).collect(),
+        input,
+        trunk,
+        value,
+        branches,
+    }
+}
+
+// ------------------------------------------------------------------------------------------
+// The tiny hand-worked network
+// ------------------------------------------------------------------------------------------
+
+pub const HALF: (i32, i8) = (1 << 30, 0); // 0.5
+pub const QUARTER: (i32, i8) = (1 << 30, -1); // 0.25
+pub const ONE: (i32, i8) = (1 << 30, 1); // 1.0
+pub const RELU: QuantParams = QuantParams {
+    scale: 0.25,
+    zero_point: -128,
+};
+pub const Q: QuantParams = QuantParams {
+    scale: 0.25,
+    zero_point: 0,
+};
+
+/// The hand-worked network of `tests/hand_worked.rs` (the expected values are there). Biases are the raw file biases; the input zero point is 1.
+pub fn tiny() -> Net {
+    Net {
+        inputs: 3,
+        trunk_widths: vec![4],
+        value_hidden: 2,
+        branch_hidden: 2,
+        sub_actions: vec![3, 2],
+        input: QuantParams {
+            scale: 0.5,
+            zero_point: 1,
+        },
+        trunk: vec![Layer::new(
+            4,
+            3,
+            &[1, 2, 3, -1, 0, 1, 2, -2, 0, 0, 1, -1],
+            &[10, 0, -5, 3],
+            HALF,
+            RELU,
+        )],
+        value: (
+            Layer::new(2, 4, &[1, 0, 1, 0, 0, 1, 0, -1], &[0, 5], ONE, RELU),
+            Layer::new(1, 2, &[2, -1], &[3], ONE, Q),
+        ),
+        branches: vec![
+            (
+                Layer::new(2, 4, &[0, 1, 1, 1, 1, -1, 0, 0], &[0, 0], HALF, RELU),
+                Layer::new(3, 2, &[1, 1, 2, 0, 0, -1], &[0, 1, 10], ONE, Q),
+            ),
+            (
+                Layer::new(2, 4, &[1, 1, 1, 1, -1, -1, -1, -1], &[0, 0], QUARTER, RELU),
+                Layer::new(2, 2, &[1, 0, 2, 5], &[-9, -8], HALF, Q),
+            ),
+        ],
+    }
+}
