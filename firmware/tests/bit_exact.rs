@@ -96,7 +96,7 @@ fn reference_network_fits_and_is_target_independent() {
     let t = format::check(&file).unwrap();
     assert_eq!(t.weight_count(), 432_768);
     assert!(t.weight_count() <= MAX_WEIGHTS);
-    assert!(MODEL_BYTES < 560 * 1024);
+    const { assert!(MODEL_BYTES < 560 * 1024) };
     let model = load(&file);
     let (digest, decisions) = run(&model, 43, 4);
     for d in &decisions {

@@ -1,0 +1,73 @@
+//! Faithfulness of the quantization: a float BDQ (eq. 13, plain f32 loops) against its int8
+//! export, calibrated on 512 states and evaluated on 2 000 others.
+//!
+//! The network is random (He-initialised), so more of its decisions are near ties than a
+//! trained network's. Measured on x86-64, and the same digits on aarch64 under qemu:
+//! per-branch argmax agreement 98.91 % (13 847 of 14 000), all seven branches agreeing on
+//! 92.65 % of the states, and the Q-value lost by a disagreeing choice is 0.006 % of the
+//! branch's Q spread (mean regret / mean spread); the largest Q error is 0.26 for a mean
+//! spread of 1.9. The assertions keep a margin under these figures.
+
+mod common;
+
+use common::{argmax, load, quantize_fnet, FNet, Lcg};
+use robocluster_firmware::Scratch;
+use robocluster_shared::action::SUB_ACTIONS;
+
+fn states(seed: u64, n: usize, inputs: usize) -> Vec<Vec<f32>> {
+    let mut g = Lcg(seed);
+    (0..n)
+        .map(|_| (0..inputs).map(|_| g.unit()).collect())
+        .collect()
+}
+
+#[test]
+fn int8_decisions_agree_with_the_float_network() {
+    let inputs = 32;
+    let f = FNet::random(0xf10a7, inputs, &[128, 64], 32, &SUB_ACTIONS);
+    let net = quantize_fnet(&f, &states(1, 512, inputs));
+    let model = load(&net.encode());
+    let mut s = Scratch::new();
+
+    let eval = states(2, 2000, inputs);
+    let (mut agree, mut all_agree, mut total) = (0usize, 0usize, 0usize);
+    let (mut regret, mut spread) = (0f64, 0f64);
+    let mut max_q_err = 0f32;
+    for x in &eval {
+        let fo = f.forward(x);
+        let d = model.forward(x, &mut s).unwrap();
+        let mut all = true;
+        for (b, fq) in fo.q.iter().enumerate() {
+            let best = argmax(fq);
+            let chosen = d.indices()[b];
+            total += 1;
+            if chosen == best {
+                agree += 1;
+            } else {
+                all = false;
+            }
+            let lo = fq.iter().cloned().fold(f32::INFINITY, f32::min);
+            regret += f64::from(fq[best] - fq[chosen]);
+            spread += f64::from(fq[best] - lo);
+            for (qf, qi) in fq.iter().zip(d.q_values_f32(b)) {
+                max_q_err = max_q_err.max((qf - qi).abs());
+            }
+        }
+        all_agree += usize::from(all);
+    }
+    let per_branch = agree as f64 / total as f64;
+    let joint = all_agree as f64 / eval.len() as f64;
+    let rel_regret = regret / spread;
+    println!(
+        "per-branch agreement {:.4}, all branches {:.4}, regret/spread {:.5}, max |dQ| {:.4}, \
+         mean spread {:.4}",
+        per_branch,
+        joint,
+        rel_regret,
+        max_q_err,
+        spread / total as f64
+    );
+    assert!(per_branch >= 0.98, "per-branch agreement {per_branch}");
+    assert!(joint >= 0.90, "joint agreement {joint}");
+    assert!(rel_regret <= 0.001, "relative regret {rel_regret}");
+}
