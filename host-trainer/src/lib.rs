@@ -5,3 +5,11 @@
 //! paper's experiments. The `robocluster` binary is a thin CLI over this library.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
+
+pub mod eval;
+pub mod fsutil;
+pub mod mission_env;
+pub mod policies;
+pub mod rl;
+pub mod settings_io;
+pub mod train;

@@ -1,5 +1,16 @@
-//! `robocluster`: the command-line front end.
-use clap::{Parser, Subcommand};
+//! `robocluster`: the command-line front end. Logs go through `RUST_LOG` (default `warn`).
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use burn::tensor::Device;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use robocluster_shared::mission::{Market, Policy};
+use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_trainer::eval::{self, Runner};
+use robocluster_trainer::policies::BdqPolicy;
+use robocluster_trainer::rl::net::BranchingQNet;
+use robocluster_trainer::settings_io;
+use robocluster_trainer::train::{self, TrainPlan};
 
 /// Learned task distribution for a robotic cluster of USVs (Gautier et al., T-ASE 2022).
 #[derive(Parser, Debug)]
@@ -11,16 +22,255 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Run N missions of a method and summarise them (failure rate, iterations, tasks, load,
+    /// batteries).
+    Evaluate(EvaluateArgs),
+    /// Train a learned auctioneer on missions and save it.
+    Train(TrainArgs),
+    /// Print settings as TOML.
+    Config(ConfigArgs),
     /// Reproduce the paper's experiments (section VI) and write a report.
     Reproduce,
 }
 
-fn main() -> anyhow::Result<()> {
+/// The methods `evaluate` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Method {
+    /// The static double auction: keep every task, no battery threshold.
+    Market,
+    /// No distribution: each USV runs its own tasks alone.
+    Local,
+    /// A trained branching dueling Q-network (`--model DIR` from `train`).
+    Bdq,
+}
+
+/// The learners `train` trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Learner {
+    /// Branching dueling Q-network (IV-B-1).
+    Bdq,
+}
+
+#[derive(Args, Debug)]
+struct TrainArgs {
+    /// Which learner.
+    #[arg(long, value_enum)]
+    method: Learner,
+    #[command(flatten)]
+    mission: MissionArgs,
+    /// Training missions (the paper's protocol: 40).
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    missions: u64,
+    /// Seed of the run (network, exploration, replay, missions).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (log, checkpoints, model).
+    #[arg(long)]
+    out: PathBuf,
+    /// Checkpoint every this many missions.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
+}
+
+/// Settings shared by every verb that runs missions.
+#[derive(Args, Debug, Clone)]
+struct MissionArgs {
+    /// Task set of Table VIII (1, 2 or 3); overrides the settings file's.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=3))]
+    set: Option<u8>,
+    /// Initial battery per USV in Wh (Table VI: 325); overrides the settings file's.
+    #[arg(long)]
+    battery: Option<f64>,
+    /// A TOML settings file (see `robocluster config --default`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+impl MissionArgs {
+    fn settings(&self) -> Result<Settings> {
+        let mut s = match &self.config {
+            Some(p) => settings_io::load(p)?,
+            None => Settings::paper(TaskSet::Set1),
+        };
+        if let Some(n) = self.set {
+            let file = s;
+            s = Settings {
+                task_set: TaskSet::from_number(n).map_err(|e| anyhow::anyhow!("{e}"))?,
+                ..file
+            };
+        }
+        if let Some(b) = self.battery {
+            s.battery_wh = b;
+        }
+        s.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(s)
+    }
+}
+
+#[derive(Args, Debug)]
+struct EvaluateArgs {
+    /// Which method decides the auctions.
+    #[arg(long, value_enum)]
+    method: Method,
+    #[command(flatten)]
+    mission: MissionArgs,
+    /// Number of missions.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    missions: u64,
+    /// Seed of the run; mission i is seeded from (seed, i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the per-mission rows: `.json` (with the summary) or `.csv`.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Worker threads (default: all cores). Results do not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// The trained model: the output directory of `train` (for learned methods).
+    #[arg(long)]
+    model: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct ConfigArgs {
+    /// Print the built-in paper settings (Table VI and the documented choices).
+    #[arg(long)]
+    default: bool,
+    /// Task set whose settings to print.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=3))]
+    set: u8,
+}
+
+fn evaluate(args: &EvaluateArgs) -> Result<()> {
+    let settings = args.mission.settings()?;
+    if let Some(out) = &args.out {
+        let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+        anyhow::ensure!(
+            ext.eq_ignore_ascii_case("json") || ext.eq_ignore_ascii_case("csv"),
+            "--out {}: the file name must end in .json or .csv",
+            out.display()
+        );
+    }
+    if let Some(t) = args.threads {
+        anyhow::ensure!(t >= 1, "--threads must be at least 1");
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("thread pool")?;
+    }
+    type MakePolicy = Box<dyn Fn() -> Box<dyn Policy + Send> + Sync>;
+    let (name, make): (&str, Option<MakePolicy>) = match args.method {
+        Method::Market => (
+            "market",
+            Some(Box::new(|| {
+                Box::new(Market::default()) as Box<dyn Policy + Send>
+            })),
+        ),
+        Method::Local => ("local", None),
+        Method::Bdq => {
+            let dir = args
+                .model
+                .as_ref()
+                .context("--method bdq needs --model DIR (the output of `robocluster train`)")?;
+            let policy = BdqPolicy::new(load_net(dir)?)?;
+            (
+                "bdq",
+                Some(Box::new(move || {
+                    Box::new(policy.clone()) as Box<dyn Policy + Send>
+                })),
+            )
+        }
+    };
+    let runner = match &make {
+        Some(f) => Runner::Policy(f.as_ref()),
+        None => Runner::Local,
+    };
+    let pb = eval::progress_bar(args.missions, name);
+    let t0 = std::time::Instant::now();
+    let rows = eval::run_missions(
+        &settings,
+        &runner,
+        args.missions as usize,
+        args.seed,
+        Some(&pb),
+    )?;
+    pb.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    let summary = eval::summarize(&rows);
+    print!(
+        "{}",
+        eval::format_summary(
+            &format!(
+                "{name}, set {}, {} Wh, seed {}",
+                settings.task_set.number(),
+                settings.battery_wh,
+                args.seed
+            ),
+            &summary
+        )
+    );
+    println!(
+        "  speed             {:.0} missions/s ({:.2} s)",
+        rows.len() as f64 / secs,
+        secs
+    );
+    if let Some(out) = &args.out {
+        eval::write_results(out, &summary, &rows)?;
+        println!("  wrote             {}", out.display());
+    }
+    Ok(())
+}
+
+/// Load the final model of a training directory.
+fn load_net(dir: &std::path::Path) -> Result<BranchingQNet> {
+    let path = train::model_path(dir);
+    anyhow::ensure!(
+        path.exists(),
+        "no model at {} (train one with `robocluster train --out {}`)",
+        path.display(),
+        dir.display()
+    );
+    BranchingQNet::load(&path, &Device::flex())
+        .map_err(|e| anyhow::anyhow!("loading {}: {e}", path.display()))
+}
+
+fn train_cmd(args: &TrainArgs) -> Result<()> {
+    let settings = args.mission.settings()?;
+    let mut plan = TrainPlan::bdq(settings, args.missions as usize, args.seed);
+    plan.checkpoint_every = args.checkpoint_every as usize;
+    let t0 = std::time::Instant::now();
+    let rows = match args.method {
+        Learner::Bdq => train::train_bdq(&plan, &args.out, true)?,
+    };
+    let ok = rows.iter().filter(|r| r.success).count();
+    println!(
+        "trained {:?} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}",
+        args.method,
+        settings.task_set.number(),
+        rows.len(),
+        args.seed,
+        t0.elapsed().as_secs_f64(),
+        ok,
+        train::model_path(&args.out).display()
+    );
+    Ok(())
+}
+
+fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Reproduce => {
-            anyhow::bail!("reproduce: not implemented yet (issue 7)");
+        Command::Evaluate(a) => evaluate(&a),
+        Command::Train(a) => train_cmd(&a),
+        Command::Config(a) => {
+            anyhow::ensure!(
+                a.default,
+                "config: say --default to print the built-in settings"
+            );
+            let set = TaskSet::from_number(a.set).map_err(|e| anyhow::anyhow!("{e}"))?;
+            print!("{}", settings_io::to_toml(&Settings::paper(set))?);
+            Ok(())
         }
+        Command::Reproduce => anyhow::bail!("reproduce: not implemented yet (issue 7)"),
     }
 }

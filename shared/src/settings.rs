@@ -9,9 +9,10 @@ pub const MAX_USVS: usize = 32;
 /// Compile-time capacity: the most workers a task may ask for.
 pub const MAX_WORKERS: usize = 8;
 
-/// The three task sets of Table VIII.
+/// The three task sets of Table VIII. In settings files a set is its number: `task_set = 2`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(try_from = "u8", into = "u8"))]
 pub enum TaskSet {
     /// Set 1: every job 0.3 CPU, 0.3 RAM (balanced).
     Set1 = 1,
@@ -29,6 +30,19 @@ pub struct Needs {
     pub cpu: f64,
     /// Memory share.
     pub mem: f64,
+}
+
+impl TryFrom<u8> for TaskSet {
+    type Error = SettingsError;
+    fn try_from(n: u8) -> Result<Self, SettingsError> {
+        TaskSet::from_number(n)
+    }
+}
+
+impl From<TaskSet> for u8 {
+    fn from(s: TaskSet) -> u8 {
+        s.number()
+    }
 }
 
 impl TaskSet {

@@ -1,0 +1,506 @@
+//! Evaluation: run N missions of a method, in parallel over cores, and summarise them in the
+//! schema every method shares (`{"summary": {...}, "missions": [...]}` or one CSV row per
+//! mission).
+//!
+//! Mission `i` of a run seeded `S` is seeded `derive_seed(S, i)`, and each mission is computed
+//! on its own, so the results are identical whatever the number of threads.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use robocluster_shared::mission::{run_local_mission, run_mission, Metrics, Policy};
+use robocluster_shared::rng::derive_seed;
+use robocluster_shared::settings::Settings;
+use robocluster_shared::task::TaskType;
+use serde::{Deserialize, Serialize};
+
+use crate::fsutil::write_atomic_with;
+
+/// One mission's results (one CSV row).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MissionRow {
+    /// Index of the mission in the run.
+    pub mission: usize,
+    /// The mission's own seed.
+    pub seed: u64,
+    /// Whether R reached 1 before any battery emptied.
+    pub success: bool,
+    /// `success`, `battery_empty` or `timeout`.
+    pub outcome: String,
+    /// Iterations run.
+    pub iterations: u32,
+    /// Auctions held.
+    pub auctions: u32,
+    /// Exploration tasks completed.
+    pub exploration: u32,
+    /// Search tasks completed.
+    pub search: u32,
+    /// Rescue tasks completed.
+    pub rescue: u32,
+    /// Path-planning tasks completed.
+    pub path_planning: u32,
+    /// Merging tasks completed.
+    pub merging: u32,
+    /// Tasks cancelled for want of workers.
+    pub cancelled: u32,
+    /// Tasks disqualified by the action.
+    pub disqualified: u32,
+    /// Mean CPU load of the fleet.
+    pub mean_cpu_load: f64,
+    /// Mean memory load of the fleet.
+    pub mean_memory_load: f64,
+    /// Lowest final battery, Wh.
+    pub final_battery_min_wh: f64,
+    /// Mean final battery, Wh.
+    pub final_battery_mean_wh: f64,
+    /// Highest final battery, Wh.
+    pub final_battery_max_wh: f64,
+    /// Energy drawn by the fleet, Wh.
+    pub energy_wh: f64,
+}
+
+impl MissionRow {
+    /// The row for mission `mission` seeded `seed` with metrics `m`.
+    pub fn new(mission: usize, seed: u64, m: &Metrics) -> Self {
+        let t = |k: TaskType| m.tasks_executed[k as usize];
+        MissionRow {
+            mission,
+            seed,
+            success: m.success(),
+            outcome: m.outcome.map_or("running", |o| o.name()).to_string(),
+            iterations: m.iterations,
+            auctions: m.auctions,
+            exploration: t(TaskType::Exploration),
+            search: t(TaskType::Search),
+            rescue: t(TaskType::Rescue),
+            path_planning: t(TaskType::PathPlanning),
+            merging: t(TaskType::Merging),
+            cancelled: m.tasks_cancelled,
+            disqualified: m.tasks_disqualified,
+            mean_cpu_load: m.mean_cpu_load(),
+            mean_memory_load: m.mean_mem_load(),
+            final_battery_min_wh: m.final_battery_wh[0],
+            final_battery_mean_wh: m.final_battery_wh[1],
+            final_battery_max_wh: m.final_battery_wh[2],
+            energy_wh: m.energy_used_wh,
+        }
+    }
+
+    fn tasks(&self) -> [u32; 5] {
+        [
+            self.exploration,
+            self.search,
+            self.rescue,
+            self.path_planning,
+            self.merging,
+        ]
+    }
+}
+
+/// Lowest, mean and highest of a quantity.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct MinMeanMax {
+    /// Lowest.
+    pub min: f64,
+    /// Mean.
+    pub mean: f64,
+    /// Highest.
+    pub max: f64,
+}
+
+impl MinMeanMax {
+    fn of(xs: impl Iterator<Item = f64>) -> Self {
+        let (mut lo, mut hi, mut sum, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0.0, 0usize);
+        for x in xs {
+            lo = lo.min(x);
+            hi = hi.max(x);
+            sum += x;
+            n += 1;
+        }
+        if n == 0 {
+            MinMeanMax::default()
+        } else {
+            MinMeanMax {
+                min: lo,
+                mean: sum / n as f64,
+                max: hi,
+            }
+        }
+    }
+}
+
+/// Tasks completed per type, averaged over missions (Table IX).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct TasksPerType {
+    /// Exploration.
+    pub exploration: f64,
+    /// Search.
+    pub search: f64,
+    /// Rescue.
+    pub rescue: f64,
+    /// Path planning.
+    pub path_planning: f64,
+    /// Merging.
+    pub merging: f64,
+}
+
+impl TasksPerType {
+    /// As an array in [`TaskType::ALL`] order.
+    pub fn as_array(&self) -> [f64; 5] {
+        [
+            self.exploration,
+            self.search,
+            self.rescue,
+            self.path_planning,
+            self.merging,
+        ]
+    }
+}
+
+/// The summary of a run, the same for every method.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Missions run.
+    pub missions: usize,
+    /// Missions that did not succeed.
+    pub failures: usize,
+    /// Of which: a battery emptied.
+    pub battery_failures: usize,
+    /// Of which: the iteration cap was reached.
+    pub timeouts: usize,
+    /// failures / missions.
+    pub failure_rate: f64,
+    /// 95 % Wilson interval of the failure rate: [low, high].
+    pub failure_rate_ci95: [f64; 2],
+    /// Mean iterations over successful missions (all missions when none succeeded).
+    pub mean_iterations: f64,
+    /// Iterations to complete, over successful missions (Fig. 9).
+    pub iterations: MinMeanMax,
+    /// Tasks completed per type, averaged over successful missions (all when none did).
+    pub tasks_per_type: TasksPerType,
+    /// Whether `tasks_per_type`, `iterations` and `final_battery_wh` are over successful
+    /// missions (`"successful"`) or all of them (`"all"`, when none succeeded).
+    pub averaged_over: String,
+    /// Mean CPU load of the fleet over all missions (Fig. 12).
+    pub mean_cpu_load: f64,
+    /// Mean memory load of the fleet over all missions (Fig. 12).
+    pub mean_memory_load: f64,
+    /// Final battery per USV, Wh, after successful missions (Fig. 13): the lowest USV's
+    /// minimum, the fleet mean's mean, the highest USV's maximum.
+    pub final_battery_wh: MinMeanMax,
+    /// Tasks cancelled per mission.
+    pub mean_cancelled: f64,
+    /// Tasks disqualified per mission.
+    pub mean_disqualified: f64,
+}
+
+/// 95 % Wilson score interval for `k` successes in `n` trials.
+pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054;
+    let nf = n as f64;
+    let p = k as f64 / nf;
+    let denom = 1.0 + z * z / nf;
+    let centre = (p + z * z / (2.0 * nf)) / denom;
+    let half = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// Summarise mission rows.
+pub fn summarize(rows: &[MissionRow]) -> Summary {
+    let n = rows.len();
+    let failures = rows.iter().filter(|r| !r.success).count();
+    let ok: Vec<&MissionRow> = rows.iter().filter(|r| r.success).collect();
+    let (over, sel): (&str, Vec<&MissionRow>) = if ok.is_empty() {
+        ("all", rows.iter().collect())
+    } else {
+        ("successful", ok)
+    };
+    let m = sel.len().max(1) as f64;
+    let mut tasks = [0.0; 5];
+    for r in &sel {
+        for (t, x) in tasks.iter_mut().zip(r.tasks()) {
+            *t += x as f64 / m;
+        }
+    }
+    let iterations = MinMeanMax::of(sel.iter().map(|r| r.iterations as f64));
+    let nf = n.max(1) as f64;
+    Summary {
+        missions: n,
+        failures,
+        battery_failures: rows.iter().filter(|r| r.outcome == "battery_empty").count(),
+        timeouts: rows.iter().filter(|r| r.outcome == "timeout").count(),
+        failure_rate: failures as f64 / nf,
+        failure_rate_ci95: wilson95(failures, n),
+        mean_iterations: iterations.mean,
+        iterations,
+        tasks_per_type: TasksPerType {
+            exploration: tasks[0],
+            search: tasks[1],
+            rescue: tasks[2],
+            path_planning: tasks[3],
+            merging: tasks[4],
+        },
+        averaged_over: over.to_string(),
+        mean_cpu_load: rows.iter().map(|r| r.mean_cpu_load).sum::<f64>() / nf,
+        mean_memory_load: rows.iter().map(|r| r.mean_memory_load).sum::<f64>() / nf,
+        final_battery_wh: MinMeanMax {
+            min: MinMeanMax::of(sel.iter().map(|r| r.final_battery_min_wh)).min,
+            mean: MinMeanMax::of(sel.iter().map(|r| r.final_battery_mean_wh)).mean,
+            max: MinMeanMax::of(sel.iter().map(|r| r.final_battery_max_wh)).max,
+        },
+        mean_cancelled: rows.iter().map(|r| r.cancelled as f64).sum::<f64>() / nf,
+        mean_disqualified: rows.iter().map(|r| r.disqualified as f64).sum::<f64>() / nf,
+    }
+}
+
+/// What decides the missions of a run.
+pub enum Runner<'a> {
+    /// The Local method (no auction).
+    Local,
+    /// A policy deciding every auction; the closure makes one per worker thread. Policies
+    /// must decide from the book alone (no state carried between missions), so results do
+    /// not depend on how missions are spread over threads.
+    Policy(&'a (dyn Fn() -> Box<dyn Policy + Send> + Sync)),
+}
+
+/// A progress bar for `len` items, with a message and a time estimate; hidden when stderr
+/// is not a terminal.
+pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>12} [{bar:40}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+/// Run `missions` missions seeded from `seed` and return their rows in mission order.
+pub fn run_missions(
+    settings: &Settings,
+    runner: &Runner<'_>,
+    missions: usize,
+    seed: u64,
+    pb: Option<&ProgressBar>,
+) -> Result<Vec<MissionRow>> {
+    settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let one = |policy: Option<&mut Box<dyn Policy + Send>>, i: usize| -> Result<MissionRow> {
+        let s = derive_seed(seed, i as u64);
+        let m = match policy {
+            None => run_local_mission(settings, s),
+            Some(p) => run_mission(settings, s, p.as_mut()),
+        }
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Some(pb) = pb {
+            pb.inc(1);
+        }
+        Ok(MissionRow::new(i, s, &m))
+    };
+    let rows: Result<Vec<MissionRow>> = match runner {
+        Runner::Local => (0..missions)
+            .into_par_iter()
+            .map(|i| one(None, i))
+            .collect(),
+        Runner::Policy(make) => (0..missions)
+            .into_par_iter()
+            .map_init(make, |p, i| one(Some(p), i))
+            .collect(),
+    };
+    rows
+}
+
+/// Write the rows (and summary) to `path`: JSON `{"summary", "missions"}` for `.json`, one
+/// CSV row per mission for `.csv`. Atomic.
+pub fn write_results(path: &Path, summary: &Summary, rows: &[MissionRow]) -> Result<()> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    match ext.as_str() {
+        "json" => {
+            #[derive(Serialize)]
+            struct Out<'a> {
+                summary: &'a Summary,
+                missions: &'a [MissionRow],
+            }
+            let text = serde_json::to_string_pretty(&Out {
+                summary,
+                missions: rows,
+            })?;
+            write_atomic_with(path, |f| Ok(f.write_all(text.as_bytes())?))
+        }
+        "csv" => write_atomic_with(path, |f| {
+            let mut w = csv::Writer::from_writer(f);
+            for r in rows {
+                w.serialize(r)?;
+            }
+            w.flush()?;
+            Ok(())
+        }),
+        _ => anyhow::bail!(
+            "--out {}: the file name must end in .json or .csv",
+            path.display()
+        ),
+    }
+    .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The summary as a human-readable table.
+pub fn format_summary(name: &str, s: &Summary) -> String {
+    let t = s.tasks_per_type;
+    format!(
+        "{name}: {} missions\n  failure rate      {:.1} % (95 % CI {:.1}-{:.1} %; battery {}, timeout {})\n  iterations        min {:.0}  mean {:.1}  max {:.0}  ({} missions)\n  tasks per type    exploration {:.1}  search {:.1}  rescue {:.1}  path planning {:.1}  merging {:.1}\n  load              CPU {:.1} %  memory {:.1} %\n  final battery Wh  min {:.1}  mean {:.1}  max {:.1}\n  per mission       cancelled {:.1}  disqualified {:.1}\n",
+        s.missions,
+        100.0 * s.failure_rate,
+        100.0 * s.failure_rate_ci95[0],
+        100.0 * s.failure_rate_ci95[1],
+        s.battery_failures,
+        s.timeouts,
+        s.iterations.min,
+        s.iterations.mean,
+        s.iterations.max,
+        s.averaged_over,
+        t.exploration,
+        t.search,
+        t.rescue,
+        t.path_planning,
+        t.merging,
+        100.0 * s.mean_cpu_load,
+        100.0 * s.mean_memory_load,
+        s.final_battery_wh.min,
+        s.final_battery_wh.mean,
+        s.final_battery_wh.max,
+        s.mean_cancelled,
+        s.mean_disqualified,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robocluster_shared::mission::Market;
+    use robocluster_shared::settings::TaskSet;
+
+    #[test]
+    fn wilson_by_hand() {
+        // 0 of 10: [0, 0.2775]; 5 of 10: [0.2366, 0.7634] (standard tables).
+        let a = wilson95(0, 10);
+        assert!(a[0] == 0.0 && (a[1] - 0.2775).abs() < 1e-4, "{a:?}");
+        let b = wilson95(5, 10);
+        assert!(
+            (b[0] - 0.2366).abs() < 1e-4 && (b[1] - 0.7634).abs() < 1e-4,
+            "{b:?}"
+        );
+    }
+
+    #[test]
+    fn same_results_whatever_the_thread_count() {
+        let s = Settings::paper(TaskSet::Set1);
+        let make = || Box::new(Market::default()) as Box<dyn Policy + Send>;
+        let runner = Runner::Policy(&make);
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let a = one
+            .install(|| run_missions(&s, &runner, 12, 5, None))
+            .unwrap();
+        let b = two
+            .install(|| run_missions(&s, &runner, 12, 5, None))
+            .unwrap();
+        assert_eq!(a, b);
+        let l1 = one
+            .install(|| run_missions(&s, &Runner::Local, 4, 5, None))
+            .unwrap();
+        let l2 = two
+            .install(|| run_missions(&s, &Runner::Local, 4, 5, None))
+            .unwrap();
+        assert_eq!(l1, l2);
+    }
+
+    #[test]
+    fn summary_by_hand() {
+        let m = |success: bool, it: u32, expl: u32| MissionRow {
+            success,
+            outcome: if success { "success" } else { "battery_empty" }.into(),
+            iterations: it,
+            exploration: expl,
+            final_battery_min_wh: 10.0,
+            final_battery_mean_wh: 20.0,
+            final_battery_max_wh: 30.0,
+            mean_cpu_load: 0.5,
+            ..MissionRow::new(0, 0, &Metrics::default())
+        };
+        let rows = [
+            m(true, 100, 40),
+            m(false, 50, 10),
+            m(true, 120, 60),
+            m(false, 70, 0),
+        ];
+        let s = summarize(&rows);
+        assert_eq!((s.missions, s.failures, s.battery_failures), (4, 2, 2));
+        assert_eq!(s.failure_rate, 0.5);
+        assert_eq!(
+            s.iterations,
+            MinMeanMax {
+                min: 100.0,
+                mean: 110.0,
+                max: 120.0
+            }
+        );
+        assert_eq!(s.tasks_per_type.exploration, 50.0);
+        assert_eq!(s.averaged_over, "successful");
+        assert_eq!(s.mean_cpu_load, 0.5);
+    }
+
+    #[test]
+    fn output_files_by_extension() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = vec![MissionRow::new(0, 1, &Metrics::default())];
+        let s = summarize(&rows);
+        write_results(&dir.path().join("r.json"), &s, &rows).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("r.json")).unwrap()).unwrap();
+        for key in [
+            "missions",
+            "failures",
+            "failure_rate",
+            "mean_iterations",
+            "tasks_per_type",
+            "mean_cpu_load",
+            "mean_memory_load",
+            "final_battery_wh",
+        ] {
+            assert!(v["summary"].get(key).is_some(), "summary lacks {key}");
+        }
+        for key in [
+            "exploration",
+            "search",
+            "rescue",
+            "path_planning",
+            "merging",
+        ] {
+            assert!(v["summary"]["tasks_per_type"].get(key).is_some());
+        }
+        write_results(&dir.path().join("r.csv"), &s, &rows).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("r.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 2);
+        let e = write_results(&dir.path().join("r.txt"), &s, &rows).unwrap_err();
+        assert!(e.to_string().contains(".json or .csv"));
+        assert!(!dir.path().join("r.txt").exists());
+    }
+}

@@ -1,0 +1,92 @@
+//! Settings files (TOML) over [`Settings`]: unknown keys are rejected, every range is checked,
+//! and an error names the key.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use robocluster_shared::settings::{Settings, TaskSet};
+
+/// Load settings from a TOML file. Keys left out keep the paper's value
+/// ([`Settings::paper`] for the file's `task_set`, set 1 when absent).
+pub fn load(path: &Path) -> Result<Settings> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read settings file {}", path.display()))?;
+    parse(&text).with_context(|| format!("in settings file {}", path.display()))
+}
+
+/// Parse settings from TOML text (see [`load`]).
+pub fn parse(text: &str) -> Result<Settings> {
+    let table: toml::Table = text.parse().context("not valid TOML")?;
+    let set = match table.get("task_set") {
+        None => TaskSet::Set1,
+        Some(v) => {
+            let n = v
+                .as_integer()
+                .filter(|n| (1..=3).contains(n))
+                .ok_or_else(|| anyhow::anyhow!("setting `task_set` must be 1, 2 or 3 (got {v})"))?;
+            TaskSet::from_number(n as u8).map_err(|e| anyhow::anyhow!("{e}"))?
+        }
+    };
+    // Start from the paper's values for that set and overlay the file.
+    let mut merged =
+        toml::Table::try_from(Settings::paper(set)).context("internal: settings to TOML")?;
+    for (k, v) in table {
+        if !merged.contains_key(&k) {
+            anyhow::bail!(
+                "unknown setting `{k}` (allowed: {})",
+                merged.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
+        }
+        merged.insert(k, v);
+    }
+    let settings: Settings = toml::Value::Table(merged)
+        .try_into()
+        .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
+    settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(settings)
+}
+
+/// The settings as TOML text (what `robocluster config --default` prints).
+pub fn to_toml(settings: &Settings) -> Result<String> {
+    Ok(toml::to_string(settings)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_of_the_paper_settings() {
+        let s = Settings::paper(TaskSet::Set2);
+        let text = to_toml(&s).unwrap();
+        assert!(text.contains("task_set = 2"), "{text}");
+        assert_eq!(parse(&text).unwrap(), s);
+    }
+
+    #[test]
+    fn partial_file_overlays_the_paper() {
+        let s = parse("task_set = 3\nbattery_wh = 300.0\n").unwrap();
+        assert_eq!(
+            s,
+            Settings {
+                battery_wh: 300.0,
+                ..Settings::paper(TaskSet::Set3)
+            }
+        );
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = parse("batery_wh = 3.0").unwrap_err().to_string();
+        assert!(e.contains("unknown setting `batery_wh`"), "{e}");
+        let e = format!("{:#}", parse("battery_wh = -3.0").unwrap_err());
+        assert!(
+            e.contains("`battery_wh`") && e.contains("greater than 0"),
+            "{e}"
+        );
+        let e = format!("{:#}", parse("task_set = 4").unwrap_err());
+        assert!(e.contains("`task_set` must be 1, 2 or 3"), "{e}");
+        let e = format!("{:#}", parse("usvs = \"many\"").unwrap_err());
+        assert!(e.contains("usvs") || e.contains("invalid type"), "{e}");
+    }
+}

@@ -1,0 +1,165 @@
+//! Training runs: a learner on the mission environment, with a progress bar, a per-mission
+//! CSV log, atomic checkpoints and a final model, all in one output directory.
+//!
+//! ```text
+//! DIR/train.json        what was run: method, settings, seeds, learner config, version
+//! DIR/train_log.csv     one row per training mission
+//! DIR/checkpoint.bpk    the latest checkpoint (+ checkpoint.json), every K missions
+//! DIR/model.bpk         the final, frozen model (+ model.json)
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use robocluster_shared::settings::Settings;
+use serde::{Deserialize, Serialize};
+
+use crate::eval::progress_bar;
+use crate::fsutil::write_atomic;
+use crate::mission_env::{MissionEnv, RewardWeights};
+use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats};
+
+/// Auctions per mission assumed when sizing the exploration schedule (a Market mission of
+/// set 1 holds about 55).
+pub const AUCTIONS_PER_MISSION: u64 = 50;
+
+/// What a training run does.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainPlan {
+    /// `bdq`, `ma-s` or `ma-t`.
+    pub method: String,
+    /// Mission settings.
+    pub settings: Settings,
+    /// Training missions (the paper's protocol: 40).
+    pub missions: usize,
+    /// Seed of the run.
+    pub seed: u64,
+    /// Checkpoint every this many missions.
+    pub checkpoint_every: usize,
+    /// Reward weights.
+    pub reward: RewardWeights,
+    /// The learner's settings.
+    pub bdq: BdqConfig,
+    /// Version of robocluster that ran it.
+    pub version: String,
+}
+
+impl TrainPlan {
+    /// A BDQ plan with the paper's settings: epsilon decays linearly from 1 to 0.05 over the
+    /// first 80 % of the expected iterations (`missions x AUCTIONS_PER_MISSION`).
+    pub fn bdq(settings: Settings, missions: usize, seed: u64) -> Self {
+        let mut bdq = BdqConfig {
+            seed,
+            ..BdqConfig::default()
+        };
+        bdq.epsilon.decay_steps = (missions as u64 * AUCTIONS_PER_MISSION * 4 / 5).max(1);
+        TrainPlan {
+            method: "bdq".into(),
+            settings,
+            missions,
+            seed,
+            checkpoint_every: 10,
+            reward: RewardWeights::default(),
+            bdq,
+            version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+}
+
+/// One row of `train_log.csv`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct LogRow {
+    /// Mission index.
+    pub mission: u64,
+    /// Auctions (learner iterations) in the mission.
+    pub steps: usize,
+    /// Undiscounted return.
+    pub episode_return: f32,
+    /// Whether the mission succeeded.
+    pub success: bool,
+    /// `success`, `battery_empty` or `timeout`.
+    pub outcome: String,
+    /// Iterations of the mission.
+    pub iterations: u32,
+    /// Epsilon at the mission's end.
+    pub epsilon: f32,
+    /// Mean TD loss over the mission's learning steps (empty before learning starts).
+    pub mean_loss: Option<f32>,
+}
+
+/// Paths of a run's outputs.
+pub fn model_path(dir: &Path) -> PathBuf {
+    dir.join("model.bpk")
+}
+
+fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
+    crate::fsutil::write_atomic_with(path, |f| {
+        let mut w = csv::Writer::from_writer(f);
+        for r in rows {
+            w.serialize(r)?;
+        }
+        w.flush()?;
+        Ok(())
+    })
+}
+
+/// Train BDQ as `plan` says, writing everything into `dir`. Returns the log rows.
+pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
+    plan.settings
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    anyhow::ensure!(plan.missions >= 1, "--missions must be at least 1");
+    anyhow::ensure!(
+        plan.checkpoint_every >= 1,
+        "--checkpoint-every must be at least 1"
+    );
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
+    let mut env = MissionEnv::new(plan.settings, plan.reward)?;
+    let mut learner = Bdq::for_env(plan.bdq.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pb = progress_bar(plan.missions as u64, "train bdq");
+    if !show_progress {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut rows: Vec<LogRow> = Vec::with_capacity(plan.missions);
+    let log_path = dir.join("train_log.csv");
+    let mut result: Result<()> = Ok(());
+    for k in 0..plan.missions {
+        let mut stats: Option<EpisodeStats> = None;
+        learner.train(&mut env, 1, |s| stats = Some(s.clone()));
+        let Some(s) = stats else { continue };
+        let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
+        let row = LogRow {
+            mission: s.episode,
+            steps: s.steps,
+            episode_return: s.episode_return,
+            success: m.success(),
+            outcome: m.outcome.map_or("running", |o| o.name()).into(),
+            iterations: m.iterations,
+            epsilon: s.epsilon,
+            mean_loss: s.mean_loss,
+        };
+        pb.set_message(format!(
+            "{} in {} it, return {:.2}, eps {:.2}",
+            row.outcome, row.iterations, row.episode_return, row.epsilon
+        ));
+        pb.inc(1);
+        log::info!("mission {k}: {row:?}");
+        rows.push(row);
+        result = write_log(&log_path, &rows);
+        if result.is_err() {
+            break;
+        }
+        if (k + 1) % plan.checkpoint_every == 0 {
+            learner
+                .save(&dir.join("checkpoint.bpk"))
+                .map_err(|e| anyhow::anyhow!("checkpoint: {e}"))?;
+        }
+    }
+    result?;
+    learner
+        .save(&model_path(dir))
+        .map_err(|e| anyhow::anyhow!("saving the model: {e}"))?;
+    pb.finish_and_clear();
+    Ok(rows)
+}
