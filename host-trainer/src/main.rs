@@ -197,28 +197,38 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     let summary = eval::summarize(&rows);
-    print!(
-        "{}",
-        eval::format_summary(
-            &format!(
-                "{name}, set {}, {} Wh, seed {}",
-                settings.task_set.number(),
-                settings.battery_wh,
-                args.seed
-            ),
-            &summary
-        )
+    // Results reach the disk before anything is printed (a closed pipe cannot lose them).
+    if let Some(out) = &args.out {
+        eval::write_results(out, &summary, &rows)?;
+    }
+    let mut text = eval::format_summary(
+        &format!(
+            "{name}, set {}, {} Wh, seed {}",
+            settings.task_set.number(),
+            settings.battery_wh,
+            args.seed
+        ),
+        &summary,
     );
-    println!(
-        "  speed             {:.0} missions/s ({:.2} s)",
+    text += &format!(
+        "  speed             {:.0} missions/s ({:.2} s)\n",
         rows.len() as f64 / secs,
         secs
     );
     if let Some(out) = &args.out {
-        eval::write_results(out, &summary, &rows)?;
-        println!("  wrote             {}", out.display());
+        text += &format!("  wrote             {}\n", out.display());
     }
-    Ok(())
+    say(&text)
+}
+
+/// Print to stdout; a closed pipe (`robocluster ... | head`) ends the output quietly.
+fn say(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => Ok(r?),
+    }
 }
 
 /// Load the final model of a training directory.
@@ -243,8 +253,8 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         Learner::Bdq => train::train_bdq(&plan, &args.out, true)?,
     };
     let ok = rows.iter().filter(|r| r.success).count();
-    println!(
-        "trained {:?} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}",
+    say(&format!(
+        "trained {:?} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}\n",
         args.method,
         settings.task_set.number(),
         rows.len(),
@@ -252,8 +262,7 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         ok,
         train::model_path(&args.out).display()
-    );
-    Ok(())
+    ))
 }
 
 fn main() -> Result<()> {
@@ -268,8 +277,7 @@ fn main() -> Result<()> {
                 "config: say --default to print the built-in settings"
             );
             let set = TaskSet::from_number(a.set).map_err(|e| anyhow::anyhow!("{e}"))?;
-            print!("{}", settings_io::to_toml(&Settings::paper(set))?);
-            Ok(())
+            say(&settings_io::to_toml(&Settings::paper(set))?)
         }
         Command::Reproduce => anyhow::bail!("reproduce: not implemented yet (issue 7)"),
     }
