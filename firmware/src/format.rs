@@ -57,6 +57,7 @@ use serde::de::{SeqAccess, Visitor};
 use serde::ser::SerializeSeq;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+use crate::kernel::{blocks_for, LANES};
 use crate::model::{
     MAX_BRANCHES, MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_SUB_ACTIONS,
     MAX_TRUNK_LAYERS, MAX_WEIGHTS, MAX_WIDTH,
@@ -187,7 +188,8 @@ impl Topology {
 
     /// A topology, checked: at most `MAX_TRUNK_LAYERS` trunk layers (zero is allowed: the
     /// heads then read the input), between 1 and `MAX_BRANCHES` branches, every dimension
-    /// non-zero and within its capacity, and the weights within `MAX_WEIGHTS`.
+    /// non-zero and within its capacity, and the weights, rows padded to 16 bytes, within
+    /// `MAX_WEIGHTS`.
     pub fn new(
         inputs: usize,
         trunk: &[usize],
@@ -223,7 +225,7 @@ impl Topology {
         }
         t.branches = sub_actions.len();
         // Within the per-dimension capacities these products cannot overflow.
-        if t.weight_count() > MAX_WEIGHTS || t.channel_count() > MAX_CHANNELS {
+        if t.stored_weight_count() > MAX_WEIGHTS || t.channel_count() > MAX_CHANNELS {
             return Err(FormatError::TooLarge);
         }
         Ok(t)
@@ -279,6 +281,15 @@ impl Topology {
     /// Number of int8 weights of the whole network.
     pub fn weight_count(&self) -> usize {
         self.shapes().map(|s| s.rows * s.cols).sum()
+    }
+
+    /// Bytes the weights take in the model's pool: every row padded to whole 16-byte
+    /// [`Block`](crate::kernel::Block)s (equal to [`weight_count`](Topology::weight_count)
+    /// when every layer's input width is a multiple of 16, as in the reference network).
+    pub fn stored_weight_count(&self) -> usize {
+        self.shapes()
+            .map(|s| s.rows * blocks_for(s.cols) * LANES)
+            .sum()
     }
 
     /// Number of output channels of the whole network (each has a bias, a multiplier, a
@@ -598,7 +609,9 @@ pub(crate) fn decode(bytes: &[u8]) -> Result<PayloadWire<'_>, FormatError> {
 pub(crate) struct LayerPlan {
     pub rows: usize,
     pub cols: usize,
-    /// Offset of the weights in the weight pool.
+    /// Blocks per row, `ceil(cols / 16)`.
+    pub row_blocks: usize,
+    /// Offset of the weights in the weight pool, in blocks.
     pub weights_at: usize,
     /// Offset of the channels in the bias / multiplier / shift pools.
     pub channels_at: usize,
@@ -613,6 +626,7 @@ impl LayerPlan {
     pub const EMPTY: LayerPlan = LayerPlan {
         rows: 0,
         cols: 0,
+        row_blocks: 0,
         weights_at: 0,
         channels_at: 0,
         in_zero_point: 0,
@@ -752,15 +766,17 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
             LayerKind::Hidden => l.output.zero_point,
             LayerKind::Output => 0,
         };
+        let row_blocks = blocks_for(shape.cols);
         *slot = LayerPlan {
             rows: shape.rows,
             cols: shape.cols,
+            row_blocks,
             weights_at,
             channels_at,
             in_zero_point: in_zp,
             out_zero_point: out_zp,
         };
-        weights_at += shape.rows * shape.cols;
+        weights_at += shape.rows * row_blocks;
         channels_at += shape.rows;
         prev_zp = out_zp;
         if i + 1 == trunk_layers {

@@ -18,12 +18,14 @@
 //! | [`MAX_WEIGHTS`] | 524 288 | int8 weights of the whole network (512 KiB) |
 //! | [`MAX_CHANNELS`] | 2 817 | output channels of the whole network (derived) |
 //!
-//! Weights live in one pool of [`MAX_WEIGHTS`] bytes laid out layer after layer (the
-//! per-dimension limits alone would allow 1.2 M weights; the pool bounds the total), the
-//! per-channel bias, multiplier and shift in pools of [`MAX_CHANNELS`]. A [`Model`] is
-//! [`MODEL_BYTES`] (about 537 KiB): keep it in a `static` (`Model::new` is `const`) or a
-//! `Box`, never on the stack. The reference network (inputs 64, trunk 512-256, heads of 128,
-//! branches 9-9-7-7-7-7-6) uses 432 768 of the pool's weights.
+//! Weights live in one pool of [`MAX_WEIGHTS`] bytes, laid out layer after layer with every
+//! row padded to whole 16-byte [`Block`]s ([`crate::kernel`]; the per-dimension limits alone
+//! would allow 1.2 M weights, the pool bounds the total), and the per-channel bias,
+//! multiplier and shift in pools of [`MAX_CHANNELS`]. A [`Model`] is [`MODEL_BYTES`] =
+//! 550 800 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`, so it goes to
+//! `.bss`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
+//! heads of 128, branches 9-9-7-7-7-7-6) uses 432 768 bytes of the weight pool and 1 845
+//! channels; [`Scratch`] is 1 152 bytes and a [`Decision`] 656.
 //!
 //! # The forward pass
 //!
@@ -45,7 +47,7 @@ use core::fmt;
 use robocluster_shared::action::{Action, ActionOutOfRange, DIMS};
 
 use crate::format::{self, FormatError, LayerPlan, Topology};
-use crate::kernel::{self, LayerTensors};
+use crate::kernel::{self, blocks_for, lanes_mut, Block, LayerTensors, LANES};
 use crate::quant::QuantParams;
 
 /// Largest input (state) vector.
@@ -76,6 +78,9 @@ pub const SCRATCH_BYTES: usize = core::mem::size_of::<Scratch>();
 
 // The input is quantized into a trunk activation buffer.
 const _: () = assert!(MAX_INPUTS <= MAX_WIDTH);
+// Buffers and the pool are whole blocks.
+const _: () = assert!(MAX_WIDTH % LANES == 0 && MAX_HIDDEN % LANES == 0);
+const _: () = assert!(MAX_WEIGHTS % LANES == 0);
 // The shared crate's action grid fits the capacities.
 const _: () = assert!(DIMS <= MAX_BRANCHES);
 
@@ -122,22 +127,23 @@ impl From<kernel::ShapeError> for ForwardError {
     }
 }
 
-/// The activation buffers of a forward pass (about 1.2 KiB): two trunk buffers used in turn
-/// and one for a head's hidden layer. Reuse one across calls; it holds no state between them.
+/// The activation buffers of a forward pass ([`SCRATCH_BYTES`] = 1 152 bytes): two trunk
+/// buffers used in turn and one for a head's hidden layer, as 16-byte [`Block`]s. Reuse one
+/// across calls; it holds no state between them.
 #[derive(Clone)]
 pub struct Scratch {
-    a: [i8; MAX_WIDTH],
-    b: [i8; MAX_WIDTH],
-    hidden: [i8; MAX_HIDDEN],
+    a: [Block; MAX_WIDTH / LANES],
+    b: [Block; MAX_WIDTH / LANES],
+    hidden: [Block; MAX_HIDDEN / LANES],
 }
 
 impl Scratch {
     /// Zeroed buffers.
     pub const fn new() -> Self {
         Scratch {
-            a: [0; MAX_WIDTH],
-            b: [0; MAX_WIDTH],
-            hidden: [0; MAX_HIDDEN],
+            a: [Block::ZERO; MAX_WIDTH / LANES],
+            b: [Block::ZERO; MAX_WIDTH / LANES],
+            hidden: [Block::ZERO; MAX_HIDDEN / LANES],
         }
     }
 }
@@ -249,7 +255,8 @@ fn div_round_half_away(sum: i64, n: i64) -> i64 {
 /// [`MODEL_BYTES`] large: create it in place, `static MODEL: ... = Model::new()` (it goes to
 /// `.bss`) or `Box::new(Model::new())`, then [`load_into`](Model::load_into).
 pub struct Model {
-    weights: [i8; MAX_WEIGHTS],
+    /// Rows padded to whole blocks, layer after layer.
+    weights: [Block; MAX_WEIGHTS / LANES],
     bias: [i32; MAX_CHANNELS],
     multiplier: [i32; MAX_CHANNELS],
     shift: [i8; MAX_CHANNELS],
@@ -281,7 +288,7 @@ impl Model {
     /// An empty model (nothing loaded); `const`, so it can initialise a `static`.
     pub const fn new() -> Self {
         Model {
-            weights: [0; MAX_WEIGHTS],
+            weights: [Block::ZERO; MAX_WEIGHTS / LANES],
             bias: [0; MAX_CHANNELS],
             multiplier: [0; MAX_CHANNELS],
             shift: [0; MAX_CHANNELS],
@@ -300,7 +307,8 @@ impl Model {
     ///
     /// The file is fully validated first ([`crate::format`] lists the checks); if it is
     /// rejected, the model is unchanged (a running model survives a bad update). Nothing is
-    /// allocated; the stack holds the decoded table of borrowed tensor slices (about 2 KiB).
+    /// allocated; the stack holds the decoded table of borrowed tensor slices and the layer
+    /// plan (about 18 KiB in all on aarch64, `docs/firmware.md`).
     pub fn load_into(&mut self, bytes: &[u8]) -> Result<(), FormatError> {
         let wire = format::decode(bytes)?;
         let plan = format::validate(&wire)?;
@@ -308,13 +316,19 @@ impl Model {
         // unloaded rather than half-loaded.
         self.loaded = false;
         for (p, l) in plan.layers.iter().zip(wire.layers()) {
-            let n = p.rows * p.cols;
+            let n = p.rows * p.row_blocks;
             let dst = self
                 .weights
                 .get_mut(p.weights_at..p.weights_at + n)
                 .ok_or(FormatError::TooLarge)?;
-            for (d, &s) in dst.iter_mut().zip(l.weights) {
-                *d = i8::from_le_bytes([s]);
+            for (row, src) in dst
+                .chunks_exact_mut(p.row_blocks.max(1))
+                .zip(l.weights.chunks_exact(p.cols.max(1)))
+            {
+                row.fill(Block::ZERO);
+                for (d, &s) in lanes_mut(row).zip(src) {
+                    *d = i8::from_le_bytes([s]);
+                }
             }
             let at = p.channels_at..p.channels_at + p.rows;
             let bias = self.bias.get_mut(at.clone()).ok_or(FormatError::TooLarge)?;
@@ -377,8 +391,11 @@ impl Model {
     /// a hand-written round half away from zero: the same bits on every target.
     pub fn forward(&self, state: &[f32], scratch: &mut Scratch) -> Result<Decision, ForwardError> {
         let n = self.check_input(state.len())?;
-        let buf = scratch.a.get_mut(..n).ok_or(ForwardError::Corrupt)?;
-        for (i, (q, &x)) in buf.iter_mut().zip(state).enumerate() {
+        let buf = scratch
+            .a
+            .get_mut(..blocks_for(n))
+            .ok_or(ForwardError::Corrupt)?;
+        for (i, (q, &x)) in lanes_mut(buf).zip(state).enumerate() {
             if !x.is_finite() {
                 return Err(ForwardError::NonFiniteInput { index: i });
             }
@@ -394,11 +411,13 @@ impl Model {
         scratch: &mut Scratch,
     ) -> Result<Decision, ForwardError> {
         let n = self.check_input(input.len())?;
-        scratch
+        let buf = scratch
             .a
-            .get_mut(..n)
-            .ok_or(ForwardError::Corrupt)?
-            .copy_from_slice(input);
+            .get_mut(..blocks_for(n))
+            .ok_or(ForwardError::Corrupt)?;
+        for (q, &x) in lanes_mut(buf).zip(input) {
+            *q = x;
+        }
         self.run(scratch)
     }
 
@@ -415,7 +434,7 @@ impl Model {
 
     fn tensors(&self, i: usize) -> Result<(LayerTensors<'_>, &LayerPlan), ForwardError> {
         let p = self.layers.get(i).ok_or(ForwardError::Corrupt)?;
-        let w = p.weights_at..p.weights_at + p.rows * p.cols;
+        let w = p.weights_at..p.weights_at + p.rows * p.row_blocks;
         let c = p.channels_at..p.channels_at + p.rows;
         let t = LayerTensors {
             weights: self.weights.get(w).ok_or(ForwardError::Corrupt)?,
@@ -425,7 +444,7 @@ impl Model {
                 .get(c.clone())
                 .ok_or(ForwardError::Corrupt)?,
             shift: self.shift.get(c).ok_or(ForwardError::Corrupt)?,
-            cols: p.cols,
+            row_blocks: p.row_blocks,
         };
         Ok((t, p))
     }
@@ -433,19 +452,21 @@ impl Model {
     /// The network on the quantized input in `scratch.a`.
     fn run(&self, scratch: &mut Scratch) -> Result<Decision, ForwardError> {
         let Scratch { a, b, hidden } = scratch;
-        let mut cur: &mut [i8; MAX_WIDTH] = a;
-        let mut next: &mut [i8; MAX_WIDTH] = b;
+        let mut cur: &mut [Block; MAX_WIDTH / LANES] = a;
+        let mut next: &mut [Block; MAX_WIDTH / LANES] = b;
         let mut width = self.topology.inputs();
         let trunk = self.topology.trunk().len();
         for i in 0..trunk {
             let (t, p) = self.tensors(i)?;
-            let input = cur.get(..width).ok_or(ForwardError::Corrupt)?;
-            let out = next.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+            let input = cur.get(..blocks_for(width)).ok_or(ForwardError::Corrupt)?;
+            let out = next
+                .get_mut(..blocks_for(p.rows))
+                .ok_or(ForwardError::Corrupt)?;
             kernel::fully_connected_relu_i8(&t, input, p.out_zero_point, out)?;
             core::mem::swap(&mut cur, &mut next);
             width = p.rows;
         }
-        let features = cur.get(..width).ok_or(ForwardError::Corrupt)?;
+        let features = cur.get(..blocks_for(width)).ok_or(ForwardError::Corrupt)?;
 
         let mut d = Decision::EMPTY;
         d.q_scale = self.q_scale;
@@ -453,7 +474,9 @@ impl Model {
 
         // Value stream.
         let (t, p) = self.tensors(trunk)?;
-        let h = hidden.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+        let h = hidden
+            .get_mut(..blocks_for(p.rows))
+            .ok_or(ForwardError::Corrupt)?;
         kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
         let (t, _) = self.tensors(trunk + 1)?;
         let mut v = [0i32; 1];
@@ -470,7 +493,9 @@ impl Model {
                 .enumerate()
         {
             let (t, p) = self.tensors(trunk + 2 + 2 * k)?;
-            let h = hidden.get_mut(..p.rows).ok_or(ForwardError::Corrupt)?;
+            let h = hidden
+                .get_mut(..blocks_for(p.rows))
+                .ok_or(ForwardError::Corrupt)?;
             kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
             let (t, _) = self.tensors(trunk + 3 + 2 * k)?;
             let adv = q.get_mut(..n).ok_or(ForwardError::Corrupt)?;

@@ -93,6 +93,9 @@ fn reference_network_fits_and_is_target_independent() {
     // grid; 64 inputs.
     let net = random_int8_net(0x5eed_0002, 64, &[512, 256], 128, 128, &SUB_ACTIONS);
     let file = net.encode();
+    // 432 768 weights + 1 845 x (4 + 4 + 1) channel bytes + 259 bytes of header, topology,
+    // quantization parameters, length prefixes and CRC.
+    assert_eq!(file.len(), 449_632);
     let t = format::check(&file).unwrap();
     assert_eq!(t.weight_count(), 432_768);
     assert!(t.weight_count() <= MAX_WEIGHTS);

@@ -59,8 +59,10 @@ fn int8_decisions_agree_with_the_float_network() {
     let joint = all_agree as f64 / eval.len() as f64;
     let rel_regret = regret / spread;
     println!(
-        "per-branch agreement {:.4}, all branches {:.4}, regret/spread {:.5}, max |dQ| {:.4}, \
+        "per-branch agreement {}/{} = {:.4}, all branches {:.4}, regret/spread {:.5}, max |dQ| {:.4}, \
          mean spread {:.4}",
+        agree,
+        total,
         per_branch,
         joint,
         rel_regret,

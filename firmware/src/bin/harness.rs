@@ -1,2 +1,293 @@
-//! The qemu-user harness (std): filled in by the firmware work.
-fn main() {}
+//! `robocluster-harness`: runs the firmware's int8 network on a file of states and prints
+//! every decision and Q-value, so that the same inputs can be compared bit for bit between
+//! x86-64 and aarch64 (under qemu-user, or on the board). This binary uses `std`; the library
+//! it drives does not.
+//!
+//! ```text
+//! robocluster-harness WEIGHTS STATES          run the network of WEIGHTS on every state
+//! robocluster-harness --demo WEIGHTS STATES   write a seeded reference-size network and
+//!                                             16 states to those two paths, then exit
+//! ```
+//!
+//! `cargo run -p robocluster-firmware --features harness --target aarch64-unknown-linux-gnu
+//! -- WEIGHTS STATES` runs it under qemu.
+//!
+//! # States
+//!
+//! * text (any other name): one state per line, `inputs` decimal numbers separated by
+//!   spaces, tabs or commas; blank lines and lines starting with `#` are skipped. Decimal
+//!   text is parsed to the nearest `f32`, the same on every target.
+//! * binary (a name ending in `.f32`): little-endian `f32`, `inputs` values per state, back
+//!   to back, no header.
+//!
+//! # Output
+//!
+//! A `#` line with the topology, then one line per state:
+//!
+//! ```text
+//! <index> action <d0> .. <dN> | v <V> | q <Q_0(0)> .. ; <Q_1(0)> .. | vf <V real> | qf <reals> ; ..
+//! ```
+//!
+//! (integer Q-values on the file's Q scale, then the dequantized values printed with Rust's
+//! shortest round-trip formatting), and a final line `digest <FNV-1a 64 of every integer and
+//! decision>`. Two runs agree iff their outputs are byte-identical.
+
+use std::fmt::Write as _;
+use std::process::ExitCode;
+
+use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::{Decision, Model, Scratch};
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.as_slice() {
+        [flag, w, s] if flag == "--demo" => demo(w, s),
+        [w, s] => run(w, s),
+        _ => Err("usage: robocluster-harness [--demo] WEIGHTS STATES".to_string()),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("robocluster-harness: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn read_states(path: &str, inputs: usize) -> Result<Vec<Vec<f32>>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
+    if path.ends_with(".f32") {
+        let row = inputs * 4;
+        if row == 0 || bytes.len() % row != 0 {
+            return Err(format!(
+                "{path}: {} bytes is not a multiple of {row}",
+                bytes.len()
+            ));
+        }
+        return Ok(bytes
+            .chunks_exact(row)
+            .map(|r| {
+                r.chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect()
+            })
+            .collect());
+    }
+    let text = String::from_utf8(bytes).map_err(|_| format!("{path}: not UTF-8 text"))?;
+    let mut states = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let state = line
+            .split(|c: char| c == ',' || c.is_whitespace())
+            .filter(|t| !t.is_empty())
+            .map(|t| {
+                t.parse::<f32>()
+                    .map_err(|_| format!("{path}:{}: bad number {t:?}", n + 1))
+            })
+            .collect::<Result<Vec<f32>, String>>()?;
+        if state.len() != inputs {
+            return Err(format!(
+                "{path}:{}: {} values, the network has {inputs} inputs",
+                n + 1,
+                state.len()
+            ));
+        }
+        states.push(state);
+    }
+    Ok(states)
+}
+
+struct Fnv(u64);
+
+impl Fnv {
+    fn eat(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0 ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+}
+
+fn line(i: usize, d: &Decision, digest: &mut Fnv) -> String {
+    let mut s = format!("{i} action");
+    for &a in d.indices() {
+        let _ = write!(s, " {a}");
+        digest.eat(&(a as u32).to_le_bytes());
+    }
+    let _ = write!(s, " | v {} | q", d.value());
+    digest.eat(&d.value().to_le_bytes());
+    for b in 0..d.branches() {
+        if b > 0 {
+            s.push_str(" ;");
+        }
+        for &q in d.q_values(b).unwrap_or(&[]) {
+            let _ = write!(s, " {q}");
+            digest.eat(&q.to_le_bytes());
+        }
+    }
+    let _ = write!(s, " | vf {:?} | qf", d.value_f32());
+    for b in 0..d.branches() {
+        if b > 0 {
+            s.push_str(" ;");
+        }
+        for q in d.q_values_f32(b) {
+            let _ = write!(s, " {q:?}");
+        }
+    }
+    s
+}
+
+fn run(weights: &str, states: &str) -> Result<(), String> {
+    let bytes = std::fs::read(weights).map_err(|e| format!("{weights}: {e}"))?;
+    let mut model = Box::new(Model::new());
+    model
+        .load_into(&bytes)
+        .map_err(|e| format!("{weights}: {e}"))?;
+    let t = *model.topology();
+    let states = read_states(states, t.inputs())?;
+    println!(
+        "# inputs {} trunk {:?} value_hidden {} branch_hidden {} sub_actions {:?} q_scale {:?}",
+        t.inputs(),
+        t.trunk(),
+        t.value_hidden(),
+        t.branch_hidden(),
+        t.sub_actions(),
+        model.q_scale()
+    );
+    let mut scratch = Scratch::new();
+    let mut digest = Fnv(0xcbf2_9ce4_8422_2325);
+    for (i, x) in states.iter().enumerate() {
+        let d = model
+            .forward(x, &mut scratch)
+            .map_err(|e| format!("state {i}: {e}"))?;
+        println!("{}", line(i, &d, &mut digest));
+    }
+    println!("digest {:#018x}", digest.0);
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// --demo: a seeded network of the reference size and a few states
+// ---------------------------------------------------------------------------------------------
+
+struct Lcg(u64);
+
+impl Lcg {
+    fn next(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 32) as u32
+    }
+    fn int(&mut self, lo: i64, hi: i64) -> i64 {
+        lo + (u64::from(self.next()) % (hi - lo + 1) as u64) as i64
+    }
+}
+
+struct OwnedLayer {
+    weights: Vec<i8>,
+    bias: Vec<i32>,
+    multiplier: Vec<i32>,
+    shift: Vec<i8>,
+    output: QuantParams,
+}
+
+impl OwnedLayer {
+    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Result<Self, String> {
+        let real = 48.0 / ((cols as f64).sqrt() * 5476.0);
+        let (m, s) = quant::quantize_multiplier(real).map_err(|e| format!("{e:?}"))?;
+        Ok(OwnedLayer {
+            weights: (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect(),
+            bias: (0..rows).map(|_| g.int(-1500, 1500) as i32).collect(),
+            multiplier: vec![m; rows],
+            shift: vec![s as i8; rows],
+            output,
+        })
+    }
+    fn view(&self) -> LayerRef<'_> {
+        LayerRef {
+            weights: &self.weights,
+            bias: &self.bias,
+            multiplier: &self.multiplier,
+            shift: &self.shift,
+            output: self.output,
+        }
+    }
+}
+
+fn demo(weights: &str, states: &str) -> Result<(), String> {
+    let (inputs, trunk, hidden) = (64usize, [512usize, 256], 128usize);
+    let subs = robocluster_shared::action::SUB_ACTIONS;
+    let mut g = Lcg(2022);
+    let relu = QuantParams {
+        scale: 0.02,
+        zero_point: -128,
+    };
+    let q = QuantParams {
+        scale: 1.0 / 512.0,
+        zero_point: 0,
+    };
+    let mut cols = inputs;
+    let mut layers = Vec::new();
+    for &w in &trunk {
+        layers.push(OwnedLayer::random(&mut g, w, cols, relu)?);
+        cols = w;
+    }
+    let value = [
+        OwnedLayer::random(&mut g, hidden, cols, relu)?,
+        OwnedLayer::random(&mut g, 1, hidden, q)?,
+    ];
+    let mut heads = Vec::new();
+    for &n in &subs {
+        heads.push([
+            OwnedLayer::random(&mut g, hidden, cols, relu)?,
+            OwnedLayer::random(&mut g, n, hidden, q)?,
+        ]);
+    }
+    let trunk_refs: Vec<LayerRef<'_>> = layers.iter().map(OwnedLayer::view).collect();
+    let head_refs: Vec<HeadRef<'_>> = heads
+        .iter()
+        .map(|[h, o]| HeadRef {
+            hidden: h.view(),
+            out: o.view(),
+        })
+        .collect();
+    let net = NetworkRef {
+        topology: TopologyRef {
+            inputs,
+            trunk: &trunk,
+            value_hidden: hidden,
+            branch_hidden: hidden,
+            sub_actions: &subs,
+        },
+        input: QuantParams {
+            scale: 1.0 / 64.0,
+            zero_point: 0,
+        },
+        trunk: &trunk_refs,
+        value: HeadRef {
+            hidden: value[0].view(),
+            out: value[1].view(),
+        },
+        branches: &head_refs,
+    };
+    let mut out = vec![0u8; format::encoded_len(&net).map_err(|e| e.to_string())?];
+    let n = format::encode(&net, &mut out).map_err(|e| e.to_string())?;
+    format::check(&out[..n]).map_err(|e| e.to_string())?;
+    std::fs::write(weights, &out[..n]).map_err(|e| format!("{weights}: {e}"))?;
+    let mut text = String::from("# 16 demo states of 64 inputs\n");
+    for _ in 0..16 {
+        let row: Vec<String> = (0..inputs)
+            .map(|_| format!("{:?}", (g.int(-200_000, 200_000) as f32) * 1e-5))
+            .collect();
+        text.push_str(&row.join(" "));
+        text.push('\n');
+    }
+    std::fs::write(states, text).map_err(|e| format!("{states}: {e}"))?;
+    eprintln!("wrote {weights} ({n} bytes) and {states}");
+    Ok(())
+}
