@@ -622,6 +622,17 @@ pub(crate) struct LayerPlan {
 }
 
 impl LayerPlan {
+    /// The layer's blocks in the weight pool (checked arithmetic: `None` on overflow).
+    pub fn weight_range(&self) -> Option<core::ops::Range<usize>> {
+        let n = self.rows.checked_mul(self.row_blocks)?;
+        Some(self.weights_at..self.weights_at.checked_add(n)?)
+    }
+
+    /// The layer's entries in the channel pools (`None` on overflow).
+    pub fn channel_range(&self) -> Option<core::ops::Range<usize>> {
+        Some(self.channels_at..self.channels_at.checked_add(self.rows)?)
+    }
+
     /// An empty slot.
     pub const EMPTY: LayerPlan = LayerPlan {
         rows: 0,

@@ -5,7 +5,7 @@
 //!
 //! The largest network the firmware accepts is fixed at compile time, smoltcp style. A file
 //! whose topology exceeds any of these is rejected with
-//! [`FormatError::TooLarge`](crate::format::FormatError::TooLarge):
+//! [`FormatError::TooLarge`]:
 //!
 //! | constant | value | bounds |
 //! |---|---|---|
@@ -316,10 +316,9 @@ impl Model {
         // unloaded rather than half-loaded.
         self.loaded = false;
         for (p, l) in plan.layers.iter().zip(wire.layers()) {
-            let n = p.rows * p.row_blocks;
-            let dst = self
-                .weights
-                .get_mut(p.weights_at..p.weights_at + n)
+            let dst = p
+                .weight_range()
+                .and_then(|r| self.weights.get_mut(r))
                 .ok_or(FormatError::TooLarge)?;
             for (row, src) in dst
                 .chunks_exact_mut(p.row_blocks.max(1))
@@ -330,7 +329,7 @@ impl Model {
                     *d = i8::from_le_bytes([s]);
                 }
             }
-            let at = p.channels_at..p.channels_at + p.rows;
+            let at = p.channel_range().ok_or(FormatError::TooLarge)?;
             let bias = self.bias.get_mut(at.clone()).ok_or(FormatError::TooLarge)?;
             let mult = self
                 .multiplier
@@ -434,8 +433,8 @@ impl Model {
 
     fn tensors(&self, i: usize) -> Result<(LayerTensors<'_>, &LayerPlan), ForwardError> {
         let p = self.layers.get(i).ok_or(ForwardError::Corrupt)?;
-        let w = p.weights_at..p.weights_at + p.rows * p.row_blocks;
-        let c = p.channels_at..p.channels_at + p.rows;
+        let w = p.weight_range().ok_or(ForwardError::Corrupt)?;
+        let c = p.channel_range().ok_or(ForwardError::Corrupt)?;
         let t = LayerTensors {
             weights: self.weights.get(w).ok_or(ForwardError::Corrupt)?,
             bias: self.bias.get(c.clone()).ok_or(ForwardError::Corrupt)?,
@@ -481,7 +480,8 @@ impl Model {
         let (t, _) = self.tensors(trunk + 1)?;
         let mut v = [0i32; 1];
         kernel::fully_connected_i32(&t, h, &mut v)?;
-        d.value = v[0];
+        let [v] = v;
+        d.value = v;
         let value = i64::from(d.value);
 
         // Advantage branches and eq. 13.
