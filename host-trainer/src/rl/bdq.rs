@@ -38,6 +38,16 @@
 //! exploration schedule, the network sizes (the BDQ reference's 512-256 trunk and 128-unit
 //! heads) and Adam's epsilon (1e-8, TensorFlow's default, as the reference used) are ours.
 //!
+//! # Action masks
+//!
+//! A learner may carry an optional mask of allowed sub-actions per branch
+//! ([`Bdq::set_action_mask`]; the multi-agent learners of [`super::multi`] use it to
+//! disqualify joint sub-actions). A masked sub-action is never taken: exploration draws
+//! uniformly among the allowed sub-actions, the greedy choice is the argmax over them
+//! ([`greedy_from_q_masked`]), and the online argmax of eq. 14 is taken over them too
+//! ([`mask_q`]), so the target never bootstraps from a masked sub-action. Without a mask
+//! (the default) nothing changes, random streams included.
+//!
 //! # Determinism
 //!
 //! Everything follows from [`BdqConfig::seed`]: the network's parameters (drawn by
@@ -56,7 +66,7 @@
 use std::path::Path;
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use burn::{grad_clipping::GradientClippingConfig, module::Module};
 use robocluster_shared::rng::{derive_seed, Rng};
 use serde::{Deserialize, Serialize};
@@ -239,6 +249,47 @@ pub fn mean_td_target(
     reward + not_done * sum.mul_scalar(gamma / n)
 }
 
+/// `q` (`[B, n]`) with every sub-action not `allowed` (`allowed.len() == n`) set to minus
+/// infinity, so that an argmax over the result only picks allowed sub-actions. Applied to the
+/// online network's `Q_d(s', ·)` before eq. 14 when the learner has an action mask.
+pub fn mask_q(q: Tensor<2>, allowed: &[bool]) -> Tensor<2> {
+    let [b, n] = q.dims();
+    assert_eq!(allowed.len(), n, "one flag per sub-action");
+    let masked: Vec<bool> = allowed.iter().map(|&a| !a).collect();
+    let mask = Tensor::<2, Bool>::from_data(TensorData::new(masked, [1, n]), &q.device());
+    q.mask_fill(mask.expand([b, n]), f32::NEG_INFINITY)
+}
+
+/// Per-branch argmax of a flat row of Q-values (`[sum_d n_d]`, branches in order) over the
+/// allowed sub-actions only (`mask[d][a]`; every sub-action with `mask == None`), lowest
+/// index on ties. A branch whose mask allows nothing gets sub-action 0 (masks set through
+/// [`Bdq::set_action_mask`] always allow one).
+pub fn greedy_from_q_masked(
+    q: &[f32],
+    sub_actions: &[usize],
+    mask: Option<&[Vec<bool>]>,
+    out: &mut [usize],
+) {
+    let Some(mask) = mask else {
+        net::greedy_from_q(q, sub_actions, out);
+        return;
+    };
+    assert_eq!(out.len(), sub_actions.len(), "one output per branch");
+    assert_eq!(mask.len(), sub_actions.len(), "one mask per branch");
+    let mut offset = 0;
+    for (d, &n) in sub_actions.iter().enumerate() {
+        let row = &q[offset..offset + n];
+        let mut best: Option<usize> = None;
+        for (a, &v) in row.iter().enumerate() {
+            if mask[d][a] && best.is_none_or(|b| v > row[b]) {
+                best = Some(a);
+            }
+        }
+        out[d] = best.unwrap_or(0);
+        offset += n;
+    }
+}
+
 /// The BDQ loss: `(1/N) sum_d mean_b l(Q_d(s_b, a_{b,d}) - y_b)` with `l` the squared error or
 /// Huber.
 ///
@@ -281,6 +332,9 @@ struct BdqMeta {
     steps: u64,
     episodes: u64,
     updates: u64,
+    /// The action mask, if any (absent from checkpoints of unmasked learners).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    mask: Option<Vec<Vec<bool>>>,
 }
 
 const META_FORMAT: &str = "robocluster-bdq/1";
@@ -306,6 +360,9 @@ pub struct Bdq {
     replay_rng: Rng,
     explore: Vec<bool>,
     greedy: Vec<usize>,
+    /// Allowed sub-actions per branch (`None`: all), and their indices per branch.
+    mask: Option<Vec<Vec<bool>>>,
+    allowed: Vec<Vec<usize>>,
     steps: u64,
     episodes: u64,
     updates: u64,
@@ -356,6 +413,8 @@ impl Bdq {
             replay_rng: Rng::new(derive_seed(config.seed, 2)),
             explore: vec![false; dims],
             greedy: vec![0; dims],
+            mask: None,
+            allowed: Vec::new(),
             optim: adam.init(),
             online,
             acting: None,
@@ -410,6 +469,42 @@ impl Bdq {
         self.config.epsilon.at(self.steps)
     }
 
+    /// Restrict every choice to allowed sub-actions (see "Action masks" in the module
+    /// documentation): `mask[d][a]` says whether sub-action `a` of branch `d` may be taken;
+    /// `None` allows everything. Fails if the shape is not the network's or if a branch
+    /// allows nothing.
+    pub fn set_action_mask(&mut self, mask: Option<Vec<Vec<bool>>>) -> Result<(), NetError> {
+        let Some(mask) = mask else {
+            self.mask = None;
+            self.allowed.clear();
+            return Ok(());
+        };
+        let n = &self.net_config.sub_actions;
+        if mask.len() != n.len() || mask.iter().zip(n).any(|(m, &n)| m.len() != n) {
+            return Err(NetError::Invalid(format!(
+                "action mask shape {:?}, sub-actions {n:?}",
+                mask.iter().map(Vec::len).collect::<Vec<_>>()
+            )));
+        }
+        if let Some(d) = mask.iter().position(|m| !m.contains(&true)) {
+            return Err(NetError::Invalid(format!(
+                "action mask allows no sub-action in branch {d}"
+            )));
+        }
+        self.allowed = mask
+            .iter()
+            .map(|m| (0..m.len()).filter(|&a| m[a]).collect())
+            .collect();
+        self.mask = Some(mask);
+        Ok(())
+    }
+
+    /// The action mask, if any: `mask[d][a]` is whether sub-action `a` of branch `d` is
+    /// allowed.
+    pub fn action_mask(&self) -> Option<&[Vec<bool>]> {
+        self.mask.as_deref()
+    }
+
     /// The online network, on the autodiff device.
     pub fn online(&self) -> &BranchingQNet {
         &self.online
@@ -426,9 +521,20 @@ impl Bdq {
         self.acting.get_or_insert_with(|| self.online.valid())
     }
 
-    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)`.
+    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)` (over the allowed
+    /// sub-actions if there is a mask).
     pub fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        self.policy().greedy(state, action);
+        if self.mask.is_none() {
+            self.policy().greedy(state, action);
+            return;
+        }
+        let q = self.policy().q_values(state, 1);
+        greedy_from_q_masked(
+            &q,
+            &self.net_config.sub_actions,
+            self.mask.as_deref(),
+            action,
+        );
     }
 
     /// Epsilon-greedy action for `state` at the current epsilon, each branch exploring
@@ -447,15 +553,18 @@ impl Bdq {
         }
         if any_greedy {
             let mut greedy = std::mem::take(&mut self.greedy);
-            self.policy().greedy(state, &mut greedy);
+            self.act_greedy(state, &mut greedy);
             self.greedy = greedy;
         }
         let sub_actions = &self.net_config.sub_actions;
         for d in 0..action.len() {
-            action[d] = if self.explore[d] {
-                self.explore_rng.below(sub_actions[d] as u64) as usize
-            } else {
+            action[d] = if !self.explore[d] {
                 self.greedy[d]
+            } else if self.mask.is_some() {
+                let allowed = &self.allowed[d];
+                allowed[self.explore_rng.below(allowed.len() as u64) as usize]
+            } else {
+                self.explore_rng.below(sub_actions[d] as u64) as usize
             };
         }
     }
@@ -498,9 +607,17 @@ impl Bdq {
             Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
         };
 
-        // 3.2 eq. 14: online argmax, target evaluation, mean over branches (no gradient).
+        // 3.2 eq. 14: online argmax (over allowed sub-actions), target evaluation, mean over
+        // branches (no gradient).
         let next = host(&self.batch.next_states, [b, sl], &plain);
-        let online_next = self.policy().forward(next.clone());
+        let mut online_next = self.policy().forward(next.clone());
+        if let Some(mask) = &self.mask {
+            online_next = online_next
+                .into_iter()
+                .zip(mask)
+                .map(|(q, m)| mask_q(q, m))
+                .collect();
+        }
         let target_next = self.target.forward(next);
         let reward = host(&self.batch.rewards, [b, 1], &plain);
         let not_done = host(&self.batch.not_done, [b, 1], &plain);
@@ -607,6 +724,7 @@ impl Bdq {
             steps: self.steps,
             episodes: self.episodes,
             updates: self.updates,
+            mask: self.mask.clone(),
         };
         net::write_atomic(
             &path.with_extension("json"),
@@ -643,6 +761,7 @@ impl Bdq {
         bdq.steps = meta.steps;
         bdq.episodes = meta.episodes;
         bdq.updates = meta.updates;
+        bdq.set_action_mask(meta.mask)?;
         Ok(bdq)
     }
 }

@@ -1,0 +1,1496 @@
+//! The multi-agent learners of the paper (IV-B-2, Figs. 7 and 8): MA-S and MA-T.
+//!
+//! # The learner
+//!
+//! The action dimensions of the environment are partitioned into *groups* ([`Grouping`]).
+//! Each group is one independent sub-agent, a dueling double DQN (3DQN, eq. 7): a [`Bdq`]
+//! whose network has a *single* branch enumerating the joint sub-actions of the group's
+//! dimensions. With one branch eq. 13 is the dueling aggregation of eq. 7 and eq. 14 is the
+//! double-DQN target of eq. 6, so a sub-agent is trained exactly like BDQ: same replay memory,
+//! Adam, gradient clipping, target copy every 40 iterations and epsilon schedule, with Table
+//! VII's multi-agent settings (learning rate 1e-3, gamma 0.90, memory 256, batch 32). The
+//! trunk's gradient is scaled by `1/(N+1) = 1/2`, the BDQ rule with `N = 1` (Wang et al.'s
+//! dueling network used `1/sqrt(2)`; we keep BDQ's rule so that the only difference between
+//! the learners is the architecture).
+//!
+//! * **Joint sub-actions.** A group with dimensions `[d_1, ..., d_k]` (in that order) has
+//!   `n_{d_1} * ... * n_{d_k}` joint sub-actions, numbered in mixed radix, the first dimension
+//!   slowest: `j = ((a_{d_1} * n_{d_2} + a_{d_2}) * n_{d_3} + ...) + a_{d_k}`
+//!   ([`Grouping::encode`], [`Grouping::decode`]).
+//! * **Masks.** A group may disqualify joint sub-actions ([`Group::allowed`]); the sub-agent
+//!   then never takes one (exploration is uniform over the allowed ones, the greedy choice is
+//!   the argmax over them) and never bootstraps from one (the online argmax of eq. 14 is taken
+//!   over them): see "Action masks" in [`super::bdq`].
+//! * **Acting.** Every sub-agent sees the full state and picks its joint sub-action
+//!   epsilon-greedily (each sub-agent explores independently with probability epsilon, the
+//!   per-branch rule of BDQ with one branch); the joint sub-actions are decoded into the
+//!   environment's action.
+//! * **Learning.** Independent learners with a team reward: every sub-agent stores the
+//!   transition `(s, j_g, r, s', done)` with its own joint index `j_g`, the environment's
+//!   reward `r` and done flag, in *its own* replay memory (the same transitions in every
+//!   memory, each sampled by the sub-agent's own generator), and has its own online and
+//!   target networks and optimizer. Nothing is shared but the state, the reward and the
+//!   clock (all sub-agents observe every iteration, so their epsilon and target-copy
+//!   schedules stay in step).
+//!
+//! # MA-S and MA-T
+//!
+//! * **MA-S** ([`MultiKind::MaS`], Fig. 7): seven groups of one dimension each, no mask.
+//!   Sub-agents `[9, 9, 7, 7, 7, 7, 6]`.
+//! * **MA-T** ([`MultiKind::MaT`], Fig. 8): three groups, in the paper's order,
+//!
+//!   | group | dims | joint sub-actions | allowed |
+//!   |---|---|---|---|
+//!   | `mission` | 2, 3, 4 (exploration, search, rescue) | 7 * 7 * 7 = 343 | 159 |
+//!   | `regular` | 5, 6 (path planning, merging) | 7 * 6 = 42 | 42 |
+//!   | `energy` | 0, 1 (moving, static thresholds) | 9 * 9 = 81 | 45 |
+//!
+//!   [`MultiKind::MaTUnmasked`] is the same grouping without masks (for environments other
+//!   than the mission, e.g. the synthetic bandits, or as an ablation).
+//!
+//! ## The mission mask ("irrelevant sub-combinations", IV-B-2-b)
+//!
+//! The paper disqualifies combinations such as "simultaneously trying to maximize the
+//! exploration, search and rescue tasks [...] since the MRS does not have sufficient
+//! resources", without giving the rule. Ours ([`mission_allowed`]) bounds what one auction
+//! may keep by what the whole fleet could staff:
+//!
+//! * **Budget** ([`mission_budget`]): a task runs `task_iterations` (4) iterations and
+//!   auctions come every `auction_every` (2), so the tasks of `ceil(4 / 2) = 2` auctions run
+//!   side by side and one auction's new tasks can count on `usvs / 2 = 10` USVs' worth of
+//!   computing resources. A fully staffed task needs a server job (0.1) and `max_workers`
+//!   (5) worker jobs of the mean Table VIII needs (0.3 CPU and 0.3 RAM in every set), 1.6
+//!   USVs' worth of the binding resource. The budget is `floor(10 / 1.6) = 6` fully staffed
+//!   tasks per auction, for the paper's settings and each of the three task sets; that is
+//!   the whole fleet, before any regular task takes a share.
+//! * **Rule**: a mission triple `(e, s, r)` of levels (level `k < 6` keeps at most `k` tasks,
+//!   level 6 keeps all) is allowed iff *at most one* of the three types is at "keep all" and
+//!   the finite counts sum to *at most the budget*. "Keep all" is unbounded: leaving one type
+//!   unfiltered is how the auctioneer promotes the type the mission needs now (the dependency
+//!   chain of Table III makes one type dominate the offer at a time: exploration first, then
+//!   search, then rescue), but leaving two or three unfiltered at once is the paper's example
+//!   of maximizing them simultaneously, and keeping more finite tasks than the fleet can
+//!   staff only leads to cancellations (IV-A).
+//! * **Count**: no type at "keep all" and `e + s + r <= 6` with each `<= 5`: 81 triples;
+//!   exactly one at "keep all" and the other two summing to at most 6: `3 * 26 = 78`;
+//!   159 of 343 allowed, 184 disqualified. Every single-type promotion `(6, 0, 0)`,
+//!   `(0, 6, 0)`, `(0, 0, 6)` and "keep nothing" `(0, 0, 0)` are allowed.
+//!
+//! ## The energy mask
+//!
+//! [`energy_allowed`]: the static listing's threshold may not exceed the moving listing's
+//! (`level(dim 1) <= level(dim 0)`). The moving listing (exploration, rescue) holds the jobs
+//! whose server follows a specific path, whose engine draws 20 W to 61 W against at most
+//! 12.5 W of computing (eqs. 11-12): every job of the moving listing costs at least as much
+//! energy as one of the static listing. A threshold is the least battery a USV needs to take
+//! a job of the listing; demanding more battery for the cheaper listing than for the dearer
+//! one keeps weak USVs out of cheap jobs while letting them take expensive ones, the opposite
+//! of energy balancing. 45 of 81 pairs allowed (the diagonal and below), including `(0, 0)`,
+//! the Market's "no threshold".
+//!
+//! ## The regular group
+//!
+//! Unmasked (42 of 42): path planning and merging lower two independent needs (eqs. 8-10),
+//! both are cheap static jobs, and the budget argument does not bind on two types whose
+//! numbers follow `Np` and `Nm`.
+//!
+//! ## Market's action
+//!
+//! `Action::KEEP_ALL` (no threshold, keep every task) is *not* an MA-T action: its mission
+//! triple `(6, 6, 6)` is precisely the paper's example of a disqualified combination. Its
+//! energy pair `(0, 0)` and regular pair `(6, 5)` are allowed, and the closest mission triples
+//! promote one type and keep up to six tasks of the other two, e.g. `(6, 3, 3)` or `(6, 5, 1)`.
+//! The Market baseline itself is a separate method; MA-S and BDQ can express `KEEP_ALL`.
+//!
+//! # Checkpoints
+//!
+//! [`MultiAgent::save`] writes, into a directory, one [`Bdq`] checkpoint per sub-agent
+//! (`agent<g>_<name>.bpk` with its `.json`, masks included) and then `multi.json` (format,
+//! settings, grouping with masks, file names, counters), each file atomically; `multi.json`
+//! comes last, so a directory with a `multi.json` names complete checkpoints.
+//! [`MultiAgent::load`] restores the learner (replay memories empty, Adam afresh, as
+//! [`Bdq::load`]); [`MultiPolicy::load`] reads the same directory as a frozen greedy policy
+//! for evaluation.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use robocluster_shared::action::SUB_ACTIONS;
+use robocluster_shared::rng::derive_seed;
+use robocluster_shared::settings::{Settings, TaskSet};
+use serde::{Deserialize, Deserializer, Serialize};
+
+use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats};
+use super::env::Env;
+use super::net::{self, BranchingQNet, NetError};
+
+/// Table VII's discount factor for the multi-agent learners.
+pub const MULTI_GAMMA: f32 = 0.90;
+
+/// Names of the seven dimensions of the mission's action, in dimension order (used for the
+/// MA-S groups of a 7-dimension environment).
+pub const DIM_NAMES: [&str; 7] = [
+    "moving_threshold",
+    "static_threshold",
+    "exploration",
+    "search",
+    "rescue",
+    "path_planning",
+    "merging",
+];
+
+/// MA-T's groups (Fig. 8), in order: mission tasks, regular tasks, energy.
+pub const MA_T_GROUPS: [(&str, &[usize]); 3] = [
+    ("mission", &[2, 3, 4]),
+    ("regular", &[5, 6]),
+    ("energy", &[0, 1]),
+];
+
+/// The mission budget of the paper's settings: 6 fully staffed tasks per auction (see the
+/// module documentation and [`mission_budget`]).
+pub const PAPER_MISSION_BUDGET: usize = 6;
+
+/// How many fully staffed tasks one auction can count on, the whole fleet considered (module
+/// documentation, "The mission mask"): `floor((usvs / ceil(task_iterations / auction_every))
+/// / (server + max_workers * mean worker job))`, where a job's size is its larger share (CPU
+/// or RAM) and the worker job is the mean of Table VIII over the five types. 6 for the paper's
+/// settings with each task set.
+pub fn mission_budget(settings: &Settings) -> usize {
+    let every = settings.auction_every.max(1);
+    let concurrent = settings.task_iterations.div_ceil(every).max(1);
+    let per_auction = settings.usvs as f64 / concurrent as f64;
+    let mean = settings.task_set.mean_worker_needs();
+    let per_task = settings.server_cpu.max(settings.server_mem)
+        + settings.max_workers as f64 * mean.cpu.max(mean.mem);
+    if per_task <= 0.0 {
+        return usize::MAX;
+    }
+    (per_auction / per_task + 1e-9).floor() as usize
+}
+
+/// The mission rule: levels `(e, s, r)` of dims 2, 3, 4, each in `0..7` (6 = keep all), are
+/// allowed iff at most one of them is 6 and the others sum to at most `budget`.
+pub fn mission_allowed(levels: [usize; 3], budget: usize) -> bool {
+    let tops = [SUB_ACTIONS[2] - 1, SUB_ACTIONS[3] - 1, SUB_ACTIONS[4] - 1];
+    let unbounded = levels.iter().zip(&tops).filter(|(l, t)| l == t).count();
+    let finite: usize = levels
+        .iter()
+        .zip(&tops)
+        .filter(|(l, t)| l != t)
+        .map(|(l, _)| *l)
+        .sum();
+    unbounded <= 1 && finite <= budget
+}
+
+/// The energy rule: levels `(moving, static)` of dims 0, 1 are allowed iff
+/// `static <= moving`.
+pub fn energy_allowed(moving: usize, static_: usize) -> bool {
+    static_ <= moving
+}
+
+/// The mission group's mask (343 flags, mixed radix over dims 2, 3, 4, exploration slowest):
+/// [`mission_allowed`] with `budget`.
+pub fn mission_mask(budget: usize) -> Vec<bool> {
+    let (ne, ns, nr) = (SUB_ACTIONS[2], SUB_ACTIONS[3], SUB_ACTIONS[4]);
+    let mut mask = Vec::with_capacity(ne * ns * nr);
+    for e in 0..ne {
+        for s in 0..ns {
+            for r in 0..nr {
+                mask.push(mission_allowed([e, s, r], budget));
+            }
+        }
+    }
+    mask
+}
+
+/// The energy group's mask (81 flags, mixed radix over dims 0, 1, moving slowest):
+/// [`energy_allowed`].
+pub fn energy_mask() -> Vec<bool> {
+    let (nm, ns) = (SUB_ACTIONS[0], SUB_ACTIONS[1]);
+    (0..nm * ns)
+        .map(|j| energy_allowed(j / ns, j % ns))
+        .collect()
+}
+
+/// One sub-agent's share of the action: a group of dimensions and the joint sub-actions it
+/// may take.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Group {
+    /// A short name (file names, logs).
+    pub name: String,
+    /// The environment's dimensions of the group, in mixed-radix order (first slowest).
+    pub dims: Vec<usize>,
+    /// Which joint sub-actions may be taken (one flag per joint index; `None`: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub allowed: Option<Vec<bool>>,
+}
+
+impl Group {
+    /// A group without a mask.
+    pub fn new(name: impl Into<String>, dims: Vec<usize>) -> Self {
+        Group {
+            name: name.into(),
+            dims,
+            allowed: None,
+        }
+    }
+
+    /// The same group with a mask of allowed joint sub-actions.
+    pub fn with_mask(mut self, allowed: Vec<bool>) -> Self {
+        self.allowed = Some(allowed);
+        self
+    }
+}
+
+/// A partition of an environment's action dimensions into [`Group`]s, and the mixed-radix
+/// code between the environment's action and the groups' joint sub-actions.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Grouping {
+    sub_actions: Vec<usize>,
+    groups: Vec<Group>,
+}
+
+impl Grouping {
+    /// Check and build: every dimension of `sub_actions` in exactly one group, no group
+    /// empty, each mask (if any) with one flag per joint sub-action and at least one allowed.
+    pub fn new(sub_actions: &[usize], groups: Vec<Group>) -> Result<Self, NetError> {
+        let bad = |m: String| Err(NetError::Invalid(m));
+        if sub_actions.is_empty() || sub_actions.contains(&0) {
+            return bad(format!("sub-actions {sub_actions:?}"));
+        }
+        let mut seen = vec![false; sub_actions.len()];
+        for g in &groups {
+            if g.dims.is_empty() {
+                return bad(format!("group {:?} has no dimension", g.name));
+            }
+            for &d in &g.dims {
+                if d >= sub_actions.len() || seen[d] {
+                    return bad(format!(
+                        "group {:?}: dimension {d} is out of range or in two groups",
+                        g.name
+                    ));
+                }
+                seen[d] = true;
+            }
+            let size = g
+                .dims
+                .iter()
+                .try_fold(1usize, |p, &d| p.checked_mul(sub_actions[d]));
+            let Some(size) = size else {
+                return bad(format!("group {:?}: too many joint sub-actions", g.name));
+            };
+            if let Some(m) = &g.allowed {
+                if m.len() != size {
+                    return bad(format!(
+                        "group {:?}: mask of {} flags for {size} joint sub-actions",
+                        g.name,
+                        m.len()
+                    ));
+                }
+                if !m.contains(&true) {
+                    return bad(format!("group {:?}: the mask allows nothing", g.name));
+                }
+            }
+        }
+        if let Some(d) = seen.iter().position(|s| !s) {
+            return bad(format!("dimension {d} is in no group"));
+        }
+        Ok(Grouping {
+            sub_actions: sub_actions.to_vec(),
+            groups,
+        })
+    }
+
+    /// MA-S (Fig. 7): one group per dimension, no mask. Groups are named after
+    /// [`DIM_NAMES`] for a 7-dimension action, `dim<d>` otherwise.
+    pub fn standard(sub_actions: &[usize]) -> Result<Self, NetError> {
+        let groups = (0..sub_actions.len())
+            .map(|d| {
+                let name = if sub_actions.len() == DIM_NAMES.len() {
+                    DIM_NAMES[d].to_string()
+                } else {
+                    format!("dim{d}")
+                };
+                Group::new(name, vec![d])
+            })
+            .collect();
+        Grouping::new(sub_actions, groups)
+    }
+
+    /// MA-T (Fig. 8): [`MA_T_GROUPS`]. With `mission_budget = Some(b)` the mission group is
+    /// masked by [`mission_mask`]`(b)` and the energy group by [`energy_mask`]; this needs the
+    /// mission's action grid ([`SUB_ACTIONS`]). With `None` there is no mask and any
+    /// 7-dimension action will do.
+    pub fn tuned(sub_actions: &[usize], mission_budget: Option<usize>) -> Result<Self, NetError> {
+        if sub_actions.len() != 7 {
+            return Err(NetError::Invalid(format!(
+                "MA-T groups 7 dimensions, the action has {}",
+                sub_actions.len()
+            )));
+        }
+        if mission_budget.is_some() && sub_actions != SUB_ACTIONS {
+            return Err(NetError::Invalid(format!(
+                "MA-T's masks are for the action grid {SUB_ACTIONS:?}, not {sub_actions:?}"
+            )));
+        }
+        let mut groups: Vec<Group> = MA_T_GROUPS
+            .iter()
+            .map(|(name, dims)| Group::new(*name, dims.to_vec()))
+            .collect();
+        if let Some(b) = mission_budget {
+            groups[0].allowed = Some(mission_mask(b));
+            groups[2].allowed = Some(energy_mask());
+        }
+        Grouping::new(sub_actions, groups)
+    }
+
+    /// The environment's sub-actions per dimension.
+    pub fn sub_actions(&self) -> &[usize] {
+        &self.sub_actions
+    }
+
+    /// The groups.
+    pub fn groups(&self) -> &[Group] {
+        &self.groups
+    }
+
+    /// Number of joint sub-actions of group `g` (the product of its dimensions' sizes).
+    pub fn joint_size(&self, g: usize) -> usize {
+        self.groups[g]
+            .dims
+            .iter()
+            .map(|&d| self.sub_actions[d])
+            .product()
+    }
+
+    /// Number of allowed joint sub-actions of group `g`.
+    pub fn allowed_count(&self, g: usize) -> usize {
+        match &self.groups[g].allowed {
+            Some(m) => m.iter().filter(|&&a| a).count(),
+            None => self.joint_size(g),
+        }
+    }
+
+    /// Whether joint sub-action `joint` of group `g` is allowed.
+    pub fn is_allowed(&self, g: usize, joint: usize) -> bool {
+        joint < self.joint_size(g) && self.groups[g].allowed.as_ref().is_none_or(|m| m[joint])
+    }
+
+    /// Group `g`'s joint index of `action` (one index per dimension of the environment):
+    /// mixed radix over the group's dimensions, the first slowest.
+    pub fn encode(&self, g: usize, action: &[usize]) -> usize {
+        self.groups[g].dims.iter().fold(0, |j, &d| {
+            debug_assert!(action[d] < self.sub_actions[d], "sub-action out of range");
+            j * self.sub_actions[d] + action[d]
+        })
+    }
+
+    /// Write group `g`'s dimensions of the action whose joint index is `joint` into `action`
+    /// (other dimensions untouched). The inverse of [`encode`](Self::encode).
+    pub fn decode(&self, g: usize, mut joint: usize, action: &mut [usize]) {
+        debug_assert!(joint < self.joint_size(g), "joint index out of range");
+        for &d in self.groups[g].dims.iter().rev() {
+            let n = self.sub_actions[d];
+            action[d] = joint % n;
+            joint /= n;
+        }
+    }
+
+    /// Every group's joint index of `action` into `joints` (one per group).
+    pub fn encode_all(&self, action: &[usize], joints: &mut [usize]) {
+        assert_eq!(joints.len(), self.groups.len(), "one joint index per group");
+        assert_eq!(
+            action.len(),
+            self.sub_actions.len(),
+            "one index per dimension"
+        );
+        for (g, j) in joints.iter_mut().enumerate() {
+            *j = self.encode(g, action);
+        }
+    }
+
+    /// The environment's action from every group's joint index.
+    pub fn decode_all(&self, joints: &[usize], action: &mut [usize]) {
+        assert_eq!(joints.len(), self.groups.len(), "one joint index per group");
+        assert_eq!(
+            action.len(),
+            self.sub_actions.len(),
+            "one index per dimension"
+        );
+        for (g, &j) in joints.iter().enumerate() {
+            self.decode(g, j, action);
+        }
+    }
+
+    /// Group `g`'s mask in the per-branch form of [`Bdq::set_action_mask`] (one branch).
+    fn branch_mask(&self, g: usize) -> Option<Vec<Vec<bool>>> {
+        self.groups[g].allowed.clone().map(|m| vec![m])
+    }
+}
+
+/// Which grouping a [`MultiAgent`] uses.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MultiKind {
+    /// MA-S (Fig. 7): one 3DQN per dimension.
+    MaS,
+    /// MA-T (Fig. 8): mission, regular and energy sub-agents, with the mission and energy
+    /// masks (the mission's action grid only).
+    MaT,
+    /// MA-T's grouping without masks (any 7-dimension action).
+    MaTUnmasked,
+    /// Any partition of the dimensions (each inner list a group, in mixed-radix order),
+    /// no masks.
+    Custom {
+        /// The groups' dimensions.
+        groups: Vec<Vec<usize>>,
+    },
+}
+
+/// Settings of a multi-agent learner. Serialisable (TOML or JSON); missing fields take their
+/// defaults, and a missing `agent.gamma` is [`MULTI_GAMMA`] (0.90), not BDQ's 0.95.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MultiConfig {
+    /// The grouping (default MA-T).
+    pub kind: MultiKind,
+    /// MA-T's mission budget (default [`mission_budget`] of the paper's settings: 6).
+    pub mission_budget: usize,
+    /// Every sub-agent's settings: Table VII's multi-agent values by default (gamma 0.90).
+    /// Sub-agent `g` is seeded with `derive_seed(agent.seed, 100 + g)`.
+    #[serde(deserialize_with = "deserialize_agent")]
+    pub agent: BdqConfig,
+}
+
+/// The sub-agents' default settings: [`BdqConfig::default`] with gamma 0.90.
+pub fn multi_agent_defaults() -> BdqConfig {
+    BdqConfig {
+        gamma: MULTI_GAMMA,
+        ..BdqConfig::default()
+    }
+}
+
+impl Default for MultiConfig {
+    fn default() -> Self {
+        MultiConfig {
+            kind: MultiKind::MaT,
+            mission_budget: mission_budget(&Settings::paper(TaskSet::Set1)),
+            agent: multi_agent_defaults(),
+        }
+    }
+}
+
+impl MultiConfig {
+    /// MA-S with the default settings.
+    pub fn ma_s() -> Self {
+        MultiConfig {
+            kind: MultiKind::MaS,
+            ..MultiConfig::default()
+        }
+    }
+
+    /// MA-T with the default settings.
+    pub fn ma_t() -> Self {
+        MultiConfig::default()
+    }
+
+    /// The grouping these settings describe for an action with `sub_actions`.
+    pub fn grouping(&self, sub_actions: &[usize]) -> Result<Grouping, NetError> {
+        match &self.kind {
+            MultiKind::MaS => Grouping::standard(sub_actions),
+            MultiKind::MaT => Grouping::tuned(sub_actions, Some(self.mission_budget)),
+            MultiKind::MaTUnmasked => Grouping::tuned(sub_actions, None),
+            MultiKind::Custom { groups } => Grouping::new(
+                sub_actions,
+                groups
+                    .iter()
+                    .enumerate()
+                    .map(|(g, dims)| Group::new(format!("group{g}"), dims.clone()))
+                    .collect(),
+            ),
+        }
+    }
+}
+
+/// `agent` with [`MULTI_GAMMA`] where the input gives no gamma.
+fn deserialize_agent<'de, D: Deserializer<'de>>(d: D) -> Result<BdqConfig, D::Error> {
+    #[derive(Deserialize)]
+    struct Patch {
+        #[serde(default)]
+        gamma: Option<f32>,
+        #[serde(flatten)]
+        rest: BdqConfig,
+    }
+    let p = Patch::deserialize(d)?;
+    Ok(BdqConfig {
+        gamma: p.gamma.unwrap_or(MULTI_GAMMA),
+        ..p.rest
+    })
+}
+
+/// `multi.json` of a checkpoint directory.
+#[derive(Serialize, Deserialize)]
+struct MultiMeta {
+    format: String,
+    config: MultiConfig,
+    grouping: Grouping,
+    state_len: usize,
+    episodes: u64,
+    /// One Bdq checkpoint per group, relative to the directory.
+    agents: Vec<String>,
+}
+
+const MULTI_FORMAT: &str = "robocluster-multi/1";
+const MULTI_META: &str = "multi.json";
+
+fn read_meta(dir: &Path) -> Result<MultiMeta, NetError> {
+    let path = dir.join(MULTI_META);
+    let bytes = std::fs::read(&path).map_err(|source| NetError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let meta: MultiMeta = serde_json::from_slice(&bytes)?;
+    if meta.format != MULTI_FORMAT {
+        return Err(NetError::Invalid(format!(
+            "{}: format {:?}, expected {MULTI_FORMAT:?}",
+            path.display(),
+            meta.format
+        )));
+    }
+    if meta.agents.len() != meta.grouping.groups().len() {
+        return Err(NetError::Invalid(format!(
+            "{}: {} checkpoints for {} groups",
+            path.display(),
+            meta.agents.len(),
+            meta.grouping.groups().len()
+        )));
+    }
+    // Re-validate what was read.
+    let grouping = Grouping::new(&meta.grouping.sub_actions, meta.grouping.groups.clone())?;
+    Ok(MultiMeta { grouping, ..meta })
+}
+
+fn agent_file(g: usize, group: &Group) -> String {
+    let name: String = group
+        .name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    format!("agent{g}_{name}.bpk")
+}
+
+/// Check that a sub-agent network fits group `g` of `grouping` for `state_len` inputs.
+fn check_net(
+    net: &BranchingQNet,
+    grouping: &Grouping,
+    g: usize,
+    state_len: usize,
+) -> Result<(), NetError> {
+    let c = net.config();
+    if c.inputs != state_len || c.sub_actions != [grouping.joint_size(g)] {
+        return Err(NetError::Invalid(format!(
+            "sub-agent {g}: network with {} inputs and branches {:?}, expected {state_len} and [{}]",
+            c.inputs,
+            c.sub_actions,
+            grouping.joint_size(g)
+        )));
+    }
+    Ok(())
+}
+
+/// A multi-agent learner: one single-branch [`Bdq`] (a dueling double DQN) per group. See
+/// the module documentation.
+pub struct MultiAgent {
+    config: MultiConfig,
+    grouping: Grouping,
+    state_len: usize,
+    agents: Vec<Bdq>,
+    joints: Vec<usize>,
+    episodes: u64,
+}
+
+impl std::fmt::Debug for MultiAgent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MultiAgent")
+            .field("config", &self.config)
+            .field("agents", &self.agents)
+            .field("episodes", &self.episodes)
+            .finish_non_exhaustive()
+    }
+}
+
+impl MultiAgent {
+    /// A learner for states of `state_len` values and the given sub-actions per dimension,
+    /// grouped as `config.kind` says, on `device` (see [`Bdq::new`]).
+    pub fn new(
+        config: MultiConfig,
+        state_len: usize,
+        sub_actions: &[usize],
+        device: &Device,
+    ) -> Result<Self, NetError> {
+        let grouping = config.grouping(sub_actions)?;
+        Self::with_grouping(config, grouping, state_len, device)
+    }
+
+    /// A learner sized for `env`, on the Flex (pure-Rust CPU) device.
+    pub fn for_env<E: Env + ?Sized>(config: MultiConfig, env: &E) -> Result<Self, NetError> {
+        Self::new(config, env.state_len(), env.sub_actions(), &Device::flex())
+    }
+
+    /// A learner with an explicit grouping (masks included); `config.kind` and
+    /// `config.mission_budget` are recorded but not used.
+    pub fn with_grouping(
+        config: MultiConfig,
+        grouping: Grouping,
+        state_len: usize,
+        device: &Device,
+    ) -> Result<Self, NetError> {
+        let agents = (0..grouping.groups().len())
+            .map(|g| {
+                let c = BdqConfig {
+                    seed: derive_seed(config.agent.seed, 100 + g as u64),
+                    ..config.agent.clone()
+                };
+                let mut a = Bdq::new(c, state_len, &[grouping.joint_size(g)], device)?;
+                a.set_action_mask(grouping.branch_mask(g))?;
+                Ok(a)
+            })
+            .collect::<Result<Vec<_>, NetError>>()?;
+        Ok(MultiAgent {
+            joints: vec![0; agents.len()],
+            config,
+            grouping,
+            state_len,
+            agents,
+            episodes: 0,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &MultiConfig {
+        &self.config
+    }
+
+    /// The grouping (and masks).
+    pub fn grouping(&self) -> &Grouping {
+        &self.grouping
+    }
+
+    /// The sub-agents, in group order.
+    pub fn agents(&self) -> &[Bdq] {
+        &self.agents
+    }
+
+    /// The sub-agents, mutable (e.g. to inspect one's policy network).
+    pub fn agents_mut(&mut self) -> &mut [Bdq] {
+        &mut self.agents
+    }
+
+    /// Length of the state vector.
+    pub fn state_len(&self) -> usize {
+        self.state_len
+    }
+
+    /// Iterations observed so far (the same for every sub-agent).
+    pub fn steps(&self) -> u64 {
+        self.agents[0].steps()
+    }
+
+    /// Episodes completed by [`train`](Self::train) so far.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    /// Learning steps taken so far, summed over the sub-agents.
+    pub fn updates(&self) -> u64 {
+        self.agents.iter().map(Bdq::updates).sum()
+    }
+
+    /// The current exploration rate (the same for every sub-agent).
+    pub fn epsilon(&self) -> f32 {
+        self.agents[0].epsilon()
+    }
+
+    /// Greedy action for `state`: every sub-agent's argmax over its allowed joint
+    /// sub-actions, decoded into `action` (one index per dimension).
+    pub fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
+            agent.act_greedy(state, std::slice::from_mut(j));
+        }
+        self.grouping.decode_all(&self.joints, action);
+    }
+
+    /// Epsilon-greedy action for `state`: every sub-agent explores independently (uniformly
+    /// over its allowed joint sub-actions) with probability epsilon, else acts greedily.
+    pub fn act(&mut self, state: &[f32], action: &mut [usize]) {
+        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
+            agent.act(state, std::slice::from_mut(j));
+        }
+        self.grouping.decode_all(&self.joints, action);
+    }
+
+    /// Record one iteration's transition for every sub-agent (its joint index of `action`,
+    /// the team reward, the done flag): each stores it, learns if due and copies its target
+    /// network if due. Returns the sub-agents' mean loss if they learned.
+    ///
+    /// # Panics
+    ///
+    /// If `action` has a masked joint sub-action for some group, or the wrong length.
+    pub fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[usize],
+        reward: f32,
+        next_state: &[f32],
+        done: bool,
+    ) -> Option<f32> {
+        self.grouping.encode_all(action, &mut self.joints);
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for (g, (agent, &j)) in self.agents.iter_mut().zip(&self.joints).enumerate() {
+            assert!(
+                self.grouping.is_allowed(g, j),
+                "group {g}: joint sub-action {j} is masked"
+            );
+            if let Some(l) = agent.observe(state, &[j], reward, next_state, done) {
+                sum += l as f64;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| (sum / n as f64) as f32)
+    }
+
+    /// Train for `episodes` episodes on `env`, calling `on_episode` after each; the same loop
+    /// as [`Bdq::train`] (episode `k` reset with `derive_seed(derive_seed(agent.seed, 3), k)`,
+    /// episodes cut after `agent.max_episode_steps`). `mean_loss` is over the learning steps
+    /// of the episode of the sub-agents' mean loss; `updates` counts iterations that learned.
+    ///
+    /// # Panics
+    ///
+    /// If `env`'s sizes are not the learner's.
+    pub fn train<E: Env + ?Sized>(
+        &mut self,
+        env: &mut E,
+        episodes: usize,
+        mut on_episode: impl FnMut(&EpisodeStats),
+    ) -> Vec<EpisodeStats> {
+        assert_eq!(env.state_len(), self.state_len, "state length");
+        assert_eq!(
+            env.sub_actions(),
+            self.grouping.sub_actions(),
+            "sub-actions"
+        );
+        let episode_seeds = derive_seed(self.config.agent.seed, 3);
+        let max_steps = self.config.agent.max_episode_steps;
+        let mut state = Vec::with_capacity(self.state_len);
+        let mut next = Vec::with_capacity(self.state_len);
+        let mut action = vec![0; self.grouping.sub_actions().len()];
+        let mut all = Vec::with_capacity(episodes);
+        for _ in 0..episodes {
+            env.reset(derive_seed(episode_seeds, self.episodes), &mut state);
+            let (mut steps, mut ret, mut loss_sum, mut updates) = (0usize, 0.0f32, 0.0f64, 0usize);
+            loop {
+                self.act(&state, &mut action);
+                let step = env.step(&action, &mut next);
+                if let Some(l) = self.observe(&state, &action, step.reward, &next, step.done) {
+                    loss_sum += l as f64;
+                    updates += 1;
+                }
+                ret += step.reward;
+                steps += 1;
+                if step.done || (max_steps > 0 && steps >= max_steps) {
+                    break;
+                }
+                std::mem::swap(&mut state, &mut next);
+            }
+            let stats = EpisodeStats {
+                episode: self.episodes,
+                steps,
+                total_steps: self.steps(),
+                episode_return: ret,
+                epsilon: self.epsilon(),
+                mean_loss: (updates > 0).then(|| (loss_sum / updates as f64) as f32),
+                updates,
+            };
+            self.episodes += 1;
+            on_episode(&stats);
+            all.push(stats);
+        }
+        all
+    }
+
+    /// A frozen greedy policy: a copy of every sub-agent's online network (no autodiff).
+    pub fn policy(&mut self) -> MultiPolicy {
+        let nets = self.agents.iter_mut().map(|a| a.policy().clone()).collect();
+        MultiPolicy {
+            grouping: self.grouping.clone(),
+            nets,
+        }
+    }
+
+    /// Save a checkpoint into directory `dir` (created if needed): one [`Bdq::save`] per
+    /// sub-agent, then `multi.json`, each file atomically (module documentation).
+    pub fn save(&self, dir: &Path) -> Result<(), NetError> {
+        std::fs::create_dir_all(dir).map_err(|source| NetError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        let mut agents = Vec::with_capacity(self.agents.len());
+        for (g, (agent, group)) in self.agents.iter().zip(self.grouping.groups()).enumerate() {
+            let file = agent_file(g, group);
+            agent.save(&dir.join(&file))?;
+            agents.push(file);
+        }
+        let meta = MultiMeta {
+            format: MULTI_FORMAT.to_string(),
+            config: self.config.clone(),
+            grouping: self.grouping.clone(),
+            state_len: self.state_len,
+            episodes: self.episodes,
+            agents,
+        };
+        net::write_atomic(&dir.join(MULTI_META), &serde_json::to_vec_pretty(&meta)?)
+    }
+
+    /// Load a checkpoint written by [`save`](Self::save) onto `device`: every sub-agent as
+    /// [`Bdq::load`] does (network, mask and counters; empty replay memory, Adam afresh).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, NetError> {
+        let meta = read_meta(dir)?;
+        let mut agents = Vec::with_capacity(meta.agents.len());
+        for (g, file) in meta.agents.iter().enumerate() {
+            let mut agent = Bdq::load(&dir.join(file), device)?;
+            check_net(agent.policy(), &meta.grouping, g, meta.state_len)?;
+            if agent.action_mask().map(<[Vec<bool>]>::to_vec) != meta.grouping.branch_mask(g) {
+                return Err(NetError::Invalid(format!(
+                    "sub-agent {g} ({file}): its mask is not the grouping's"
+                )));
+            }
+            agents.push(agent);
+        }
+        if agents.windows(2).any(|w| w[0].steps() != w[1].steps()) {
+            return Err(NetError::Invalid(
+                "the sub-agents' step counters disagree".into(),
+            ));
+        }
+        Ok(MultiAgent {
+            joints: vec![0; agents.len()],
+            config: meta.config,
+            grouping: meta.grouping,
+            state_len: meta.state_len,
+            agents,
+            episodes: meta.episodes,
+        })
+    }
+}
+
+/// A frozen multi-agent policy for evaluation: one network per group, each choosing its
+/// joint sub-action greedily among the allowed ones; no learning, no exploration.
+#[derive(Clone, Debug)]
+pub struct MultiPolicy {
+    grouping: Grouping,
+    nets: Vec<BranchingQNet>,
+}
+
+impl MultiPolicy {
+    /// A policy from a grouping and one single-branch network per group (with
+    /// `joint_size(g)` outputs, all with the same inputs).
+    pub fn new(grouping: Grouping, nets: Vec<BranchingQNet>) -> Result<Self, NetError> {
+        if nets.len() != grouping.groups().len() {
+            return Err(NetError::Invalid(format!(
+                "{} networks for {} groups",
+                nets.len(),
+                grouping.groups().len()
+            )));
+        }
+        let inputs = nets[0].config().inputs;
+        for (g, n) in nets.iter().enumerate() {
+            check_net(n, &grouping, g, inputs)?;
+        }
+        Ok(MultiPolicy { grouping, nets })
+    }
+
+    /// Read a checkpoint directory written by [`MultiAgent::save`] as a frozen policy on
+    /// `device` (the networks as [`BranchingQNet::load`] reads them).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, NetError> {
+        let meta = read_meta(dir)?;
+        let nets = meta
+            .agents
+            .iter()
+            .map(|f| BranchingQNet::load(&dir.join(f), device))
+            .collect::<Result<Vec<_>, _>>()?;
+        for (g, n) in nets.iter().enumerate() {
+            check_net(n, &meta.grouping, g, meta.state_len)?;
+        }
+        MultiPolicy::new(meta.grouping, nets)
+    }
+
+    /// The grouping (and masks).
+    pub fn grouping(&self) -> &Grouping {
+        &self.grouping
+    }
+
+    /// The networks, in group order.
+    pub fn nets(&self) -> &[BranchingQNet] {
+        &self.nets
+    }
+
+    /// Length of the state vector.
+    pub fn state_len(&self) -> usize {
+        self.nets[0].config().inputs
+    }
+
+    /// Q-values of `batch` states (row-major `[batch][inputs]`) for every group: one vector
+    /// per group, row-major `[batch][joint_size(g)]` (masked entries included, unmodified).
+    pub fn q_values(&self, states: &[f32], batch: usize) -> Vec<Vec<f32>> {
+        self.nets
+            .iter()
+            .map(|n| n.q_values(states, batch))
+            .collect()
+    }
+
+    /// Greedy joint sub-action of every group for `state` (argmax over the allowed ones,
+    /// lowest index on ties), into `joints`.
+    pub fn greedy_joints(&self, state: &[f32], joints: &mut [usize]) {
+        assert_eq!(joints.len(), self.nets.len(), "one joint index per group");
+        for (g, (net, j)) in self.nets.iter().zip(joints.iter_mut()).enumerate() {
+            let q = net.q_values(state, 1);
+            let mask = self.grouping.groups()[g].allowed.as_ref();
+            greedy_from_q_masked(
+                &q,
+                net.sub_actions(),
+                mask.map(std::slice::from_ref),
+                std::slice::from_mut(j),
+            );
+        }
+    }
+
+    /// Greedy action for `state`, one index per dimension of the environment.
+    pub fn greedy(&self, state: &[f32], action: &mut [usize]) {
+        let mut joints = vec![0; self.nets.len()];
+        self.greedy_joints(state, &mut joints);
+        self.grouping.decode_all(&joints, action);
+    }
+}
+
+/// The file names a checkpoint directory written by [`MultiAgent::save`] holds (the
+/// sub-agents' `.bpk` and `.json`, and `multi.json`), for tools that copy or list them.
+pub fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>, NetError> {
+    let meta = read_meta(dir)?;
+    let mut files = Vec::with_capacity(2 * meta.agents.len() + 1);
+    for f in &meta.agents {
+        let p = dir.join(f);
+        files.push(p.with_extension("json"));
+        files.push(p);
+    }
+    files.push(dir.join(MULTI_META));
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rl::bdq::{mask_q, mean_td_target, EpsilonSchedule};
+    use crate::rl::net::tensor_to_vec;
+    use crate::rl::synthetic::SyntheticBandits;
+    use burn::tensor::{Tensor, TensorData};
+    use robocluster_shared::action::{Action, JOINT_ACTIONS};
+    use robocluster_shared::rng::Rng;
+
+    fn small(kind: MultiKind, seed: u64, decay_steps: u64) -> MultiConfig {
+        MultiConfig {
+            kind,
+            agent: BdqConfig {
+                seed,
+                trunk: vec![64],
+                value_hidden: 32,
+                branch_hidden: 32,
+                epsilon: EpsilonSchedule {
+                    start: 1.0,
+                    end: 0.05,
+                    decay_steps,
+                },
+                ..multi_agent_defaults()
+            },
+            ..MultiConfig::default()
+        }
+    }
+
+    /// MA-T's three groups: every joint index decodes and re-encodes to itself, and every
+    /// one of the 1 166 886 actions maps to the independently computed per-group indices
+    /// and back.
+    #[test]
+    fn ma_t_joint_codec_round_trips_exhaustively() {
+        let gr = Grouping::tuned(&SUB_ACTIONS, Some(PAPER_MISSION_BUDGET)).unwrap();
+        assert_eq!(
+            (0..3).map(|g| gr.joint_size(g)).collect::<Vec<_>>(),
+            vec![343, 42, 81]
+        );
+        for g in 0..3 {
+            let mut a = [usize::MAX; 7];
+            for j in 0..gr.joint_size(g) {
+                gr.decode(g, j, &mut a);
+                for (d, &x) in a.iter().enumerate() {
+                    if gr.groups()[g].dims.contains(&d) {
+                        assert!(x < SUB_ACTIONS[d]);
+                    } else {
+                        assert_eq!(x, usize::MAX, "decode writes only its dimensions");
+                    }
+                }
+                assert_eq!(gr.encode(g, &a), j);
+            }
+        }
+        let (mut joints, mut back) = ([0usize; 3], [0usize; 7]);
+        for idx in 0..JOINT_ACTIONS {
+            let l = Action::from_joint_index(idx).unwrap().levels();
+            let a: [usize; 7] = l.map(usize::from);
+            gr.encode_all(&a, &mut joints);
+            let expected = [
+                (a[2] * 7 + a[3]) * 7 + a[4],
+                a[5] * 6 + a[6],
+                a[0] * 9 + a[1],
+            ];
+            assert_eq!(joints, expected, "action {a:?}");
+            gr.decode_all(&joints, &mut back);
+            assert_eq!(back, a);
+        }
+    }
+
+    /// MA-S's groups are the dimensions themselves; a custom grouping in mixed radix.
+    #[test]
+    fn ma_s_and_custom_codecs() {
+        let gr = Grouping::standard(&SUB_ACTIONS).unwrap();
+        assert_eq!(gr.groups().len(), 7);
+        assert_eq!(gr.groups()[6].name, "merging");
+        let a = [8usize, 3, 0, 6, 2, 5, 4];
+        let mut j = [0; 7];
+        gr.encode_all(&a, &mut j);
+        assert_eq!(j, a);
+        let gr = MultiConfig {
+            kind: MultiKind::Custom {
+                groups: vec![vec![2, 0], vec![1]],
+            },
+            ..MultiConfig::default()
+        }
+        .grouping(&[3, 4, 5])
+        .unwrap();
+        let mut j = [0; 2];
+        gr.encode_all(&[2, 3, 4], &mut j);
+        assert_eq!(j, [4 * 3 + 2, 3]);
+        let mut back = [0; 3];
+        gr.decode_all(&j, &mut back);
+        assert_eq!(back, [2, 3, 4]);
+        assert!(Grouping::new(&[3, 4], vec![Group::new("a", vec![0])]).is_err());
+        assert!(Grouping::new(&[3, 4], vec![Group::new("a", vec![0, 1, 0])]).is_err());
+        assert!(Grouping::new(
+            &[3],
+            vec![Group::new("a", vec![0]).with_mask(vec![false; 3])]
+        )
+        .is_err());
+        assert!(Grouping::tuned(&[3, 4, 5, 6, 7, 8, 9], Some(6)).is_err());
+        assert!(Grouping::tuned(&[3, 4, 5, 6, 7, 8, 9], None).is_ok());
+    }
+
+    /// The masks: the budget is 6 for the paper's settings and every task set; 159, 42 and
+    /// 45 joint sub-actions remain; the paper's example (6, 6, 6) is out; each rule holds.
+    #[test]
+    fn masks_follow_their_rules() {
+        for set in [TaskSet::Set1, TaskSet::Set2, TaskSet::Set3] {
+            assert_eq!(mission_budget(&Settings::paper(set)), PAPER_MISSION_BUDGET);
+        }
+        assert_eq!(MultiConfig::default().mission_budget, 6);
+        let gr = Grouping::tuned(&SUB_ACTIONS, Some(6)).unwrap();
+        assert_eq!(
+            (0..3).map(|g| gr.allowed_count(g)).collect::<Vec<_>>(),
+            vec![159, 42, 45]
+        );
+        let mut a = [0usize; 7];
+        for j in 0..343 {
+            gr.decode(0, j, &mut a);
+            let (e, s, r) = (a[2], a[3], a[4]);
+            let tops = [e, s, r].iter().filter(|&&l| l == 6).count();
+            let finite: usize = [e, s, r].iter().filter(|&&l| l < 6).sum();
+            assert_eq!(gr.is_allowed(0, j), tops <= 1 && finite <= 6, "{e} {s} {r}");
+        }
+        let mission = |e: usize, s: usize, r: usize| gr.is_allowed(0, (e * 7 + s) * 7 + r);
+        assert!(!mission(6, 6, 6), "the paper's example");
+        assert!(!mission(6, 6, 0) && !mission(5, 1, 1) && !mission(6, 4, 3));
+        assert!(mission(6, 0, 0) && mission(0, 6, 0) && mission(0, 0, 6) && mission(0, 0, 0));
+        assert!(mission(6, 3, 3) && mission(2, 2, 2) && mission(5, 1, 0));
+        for j in 0..81 {
+            gr.decode(2, j, &mut a);
+            assert_eq!(gr.is_allowed(2, j), a[1] <= a[0]);
+        }
+        // Action::KEEP_ALL: energy (0, 0) and regular (6, 5) allowed, mission (6, 6, 6) not.
+        let keep_all = Action::KEEP_ALL.levels().map(usize::from);
+        let mut joints = [0; 3];
+        gr.encode_all(&keep_all, &mut joints);
+        assert_eq!(
+            [0, 1, 2].map(|g| gr.is_allowed(g, joints[g])),
+            [false, true, true]
+        );
+        // A tighter budget masks more and never everything.
+        assert_eq!(mission_mask(0).iter().filter(|&&x| x).count(), 4);
+    }
+
+    /// No masked joint sub-action is ever taken: at epsilon 1 (every allowed one is drawn),
+    /// at epsilon 0.3, and greedily over states where the unmasked argmax is often masked.
+    #[test]
+    fn masked_joint_actions_are_never_chosen() {
+        let mut config = small(MultiKind::MaT, 3, 0);
+        config.agent.epsilon = EpsilonSchedule {
+            start: 1.0,
+            end: 1.0,
+            decay_steps: 0,
+        };
+        let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
+        let gr = ma.grouping().clone();
+        let mut rng = Rng::new(4);
+        let mut state = vec![0.0f32; 5];
+        let (mut action, mut joints) = ([0usize; 7], [0usize; 3]);
+        let mut seen: Vec<Vec<bool>> = (0..3).map(|g| vec![false; gr.joint_size(g)]).collect();
+        for _ in 0..20_000 {
+            state
+                .iter_mut()
+                .for_each(|x| *x = rng.uniform(-1.0, 1.0) as f32);
+            ma.act(&state, &mut action);
+            gr.encode_all(&action, &mut joints);
+            for g in 0..3 {
+                assert!(gr.is_allowed(g, joints[g]), "explored a masked action");
+                seen[g][joints[g]] = true;
+            }
+        }
+        for (g, s) in seen.iter().enumerate() {
+            assert_eq!(s.iter().filter(|&&x| x).count(), gr.allowed_count(g));
+        }
+        let fresh = greedy_respects_mask(&mut ma, &mut rng);
+
+        // Epsilon 0.3 (some greedy picks) after some learning, then greedy.
+        let mut config = small(MultiKind::MaT, 5, 0);
+        config.agent.epsilon = EpsilonSchedule {
+            start: 0.3,
+            end: 0.3,
+            decay_steps: 0,
+        };
+        let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
+        let mut next = vec![0.0f32; 5];
+        for i in 0..300 {
+            state
+                .iter_mut()
+                .for_each(|x| *x = rng.uniform(-1.0, 1.0) as f32);
+            next.iter_mut()
+                .for_each(|x| *x = rng.uniform(-1.0, 1.0) as f32);
+            ma.act(&state, &mut action);
+            gr.encode_all(&action, &mut joints);
+            assert!((0..3).all(|g| gr.is_allowed(g, joints[g])));
+            ma.observe(
+                &state,
+                &action,
+                rng.uniform(0.0, 1.0) as f32,
+                &next,
+                i % 7 == 0,
+            );
+        }
+        assert!(ma.updates() > 0);
+        let trained = greedy_respects_mask(&mut ma, &mut rng);
+        println!("unmasked argmax masked: {fresh} / 900 fresh, {trained} / 900 trained");
+        assert!(fresh > 100, "the test must exercise the mask");
+    }
+
+    /// Greedy acting (learner and frozen policy) on 300 random states never takes a masked
+    /// joint sub-action and is the argmax over the allowed ones. Returns how often the
+    /// unmasked argmax would have been masked.
+    fn greedy_respects_mask(ma: &mut MultiAgent, rng: &mut Rng) -> usize {
+        let gr = ma.grouping().clone();
+        let policy = ma.policy();
+        let mut state = vec![0.0f32; ma.state_len()];
+        let (mut action, mut frozen, mut joints) = ([0usize; 7], [0usize; 7], [0usize; 3]);
+        let mut would_be_masked = 0;
+        for _ in 0..300 {
+            state
+                .iter_mut()
+                .for_each(|x| *x = rng.uniform(-3.0, 3.0) as f32);
+            ma.act_greedy(&state, &mut action);
+            gr.encode_all(&action, &mut joints);
+            let q = policy.q_values(&state, 1);
+            for g in 0..3 {
+                assert!(gr.is_allowed(g, joints[g]), "greedy took a masked action");
+                let best = (0..q[g].len())
+                    .filter(|&j| gr.is_allowed(g, j))
+                    .fold(None, |b: Option<usize>, j| match b {
+                        Some(b) if q[g][b] >= q[g][j] => Some(b),
+                        _ => Some(j),
+                    })
+                    .unwrap();
+                assert_eq!(joints[g], best, "the argmax over the allowed ones");
+                let raw = (0..q[g].len()).fold(0, |b, j| if q[g][j] > q[g][b] { j } else { b });
+                would_be_masked += usize::from(!gr.is_allowed(g, raw));
+            }
+            policy.greedy(&state, &mut frozen);
+            assert_eq!(frozen, action);
+        }
+        would_be_masked
+    }
+
+    /// The learning target's online argmax skips masked sub-actions. Online Q(s', ·) rows
+    /// [5, 1, 3, 2] and [0, 9, 4, 8], target rows [10, 20, 30, 40] and [1, 2, 3, 4], sub-action
+    /// 1 masked: unmasked double Q picks (0, 1) -> 10 and 2; masked it picks (0, 3) -> 10 and
+    /// 4. r = [1, 1], gamma 0.5: y = [6, 2] unmasked, [6, 3] masked.
+    #[test]
+    fn masked_argmax_in_the_target() {
+        let d = Device::flex();
+        let t2 = |v: &[f32], shape: [usize; 2]| {
+            Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), &d)
+        };
+        let online = t2(&[5.0, 1.0, 3.0, 2.0, 0.0, 9.0, 4.0, 8.0], [2, 4]);
+        let target = t2(&[10.0, 20.0, 30.0, 40.0, 1.0, 2.0, 3.0, 4.0], [2, 4]);
+        let allowed = [true, false, true, true];
+        let masked = mask_q(online.clone(), &allowed);
+        let m = tensor_to_vec(masked.clone().into_data());
+        assert_eq!(m[1], f32::NEG_INFINITY);
+        assert_eq!(m[5], f32::NEG_INFINITY);
+        assert_eq!((m[0], m[3], m[7]), (5.0, 2.0, 8.0));
+        assert_eq!(
+            tensor_to_vec(masked.clone().argmax(1).float().into_data()),
+            vec![0.0, 3.0]
+        );
+        let r = t2(&[1.0, 1.0], [2, 1]);
+        let nd = t2(&[1.0, 1.0], [2, 1]);
+        let y = mean_td_target(
+            r.clone(),
+            nd.clone(),
+            0.5,
+            &[online],
+            std::slice::from_ref(&target),
+        );
+        assert_eq!(tensor_to_vec(y.into_data()), vec![6.0, 2.0]);
+        let y = mean_td_target(r, nd, 0.5, &[masked], &[target]);
+        assert_eq!(tensor_to_vec(y.into_data()), vec![6.0, 3.0]);
+        // The host-side masked argmax agrees.
+        let mut out = [0usize; 1];
+        let mask = vec![allowed.to_vec()];
+        greedy_from_q_masked(&[0.0, 9.0, 4.0, 8.0], &[4], Some(&mask), &mut out);
+        assert_eq!(out, [3]);
+    }
+
+    /// The first seed from `from` whose bandits' best arms are all allowed by MA-T's masks in
+    /// every context.
+    fn bandits_allowed_by_ma_t(contexts: usize, from: u64) -> SyntheticBandits {
+        let gr = Grouping::tuned(&SUB_ACTIONS, Some(PAPER_MISSION_BUDGET)).unwrap();
+        let mut joints = [0; 3];
+        (from..)
+            .map(|seed| SyntheticBandits::new(SUB_ACTIONS.to_vec(), contexts, 1, seed))
+            .find(|env| {
+                (0..contexts).all(|c| {
+                    gr.encode_all(env.best(c), &mut joints);
+                    (0..3).all(|g| gr.is_allowed(g, joints[g]))
+                })
+            })
+            .unwrap()
+    }
+
+    /// MA-T, masks on, learns the 7 contextual bandits of the BDQ test's sizes ([9, 9, 7, 7,
+    /// 7, 7, 6] arms, 4 contexts, one-step episodes), on bandits whose best arms the masks
+    /// allow (the first such seed from 21; with the masks on, MA-T could not score on arms
+    /// it may not take): after 4000 one-step episodes (epsilon decayed over 3000) its greedy
+    /// policy picks the best arm in at least 26 of the 28 (context, dimension) pairs; with
+    /// these seeds, in 27. Random play: about 13 %.
+    ///
+    /// Why more episodes than BDQ's 2500 and not always 28/28: the mission sub-agent must find
+    /// the best of 159 allowed joint arms per context (BDQ: 7 arms per branch), with a
+    /// 256-transition memory. Over 8 seeds (learner 0..8, bandits from 21 + 100 * seed):
+    /// 26/28 to 28/28 after 4000 episodes, 24/28 to 27/28 after 2500.
+    #[test]
+    fn ma_t_learns_contextual_bandits() {
+        let mut env = bandits_allowed_by_ma_t(4, 21);
+        let mut ma = MultiAgent::for_env(small(MultiKind::MaT, 5, 3000), &env).unwrap();
+        let before = env.accuracy(|s, a| ma.act_greedy(s, a));
+        let stats = ma.train(&mut env, 4000, |_| {});
+        let after = env.accuracy(|s, a| ma.act_greedy(s, a));
+        let late: f32 = stats[3900..].iter().map(|s| s.episode_return).sum::<f32>() / 100.0;
+        println!("MA-T: accuracy {before} -> {after}, late return {late}");
+        assert!(before < 0.5, "accuracy before training {before}");
+        assert!(
+            after >= 26.0 / 28.0 - 1e-6,
+            "greedy accuracy after training {after}"
+        );
+        assert!(late > 0.8, "mean return of the last 100 episodes {late}");
+        assert_eq!(ma.steps(), 4000);
+        assert!(stats.last().unwrap().mean_loss.is_some());
+    }
+
+    /// MA-S on the same bandits after 2500 episodes: reported, and asserted only to beat
+    /// random play (about 13 %). The bandits are independent per dimension, the case where
+    /// seven independent learners have no coordination to learn, so MA-S does well here
+    /// (28/28 over 6 seeds); the paper's MA-S trouble is on the mission, whose dimensions
+    /// interact.
+    #[test]
+    fn ma_s_on_contextual_bandits() {
+        let mut env = bandits_allowed_by_ma_t(4, 21);
+        let mut ma = MultiAgent::for_env(small(MultiKind::MaS, 5, 1500), &env).unwrap();
+        ma.train(&mut env, 2500, |_| {});
+        let after = env.accuracy(|s, a| ma.act_greedy(s, a));
+        println!("MA-S: accuracy {after}");
+        assert!(after > 0.3, "greedy accuracy after training {after}");
+    }
+
+    /// Save, load (learner and frozen policy): same greedy actions and Q-values, bit for bit,
+    /// same counters and masks; no temporary file left.
+    #[test]
+    fn checkpoint_round_trip() {
+        let mut env = bandits_allowed_by_ma_t(3, 0);
+        let mut ma = MultiAgent::for_env(small(MultiKind::MaT, 9, 100), &env).unwrap();
+        ma.train(&mut env, 60, |_| {});
+        assert!(ma.updates() > 0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ma_t");
+        ma.save(&path).unwrap();
+        let mut names: Vec<String> = std::fs::read_dir(&path)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "agent0_mission.bpk",
+                "agent0_mission.json",
+                "agent1_regular.bpk",
+                "agent1_regular.json",
+                "agent2_energy.bpk",
+                "agent2_energy.json",
+                "multi.json"
+            ]
+        );
+        assert_eq!(checkpoint_files(&path).unwrap().len(), 7);
+
+        let mut rng = Rng::new(1);
+        let states: Vec<f32> = (0..8 * 4).map(|_| rng.uniform(-2.0, 2.0) as f32).collect();
+        let policy = ma.policy();
+        let q0 = policy.q_values(&states, 8);
+        let mut loaded = MultiAgent::load(&path, &Device::flex()).unwrap();
+        let frozen = MultiPolicy::load(&path, &Device::flex()).unwrap();
+        assert_eq!(loaded.policy().q_values(&states, 8), q0);
+        assert_eq!(frozen.q_values(&states, 8), q0);
+        assert_eq!(loaded.grouping(), ma.grouping());
+        assert_eq!(frozen.grouping(), ma.grouping());
+        assert_eq!(loaded.config(), ma.config());
+        assert_eq!(
+            (loaded.steps(), loaded.episodes(), loaded.updates()),
+            (ma.steps(), ma.episodes(), ma.updates())
+        );
+        for (g, (a, b)) in loaded.agents().iter().zip(ma.agents()).enumerate() {
+            assert!(a.action_mask().is_some() == (g != 1));
+            assert_eq!(a.action_mask(), b.action_mask());
+            assert_eq!(a.target().q_values(&states, 8), q0[g]);
+        }
+        let (mut a0, mut a1, mut a2) = ([0usize; 7], [0usize; 7], [0usize; 7]);
+        for s in states.chunks(4) {
+            ma.act_greedy(s, &mut a0);
+            loaded.act_greedy(s, &mut a1);
+            frozen.greedy(s, &mut a2);
+            assert_eq!((a0, a0), (a1, a2));
+        }
+        // Training goes on from the loaded learner.
+        loaded.train(&mut env, 40, |_| {});
+        assert_eq!(loaded.steps(), ma.steps() + 40);
+    }
+
+    /// Defaults are Table VII's multi-agent settings; a partial `agent` table keeps gamma
+    /// 0.90; TOML and JSON round trips.
+    #[test]
+    fn config_defaults_and_serde() {
+        let c = MultiConfig::default();
+        assert_eq!(c.kind, MultiKind::MaT);
+        let a = &c.agent;
+        assert_eq!(
+            (
+                a.learning_rate,
+                a.gamma,
+                a.target_update_every,
+                a.memory_capacity,
+                a.batch_size
+            ),
+            (1e-3, 0.90, 40, 256, 32)
+        );
+        let partial: MultiConfig =
+            toml::from_str("kind = \"ma_s\"\n[agent]\nseed = 3\nbatch_size = 16\n").unwrap();
+        assert_eq!(partial.kind, MultiKind::MaS);
+        assert_eq!(
+            (
+                partial.agent.gamma,
+                partial.agent.seed,
+                partial.agent.batch_size
+            ),
+            (0.90, 3, 16)
+        );
+        let partial: MultiConfig = serde_json::from_str(r#"{"agent": {"gamma": 0.5}}"#).unwrap();
+        assert_eq!((partial.agent.gamma, partial.kind), (0.5, MultiKind::MaT));
+        let empty: MultiConfig = toml::from_str("").unwrap();
+        assert_eq!(empty, c);
+        let custom = MultiConfig {
+            kind: MultiKind::Custom {
+                groups: vec![vec![0, 1], vec![2]],
+            },
+            ..small(MultiKind::MaS, 1, 10)
+        };
+        let text = toml::to_string(&custom).unwrap();
+        assert_eq!(toml::from_str::<MultiConfig>(&text).unwrap(), custom);
+        let json = serde_json::to_string(&custom).unwrap();
+        assert_eq!(serde_json::from_str::<MultiConfig>(&json).unwrap(), custom);
+    }
+
+    /// Same seed, same run, bit for bit; sub-agents are seeded apart.
+    #[test]
+    fn training_is_deterministic_and_sub_agents_differ() {
+        let run = || {
+            let mut env = SyntheticBandits::new(vec![3, 4, 2, 3, 2, 2, 3], 3, 2, 8);
+            let mut ma = MultiAgent::for_env(small(MultiKind::MaTUnmasked, 9, 50), &env).unwrap();
+            let stats = ma.train(&mut env, 40, |_| {});
+            let layers: Vec<_> = ma
+                .agents_mut()
+                .iter_mut()
+                .map(|a| a.policy().layers())
+                .collect();
+            (stats, layers)
+        };
+        let (s1, l1) = run();
+        assert_eq!((s1.clone(), l1.clone()), run());
+        assert_ne!(l1[1][0], l1[2][0], "own initialisation per sub-agent");
+    }
+
+    /// [`Bdq::set_action_mask`] rejects a mask of the wrong shape or allowing nothing, and
+    /// `None` lifts it.
+    #[test]
+    fn bdq_action_mask_is_checked() {
+        let c = small(MultiKind::MaS, 1, 10).agent;
+        let mut b = Bdq::new(c, 3, &[4], &Device::flex()).unwrap();
+        assert!(b.set_action_mask(Some(vec![vec![true; 3]])).is_err());
+        assert!(b.set_action_mask(Some(vec![vec![false; 4]])).is_err());
+        assert!(b
+            .set_action_mask(Some(vec![vec![true; 4], vec![true]]))
+            .is_err());
+        assert!(b.action_mask().is_none());
+        b.set_action_mask(Some(vec![vec![false, false, true, false]]))
+            .unwrap();
+        let mut a = [0usize];
+        for _ in 0..50 {
+            b.act(&[0.1, 0.2, 0.3], &mut a);
+            assert_eq!(a, [2]);
+        }
+        b.set_action_mask(None).unwrap();
+        assert!(b.action_mask().is_none());
+    }
+
+    /// A learner can move to another thread.
+    #[test]
+    fn learner_is_send() {
+        fn send<T: Send>() {}
+        send::<MultiAgent>();
+        send::<MultiPolicy>();
+    }
+}
