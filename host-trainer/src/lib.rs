@@ -12,4 +12,5 @@ pub mod mission_env;
 pub mod policies;
 pub mod rl;
 pub mod settings_io;
+pub mod static_search;
 pub mod train;

@@ -9,8 +9,8 @@ use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval::{self, Runner};
 use robocluster_trainer::policies::BdqPolicy;
 use robocluster_trainer::rl::net::BranchingQNet;
-use robocluster_trainer::settings_io;
 use robocluster_trainer::train::{self, TrainPlan};
+use robocluster_trainer::{settings_io, static_search};
 
 /// Learned task distribution for a robotic cluster of USVs (Gautier et al., T-ASE 2022).
 #[derive(Parser, Debug)]
@@ -27,6 +27,8 @@ enum Command {
     Evaluate(EvaluateArgs),
     /// Train a learned auctioneer on missions and save it.
     Train(TrainArgs),
+    /// Find the best single fixed action by coordinate descent on training seeds.
+    TuneStatic(TuneStaticArgs),
     /// Print settings as TOML.
     Config(ConfigArgs),
     /// Reproduce the paper's experiments (section VI) and write a report.
@@ -42,6 +44,8 @@ enum Method {
     Local,
     /// A trained branching dueling Q-network (`--model DIR` from `train`).
     Bdq,
+    /// One fixed action at every auction (`--action L0,...,L6`).
+    Static,
 }
 
 /// The learners `train` trains.
@@ -129,6 +133,27 @@ struct EvaluateArgs {
     /// The trained model: the output directory of `train` (for learned methods).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// The fixed action of `--method static`: seven levels, e.g. `2,0,6,6,6,6,5`.
+    #[arg(long)]
+    action: Option<String>,
+}
+
+#[derive(Args, Debug)]
+struct TuneStaticArgs {
+    #[command(flatten)]
+    mission: MissionArgs,
+    /// Missions per trial (on training seeds, never the evaluation seeds).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    missions: u64,
+    /// Seed of the search.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Coordinate-descent passes at most.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=100))]
+    passes: u64,
+    /// Write every trial and the best action as JSON.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -167,6 +192,19 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             })),
         ),
         Method::Local => ("local", None),
+        Method::Static => {
+            let text = args
+                .action
+                .as_deref()
+                .context("--method static needs --action L0,L1,L2,L3,L4,L5,L6")?;
+            let action = static_search::parse_action(text)?;
+            (
+                "static",
+                Some(Box::new(move || {
+                    Box::new(Market { action }) as Box<dyn Policy + Send>
+                })),
+            )
+        }
         Method::Bdq => {
             let dir = args
                 .model
@@ -265,12 +303,50 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
     ))
 }
 
+fn tune_static(args: &TuneStaticArgs) -> Result<()> {
+    let settings = args.mission.settings()?;
+    if let Some(out) = &args.out {
+        anyhow::ensure!(
+            out.extension().is_some_and(|e| e == "json"),
+            "--out {}: the file name must end in .json",
+            out.display()
+        );
+    }
+    let pb = eval::progress_bar(0, "tune static");
+    let r = static_search::search(
+        &settings,
+        args.missions as usize,
+        args.seed,
+        args.passes as usize,
+        |t| {
+            pb.inc(1);
+            pb.set_message(format!("{:?}: {:.1} %", t.levels, 100.0 * t.failure_rate));
+        },
+    )?;
+    pb.finish_and_clear();
+    if let Some(out) = &args.out {
+        robocluster_trainer::fsutil::write_atomic(out, &serde_json::to_vec_pretty(&r)?)?;
+    }
+    let b = &r.best;
+    say(&format!(
+        "best static action on set {} ({} missions per trial, {} trials, {} passes): {}\n  failure rate {:.1} %, mean iterations {:.1} (search seeds; evaluate it with --method static --action ...)\n",
+        settings.task_set.number(),
+        args.missions,
+        r.trials.len(),
+        r.passes,
+        b.levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(","),
+        100.0 * b.failure_rate,
+        b.mean_iterations
+    ))
+}
+
 fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     match cli.command {
         Command::Evaluate(a) => evaluate(&a),
         Command::Train(a) => train_cmd(&a),
+        Command::TuneStatic(a) => tune_static(&a),
         Command::Config(a) => {
             anyhow::ensure!(
                 a.default,
