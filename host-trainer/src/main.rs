@@ -7,9 +7,10 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval::{self, Runner};
-use robocluster_trainer::policies::BdqPolicy;
+use robocluster_trainer::policies::{BdqPolicy, MaPolicy};
+use robocluster_trainer::rl::multi::MultiPolicy;
 use robocluster_trainer::rl::net::BranchingQNet;
-use robocluster_trainer::train::{self, TrainPlan};
+use robocluster_trainer::train::{self, LearnerKind, TrainPlan};
 use robocluster_trainer::{settings_io, static_search};
 
 /// Learned task distribution for a robotic cluster of USVs (Gautier et al., T-ASE 2022).
@@ -46,6 +47,10 @@ enum Method {
     Bdq,
     /// One fixed action at every auction (`--action L0,...,L6`).
     Static,
+    /// A trained MA-S (`--model DIR` from `train --method ma-s`).
+    MaS,
+    /// A trained MA-T (`--model DIR` from `train --method ma-t`).
+    MaT,
 }
 
 /// The learners `train` trains.
@@ -53,6 +58,20 @@ enum Method {
 enum Learner {
     /// Branching dueling Q-network (IV-B-1).
     Bdq,
+    /// Seven independent dueling double DQNs, one per dimension (IV-B-2-a).
+    MaS,
+    /// Three sub-agents: mission tasks, regular tasks, energy (IV-B-2-b).
+    MaT,
+}
+
+impl Learner {
+    fn kind(self) -> LearnerKind {
+        match self {
+            Learner::Bdq => LearnerKind::Bdq,
+            Learner::MaS => LearnerKind::MaS,
+            Learner::MaT => LearnerKind::MaT,
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -218,6 +237,23 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
                 })),
             )
         }
+        Method::MaS | Method::MaT => {
+            let name = if args.method == Method::MaS {
+                "ma-s"
+            } else {
+                "ma-t"
+            };
+            let dir = args.model.as_ref().with_context(|| {
+                format!("--method {name} needs --model DIR (the output of `robocluster train --method {name}`)")
+            })?;
+            let policy = MaPolicy::new(load_multi(dir)?)?;
+            (
+                name,
+                Some(Box::new(move || {
+                    Box::new(policy.clone()) as Box<dyn Policy + Send>
+                })),
+            )
+        }
     };
     let runner = match &make {
         Some(f) => Runner::Policy(f.as_ref()),
@@ -282,24 +318,40 @@ fn load_net(dir: &std::path::Path) -> Result<BranchingQNet> {
         .map_err(|e| anyhow::anyhow!("loading {}: {e}", path.display()))
 }
 
+/// Load the final multi-agent model of a training directory.
+fn load_multi(dir: &std::path::Path) -> Result<MultiPolicy> {
+    let path = train::multi_model_dir(dir);
+    anyhow::ensure!(
+        path.join("multi.json").exists(),
+        "no multi-agent model in {} (train one with `robocluster train --method ma-t --out {}`)",
+        path.display(),
+        dir.display()
+    );
+    MultiPolicy::load(&path, &Device::flex())
+        .map_err(|e| anyhow::anyhow!("loading {}: {e}", path.display()))
+}
+
 fn train_cmd(args: &TrainArgs) -> Result<()> {
     let settings = args.mission.settings()?;
-    let mut plan = TrainPlan::bdq(settings, args.missions as usize, args.seed);
+    let mut plan = TrainPlan::new(
+        args.method.kind(),
+        settings,
+        args.missions as usize,
+        args.seed,
+    );
     plan.checkpoint_every = args.checkpoint_every as usize;
     let t0 = std::time::Instant::now();
-    let rows = match args.method {
-        Learner::Bdq => train::train_bdq(&plan, &args.out, true)?,
-    };
+    let rows = train::train(&plan, &args.out, true)?;
     let ok = rows.iter().filter(|r| r.success).count();
     say(&format!(
-        "trained {:?} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}\n",
-        args.method,
+        "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model*\n",
+        plan.method.name(),
         settings.task_set.number(),
         rows.len(),
         args.seed,
         t0.elapsed().as_secs_f64(),
         ok,
-        train::model_path(&args.out).display()
+        args.out.display()
     ))
 }
 

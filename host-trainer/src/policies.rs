@@ -6,6 +6,7 @@ use robocluster_shared::auction::Book;
 use robocluster_shared::mission::Policy;
 use robocluster_shared::observation::{encode, STATE_LEN};
 
+use crate::rl::multi::MultiPolicy;
 use crate::rl::net::BranchingQNet;
 
 /// A frozen BDQ deciding every auction greedily (argmax per branch).
@@ -42,6 +43,43 @@ impl Policy for BdqPolicy {
     fn decide(&mut self, book: &Book) -> Action {
         let _ = encode(book, &mut self.state);
         self.net.greedy(&self.state, &mut self.action);
+        Action::from_indices(&self.action).unwrap_or(Action::KEEP_ALL)
+    }
+}
+
+/// A frozen multi-agent learner (MA-S or MA-T) deciding every auction greedily.
+#[derive(Clone)]
+pub struct MaPolicy {
+    policy: MultiPolicy,
+    state: Vec<f32>,
+    action: Vec<usize>,
+}
+
+impl MaPolicy {
+    /// Wrap a frozen multi-agent policy over the state and action grid of the mission.
+    pub fn new(policy: MultiPolicy) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            policy.state_len() == STATE_LEN,
+            "the sub-agents take {} inputs, the state has {STATE_LEN}",
+            policy.state_len()
+        );
+        anyhow::ensure!(
+            policy.grouping().sub_actions() == robocluster_shared::action::SUB_ACTIONS,
+            "the grouping's dimensions {:?} are not the action grid",
+            policy.grouping().sub_actions()
+        );
+        Ok(MaPolicy {
+            policy,
+            state: vec![0.0; STATE_LEN],
+            action: vec![0; DIMS],
+        })
+    }
+}
+
+impl Policy for MaPolicy {
+    fn decide(&mut self, book: &Book) -> Action {
+        let _ = encode(book, &mut self.state);
+        self.policy.greedy(&self.state, &mut self.action);
         Action::from_indices(&self.action).unwrap_or(Action::KEEP_ALL)
     }
 }

@@ -4,8 +4,10 @@
 //! ```text
 //! DIR/train.json        what was run: method, settings, seeds, learner config, version
 //! DIR/train_log.csv     one row per training mission
-//! DIR/checkpoint.bpk    the latest checkpoint (+ checkpoint.json), every K missions
-//! DIR/model.bpk         the final, frozen model (+ model.json)
+//! DIR/checkpoint.bpk    BDQ: the latest checkpoint (+ checkpoint.json), every K missions
+//! DIR/model.bpk         BDQ: the final, frozen model (+ model.json)
+//! DIR/checkpoint/       MA-S, MA-T: the latest checkpoint (one network per sub-agent)
+//! DIR/model/            MA-S, MA-T: the final model
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -18,6 +20,30 @@ use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
 use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats};
+use crate::rl::multi::{MultiAgent, MultiConfig};
+
+/// The three learners.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerKind {
+    /// Branching dueling Q-network (IV-B-1).
+    Bdq,
+    /// Seven independent 3DQNs (IV-B-2-a, Fig. 7).
+    MaS,
+    /// Three sub-agents over grouped dimensions, with masks (IV-B-2-b, Fig. 8).
+    MaT,
+}
+
+impl LearnerKind {
+    /// The method's name in outputs (`bdq`, `ma-s`, `ma-t`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            LearnerKind::Bdq => "bdq",
+            LearnerKind::MaS => "ma-s",
+            LearnerKind::MaT => "ma-t",
+        }
+    }
+}
 
 /// Auctions per mission assumed when sizing the exploration schedule (a Market mission of
 /// set 1 holds about 55).
@@ -26,8 +52,8 @@ pub const AUCTIONS_PER_MISSION: u64 = 50;
 /// What a training run does.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainPlan {
-    /// `bdq`, `ma-s` or `ma-t`.
-    pub method: String,
+    /// Which learner.
+    pub method: LearnerKind,
     /// Mission settings.
     pub settings: Settings,
     /// Training missions (the paper's protocol: 40).
@@ -38,8 +64,10 @@ pub struct TrainPlan {
     pub checkpoint_every: usize,
     /// Reward weights.
     pub reward: RewardWeights,
-    /// The learner's settings.
+    /// The BDQ learner's settings (used when `method` is `bdq`).
     pub bdq: BdqConfig,
+    /// The multi-agent learner's settings (used for `ma-s` and `ma-t`).
+    pub multi: MultiConfig,
     /// Version of robocluster that ran it.
     pub version: String,
 }
@@ -48,19 +76,33 @@ impl TrainPlan {
     /// A BDQ plan with the paper's settings: epsilon decays linearly from 1 to 0.05 over the
     /// first 80 % of the expected iterations (`missions x AUCTIONS_PER_MISSION`).
     pub fn bdq(settings: Settings, missions: usize, seed: u64) -> Self {
+        Self::new(LearnerKind::Bdq, settings, missions, seed)
+    }
+
+    /// A plan for `method` with the paper's settings (Table VII: gamma 0.95 for BDQ, 0.90 for
+    /// the multi-agent learners) and the exploration schedule of [`TrainPlan::bdq`].
+    pub fn new(method: LearnerKind, settings: Settings, missions: usize, seed: u64) -> Self {
+        let decay = (missions as u64 * AUCTIONS_PER_MISSION * 4 / 5).max(1);
         let mut bdq = BdqConfig {
             seed,
             ..BdqConfig::default()
         };
-        bdq.epsilon.decay_steps = (missions as u64 * AUCTIONS_PER_MISSION * 4 / 5).max(1);
+        bdq.epsilon.decay_steps = decay;
+        let mut multi = match method {
+            LearnerKind::MaS => MultiConfig::ma_s(),
+            _ => MultiConfig::ma_t(),
+        };
+        multi.agent.seed = seed;
+        multi.agent.epsilon.decay_steps = decay;
         TrainPlan {
-            method: "bdq".into(),
+            method,
             settings,
             missions,
             seed,
             checkpoint_every: 10,
             reward: RewardWeights::default(),
             bdq,
+            multi,
             version: env!("CARGO_PKG_VERSION").into(),
         }
     }
@@ -87,9 +129,39 @@ pub struct LogRow {
     pub mean_loss: Option<f32>,
 }
 
-/// Paths of a run's outputs.
+/// Where the final BDQ model of a training directory is.
 pub fn model_path(dir: &Path) -> PathBuf {
     dir.join("model.bpk")
+}
+
+/// Where the final multi-agent model of a training directory is (a directory).
+pub fn multi_model_dir(dir: &Path) -> PathBuf {
+    dir.join("model")
+}
+
+/// A learner of any kind, behind one interface for the training loop.
+enum AnyLearner {
+    Bdq(Box<Bdq>),
+    Multi(Box<MultiAgent>),
+}
+
+impl AnyLearner {
+    fn train_one(&mut self, env: &mut MissionEnv) -> Option<EpisodeStats> {
+        let mut stats = None;
+        match self {
+            AnyLearner::Bdq(l) => l.train(env, 1, |s| stats = Some(s.clone())),
+            AnyLearner::Multi(l) => l.train(env, 1, |s| stats = Some(s.clone())),
+        };
+        stats
+    }
+
+    fn save(&self, dir: &Path, name: &str) -> Result<()> {
+        match self {
+            AnyLearner::Bdq(l) => l.save(&dir.join(format!("{name}.bpk"))),
+            AnyLearner::Multi(l) => l.save(&dir.join(name)),
+        }
+        .map_err(|e| anyhow::anyhow!("saving {name}: {e}"))
+    }
 }
 
 fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
@@ -103,8 +175,18 @@ fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
     })
 }
 
-/// Train BDQ as `plan` says, writing everything into `dir`. Returns the log rows.
+/// Train BDQ as `plan` says (see [`train`]).
 pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
+    anyhow::ensure!(
+        plan.method == LearnerKind::Bdq,
+        "train_bdq: the plan is for {}",
+        plan.method.name()
+    );
+    train(plan, dir, show_progress)
+}
+
+/// Train the learner of `plan`, writing everything into `dir`. Returns the log rows.
+pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
     plan.settings
         .validate()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -116,8 +198,18 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
     let mut env = MissionEnv::new(plan.settings, plan.reward)?;
-    let mut learner = Bdq::for_env(plan.bdq.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let pb = progress_bar(plan.missions as u64, "train bdq");
+    let mut learner = match plan.method {
+        LearnerKind::Bdq => AnyLearner::Bdq(Box::new(
+            Bdq::for_env(plan.bdq.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?,
+        )),
+        LearnerKind::MaS | LearnerKind::MaT => AnyLearner::Multi(Box::new(
+            MultiAgent::for_env(plan.multi.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?,
+        )),
+    };
+    let pb = progress_bar(
+        plan.missions as u64,
+        &format!("train {}", plan.method.name()),
+    );
     if !show_progress {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
@@ -125,9 +217,9 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     let log_path = dir.join("train_log.csv");
     let mut result: Result<()> = Ok(());
     for k in 0..plan.missions {
-        let mut stats: Option<EpisodeStats> = None;
-        learner.train(&mut env, 1, |s| stats = Some(s.clone()));
-        let Some(s) = stats else { continue };
+        let Some(s) = learner.train_one(&mut env) else {
+            continue;
+        };
         let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
         let row = LogRow {
             mission: s.episode,
@@ -151,15 +243,11 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
             break;
         }
         if (k + 1) % plan.checkpoint_every == 0 {
-            learner
-                .save(&dir.join("checkpoint.bpk"))
-                .map_err(|e| anyhow::anyhow!("checkpoint: {e}"))?;
+            learner.save(dir, "checkpoint")?;
         }
     }
     result?;
-    learner
-        .save(&model_path(dir))
-        .map_err(|e| anyhow::anyhow!("saving the model: {e}"))?;
+    learner.save(dir, "model")?;
     pb.finish_and_clear();
     Ok(rows)
 }
