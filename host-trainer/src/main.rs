@@ -32,8 +32,9 @@ enum Command {
     TuneStatic(TuneStaticArgs),
     /// Print settings as TOML.
     Config(ConfigArgs),
-    /// Reproduce the paper's experiments (section VI) and write a report.
-    Reproduce,
+    /// Reproduce the paper's experiments (section VI) and write a report (REPORT.md, figures,
+    /// CSV) into a directory. Resumable: finished phases are reused.
+    Reproduce(ReproduceArgs),
 }
 
 /// The methods `evaluate` runs.
@@ -93,6 +94,10 @@ struct TrainArgs {
     /// Checkpoint every this many missions.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     checkpoint_every: u64,
+    /// A TOML file overriding the learner's settings: tables `[bdq]`, `[multi]` (with
+    /// `[multi.agent]`), `[reward]`; see `train.json` of any run for every key.
+    #[arg(long)]
+    learner: Option<PathBuf>,
 }
 
 /// Settings shared by every verb that runs missions.
@@ -173,6 +178,34 @@ struct TuneStaticArgs {
     /// Write every trial and the best action as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct ReproduceArgs {
+    /// Fewer missions and seeds, the same code paths (about 2 minutes).
+    #[arg(long)]
+    quick: bool,
+    /// Output directory.
+    #[arg(long, default_value = "results")]
+    out: PathBuf,
+    /// Seed of the whole run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Training missions per learner (the paper's protocol: 40).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    train_missions: Option<u64>,
+    /// Training seeds per learner and set.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100))]
+    train_seeds: Option<u64>,
+    /// Evaluation missions per method and set (the paper: 1000).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    eval_missions: Option<u64>,
+    /// Task sets to run, e.g. `--sets 1,3`.
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u8).range(1..=3))]
+    sets: Option<Vec<u8>>,
+    /// A learner settings file applied to every training (see `train --learner`).
+    #[arg(long)]
+    learner: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -340,6 +373,9 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         args.seed,
     );
     plan.checkpoint_every = args.checkpoint_every as usize;
+    if let Some(path) = &args.learner {
+        train::apply_learner_file(&mut plan, path)?;
+    }
     let t0 = std::time::Instant::now();
     let rows = train::train(&plan, &args.out, true)?;
     let ok = rows.iter().filter(|r| r.success).count();
@@ -392,6 +428,39 @@ fn tune_static(args: &TuneStaticArgs) -> Result<()> {
     ))
 }
 
+fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
+    use robocluster_trainer::reproduce::{self, ReproducePlan};
+    let mut plan = if args.quick {
+        ReproducePlan::quick(args.seed)
+    } else {
+        ReproducePlan::full(args.seed)
+    };
+    if let Some(n) = args.train_missions {
+        plan.train_missions = n as usize;
+    }
+    if let Some(n) = args.train_seeds {
+        plan.train_seeds = n as usize;
+    }
+    if let Some(n) = args.eval_missions {
+        plan.eval_missions = n as usize;
+        plan.sweep_missions = n as usize;
+    }
+    if let Some(s) = &args.sets {
+        plan.sets = s.clone();
+    }
+    if let Some(f) = &args.learner {
+        anyhow::ensure!(f.exists(), "--learner {}: no such file", f.display());
+        plan.learner_file = Some(f.clone());
+    }
+    let rep = reproduce::reproduce(&plan, &args.out, true)?;
+    say(&format!(
+        "reproduction done in {:.0} s ({} phases reused): {}\n",
+        rep.seconds,
+        rep.phases_skipped,
+        args.out.join("REPORT.md").display()
+    ))
+}
+
 fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
@@ -407,6 +476,6 @@ fn main() -> Result<()> {
             let set = TaskSet::from_number(a.set).map_err(|e| anyhow::anyhow!("{e}"))?;
             say(&settings_io::to_toml(&Settings::paper(set))?)
         }
-        Command::Reproduce => anyhow::bail!("reproduce: not implemented yet (issue 7)"),
+        Command::Reproduce(a) => reproduce_cmd(&a),
     }
 }

@@ -43,6 +43,7 @@ impl Policy for BdqPolicy {
     fn decide(&mut self, book: &Book) -> Action {
         let _ = encode(book, &mut self.state);
         self.net.greedy(&self.state, &mut self.action);
+        log::debug!("iteration {}: bdq action {:?}", book.iteration, self.action);
         Action::from_indices(&self.action).unwrap_or(Action::KEEP_ALL)
     }
 }

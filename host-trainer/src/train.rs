@@ -251,3 +251,57 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
     pb.finish_and_clear();
     Ok(rows)
 }
+
+/// Overrides of a plan's learner settings, read from a TOML file (`train --learner FILE`).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LearnerFile {
+    bdq: Option<BdqConfig>,
+    multi: Option<MultiConfig>,
+    reward: Option<RewardWeights>,
+}
+
+/// Apply a learner settings file to `plan`. Tables present replace the plan's (missing keys
+/// take their defaults); the run's seed always stays the plan's, and an `epsilon` table left
+/// out keeps the plan's schedule.
+pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
+    let table: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: not valid TOML", path.display()))?;
+    let has_eps = |t: &str| {
+        table
+            .get(t)
+            .and_then(|v| v.as_table())
+            .is_some_and(|t| t.contains_key("epsilon") || t.get("agent").and_then(|a| a.as_table()).is_some_and(|a| a.contains_key("epsilon")))
+    };
+    let (bdq_eps, multi_eps) = (has_eps("bdq"), has_eps("multi"));
+    let file: LearnerFile = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
+    if let Some(mut b) = file.bdq {
+        b.seed = plan.seed;
+        if !bdq_eps {
+            b.epsilon = plan.bdq.epsilon.clone();
+        }
+        plan.bdq = b;
+    }
+    let multi_kind = table
+        .get("multi")
+        .and_then(|v| v.as_table())
+        .is_some_and(|t| t.contains_key("kind"));
+    if let Some(mut m) = file.multi {
+        m.agent.seed = plan.seed;
+        if !multi_kind {
+            m.kind = plan.multi.kind.clone();
+        }
+        if !multi_eps {
+            m.agent.epsilon = plan.multi.agent.epsilon.clone();
+        }
+        plan.multi = m;
+    }
+    if let Some(r) = file.reward {
+        plan.reward = r;
+    }
+    Ok(())
+}
