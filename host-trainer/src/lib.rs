@@ -9,7 +9,9 @@
 pub mod eval;
 pub mod fsutil;
 pub mod mission_env;
+pub mod plots;
 pub mod policies;
+pub mod reproduce;
 pub mod rl;
 pub mod settings_io;
 pub mod static_search;
