@@ -132,6 +132,9 @@ pub struct Book {
     /// Whether worker jobs of moving tasks follow the task's path (then a USV already on a
     /// path cannot take one).
     pub workers_follow_path: bool,
+    /// Whether the action's battery thresholds are fractions of the fleet's mean battery
+    /// (`true`) or of the battery capacity (`false`); see [`Book::threshold`].
+    pub relative_thresholds: bool,
 }
 
 /// Why a book is malformed.
@@ -167,6 +170,32 @@ impl Book {
             bids: Vec::new(),
             running: [0; 5],
             workers_follow_path: false,
+            relative_thresholds: true,
+        }
+    }
+
+    /// The fleet's mean battery fraction (0 for an empty fleet; values clamped to [0, 1]).
+    pub fn mean_battery(&self) -> f64 {
+        if self.usvs.is_empty() {
+            return 0.0;
+        }
+        let sum: f64 = self
+            .usvs
+            .iter()
+            .map(|u| crate::area::clamp01(u.battery))
+            .sum();
+        sum / self.usvs.len() as f64
+    }
+
+    /// The minimum battery fraction a server or a bidder needs to enter `listing` under
+    /// `action`: `level / 10`, of the fleet's mean battery when
+    /// [`relative_thresholds`](Book::relative_thresholds) is set, else of the capacity.
+    pub fn threshold(&self, action: &Action, listing: Listing) -> f64 {
+        let t = action.battery_threshold(listing);
+        if self.relative_thresholds {
+            t * self.mean_battery()
+        } else {
+            t
         }
     }
 
@@ -320,7 +349,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     let mut kept_of_type = [0usize; 5];
     for t in &book.tasks {
         let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
-        let status = if server_battery + FIT_EPS < action.battery_threshold(t.listing()) {
+        let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
             TaskStatus::DisqualifiedBattery
         } else {
             let k = &mut kept_of_type[t.kind as usize];
@@ -372,7 +401,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
         let Some(req) = book.tasks.get(task as usize) else {
             continue;
         };
-        let threshold = action.battery_threshold(req.listing());
+        let threshold = book.threshold(action, req.listing());
         let moves = req.kind.moves() && book.workers_follow_path;
         let Some(outcome) = alloc.tasks.get_mut(task as usize) else {
             continue;
@@ -520,7 +549,8 @@ mod tests {
             (TaskType::Exploration, 1),
             (TaskType::Exploration, 2),
         ];
-        let book = book_with(&usvs, &tasks, 1);
+        let mut book = book_with(&usvs, &tasks, 1);
+        book.relative_thresholds = false;
         // Moving threshold 0.2: the task of USV 0 (battery 0.15) is out. Keep one exploration:
         // the task of USV 1 stays, USV 2's is disqualified by count.
         let action = Action::new([2, 0, 1, 6, 6, 6, 5]).unwrap();
@@ -546,6 +576,15 @@ mod tests {
             "{w:?}"
         );
         assert_eq!(alloc.count(TaskStatus::Staffed), 1);
+        // Relative to the fleet's mean battery (4.0 / 6 here), level 2 is 0.133: USV 0 (0.15)
+        // passes and its task is kept; level 4 (0.267) excludes USV 5 (0.25) as a worker.
+        book.relative_thresholds = true;
+        assert!((book.mean_battery() - 4.0 / 6.0).abs() < 1e-12);
+        let alloc = run_auction(&book, &action);
+        assert_eq!(alloc.tasks[0].status, TaskStatus::Staffed);
+        let action = Action::new([4, 0, 6, 6, 6, 6, 5]).unwrap();
+        let alloc = run_auction(&book, &action);
+        assert!(alloc.tasks.iter().all(|t| !t.workers.contains(&5)));
     }
 
     #[test]

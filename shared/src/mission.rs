@@ -316,6 +316,7 @@ impl Mission {
             self.settings.min_workers as u8,
         );
         book.workers_follow_path = self.settings.workers_follow_path;
+        book.relative_thresholds = self.settings.relative_thresholds;
         if self.is_done() {
             self.book = book;
             self.book_open = false;

@@ -208,6 +208,9 @@ pub struct Settings {
     /// Choice: whether the worker jobs of a moving task (exploration, rescue) follow its
     /// specific path too (Table IV's flag read for workers), or only its server job does.
     pub workers_follow_path: bool,
+    /// Choice: the action's battery thresholds are fractions of the fleet's mean battery at
+    /// the auction (`true`), or of the capacity (`false`).
+    pub relative_thresholds: bool,
 }
 
 impl Default for Settings {
@@ -247,6 +250,7 @@ impl Settings {
             speed_cruise_kmh: 5.0,
             max_iterations: 1000,
             workers_follow_path: false,
+            relative_thresholds: true,
         }
     }
 

@@ -33,6 +33,7 @@ fn settings_strategy() -> impl Strategy<Value = Settings> {
             s.max_workers = 5.min(usvs);
             s.min_workers = min_w.min(s.max_workers);
             s.workers_follow_path = follow;
+            s.relative_thresholds = !follow || usvs % 2 == 0;
             s.max_iterations = 120;
             s
         })
@@ -62,7 +63,7 @@ proptest! {
             // Thresholds, uniqueness and capacity of this auction's matches.
             let mut extra = vec![(0.0f64, 0.0f64); book.usvs.len()];
             for (req, out) in book.tasks.iter().zip(alloc.tasks.iter()) {
-                let thr = action.battery_threshold(req.listing());
+                let thr = book.threshold(&action, req.listing());
                 if out.status == TaskStatus::Staffed {
                     prop_assert!(book.usvs[req.server as usize].battery + 1e-9 >= thr);
                     prop_assert!(out.workers.len() >= book.min_workers as usize);
