@@ -31,8 +31,8 @@ pub struct RewardWeights {
 impl Default for RewardWeights {
     fn default() -> Self {
         RewardWeights {
-            progress: 10.0,
-            time: 0.01,
+            progress: 20.0,
+            time: 0.05,
             min_battery: 5.0,
             success: 10.0,
             failure: -10.0,
