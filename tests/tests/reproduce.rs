@@ -1,0 +1,109 @@
+//! `robocluster reproduce` end to end on tiny sizes: every phase runs through the real code
+//! paths, the report and every figure exist, and the numbers in the report are those of the
+//! per-mission CSVs.
+use std::path::Path;
+
+use robocluster_trainer::eval::MissionRow;
+use robocluster_trainer::reproduce::{pct, reproduce, ReproducePlan};
+
+fn failure_rate_from_csv(path: &Path) -> (usize, usize) {
+    let mut rd = csv::Reader::from_path(path).unwrap();
+    let rows: Vec<MissionRow> = rd.deserialize().map(|r| r.unwrap()).collect();
+    (rows.iter().filter(|r| !r.success).count(), rows.len())
+}
+
+#[test]
+fn quick_reproduction_on_tiny_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = dir.path().join("tiny.toml");
+    std::fs::write(
+        &learner,
+        "[bdq]\ntrunk = [16]\nvalue_hidden = 8\nbranch_hidden = 8\n\n[multi.agent]\ntrunk = [16]\nvalue_hidden = 8\nbranch_hidden = 8\n",
+    )
+    .unwrap();
+    let mut plan = ReproducePlan::quick(7);
+    plan.train_missions = 1;
+    plan.train_seeds = 1;
+    plan.eval_missions = 4;
+    plan.static_missions = 2;
+    plan.static_passes = 1;
+    plan.sweep_wh = vec![300.0, 325.0];
+    plan.sweep_missions = 3;
+    plan.sets = vec![1, 3];
+    plan.learner_file = Some(learner);
+    let out = dir.path().join("results");
+    let rep = reproduce(&plan, &out, false).unwrap();
+
+    let report = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
+    for stem in [
+        "fig9_iterations",
+        "fig10_failure_rate",
+        "fig11_battery_sweep",
+        "fig12_load",
+        "fig13_final_battery",
+    ] {
+        assert!(out.join(format!("{stem}.svg")).exists(), "{stem}.svg");
+        assert!(
+            report.contains(&format!("{stem}.png")),
+            "the report shows {stem}"
+        );
+        if robocluster_trainer::plots::FONT_PATHS
+            .iter()
+            .any(|p| Path::new(p).exists())
+        {
+            assert!(out.join(format!("{stem}.png")).exists(), "{stem}.png");
+        }
+    }
+    assert!(out.join("summary.json").exists() && out.join("all_missions.csv").exists());
+
+    // Every evaluation: its CSV holds the rows, and the report shows the CSV's failure rate.
+    let methods = [
+        "local",
+        "local-10x",
+        "market",
+        "static",
+        "bdq",
+        "ma-t",
+        "ma-s",
+    ];
+    for m in methods {
+        assert!(
+            rep.evaluations.iter().any(|e| e.method == m),
+            "no evaluation of {m}"
+        );
+    }
+    let mut all_rows = 0;
+    for e in &rep.evaluations {
+        let (failures, n) = failure_rate_from_csv(&out.join(&e.csv));
+        all_rows += n;
+        let expected = if e.csv.contains("sweep-") {
+            plan.sweep_missions
+        } else {
+            plan.eval_missions
+        };
+        assert_eq!(n, expected, "{}", e.csv);
+        assert_eq!(failures, e.summary.failures, "{}", e.csv);
+        let shown = pct(failures as f64 / n as f64);
+        assert!(
+            report.contains(&shown),
+            "{}: {shown} % not in the report",
+            e.csv
+        );
+    }
+    let combined = csv::Reader::from_path(out.join("all_missions.csv"))
+        .unwrap()
+        .records()
+        .count();
+    assert_eq!(combined, all_rows);
+
+    // Resumable: a second run reuses every phase and gives the same numbers.
+    let again = reproduce(&plan, &out, false).unwrap();
+    assert!(again.phases_skipped > 0);
+    let rates = |r: &robocluster_trainer::reproduce::Reproduction| -> Vec<f64> {
+        r.evaluations
+            .iter()
+            .map(|e| e.summary.failure_rate)
+            .collect()
+    };
+    assert_eq!(rates(&rep), rates(&again));
+}
