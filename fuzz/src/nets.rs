@@ -1,0 +1,300 @@
+//! Small valid int8 weight files, built from a seed with the recipe of the firmware's tests
+//! (`firmware/tests/common/mod.rs`, `random_int8_net`): random int8 weights, biases of a few
+//! thousand, Q31 multipliers aimed at outputs of some tens of units, one shared Q scale.
+//!
+//! They seed the `weight_file` corpus ([`seed_files`]), are the network every `weight_file`
+//! input is loaded over ([`base_file`]), and decide the `auction_book` target's auctions
+//! ([`auction_file`], 43 inputs and the action grid's branches).
+
+use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_shared::action::SUB_ACTIONS;
+use robocluster_shared::observation::STATE_LEN;
+
+/// Knuth's MMIX linear congruential generator: the same numbers on every target.
+#[derive(Clone, Debug)]
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// The next 32 bits.
+    pub fn next_u32(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 32) as u32
+    }
+
+    /// Uniform in `lo..=hi`.
+    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
+        let span = (hi - lo + 1) as u64;
+        lo + (u64::from(self.next_u32()) % span) as i64
+    }
+
+    /// Uniform in `[-1, 1)`.
+    pub fn unit(&mut self) -> f32 {
+        (self.next_u32() >> 8) as f32 / 8_388_608.0 - 1.0
+    }
+}
+
+/// One quantized layer in owned buffers.
+#[derive(Clone, Debug)]
+struct Layer {
+    weights: Vec<i8>,
+    bias: Vec<i32>,
+    multiplier: Vec<i32>,
+    shift: Vec<i8>,
+    output: QuantParams,
+}
+
+impl Layer {
+    fn view(&self) -> LayerRef<'_> {
+        LayerRef {
+            weights: &self.weights,
+            bias: &self.bias,
+            multiplier: &self.multiplier,
+            shift: &self.shift,
+            output: self.output,
+        }
+    }
+
+    /// Random but well-scaled; about one channel in 16 gets a zero multiplier (allowed by the
+    /// format: the channel then outputs its zero point).
+    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Layer {
+        let weights = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
+        let bias = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
+        let target = 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
+        let mut multiplier = Vec::with_capacity(rows);
+        let mut shift = Vec::with_capacity(rows);
+        for _ in 0..rows {
+            let real = target * (0.5 + f64::from(g.next_u32() % 1000) / 1000.0);
+            let (m, s) = quant::quantize_multiplier(real).expect("a small positive multiplier");
+            // Now and then a zero multiplier, which the format allows.
+            let m = if g.next_u32().is_multiple_of(16) { 0 } else { m };
+            multiplier.push(m);
+            shift.push(s as i8);
+        }
+        Layer {
+            weights,
+            bias,
+            multiplier,
+            shift,
+            output,
+        }
+    }
+}
+
+/// The shape of a network: inputs, trunk widths, value and branch hidden widths, branches.
+#[derive(Clone, Copy, Debug)]
+pub struct Shape<'a> {
+    /// Length of the state vector.
+    pub inputs: usize,
+    /// Trunk widths (0 to 3 layers).
+    pub trunk: &'a [usize],
+    /// Hidden width of the value head.
+    pub value_hidden: usize,
+    /// Hidden width of every branch.
+    pub branch_hidden: usize,
+    /// Sub-actions of each branch.
+    pub sub_actions: &'a [usize],
+}
+
+/// The weight file of a random int8 network of `shape`, from `seed`.
+pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
+    let mut g = Lcg(seed);
+    let q = QuantParams {
+        scale: 0.001_953_125, // 2^-9, bit-identical on every head
+        zero_point: 0,
+    };
+    let act = |g: &mut Lcg| QuantParams {
+        scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
+        // Mostly the ReLU's -128, sometimes anything.
+        zero_point: if g.next_u32().is_multiple_of(4) {
+            g.int(-128, 127) as i8
+        } else {
+            -128
+        },
+    };
+    let input = QuantParams {
+        scale: 1.0 / 64.0,
+        zero_point: g.int(-5, 5) as i8,
+    };
+    let mut cols = shape.inputs;
+    let mut trunk = Vec::new();
+    for &w in shape.trunk {
+        let out = act(&mut g);
+        trunk.push(Layer::random(&mut g, w, cols, out));
+        cols = w;
+    }
+    let vh = act(&mut g);
+    let value = (
+        Layer::random(&mut g, shape.value_hidden, cols, vh),
+        Layer::random(&mut g, 1, shape.value_hidden, q),
+    );
+    let branches: Vec<(Layer, Layer)> = shape
+        .sub_actions
+        .iter()
+        .map(|&n| {
+            let bh = act(&mut g);
+            (
+                Layer::random(&mut g, shape.branch_hidden, cols, bh),
+                Layer::random(&mut g, n, shape.branch_hidden, q),
+            )
+        })
+        .collect();
+    let trunk_refs: Vec<LayerRef<'_>> = trunk.iter().map(Layer::view).collect();
+    let branch_refs: Vec<HeadRef<'_>> = branches
+        .iter()
+        .map(|(h, o)| HeadRef {
+            hidden: h.view(),
+            out: o.view(),
+        })
+        .collect();
+    let net = NetworkRef {
+        topology: TopologyRef {
+            inputs: shape.inputs,
+            trunk: shape.trunk,
+            value_hidden: shape.value_hidden,
+            branch_hidden: shape.branch_hidden,
+            sub_actions: shape.sub_actions,
+        },
+        input,
+        trunk: &trunk_refs,
+        value: HeadRef {
+            hidden: value.0.view(),
+            out: value.1.view(),
+        },
+        branches: &branch_refs,
+    };
+    let n = format::encoded_len(&net).expect("a small network encodes");
+    let mut out = vec![0u8; n];
+    let written = format::encode(&net, &mut out).expect("buffer of encoded_len bytes");
+    assert_eq!(written, n);
+    out
+}
+
+/// The network every `weight_file` input is loaded over (so that a rejected file can be
+/// checked to leave a loaded model unchanged): 5 inputs, trunk 7, heads of 3 and 2,
+/// branches 3-2.
+pub fn base_file() -> Vec<u8> {
+    random_file(
+        0xBA5E,
+        Shape {
+            inputs: 5,
+            trunk: &[7],
+            value_hidden: 3,
+            branch_hidden: 2,
+            sub_actions: &[3, 2],
+        },
+    )
+}
+
+/// The network that decides the `auction_book` target's auctions: the auction's
+/// [`STATE_LEN`] inputs, a trunk of 16, heads of 8, and the action grid's branches
+/// ([`SUB_ACTIONS`]), so that [`robocluster_firmware::Auctioneer::new`] accepts it.
+pub fn auction_file() -> Vec<u8> {
+    random_file(
+        0xA0C7,
+        Shape {
+            inputs: STATE_LEN,
+            trunk: &[16],
+            value_hidden: 8,
+            branch_hidden: 8,
+            sub_actions: &SUB_ACTIONS,
+        },
+    )
+}
+
+/// The seed corpus of the `weight_file` target: `(file name, bytes)`, each a few KB at most,
+/// spanning the format's corners (no trunk, three trunk layers, widths that are not
+/// multiples of 16, one and eight branches, 1 and 16 sub-actions).
+pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
+    let shapes: [(&'static str, u64, Shape<'static>); 6] = [
+        (
+            "tiny_3in_trunk4.rcq8",
+            1,
+            Shape {
+                inputs: 3,
+                trunk: &[4],
+                value_hidden: 2,
+                branch_hidden: 2,
+                sub_actions: &[3, 2],
+            },
+        ),
+        (
+            "no_trunk.rcq8",
+            2,
+            Shape {
+                inputs: 5,
+                trunk: &[],
+                value_hidden: 3,
+                branch_hidden: 2,
+                sub_actions: &[4],
+            },
+        ),
+        (
+            "three_trunk_layers.rcq8",
+            3,
+            Shape {
+                inputs: 17,
+                trunk: &[20, 9, 33],
+                value_hidden: 5,
+                branch_hidden: 6,
+                sub_actions: &[2, 16, 1],
+            },
+        ),
+        (
+            "eight_branches.rcq8",
+            4,
+            Shape {
+                inputs: 8,
+                trunk: &[12],
+                value_hidden: 4,
+                branch_hidden: 3,
+                sub_actions: &[1, 2, 3, 4, 5, 6, 7, 16],
+            },
+        ),
+        (
+            "one_input_one_action.rcq8",
+            5,
+            Shape {
+                inputs: 1,
+                trunk: &[1],
+                value_hidden: 1,
+                branch_hidden: 1,
+                sub_actions: &[1],
+            },
+        ),
+        (
+            "auction_grid_43in.rcq8",
+            0xA0C7,
+            Shape {
+                inputs: STATE_LEN,
+                trunk: &[16],
+                value_hidden: 8,
+                branch_hidden: 8,
+                sub_actions: &SUB_ACTIONS,
+            },
+        ),
+    ];
+    shapes
+        .iter()
+        .map(|&(name, seed, shape)| (name, random_file(seed, shape)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_built_file_is_valid_and_small() {
+        for (name, bytes) in seed_files() {
+            assert!(format::check(&bytes).is_ok(), "{name}");
+            assert!(bytes.len() < 8 * 1024, "{name}: {} bytes", bytes.len());
+        }
+        let t = format::check(&auction_file()).unwrap();
+        assert!(t.fits_action_grid() && t.inputs() == STATE_LEN);
+        assert!(format::check(&base_file()).is_ok());
+    }
+}
