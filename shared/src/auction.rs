@@ -388,14 +388,21 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     bids.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
 
     // 3. Match.
-    let mut free: [(f64, f64); MAX_USVS] = [(0.0, 0.0); MAX_USVS];
-    for (f, u) in free.iter_mut().zip(book.usvs.iter()) {
+    // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
+    // and is skipped (found by fuzzing, shared/tests/fuzz_regressions.rs).
+    let fleet = book.usvs.len();
+    let mut free_all: [(f64, f64); MAX_USVS] = [(0.0, 0.0); MAX_USVS];
+    let mut path_all = [false; MAX_USVS];
+    for ((f, p), u) in free_all
+        .iter_mut()
+        .zip(path_all.iter_mut())
+        .zip(book.usvs.iter())
+    {
         *f = (1.0 - u.cpu_used, 1.0 - u.mem_used);
-    }
-    let mut on_path = [false; MAX_USVS];
-    for (p, u) in on_path.iter_mut().zip(book.usvs.iter()) {
         *p = u.on_path;
     }
+    let free = free_all.get_mut(..fleet).unwrap_or(&mut []);
+    let on_path = path_all.get_mut(..fleet).unwrap_or(&mut []);
     let mut used = [false; MAX_BIDS];
     for &(task, _, _) in &offers {
         let Some(req) = book.tasks.get(task as usize) else {

@@ -57,9 +57,9 @@ fn book_with_bid_from_outside_the_fleet() -> Book {
 /// per-USV tables (`free`, `on_path`) have `MAX_USVS` entries, not `book.usvs.len()`, and
 /// the missing USV's free room is `(0, 0)`, which a job of zero needs fits. The task is then
 /// staffed by USV 5 of a one-USV fleet. Validated books are not affected (`validate`
-/// rejects the bid), so neither the mission nor the firmware's `Auctioneer` is.
+/// rejects the bid), so neither the mission nor the firmware's `Auctioneer` is. Fixed: the
+/// matching's tables now cover exactly the fleet.
 #[test]
-#[ignore = "open finding: run_auction matches bids from USVs outside the fleet (see doc comment)"]
 fn a_bid_from_outside_the_fleet_is_skipped() {
     let book = book_with_bid_from_outside_the_fleet();
     assert_eq!(book.validate(), Err(BookError::BadIndex));
