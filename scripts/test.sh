@@ -51,6 +51,7 @@ run "cargo build --target aarch64-unknown-none (shared, firmware)" \
 run "cargo test --target aarch64-unknown-linux-gnu under qemu-user (shared, firmware)" \
   cargo test -p robocluster-shared -p robocluster-firmware --target aarch64-unknown-linux-gnu
 
-[ -x scripts/extra-tests.sh ] && run "extra checks (scripts/extra-tests.sh)" scripts/extra-tests.sh
+# --- 6. Fuzzing, bounded: every target for a short time from its seeds and regressions ---
+run "fuzz, ${FUZZ_SECONDS:-15} s per target (scripts/fuzz.sh)" scripts/fuzz.sh "${FUZZ_SECONDS:-15}"
 
 printf '\n\033[32mall checks passed\033[0m\n'

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
-use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats};
+use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats, EpsilonSchedule};
 use crate::rl::multi::{MultiAgent, MultiConfig};
 
 /// The three learners.
@@ -271,10 +271,12 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
         .parse()
         .with_context(|| format!("{}: not valid TOML", path.display()))?;
     let has_eps = |t: &str| {
-        table
-            .get(t)
-            .and_then(|v| v.as_table())
-            .is_some_and(|t| t.contains_key("epsilon") || t.get("agent").and_then(|a| a.as_table()).is_some_and(|a| a.contains_key("epsilon")))
+        table.get(t).and_then(|v| v.as_table()).is_some_and(|t| {
+            t.contains_key("epsilon")
+                || t.get("agent")
+                    .and_then(|a| a.as_table())
+                    .is_some_and(|a| a.contains_key("epsilon"))
+        })
     };
     let (bdq_eps, multi_eps) = (has_eps("bdq"), has_eps("multi"));
     let file: LearnerFile = toml::from_str(&text)
@@ -282,7 +284,7 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
     if let Some(mut b) = file.bdq {
         b.seed = plan.seed;
         if !bdq_eps {
-            b.epsilon = plan.bdq.epsilon.clone();
+            b.epsilon = EpsilonSchedule { ..plan.bdq.epsilon };
         }
         plan.bdq = b;
     }
@@ -296,7 +298,9 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
             m.kind = plan.multi.kind.clone();
         }
         if !multi_eps {
-            m.agent.epsilon = plan.multi.agent.epsilon.clone();
+            m.agent.epsilon = EpsilonSchedule {
+                ..plan.multi.agent.epsilon
+            };
         }
         plan.multi = m;
     }
