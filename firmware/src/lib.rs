@@ -12,20 +12,25 @@
 //! | [`kernel`] | the int8 dot product (auto-vectorized) and the two fully connected layer kinds |
 //! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
 //! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
+//! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
+//! | [`ptq`] | post-training quantization, the exporter's recipe: calibration ranges to quantized layers (used by the host trainer) |
+//! | [`statefile`] | files of state vectors (text or `.f32`), written by the host and read by the harness |
 //!
 //! A typical use (a host test with a `Box`; firmware keeps the model in a `static`):
 //!
 //! ```no_run
-//! use robocluster_firmware::{Model, Scratch};
+//! use robocluster_firmware::{Auctioneer, Model};
 //! # fn weights() -> &'static [u8] { &[] }
-//! # fn state() -> [f32; 64] { [0.0; 64] }
+//! # fn book() -> robocluster_shared::auction::Book { unimplemented!() }
 //! let mut model = Box::new(Model::new()); // or a `static`, never the stack
-//! model.load_into(weights())?;
-//! let mut scratch = Scratch::new();
-//! let decision = model.forward(&state(), &mut scratch)?;
-//! let action = decision.action(); // robocluster_shared::action::Action
+//! model.load_into(weights())?;            // validated first: a bad file changes nothing
+//! let mut auctioneer = Auctioneer::new(&model)?;
+//! let outcome = auctioneer.run(&book())?; // validate, encode, decide, match
+//! let (action, allocation) = (outcome.action, outcome.allocation);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
+//!
+//! [`Model::forward`] runs the network alone on a state vector.
 //!
 //! Nothing here allocates, nothing panics on any input (files, states, buffers), and there is
 //! no `unsafe`. The integer forward pass gives the same bits on x86-64 and aarch64; the tests
@@ -36,11 +41,15 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod auctioneer;
 pub mod format;
 pub mod kernel;
 pub mod model;
+pub mod ptq;
 pub mod quant;
+pub mod statefile;
 
+pub use auctioneer::{AuctionError, AuctionOutcome, Auctioneer};
 pub use format::{FormatError, Topology};
 pub use model::{Decision, ForwardError, Model, Scratch};
 pub use quant::{QuantError, QuantParams};

@@ -279,11 +279,32 @@ impl QuantParams {
     }
 }
 
+/// The symmetric scale of one output channel's weights: `max_j |w[j]| / 127`, or 1 for an
+/// all-zero row (or one whose scale would be subnormal). Non-finite weights are ignored.
+pub fn weight_scale(row: &[f32]) -> f32 {
+    let max_abs = row
+        .iter()
+        .filter(|w| w.is_finite())
+        .fold(0.0f32, |m, w| m.max(w.abs()));
+    let s = max_abs / f32::from(WEIGHT_MAX);
+    if is_valid_scale(s) {
+        s
+    } else {
+        1.0
+    }
+}
+
+/// One weight on its channel's scale: `clamp(round(w / scale), -127, 127)`, ties away from
+/// zero (NaN gives 0).
+pub fn quantize_weight(w: f32, scale: f32) -> i8 {
+    round_f32(w / scale).clamp(-i64::from(WEIGHT_MAX), i64::from(WEIGHT_MAX)) as i8
+}
+
 /// Symmetric per-output-channel quantization of a row-major `[rows][cols]` weight matrix.
 ///
-/// For each row `c`: `scales[c] = max_j |w[c][j]| / 127` and
-/// `out[c][j] = clamp(round(w[c][j] / scales[c]), -127, 127)`. An all-zero row (or one whose
-/// scale would be subnormal) gets scale 1 and zero weights.
+/// For each row `c`: `scales[c] = max_j |w[c][j]| / 127` ([`weight_scale`]) and
+/// `out[c][j] = clamp(round(w[c][j] / scales[c]), -127, 127)` ([`quantize_weight`]). An
+/// all-zero row (or one whose scale would be subnormal) gets scale 1 and zero weights.
 ///
 /// `weights` and `out` must hold `rows * cols` values, `scales` `rows`; `cols > 0`.
 pub fn quantize_weights_per_channel(
@@ -305,14 +326,10 @@ pub fn quantize_weights_per_channel(
         .zip(out.chunks_exact_mut(cols))
         .zip(scales.iter_mut())
     {
-        let max_abs = row.iter().fold(0.0f32, |m, w| m.max(w.abs()));
-        let mut s = max_abs / f32::from(WEIGHT_MAX);
-        if !is_valid_scale(s) {
-            s = 1.0;
-        }
+        let s = weight_scale(row);
         *scale = s;
         for (q, &w) in qrow.iter_mut().zip(row) {
-            *q = round_f32(w / s).clamp(-i64::from(WEIGHT_MAX), i64::from(WEIGHT_MAX)) as i8;
+            *q = quantize_weight(w, s);
         }
     }
     Ok(())

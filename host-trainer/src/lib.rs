@@ -7,6 +7,7 @@
 #![deny(missing_docs)]
 
 pub mod eval;
+pub mod export;
 pub mod fsutil;
 pub mod mission_env;
 pub mod plots;

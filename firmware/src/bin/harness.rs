@@ -7,12 +7,21 @@
 //! robocluster-harness WEIGHTS STATES          run the network of WEIGHTS on every state
 //! robocluster-harness --demo WEIGHTS STATES   write a seeded reference-size network and
 //!                                             16 states to those two paths, then exit
+//! robocluster-harness --mission WEIGHTS SEED  run a whole mission (task set 1, paper
+//!                                             settings) with the firmware's auctioneer
+//!                                             deciding every auction
 //! ```
+//!
+//! The states and weight files of real missions come from the host: `robocluster
+//! export-weights` (the trainer's `export::export_weights`) and
+//! `export::write_calibration_states`.
 //!
 //! `cargo run -p robocluster-firmware --features harness --target aarch64-unknown-linux-gnu
 //! -- WEIGHTS STATES` runs it under qemu.
 //!
 //! # States
+//!
+//! [`robocluster_firmware::statefile`]:
 //!
 //! * text (any other name): one state per line, `inputs` decimal numbers separated by
 //!   spaces, tabs or commas; blank lines and lines starting with `#` are skipped. Decimal
@@ -30,21 +39,31 @@
 //!
 //! (integer Q-values on the file's Q scale, then the dequantized values printed with Rust's
 //! shortest round-trip formatting), and a final line `digest <FNV-1a 64 of every integer and
-//! decision>`. Two runs agree iff their outputs are byte-identical.
+//! decision>`. Two runs agree iff their outputs are byte-identical. `--mission` prints the
+//! same line for every auction, followed by `| staffed <k>/<tasks>`, then the outcome and a
+//! digest that also covers the allocations and the mission's trace.
 
 use std::fmt::Write as _;
 use std::process::ExitCode;
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
 use robocluster_firmware::quant::{self, QuantParams};
-use robocluster_firmware::{Decision, Model, Scratch};
+use robocluster_firmware::statefile::{self, BinaryStates, StateFileError, TextStates};
+use robocluster_firmware::{Auctioneer, Decision, Model, Scratch};
+use robocluster_shared::auction::TaskStatus;
+use robocluster_shared::mission::{Mission, Mode};
+use robocluster_shared::settings::{Settings, TaskSet};
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let result = match args.as_slice() {
         [flag, w, s] if flag == "--demo" => demo(w, s),
+        [flag, w, seed] if flag == "--mission" => mission(w, seed),
         [w, s] => run(w, s),
-        _ => Err("usage: robocluster-harness [--demo] WEIGHTS STATES".to_string()),
+        _ => Err(
+            "usage: robocluster-harness [--demo] WEIGHTS STATES | --mission WEIGHTS SEED"
+                .to_string(),
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -57,48 +76,18 @@ fn main() -> ExitCode {
 
 fn read_states(path: &str, inputs: usize) -> Result<Vec<Vec<f32>>, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
-    if path.ends_with(".f32") {
-        let row = inputs * 4;
-        if row == 0 || bytes.len() % row != 0 {
-            return Err(format!(
-                "{path}: {} bytes is not a multiple of {row}",
-                bytes.len()
-            ));
-        }
-        return Ok(bytes
-            .chunks_exact(row)
-            .map(|r| {
-                r.chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect()
-            })
+    let err = |e: StateFileError| format!("{path}: {e}");
+    if statefile::is_binary_name(path) {
+        return Ok(BinaryStates::new(&bytes, inputs)
+            .map_err(err)?
+            .map(|s| s.as_slice().to_vec())
             .collect());
     }
-    let text = String::from_utf8(bytes).map_err(|_| format!("{path}: not UTF-8 text"))?;
-    let mut states = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let state = line
-            .split(|c: char| c == ',' || c.is_whitespace())
-            .filter(|t| !t.is_empty())
-            .map(|t| {
-                t.parse::<f32>()
-                    .map_err(|_| format!("{path}:{}: bad number {t:?}", n + 1))
-            })
-            .collect::<Result<Vec<f32>, String>>()?;
-        if state.len() != inputs {
-            return Err(format!(
-                "{path}:{}: {} values, the network has {inputs} inputs",
-                n + 1,
-                state.len()
-            ));
-        }
-        states.push(state);
-    }
-    Ok(states)
+    let text = std::str::from_utf8(&bytes).map_err(|_| format!("{path}: not UTF-8 text"))?;
+    TextStates::new(text, inputs)
+        .map_err(err)?
+        .map(|s| s.map(|s| s.as_slice().to_vec()).map_err(err))
+        .collect()
 }
 
 struct Fnv(u64);
@@ -165,6 +154,52 @@ fn run(weights: &str, states: &str) -> Result<(), String> {
             .map_err(|e| format!("state {i}: {e}"))?;
         println!("{}", line(i, &d, &mut digest));
     }
+    println!("digest {:#018x}", digest.0);
+    Ok(())
+}
+
+/// A whole mission of task set 1 (paper settings) seeded `seed`, every auction decided by the
+/// firmware's auctioneer: one line per auction, then the outcome and a digest.
+fn mission(weights: &str, seed: &str) -> Result<(), String> {
+    let seed: u64 = seed
+        .parse()
+        .map_err(|_| format!("bad seed {seed:?} (an unsigned integer)"))?;
+    let bytes = std::fs::read(weights).map_err(|e| format!("{weights}: {e}"))?;
+    let mut model = Box::new(Model::new());
+    model
+        .load_into(&bytes)
+        .map_err(|e| format!("{weights}: {e}"))?;
+    let mut auctioneer = Auctioneer::new(&model).map_err(|e| format!("{weights}: {e}"))?;
+    let settings = Settings::paper(TaskSet::Set1);
+    let mut m = Mission::new(&settings, seed, Mode::Distributed).map_err(|e| e.to_string())?;
+    let mut digest = Fnv(0xcbf2_9ce4_8422_2325);
+    let mut k = 0usize;
+    println!("# mission seed {seed}, task set 1, paper settings");
+    while !m.is_done() {
+        let out = auctioneer
+            .run(m.open_auction())
+            .map_err(|e| format!("auction {k}: {e}"))?;
+        let staffed = out.allocation.count(TaskStatus::Staffed);
+        let tasks = out.allocation.tasks.len();
+        let mut text = line(k, &out.decision, &mut digest);
+        let _ = write!(text, " | staffed {staffed}/{tasks}");
+        digest.eat(&(staffed as u32).to_le_bytes());
+        for t in &out.allocation.tasks {
+            digest.eat(&t.workers);
+        }
+        println!("{text}");
+        m.close_auction(&out.action);
+        k += 1;
+    }
+    let metrics = m.metrics();
+    println!(
+        "# outcome {} after {} iterations, {} auctions, trace {:#018x}",
+        metrics.outcome.map_or("running", |o| o.name()),
+        metrics.iterations,
+        k,
+        metrics.trace_digest
+    );
+    digest.eat(&metrics.trace_digest.to_le_bytes());
     println!("digest {:#018x}", digest.0);
     Ok(())
 }

@@ -5,8 +5,9 @@
 #![allow(dead_code)]
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+use robocluster_firmware::ptq;
 use robocluster_firmware::quant::{self, QuantParams};
-use robocluster_firmware::Model;
+use robocluster_firmware::{Model, Topology};
 
 /// A quantized layer in owned buffers.
 #[derive(Clone, Debug)]
@@ -387,89 +388,77 @@ pub fn argmax<T: PartialOrd + Copy>(v: &[T]) -> usize {
     best
 }
 
-fn quantize_layer(l: &FLayer, s_in: f32, output: QuantParams) -> Layer {
-    let mut weights = vec![0i8; l.rows * l.cols];
-    let mut s_w = vec![0f32; l.rows];
-    quant::quantize_weights_per_channel(&l.w, l.rows, l.cols, &mut weights, &mut s_w).unwrap();
-    let mut bias = vec![0i32; l.rows];
-    quant::quantize_bias(&l.b, s_in, &s_w, &mut bias).unwrap();
-    let mut multiplier = vec![0i32; l.rows];
-    let mut shift = vec![0i8; l.rows];
-    quant::requantize_multipliers(s_in, &s_w, output.scale, &mut multiplier, &mut shift).unwrap();
-    Layer {
+fn quantize_layer(l: &FLayer, lq: &ptq::LayerQuant) -> Layer {
+    let mut q = Layer {
         rows: l.rows,
         cols: l.cols,
-        weights,
-        bias,
-        multiplier,
-        shift,
-        output,
-    }
+        weights: vec![0i8; l.rows * l.cols],
+        bias: vec![0i32; l.rows],
+        multiplier: vec![0i32; l.rows],
+        shift: vec![0i8; l.rows],
+        output: lq.output,
+    };
+    let mut scales = vec![0f32; l.rows];
+    ptq::quantize_layer(
+        lq,
+        &l.w,
+        &l.b,
+        ptq::LayerBuffers {
+            weights: &mut q.weights,
+            bias: &mut q.bias,
+            multiplier: &mut q.multiplier,
+            shift: &mut q.shift,
+            weight_scales: &mut scales,
+        },
+    )
+    .unwrap();
+    q
 }
 
-/// Post-training quantization of a float BDQ, calibrated on `states`: the exporter recipe.
-///
-/// Input: one asymmetric int8 scale over the range of all inputs. Every ReLU output: the
-/// calibrated `[0, max]`, zero point -128. Heads: one shared `q_scale = max |V|, |A_d| / 2^20`.
+/// Post-training quantization of a float BDQ calibrated on `states`, with the library's
+/// recipe (`robocluster_firmware::ptq`, which the host exporter uses too).
 pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>]) -> Net {
-    let (mut lo, mut hi) = (0f32, 0f32);
-    let mut trunk_max = vec![0f32; f.trunk.len()];
-    let mut vh_max = 0f32;
-    let mut bh_max = vec![0f32; f.branches.len()];
-    let mut out_max = 0f32;
-    let vmax = |m: &mut f32, v: &[f32]| v.iter().for_each(|&x| *m = m.max(x.abs()));
+    let mut cal = ptq::Calibration::new();
     for s in states {
-        for &x in s {
-            lo = lo.min(x);
-            hi = hi.max(x);
-        }
+        cal.observe_input(s);
         let o = f.forward(s);
-        for (m, t) in trunk_max.iter_mut().zip(&o.trunk) {
-            vmax(m, t);
+        let mut k = 0;
+        for t in &o.trunk {
+            cal.observe_layer(k, t);
+            k += 1;
         }
-        vmax(&mut vh_max, &o.value_hidden);
-        out_max = out_max.max(o.value.abs());
-        for ((m, h), a) in bh_max.iter_mut().zip(&o.branch_hidden).zip(&o.advantages) {
-            vmax(m, h);
-            vmax(&mut out_max, a);
+        cal.observe_layer(k, &o.value_hidden);
+        cal.observe_layer(k + 1, &[o.value]);
+        k += 2;
+        for (h, a) in o.branch_hidden.iter().zip(&o.advantages) {
+            cal.observe_layer(k, h);
+            cal.observe_layer(k + 1, a);
+            k += 2;
         }
     }
-    let input = QuantParams::from_min_max(lo, hi).unwrap();
-    let q = QuantParams {
-        scale: out_max / 1_048_576.0,
-        zero_point: 0,
-    };
-    let mut s_in = input.scale;
-    let mut trunk = Vec::new();
-    for (l, &m) in f.trunk.iter().zip(&trunk_max) {
-        let out = QuantParams::from_min_max(0.0, m).unwrap();
-        trunk.push(quantize_layer(l, s_in, out));
-        s_in = out.scale;
-    }
-    let vh = QuantParams::from_min_max(0.0, vh_max).unwrap();
-    let value = (
-        quantize_layer(&f.value.0, s_in, vh),
-        quantize_layer(&f.value.1, vh.scale, q),
-    );
-    let branches = f
-        .branches
-        .iter()
-        .zip(&bh_max)
-        .map(|((hl, ol), &m)| {
-            let bh = QuantParams::from_min_max(0.0, m).unwrap();
-            (
-                quantize_layer(hl, s_in, bh),
-                quantize_layer(ol, bh.scale, q),
-            )
-        })
-        .collect();
+    let trunk_widths: Vec<usize> = f.trunk.iter().map(|l| l.rows).collect();
+    let sub_actions: Vec<usize> = f.branches.iter().map(|(_, o)| o.rows).collect();
+    let topology = Topology::new(
+        f.inputs,
+        &trunk_widths,
+        f.value.0.rows,
+        f.branches[0].0.rows,
+        &sub_actions,
+    )
+    .unwrap();
+    let plan = cal.plan(&topology).unwrap();
+    let mut lq = plan.layers().iter();
+    let mut next = |l: &FLayer| quantize_layer(l, lq.next().unwrap());
+    let trunk = f.trunk.iter().map(&mut next).collect();
+    let value = (next(&f.value.0), next(&f.value.1));
+    let branches = f.branches.iter().map(|(h, o)| (next(h), next(o))).collect();
     Net {
         inputs: f.inputs,
-        trunk_widths: f.trunk.iter().map(|l| l.rows).collect(),
+        trunk_widths,
         value_hidden: f.value.0.rows,
         branch_hidden: f.branches[0].0.rows,
-        sub_actions: f.branches.iter().map(|(_, o)| o.rows).collect(),
-        input,
+        sub_actions,
+        input: plan.input(),
         trunk,
         value,
         branches,
