@@ -30,6 +30,9 @@ enum Command {
     Train(TrainArgs),
     /// Find the best single fixed action by coordinate descent on training seeds.
     TuneStatic(TuneStaticArgs),
+    /// Quantize a trained BDQ to int8 (calibrated on real missions) and write the firmware's
+    /// weight file (postcard, CRC-32).
+    ExportWeights(ExportArgs),
     /// Print settings as TOML.
     Config(ConfigArgs),
     /// Reproduce the paper's experiments (section VI) and write a report (REPORT.md, figures,
@@ -52,6 +55,21 @@ enum Method {
     MaS,
     /// A trained MA-T (`--model DIR` from `train --method ma-t`).
     MaT,
+    /// The int8 firmware auctioneer (host build) from an exported file (`--model FILE`).
+    Firmware,
+}
+
+#[derive(Args, Debug)]
+struct ExportArgs {
+    /// The trained BDQ: the output directory of `train --method bdq`.
+    #[arg(long)]
+    model: PathBuf,
+    /// The weight file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Missions whose states calibrate the activation ranges.
+    #[arg(long, default_value_t = robocluster_trainer::export::DEFAULT_CALIBRATION_MISSIONS as u64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    calibration_missions: u64,
 }
 
 /// The learners `train` trains.
@@ -287,6 +305,18 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
                 })),
             )
         }
+        Method::Firmware => {
+            let file = args.model.as_ref().context(
+                "--method firmware needs --model FILE (a weight file from `robocluster export-weights`)",
+            )?;
+            let policy = robocluster_trainer::export::FirmwarePolicy::load(file)?;
+            (
+                "firmware",
+                Some(Box::new(move || {
+                    Box::new(policy.clone()) as Box<dyn Policy + Send>
+                })),
+            )
+        }
     };
     let runner = match &make {
         Some(f) => Runner::Policy(f.as_ref()),
@@ -391,6 +421,19 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
     ))
 }
 
+fn export_cmd(args: &ExportArgs) -> Result<()> {
+    use robocluster_trainer::export;
+    let settings = export::training_settings(&args.model)?;
+    let report = export::export_weights(
+        &args.model,
+        &args.out,
+        args.calibration_missions as usize,
+        export::DEFAULT_CALIBRATION_SEED,
+        &settings,
+    )?;
+    say(&report.text())
+}
+
 fn tune_static(args: &TuneStaticArgs) -> Result<()> {
     let settings = args.mission.settings()?;
     if let Some(out) = &args.out {
@@ -461,13 +504,14 @@ fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
     ))
 }
 
-fn main() -> Result<()> {
+fn run() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     match cli.command {
         Command::Evaluate(a) => evaluate(&a),
         Command::Train(a) => train_cmd(&a),
         Command::TuneStatic(a) => tune_static(&a),
+        Command::ExportWeights(a) => export_cmd(&a),
         Command::Config(a) => {
             anyhow::ensure!(
                 a.default,
@@ -477,5 +521,15 @@ fn main() -> Result<()> {
             say(&settings_io::to_toml(&Settings::paper(set))?)
         }
         Command::Reproduce(a) => reproduce_cmd(&a),
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(1)
+        }
     }
 }
