@@ -208,20 +208,6 @@ pub fn check_observation(book: &Book) -> [f32; STATE_LEN] {
     out
 }
 
-/// KNOWN ISSUE (open, found by this target; `fuzz/regressions/auction_book/
-/// out_of_fleet_worker.bin`, `shared/tests/fuzz_regressions.rs`, docs/fuzzing.md):
-/// on a malformed book, `run_auction` matches a bid whose `usv` lies past the fleet but below
-/// `MAX_USVS` to a job whose needs are at most `FIT_EPS` (or NaN), because its per-USV
-/// tables have `MAX_USVS` entries and a missing USV's room is `(0, 0)`. Exactly that case is
-/// tolerated, so that fuzzing goes on finding other bugs; build with `--features
-/// known-issues` to make it a crash again (and delete this once `run_auction` is fixed).
-fn known_out_of_fleet_worker(w: u8, needs: &Needs) -> bool {
-    !cfg!(feature = "known-issues")
-        && usize::from(w) < MAX_USVS
-        && (needs.cpu <= FIT_EPS || needs.cpu.is_nan())
-        && (needs.mem <= FIT_EPS || needs.mem.is_nan())
-}
-
 /// The invariants of [`run_auction`](robocluster_shared::auction::run_auction)'s result on
 /// any book, and, for a book that passed [`Book::validate`] (`validated`), those that need
 /// the book to be well formed.
@@ -280,8 +266,10 @@ pub fn check_allocation(book: &Book, action: &Action, alloc: &Allocation, valida
         for (j, &w) in o.workers.iter().enumerate() {
             assert!(!o.workers[..j].contains(&w), "task {i}: USV {w} twice");
             assert_ne!(w, t.server, "task {i}: the server is its own worker");
+            // Found by this target: bids from USVs past the fleet were matched (fixed in
+            // shared 9e318ca; fuzz/regressions/auction_book/out_of_fleet_worker*.bin).
             assert!(
-                usize::from(w) < n || known_out_of_fleet_worker(w, &t.needs),
+                usize::from(w) < n,
                 "task {i}: worker {w} not in the fleet of {n}"
             );
         }

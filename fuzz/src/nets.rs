@@ -70,7 +70,11 @@ impl Layer {
             let real = target * (0.5 + f64::from(g.next_u32() % 1000) / 1000.0);
             let (m, s) = quant::quantize_multiplier(real).expect("a small positive multiplier");
             // Now and then a zero multiplier, which the format allows.
-            let m = if g.next_u32().is_multiple_of(16) { 0 } else { m };
+            let m = if g.next_u32().is_multiple_of(16) {
+                0
+            } else {
+                m
+            };
             multiplier.push(m);
             shift.push(s as i8);
         }

@@ -50,15 +50,16 @@ fn book_with_bid_from_outside_the_fleet() -> Book {
     book
 }
 
-/// Found by `auction_book` (fuzz/regressions/auction_book/out_of_fleet_worker.bin).
+/// Found by `auction_book` (fuzz/regressions/auction_book/out_of_fleet_worker*.bin).
 ///
 /// `run_auction` documents that "indices that do not point into the book are skipped", but
 /// a bid whose `usv` lies past the fleet yet below `MAX_USVS` is matched: the matching's
 /// per-USV tables (`free`, `on_path`) have `MAX_USVS` entries, not `book.usvs.len()`, and
-/// the missing USV's free room is `(0, 0)`, which a job of zero needs fits. The task is then
-/// staffed by USV 5 of a one-USV fleet. Validated books are not affected (`validate`
-/// rejects the bid), so neither the mission nor the firmware's `Auctioneer` is. Fixed: the
-/// matching's tables now cover exactly the fleet.
+/// the missing USV's free room is `(0, 0)`, which a job of zero needs fits (and a job of
+/// negative needs, the second regression input, then gives it room for any other job).
+/// The task is then staffed by USV 5 of a one-USV fleet. Validated books are not affected
+/// (`validate` rejects the bid), so neither the mission nor the firmware's `Auctioneer` is.
+/// Fixed: the matching's tables now cover exactly the fleet.
 #[test]
 fn a_bid_from_outside_the_fleet_is_skipped() {
     let book = book_with_bid_from_outside_the_fleet();
