@@ -138,13 +138,13 @@ mod tests {
             disqualified: 0,
             outcome: None,
         };
-        // 10 * 0.02 - 0.01 * 2 + 5 * (-0.02) = 0.2 - 0.02 - 0.1 = 0.08
-        assert!((reward(&w, &r) - 0.08).abs() < 1e-6);
+        // 20 * 0.02 - 0.05 * 2 + 5 * (-0.02) = 0.4 - 0.1 - 0.1 = 0.2
+        assert!((reward(&w, &r) - 0.2).abs() < 1e-6);
         let fail = StepReport {
             outcome: Some(Outcome::BatteryEmpty),
             ..r
         };
-        assert!((reward(&w, &fail) - (0.08 - 10.0)).abs() < 1e-5);
+        assert!((reward(&w, &fail) - (0.2 - 10.0)).abs() < 1e-5);
     }
 
     #[test]
