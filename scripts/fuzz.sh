@@ -51,8 +51,12 @@ start_build=$(date +%s)
 cargo +nightly fuzz build -O -a || die "cargo +nightly fuzz build failed"
 say "built in $(( $(date +%s) - start_build )) s"
 host=$(rustc +nightly -vV | sed -n 's/^host: //p')
-bindir="$root/fuzz/target/$host/release"
-logdir="$root/fuzz/target/fuzz-logs"
+# Where cargo put them: fuzz/target unless CARGO_TARGET_DIR (or a config) says otherwise.
+target_dir=$(cargo +nightly metadata --format-version 1 --no-deps \
+  | sed -n 's/.*"target_directory":"\([^"]*\)".*/\1/p')
+[ -n "$target_dir" ] || target_dir="$root/fuzz/target"
+bindir="$target_dir/$host/release"
+logdir="$target_dir/fuzz-logs"
 mkdir -p "$logdir"
 
 # --- Run -----------------------------------------------------------------------------------
@@ -69,7 +73,7 @@ for t in "${targets[@]}"; do
   log="$logdir/$t.log"
   marker="$logdir/$t.start"
   touch "$marker"
-  say "fuzzing $t for $secs s (${dirs[*]}; log fuzz/target/fuzz-logs/$t.log)"
+  say "fuzzing $t for $secs s (${dirs[*]}; log $log)"
   set +e
   ASAN_OPTIONS="${ASAN_OPTIONS:+$ASAN_OPTIONS:}detect_odr_violation=0" \
     "$bin" -artifact_prefix="artifacts/$t/" -max_total_time="$secs" -timeout=10 \
@@ -84,11 +88,17 @@ for t in "${targets[@]}"; do
   corp=$(sed -n 's/.* corp: \([^ ]*\).*/\1/p' <<<"$status")
   secs_done=$(sed -n 's/^Done [0-9]* runs in \([0-9]*\) second.*/\1/p' "$log" | tail -1)
   crashes=$(find "artifacts/$t" -maxdepth 1 -type f -newer "$marker" | sort)
-  line=$(printf '%-17s %-5s runs %-10s in %4s s  cov %-5s ft %-6s corpus %-12s rss %s MB' \
-    "$t" "$([ "$rc" -eq 0 ] && echo ok || echo CRASH)" "${runs:-?}" "${secs_done:-?}" \
-    "${cov:-?}" "${ft:-?}" "${corp:-?}" "${rss:-?}")
+  # libFuzzer exits 72 when interrupted (SIGINT/SIGTERM): not a finding, but not a full run.
+  verdict=ok
+  if [ "$rc" -eq 72 ] && grep -q 'run interrupted' "$log"; then verdict=STOPPED
+  elif [ "$rc" -ne 0 ]; then verdict=CRASH; fi
+  line=$(printf '%-17s %-7s runs %-10s in %4s s  cov %-5s ft %-6s corpus %-12s rss %s MB' \
+    "$t" "$verdict" "${runs:-?}" "${secs_done:-?}" "${cov:-?}" "${ft:-?}" "${corp:-?}" "${rss:-?}")
   summary+=("$line")
-  if [ "$rc" -ne 0 ]; then
+  if [ "$verdict" = STOPPED ]; then
+    failed+=("$t(interrupted)")
+    echo "---- $t was interrupted (a signal) after ${runs:-?} runs; no crash found" >&2
+  elif [ "$rc" -ne 0 ]; then
     failed+=("$t")
     echo "---- $t exited with $rc; the end of its log:" >&2
     grep -E -A3 'panicked at|ERROR: (libFuzzer|AddressSanitizer)|SUMMARY:' "$log" | head -20 >&2 || true
@@ -103,6 +113,6 @@ echo
 echo "fuzz summary ($secs s per target):"
 printf '  %s\n' "${summary[@]}"
 if [ "${#failed[@]}" -gt 0 ]; then
-  die "target(s) crashed: ${failed[*]}; inputs in fuzz/artifacts/<target>/, logs in fuzz/target/fuzz-logs/ (docs/fuzzing.md: what to do with a crash)"
+  die "target(s) crashed or were interrupted: ${failed[*]}; inputs in fuzz/artifacts/<target>/, logs in $logdir/ (docs/fuzzing.md: what to do with a crash)"
 fi
 echo "no crashes"
