@@ -46,6 +46,8 @@ say "$(rustup run nightly rustc --version), $(cargo +nightly fuzz --version)"
 # cargo-fuzz's defaults, spelled out: optimized, debug assertions and overflow checks on,
 # AddressSanitizer, libFuzzer's coverage and compare tracing.
 cd "$root/fuzz"
+# The fuzz crate keeps its own target directory (its binaries are looked up there).
+unset CARGO_TARGET_DIR
 say "building the fuzz targets (cargo +nightly fuzz build -O -a)"
 start_build=$(date +%s)
 cargo +nightly fuzz build -O -a || die "cargo +nightly fuzz build failed"
