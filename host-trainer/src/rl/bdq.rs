@@ -27,9 +27,9 @@
 //!    4. **loss** ([`branch_loss`]): per branch, the mean over the batch of the squared TD
 //!       error `(Q_d(s, a_d) - y)^2` for the sub-action taken, then the mean over branches.
 //!       Squared error is the BDQ reference's default; [`TdLoss::Huber`] is available;
-//!    5. **step**: backward, each parameter tensor's gradient clipped to norm 10 (burn's
-//!       `GradientClipping::Norm`, applied per parameter tensor like the reference's
-//!       `clip_by_norm` per variable), Adam with learning rate `1e-3`.
+//!    5. **step**: backward, each parameter tensor's gradient clipped to norm 10 (like the
+//!       reference's `clip_by_norm` per variable), Adam with learning rate `1e-3`
+//!       ([`super::adam`]: one in-place pass per tensor, subnormal moments flushed to zero).
 //! 4. **Target update**: every 40 iterations the target network becomes a copy of the online
 //!    network.
 //!
@@ -65,10 +65,12 @@
 
 use std::path::Path;
 
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::module::Module;
+use burn::optim::GradientsParams;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
-use burn::{grad_clipping::GradientClippingConfig, module::Module};
 use robocluster_shared::rng::{derive_seed, Rng};
+
+use super::adam::{Adam, AdamConfig};
 use serde::{Deserialize, Serialize};
 
 use super::env::Env;
@@ -353,7 +355,7 @@ pub struct Bdq {
     /// `None` after each optimizer step until needed.
     acting: Option<BranchingQNet>,
     target: BranchingQNet,
-    optim: ModuleOptimizer,
+    optim: Adam,
     memory: ReplayMemory,
     batch: Batch,
     explore_rng: Rng,
@@ -400,11 +402,7 @@ impl Bdq {
         let plain = device.clone().without_autodiff();
         let online = net_config.init(derive_seed(config.seed, 0), &device)?;
         let target = online.valid();
-        let mut adam = AdamConfig::new().with_epsilon(config.adam_epsilon);
-        if config.grad_clip_norm > 0.0 {
-            adam =
-                adam.with_grad_clipping(Some(GradientClippingConfig::Norm(config.grad_clip_norm)));
-        }
+        let adam = AdamConfig::new(config.adam_epsilon, config.grad_clip_norm);
         let dims = sub_actions.len();
         Ok(Bdq {
             memory: ReplayMemory::new(config.memory_capacity, state_len, dims),
@@ -415,7 +413,7 @@ impl Bdq {
             greedy: vec![0; dims],
             mask: None,
             allowed: Vec::new(),
-            optim: adam.init(),
+            optim: Adam::new(adam),
             online,
             acting: None,
             target,
@@ -645,10 +643,12 @@ impl Bdq {
         );
         let loss = branch_loss(&q, actions, y, self.config.loss);
 
-        // 3.5 backward, per-parameter norm clipping and Adam (inside the optimizer).
-        let grads = GradientsParams::from_grads(loss.backward(), &self.online);
+        // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`).
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.online);
         let online = std::mem::replace(&mut self.online, self.target.clone());
-        self.online = self.optim.step(self.config.learning_rate, online, grads);
+        self.online = self
+            .optim
+            .step(self.config.learning_rate, online, &mut grads);
         self.acting = None;
         self.updates += 1;
         loss.into_scalar::<f32>()

@@ -6,10 +6,12 @@
 //! | [`env`](mod@env) | — | the [`Env`](env::Env) trait the learners train on |
 //! | [`net`] | IV-B-1, Fig. 6, eq. 13 | the branching dueling Q-network (BDQ: N branches; dueling DQN: 1) |
 //! | [`replay`] | Table VII | ring replay memory (256) with uniform sampling into preallocated batches |
+//! | [`adam`] | Table VII | Adam with per-tensor norm clipping, on host buffers, state serializable |
 //! | [`bdq`] | IV-B-1, eqs. 13-14, Table VII | the BDQ learner |
 //! | [`multi`] | IV-B-2, Figs. 7-8, Table VII | MA-S and MA-T: one dueling double DQN per group of dimensions |
 //! | [`synthetic`] | — | independent contextual bandits for testing learners |
 
+pub mod adam;
 pub mod bdq;
 pub mod env;
 pub mod multi;
