@@ -96,8 +96,8 @@ impl Learner {
 #[derive(Args, Debug)]
 struct TrainArgs {
     /// Which learner.
-    #[arg(long, value_enum)]
-    method: Learner,
+    #[arg(long, value_enum, required_unless_present = "resume")]
+    method: Option<Learner>,
     #[command(flatten)]
     mission: MissionArgs,
     /// Training missions (the paper's protocol: 40).
@@ -107,8 +107,8 @@ struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Output directory (log, checkpoints, model).
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
     /// Checkpoint every this many missions.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     checkpoint_every: u64,
@@ -116,6 +116,14 @@ struct TrainArgs {
     /// `[multi.agent]`), `[reward]`; see `train.json` of any run for every key.
     #[arg(long)]
     learner: Option<PathBuf>,
+    /// Continue the interrupted run in this directory from its newest good checkpoint, with
+    /// the settings in its train.json (no other option may be given).
+    #[arg(
+        long,
+        value_name = "DIR",
+        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config"]
+    )]
+    resume: Option<PathBuf>,
 }
 
 /// Settings shared by every verb that runs missions.
@@ -395,29 +403,36 @@ fn load_multi(dir: &std::path::Path) -> Result<MultiPolicy> {
 }
 
 fn train_cmd(args: &TrainArgs) -> Result<()> {
-    let settings = args.mission.settings()?;
-    let mut plan = TrainPlan::new(
-        args.method.kind(),
-        settings,
-        args.missions as usize,
-        args.seed,
-    );
-    plan.checkpoint_every = args.checkpoint_every as usize;
-    if let Some(path) = &args.learner {
-        train::apply_learner_file(&mut plan, path)?;
-    }
     let t0 = std::time::Instant::now();
-    let rows = train::train(&plan, &args.out, true)?;
+    let (plan, rows, out) = match (&args.resume, args.method, &args.out) {
+        (Some(dir), _, _) => {
+            let (plan, rows) = train::resume(dir, true)?;
+            (plan, rows, dir.clone())
+        }
+        (None, Some(method), Some(out)) => {
+            let settings = args.mission.settings()?;
+            let mut plan =
+                TrainPlan::new(method.kind(), settings, args.missions as usize, args.seed);
+            plan.checkpoint_every = args.checkpoint_every as usize;
+            if let Some(path) = &args.learner {
+                train::apply_learner_file(&mut plan, path)?;
+            }
+            let rows = train::train(&plan, out, true)?;
+            (plan, rows, out.clone())
+        }
+        // clap requires --method and --out unless --resume is given.
+        _ => anyhow::bail!("train: give --method and --out, or --resume DIR"),
+    };
     let ok = rows.iter().filter(|r| r.success).count();
     say(&format!(
         "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model*\n",
         plan.method.name(),
-        settings.task_set.number(),
+        plan.settings.task_set.number(),
         rows.len(),
-        args.seed,
+        plan.seed,
         t0.elapsed().as_secs_f64(),
         ok,
-        args.out.display()
+        out.display()
     ))
 }
 

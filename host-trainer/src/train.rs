@@ -2,13 +2,25 @@
 //! CSV log, atomic checkpoints and a final model, all in one output directory.
 //!
 //! ```text
-//! DIR/train.json        what was run: method, settings, seeds, learner config, version
-//! DIR/train_log.csv     one row per training mission
-//! DIR/checkpoint.bpk    BDQ: the latest checkpoint (+ checkpoint.json), every K missions
-//! DIR/model.bpk         BDQ: the final, frozen model (+ model.json)
-//! DIR/checkpoint/       MA-S, MA-T: the latest checkpoint (one network per sub-agent)
-//! DIR/model/            MA-S, MA-T: the final model
+//! DIR/train.json              what was run: method, settings, seeds, learner config, version
+//! DIR/train_log.csv           one row per training mission
+//! DIR/checkpoints/000010/     a resumable checkpoint after 10 missions, every K missions:
+//!     learner.bpk (+ .json, .target.bpk, .resume)   BDQ
+//!     learner/                                      MA-S, MA-T (one set per sub-agent)
+//!     progress.json                                 the log rows up to this mission
+//! DIR/model.bpk               BDQ: the final, frozen model (+ model.json)
+//! DIR/model/                  MA-S, MA-T: the final model
 //! ```
+//!
+//! # Crash safety
+//!
+//! A checkpoint is written into a hidden temporary directory, every file fsynced, and then
+//! renamed to its final name (`checkpoints/NNNNNN`, the missions done) in one atomic step, so
+//! a directory with a final name is always complete; the two newest are kept.
+//! [`resume`] reads the plan from `train.json`, takes the newest checkpoint that loads (a
+//! damaged one is reported and skipped), and goes on from there with the networks, Adam's
+//! moments, the replay memory and the generators it saved. Missions are seeded by their
+//! index, so a resumed run computes bit for bit what the uninterrupted run would have.
 
 use std::path::{Path, PathBuf};
 
@@ -162,6 +174,165 @@ impl AnyLearner {
         }
         .map_err(|e| anyhow::anyhow!("saving {name}: {e}"))
     }
+
+    /// A fresh learner for `plan`.
+    fn new(plan: &TrainPlan, env: &MissionEnv) -> Result<Self> {
+        Ok(match plan.method {
+            LearnerKind::Bdq => AnyLearner::Bdq(Box::new(
+                Bdq::for_env(plan.bdq.clone(), env).map_err(|e| anyhow::anyhow!("{e}"))?,
+            )),
+            LearnerKind::MaS | LearnerKind::MaT => AnyLearner::Multi(Box::new(
+                MultiAgent::for_env(plan.multi.clone(), env).map_err(|e| anyhow::anyhow!("{e}"))?,
+            )),
+        })
+    }
+
+    /// Write a resumable checkpoint into the directory `dir`.
+    fn save_resumable(&self, dir: &Path) -> Result<()> {
+        match self {
+            AnyLearner::Bdq(l) => l.save_resumable(&dir.join("learner.bpk")),
+            AnyLearner::Multi(l) => l.save_resumable(&dir.join("learner")),
+        }
+        .map_err(|e| anyhow::anyhow!("saving a checkpoint in {}: {e}", dir.display()))
+    }
+
+    /// Read the resumable checkpoint in `dir`, which must be of `plan`'s learner and
+    /// settings.
+    fn load_resumable(plan: &TrainPlan, dir: &Path) -> Result<Self> {
+        let device = burn::tensor::Device::flex();
+        let learner = match plan.method {
+            LearnerKind::Bdq => {
+                let l = Bdq::load_resumable(&dir.join("learner.bpk"), &device)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                anyhow::ensure!(
+                    l.config() == &plan.bdq,
+                    "its learner settings are not those of train.json"
+                );
+                AnyLearner::Bdq(Box::new(l))
+            }
+            LearnerKind::MaS | LearnerKind::MaT => {
+                let l = MultiAgent::load_resumable(&dir.join("learner"), &device)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                anyhow::ensure!(
+                    l.config() == &plan.multi,
+                    "its learner settings are not those of train.json"
+                );
+                AnyLearner::Multi(Box::new(l))
+            }
+        };
+        Ok(learner)
+    }
+
+    /// Training missions done so far.
+    fn episodes(&self) -> u64 {
+        match self {
+            AnyLearner::Bdq(l) => l.episodes(),
+            AnyLearner::Multi(l) => l.episodes(),
+        }
+    }
+}
+
+/// Where a training directory's resumable checkpoints are.
+pub fn checkpoints_dir(dir: &Path) -> PathBuf {
+    dir.join("checkpoints")
+}
+
+/// Checkpoints kept: the newest and the one before it (should the newest not load).
+const CHECKPOINTS_KEPT: usize = 2;
+
+/// The log rows saved with a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct Progress {
+    format: String,
+    rows: Vec<LogRow>,
+}
+
+const PROGRESS_FORMAT: &str = "robocluster-train-progress/1";
+
+/// The finished checkpoints in `root`, newest first: (missions done, directory).
+fn list_checkpoints(root: &Path) -> Vec<(usize, PathBuf)> {
+    let mut found: Vec<(usize, PathBuf)> = std::fs::read_dir(root)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let done = (name.len() == 6 && name.bytes().all(|b| b.is_ascii_digit()))
+                .then(|| name.parse().ok())??;
+            Some((done, e.path()))
+        })
+        .collect();
+    found.sort_by_key(|c| std::cmp::Reverse(c.0));
+    found
+}
+
+fn sync_dir(dir: &Path) -> Result<()> {
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .with_context(|| format!("cannot sync {}", dir.display()))
+}
+
+/// Write a resumable checkpoint of `learner` after `rows.len()` missions (see the module
+/// documentation), then drop all but the newest [`CHECKPOINTS_KEPT`].
+fn save_checkpoint(dir: &Path, learner: &AnyLearner, rows: &[LogRow]) -> Result<()> {
+    let root = checkpoints_dir(dir);
+    let name = format!("{:06}", rows.len());
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)
+            .with_context(|| format!("cannot remove {}", tmp.display()))?;
+    }
+    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    learner.save_resumable(&tmp)?;
+    let progress = Progress {
+        format: PROGRESS_FORMAT.into(),
+        rows: rows.to_vec(),
+    };
+    write_atomic(&tmp.join("progress.json"), &serde_json::to_vec(&progress)?)?;
+    if let AnyLearner::Multi(_) = learner {
+        sync_dir(&tmp.join("learner"))?;
+    }
+    sync_dir(&tmp)?;
+    let done = root.join(&name);
+    if done.exists() {
+        // A resumed run redoing missions after an older checkpoint.
+        std::fs::remove_dir_all(&done)
+            .with_context(|| format!("cannot remove {}", done.display()))?;
+    }
+    std::fs::rename(&tmp, &done)
+        .with_context(|| format!("cannot rename {} onto {}", tmp.display(), done.display()))?;
+    sync_dir(&root)?;
+    for (_, old) in list_checkpoints(&root).into_iter().skip(CHECKPOINTS_KEPT) {
+        std::fs::remove_dir_all(&old)
+            .with_context(|| format!("cannot remove {}", old.display()))?;
+    }
+    Ok(())
+}
+
+/// The newest checkpoint of `dir` that loads for `plan`, with its log rows; damaged ones are
+/// reported (log warning) and skipped.
+fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(AnyLearner, Vec<LogRow>)> {
+    for (done, path) in list_checkpoints(&checkpoints_dir(dir)) {
+        let loaded = (|| -> Result<(AnyLearner, Vec<LogRow>)> {
+            let bytes = std::fs::read(path.join("progress.json"))?;
+            let progress: Progress = serde_json::from_slice(&bytes)?;
+            anyhow::ensure!(
+                progress.format == PROGRESS_FORMAT,
+                "unknown progress format"
+            );
+            let learner = AnyLearner::load_resumable(plan, &path)?;
+            anyhow::ensure!(
+                progress.rows.len() == done && learner.episodes() == done as u64,
+                "its log and learner disagree on the missions done"
+            );
+            Ok((learner, progress.rows))
+        })();
+        match loaded {
+            Ok(found) => return Some(found),
+            Err(e) => log::warn!("skipping checkpoint {}: {e:#}", path.display()),
+        }
+    }
+    None
 }
 
 fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
@@ -185,7 +356,8 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     train(plan, dir, show_progress)
 }
 
-/// Train the learner of `plan`, writing everything into `dir`. Returns the log rows.
+/// Train the learner of `plan`, writing everything into `dir` (a fresh run: checkpoints of an
+/// earlier run in `dir` are removed). Returns the log rows.
 pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
     plan.settings
         .validate()
@@ -195,17 +367,68 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
         plan.checkpoint_every >= 1,
         "--checkpoint-every must be at least 1"
     );
+    let env = MissionEnv::new(plan.settings, plan.reward)?;
+    let learner = AnyLearner::new(plan, &env)?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let root = checkpoints_dir(dir);
+    if root.exists() {
+        std::fs::remove_dir_all(&root)
+            .with_context(|| format!("cannot remove the old {}", root.display()))?;
+    }
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
-    let mut env = MissionEnv::new(plan.settings, plan.reward)?;
-    let mut learner = match plan.method {
-        LearnerKind::Bdq => AnyLearner::Bdq(Box::new(
-            Bdq::for_env(plan.bdq.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?,
-        )),
-        LearnerKind::MaS | LearnerKind::MaT => AnyLearner::Multi(Box::new(
-            MultiAgent::for_env(plan.multi.clone(), &env).map_err(|e| anyhow::anyhow!("{e}"))?,
-        )),
+    run(plan, dir, env, learner, Vec::new(), show_progress)
+}
+
+/// Continue the training run in `dir` from its newest good checkpoint (see the module
+/// documentation), with the plan of its `train.json`; from the start if no checkpoint loads.
+/// A finished run only has its model and log written again. Returns all the log rows.
+pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>)> {
+    let plan_path = dir.join("train.json");
+    let bytes = std::fs::read(&plan_path).with_context(|| {
+        format!(
+            "{} is not a training directory: cannot read {}",
+            dir.display(),
+            plan_path.display()
+        )
+    })?;
+    let plan: TrainPlan = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a training plan", plan_path.display()))?;
+    plan.settings
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
+    anyhow::ensure!(
+        plan.missions >= 1 && plan.checkpoint_every >= 1,
+        "{}: missions and checkpoint_every must be at least 1",
+        plan_path.display()
+    );
+    let env = MissionEnv::new(plan.settings, plan.reward)?;
+    let (learner, rows) = match latest_checkpoint(&plan, dir) {
+        Some(found) => found,
+        None => {
+            log::warn!("no usable checkpoint in {}: starting over", dir.display());
+            (AnyLearner::new(&plan, &env)?, Vec::new())
+        }
     };
+    anyhow::ensure!(
+        rows.len() <= plan.missions,
+        "the checkpoint has {} missions, the plan {}",
+        rows.len(),
+        plan.missions
+    );
+    log::info!("resuming {} after {} missions", dir.display(), rows.len());
+    let rows = run(&plan, dir, env, learner, rows, show_progress)?;
+    Ok((plan, rows))
+}
+
+/// The training loop from mission `rows.len()` to the plan's end: log, checkpoints, model.
+fn run(
+    plan: &TrainPlan,
+    dir: &Path,
+    mut env: MissionEnv,
+    mut learner: AnyLearner,
+    mut rows: Vec<LogRow>,
+    show_progress: bool,
+) -> Result<Vec<LogRow>> {
     let pb = progress_bar(
         plan.missions as u64,
         &format!("train {}", plan.method.name()),
@@ -213,10 +436,10 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
     if !show_progress {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let mut rows: Vec<LogRow> = Vec::with_capacity(plan.missions);
+    pb.set_position(rows.len() as u64);
     let log_path = dir.join("train_log.csv");
-    let mut result: Result<()> = Ok(());
-    for k in 0..plan.missions {
+    write_log(&log_path, &rows)?;
+    for k in rows.len()..plan.missions {
         let Some(s) = learner.train_one(&mut env) else {
             continue;
         };
@@ -238,15 +461,11 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
         pb.inc(1);
         log::info!("mission {k}: {row:?}");
         rows.push(row);
-        result = write_log(&log_path, &rows);
-        if result.is_err() {
-            break;
-        }
+        write_log(&log_path, &rows)?;
         if (k + 1) % plan.checkpoint_every == 0 {
-            learner.save(dir, "checkpoint")?;
+            save_checkpoint(dir, &learner, &rows)?;
         }
     }
-    result?;
     learner.save(dir, "model")?;
     pb.finish_and_clear();
     Ok(rows)

@@ -29,7 +29,7 @@
 //! The squared norm is summed in eight fixed lanes (vectorizable, and the same order on every
 //! platform).
 
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -94,6 +94,39 @@ pub struct Moments {
 pub struct AdamState {
     /// One entry per parameter tensor.
     pub tensors: Vec<Moments>,
+}
+
+impl AdamState {
+    /// Check that a state read from a file fits `module`: either empty (no step taken yet),
+    /// or one entry per parameter tensor, in visiting order, of the tensor's length.
+    pub fn check<M: Module>(&self, module: &M) -> Result<(), String> {
+        if self.tensors.is_empty() {
+            return Ok(());
+        }
+        let mut lengths = ParamLengths(Vec::new());
+        module.visit(&mut lengths);
+        let ours: Vec<usize> = self.tensors.iter().map(|t| t.m.len()).collect();
+        if ours != lengths.0 {
+            return Err(format!(
+                "Adam state for {} parameter tensors does not fit this network's {}",
+                ours.len(),
+                lengths.0.len()
+            ));
+        }
+        if self.tensors.iter().any(|t| t.v.len() != t.m.len()) {
+            return Err("Adam state: first and second moments differ in length".into());
+        }
+        Ok(())
+    }
+}
+
+/// Collects the element count of every parameter tensor, in visiting order.
+struct ParamLengths(Vec<usize>);
+
+impl ModuleVisitor for ParamLengths {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.val().shape().num_elements());
+    }
 }
 
 /// Adam with its state.

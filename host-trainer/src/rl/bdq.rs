@@ -70,7 +70,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use robocluster_shared::rng::{derive_seed, Rng};
 
-use super::adam::{Adam, AdamConfig};
+use super::adam::{Adam, AdamConfig, AdamState};
 use serde::{Deserialize, Serialize};
 
 use super::env::Env;
@@ -340,6 +340,29 @@ struct BdqMeta {
 }
 
 const META_FORMAT: &str = "robocluster-bdq/1";
+
+/// What a resumable checkpoint holds beyond the model checkpoint: the rest of the learner's
+/// future. Written as postcard followed by the CRC-32 of those bytes (little-endian).
+#[derive(Serialize, Deserialize)]
+struct ResumeState {
+    format: String,
+    adam: AdamState,
+    memory: ReplayMemory,
+    explore_rng: Rng,
+    replay_rng: Rng,
+}
+
+const RESUME_FORMAT: &str = "robocluster-bdq-resume/1";
+
+/// The target network's file of the resumable checkpoint at `path`.
+fn target_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("target.bpk")
+}
+
+/// The optimizer, memory and generators' file of the resumable checkpoint at `path`.
+fn resume_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("resume")
+}
 
 /// The BDQ learner: online and target branching dueling networks, Adam, replay memory and the
 /// exploration state. See the module documentation for the algorithm.
@@ -764,6 +787,69 @@ impl Bdq {
         bdq.set_action_mask(meta.mask)?;
         Ok(bdq)
     }
+
+    /// Save a *resumable* checkpoint: what [`save`](Self::save) writes, plus the target
+    /// network (`path` with extension `target.bpk`) and the optimizer's moments, the replay
+    /// memory and the exploration and replay generators (extension `resume`, postcard with a
+    /// CRC-32), each file atomically. [`load_resumable`](Self::load_resumable) gives back a
+    /// learner whose future is bit for bit this one's.
+    pub fn save_resumable(&self, path: &Path) -> Result<(), NetError> {
+        self.save(path)?;
+        net::save_record(self.target.clone(), &target_path(path))?;
+        let state = ResumeState {
+            format: RESUME_FORMAT.into(),
+            adam: self.optim.state().clone(),
+            memory: self.memory.clone(),
+            explore_rng: self.explore_rng.clone(),
+            replay_rng: self.replay_rng.clone(),
+        };
+        let mut bytes = postcard::to_allocvec(&state)
+            .map_err(|e| NetError::Invalid(format!("encoding the resume state: {e}")))?;
+        let crc = robocluster_firmware::format::crc32(&bytes);
+        bytes.extend_from_slice(&crc.to_le_bytes());
+        net::write_atomic(&resume_path(path), &bytes)
+    }
+
+    /// Load a checkpoint written by [`save_resumable`](Self::save_resumable) onto `device`,
+    /// checking every part against the network it belongs to.
+    pub fn load_resumable(path: &Path, device: &Device) -> Result<Self, NetError> {
+        let mut bdq = Self::load(path, device)?;
+        bdq.target = net::load_record(bdq.target.clone(), &target_path(path))?;
+        let file = resume_path(path);
+        let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
+        let bytes = std::fs::read(&file).map_err(|source| NetError::Io {
+            path: file.display().to_string(),
+            source,
+        })?;
+        let Some((payload, crc)) = bytes.split_last_chunk::<4>() else {
+            return Err(bad("shorter than its CRC".into()));
+        };
+        if robocluster_firmware::format::crc32(payload) != u32::from_le_bytes(*crc) {
+            return Err(bad("CRC mismatch: the file is corrupt".into()));
+        }
+        let state: ResumeState =
+            postcard::from_bytes(payload).map_err(|e| bad(format!("cannot decode: {e}")))?;
+        if state.format != RESUME_FORMAT {
+            return Err(bad(format!(
+                "format {:?}, expected {RESUME_FORMAT:?}",
+                state.format
+            )));
+        }
+        state
+            .memory
+            .validate(
+                bdq.config.memory_capacity,
+                bdq.net_config.inputs,
+                &bdq.net_config.sub_actions,
+            )
+            .map_err(bad)?;
+        state.adam.check(&bdq.online).map_err(bad)?;
+        bdq.optim.set_state(state.adam);
+        bdq.memory = state.memory;
+        bdq.explore_rng = state.explore_rng;
+        bdq.replay_rng = state.replay_rng;
+        Ok(bdq)
+    }
 }
 
 #[cfg(test)]
@@ -1040,5 +1126,71 @@ mod tests {
         let bare = BranchingQNet::load(&path, &Device::flex()).unwrap();
         assert_eq!(bare.q_values(&states, 3), q0);
         assert_eq!(bare.layers(), bdq.policy().layers());
+    }
+
+    /// A resumed learner's future is bit for bit the uninterrupted one's: same losses, same
+    /// actions, same networks after more training.
+    #[test]
+    fn resumable_checkpoint_continues_bit_for_bit() {
+        let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+        let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
+        // Mid-period: the target network is not the online one at the checkpoint.
+        bdq.train(&mut env, 30, |_| {});
+        assert_ne!(bdq.steps() % 40, 0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bdq.bpk");
+        bdq.save_resumable(&path).unwrap();
+        let mut resumed = Bdq::load_resumable(&path, &Device::flex()).unwrap();
+        let mut env2 = env.clone();
+        let a = bdq.train(&mut env, 25, |_| {});
+        let b = resumed.train(&mut env2, 25, |_| {});
+        assert_eq!(a, b, "episode statistics");
+        let states = [
+            1.0f32, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.3, -0.2, 0.9, 0.1,
+        ];
+        assert_eq!(
+            bdq.policy().q_values(&states, 3),
+            resumed.policy().q_values(&states, 3)
+        );
+        assert_eq!(
+            bdq.target().q_values(&states, 3),
+            resumed.target().q_values(&states, 3)
+        );
+        // A plain model checkpoint would not have continued the same way (fresh Adam and
+        // memory): the test can tell the difference.
+        let mut plain = Bdq::load(&path, &Device::flex()).unwrap();
+        let mut env3 = env2.clone();
+        let c = plain.train(&mut env3, 25, |_| {});
+        assert_ne!(c, a);
+    }
+
+    #[test]
+    fn corrupt_resume_state_is_rejected() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+        let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
+        let mut env2 = env.clone();
+        bdq.train(&mut env2, 20, |_| {});
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bdq.bpk");
+        bdq.save_resumable(&path).unwrap();
+        let file = path.with_extension("resume");
+        let good = std::fs::read(&file).unwrap();
+        let mut bytes = good.clone();
+        bytes[good.len() / 2] ^= 0x10;
+        std::fs::write(&file, &bytes).unwrap();
+        let e = Bdq::load_resumable(&path, &Device::flex()).unwrap_err();
+        assert!(e.to_string().contains("CRC mismatch"), "{e}");
+        std::fs::write(&file, &good[..3]).unwrap();
+        let e = Bdq::load_resumable(&path, &Device::flex()).unwrap_err();
+        assert!(e.to_string().contains("shorter than its CRC"), "{e}");
+        // A state for another network (bigger memory) is named, not used.
+        let mut other = small_config(9);
+        other.memory_capacity = 128;
+        let bigger = Bdq::for_env(other, &env).unwrap();
+        let path2 = dir.path().join("other.bpk");
+        bigger.save_resumable(&path2).unwrap();
+        std::fs::copy(path2.with_extension("resume"), &file).unwrap();
+        let e = Bdq::load_resumable(&path, &Device::flex()).unwrap_err();
+        assert!(e.to_string().contains("replay memory of 128"), "{e}");
     }
 }

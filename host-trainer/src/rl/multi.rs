@@ -836,6 +836,23 @@ impl MultiAgent {
     /// Save a checkpoint into directory `dir` (created if needed): one [`Bdq::save`] per
     /// sub-agent, then `multi.json`, each file atomically (module documentation).
     pub fn save(&self, dir: &Path) -> Result<(), NetError> {
+        self.save_with(dir, false)
+    }
+
+    /// Save a *resumable* checkpoint into `dir`: as [`save`](Self::save), with every
+    /// sub-agent written by [`Bdq::save_resumable`] (target network, Adam's moments, replay
+    /// memory, generators).
+    pub fn save_resumable(&self, dir: &Path) -> Result<(), NetError> {
+        self.save_with(dir, true)
+    }
+
+    /// Load a checkpoint written by [`save_resumable`](Self::save_resumable): the learner
+    /// continues bit for bit as the saved one would have.
+    pub fn load_resumable(dir: &Path, device: &Device) -> Result<Self, NetError> {
+        Self::load_with(dir, device, true)
+    }
+
+    fn save_with(&self, dir: &Path, resumable: bool) -> Result<(), NetError> {
         std::fs::create_dir_all(dir).map_err(|source| NetError::Io {
             path: dir.display().to_string(),
             source,
@@ -843,7 +860,11 @@ impl MultiAgent {
         let mut agents = Vec::with_capacity(self.agents.len());
         for (g, (agent, group)) in self.agents.iter().zip(self.grouping.groups()).enumerate() {
             let file = agent_file(g, group);
-            agent.save(&dir.join(&file))?;
+            if resumable {
+                agent.save_resumable(&dir.join(&file))?;
+            } else {
+                agent.save(&dir.join(&file))?;
+            }
             agents.push(file);
         }
         let meta = MultiMeta {
@@ -860,10 +881,18 @@ impl MultiAgent {
     /// Load a checkpoint written by [`save`](Self::save) onto `device`: every sub-agent as
     /// [`Bdq::load`] does (network, mask and counters; empty replay memory, Adam afresh).
     pub fn load(dir: &Path, device: &Device) -> Result<Self, NetError> {
+        Self::load_with(dir, device, false)
+    }
+
+    fn load_with(dir: &Path, device: &Device, resumable: bool) -> Result<Self, NetError> {
         let meta = read_meta(dir)?;
         let mut agents = Vec::with_capacity(meta.agents.len());
         for (g, file) in meta.agents.iter().enumerate() {
-            let mut agent = Bdq::load(&dir.join(file), device)?;
+            let mut agent = if resumable {
+                Bdq::load_resumable(&dir.join(file), device)?
+            } else {
+                Bdq::load(&dir.join(file), device)?
+            };
             check_net(agent.policy(), &meta.grouping, g, meta.state_len)?;
             if agent.action_mask().map(<[Vec<bool>]>::to_vec) != meta.grouping.branch_mask(g) {
                 return Err(NetError::Invalid(format!(
@@ -1342,6 +1371,31 @@ mod tests {
 
     /// Save, load (learner and frozen policy): same greedy actions and Q-values, bit for bit,
     /// same counters and masks; no temporary file left.
+    /// MA-S and MA-T resumed from a resumable checkpoint continue bit for bit.
+    #[test]
+    fn resumable_checkpoint_continues_bit_for_bit() {
+        for kind in [MultiKind::MaS, MultiKind::MaT] {
+            let mut env = bandits_allowed_by_ma_t(3, 0);
+            let mut ma = MultiAgent::for_env(small(kind.clone(), 9, 100), &env).unwrap();
+            ma.train(&mut env, 45, |_| {});
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("ma");
+            ma.save_resumable(&path).unwrap();
+            let mut resumed = MultiAgent::load_resumable(&path, &Device::flex()).unwrap();
+            let mut env2 = env.clone();
+            let a = ma.train(&mut env, 30, |_| {});
+            let b = resumed.train(&mut env2, 30, |_| {});
+            assert_eq!(a, b, "{kind:?}");
+            let mut rng = Rng::new(1);
+            let states: Vec<f32> = (0..8 * 4).map(|_| rng.uniform(-2.0, 2.0) as f32).collect();
+            assert_eq!(
+                ma.policy().q_values(&states, 8),
+                resumed.policy().q_values(&states, 8),
+                "{kind:?}"
+            );
+        }
+    }
+
     #[test]
     fn checkpoint_round_trip() {
         let mut env = bandits_allowed_by_ma_t(3, 0);

@@ -487,25 +487,10 @@ pub fn greedy_from_q(q: &[f32], sub_actions: &[usize], out: &mut [usize]) {
 /// Write `bytes` to `path` atomically: to a temporary file in the same directory, synced,
 /// then renamed over `path`.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
-    use std::io::Write;
-    let io = |p: &Path| {
-        let p = p.display().to_string();
-        move |source| NetError::Io { path: p, source }
-    };
-    let tmp = temp_path(path);
-    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-    f.write_all(bytes).map_err(io(&tmp))?;
-    f.sync_all().map_err(io(&tmp))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io(path))
-}
-
-fn temp_path(path: &Path) -> std::path::PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    crate::fsutil::write_atomic(path, bytes).map_err(|e| NetError::Io {
+        path: path.display().to_string(),
+        source: std::io::Error::other(format!("{e:#}")),
+    })
 }
 
 /// Save a module's record (burnpack, full precision: the parameters' own f32) atomically.

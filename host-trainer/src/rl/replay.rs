@@ -7,9 +7,11 @@
 //! nothing on the host side.
 
 use robocluster_shared::rng::Rng;
+use serde::{Deserialize, Serialize};
 
-/// A fixed-capacity ring of transitions.
-#[derive(Clone, Debug)]
+/// A fixed-capacity ring of transitions. Serializable, for resumable checkpoints; a
+/// deserialized memory is checked with [`ReplayMemory::validate`] before use.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReplayMemory {
     capacity: usize,
     state_len: usize,
@@ -40,6 +42,43 @@ impl ReplayMemory {
             len: 0,
             next: 0,
         }
+    }
+
+    /// Check that a memory read from a file is one of `capacity` transitions of states of
+    /// `state_len` values and actions of `dims` sub-actions, each below its branch's count in
+    /// `sub_actions`, with consistent lengths and counters.
+    pub fn validate(
+        &self,
+        capacity: usize,
+        state_len: usize,
+        sub_actions: &[usize],
+    ) -> Result<(), String> {
+        let dims = sub_actions.len();
+        if (self.capacity, self.state_len, self.dims) != (capacity, state_len, dims) {
+            return Err(format!(
+                "replay memory of {} transitions x {} state values x {} dimensions, expected {capacity} x {state_len} x {dims}",
+                self.capacity, self.state_len, self.dims
+            ));
+        }
+        let sizes_ok = self.states.len() == capacity * state_len
+            && self.next_states.len() == capacity * state_len
+            && self.actions.len() == capacity * dims
+            && self.rewards.len() == capacity
+            && self.dones.len() == capacity;
+        if !sizes_ok || self.len > capacity || self.next >= capacity {
+            return Err("replay memory: inconsistent lengths or counters".into());
+        }
+        if self.len < capacity && self.next != self.len {
+            return Err("replay memory: a partly filled ring must be filled in order".into());
+        }
+        let in_range = self
+            .actions
+            .chunks_exact(dims.max(1))
+            .all(|a| a.iter().zip(sub_actions).all(|(&x, &n)| (x as usize) < n));
+        if !in_range {
+            return Err("replay memory: a stored sub-action is out of its branch's range".into());
+        }
+        Ok(())
     }
 
     /// Maximum number of transitions held.
@@ -213,5 +252,33 @@ mod tests {
         for c in counts {
             assert!((3600..4400).contains(&c), "{counts:?}");
         }
+    }
+
+    #[test]
+    fn validate_accepts_real_memories_and_names_bad_ones() {
+        let mut m = ReplayMemory::new(4, 2, 2);
+        assert_eq!(m.validate(4, 2, &[3, 2]), Ok(()));
+        m.push(&[0.0, 1.0], &[2, 1], 1.0, &[1.0, 0.0], false);
+        assert_eq!(m.validate(4, 2, &[3, 2]), Ok(()));
+        let bytes = postcard::to_allocvec(&m).unwrap();
+        let back: ReplayMemory = postcard::from_bytes(&bytes).unwrap();
+        assert_eq!(back, m);
+        assert!(m
+            .validate(8, 2, &[3, 2])
+            .unwrap_err()
+            .contains("expected 8"));
+        assert!(m.validate(4, 2, &[2, 2]).unwrap_err().contains("out of"));
+        let mut bad = m.clone();
+        bad.rewards.pop();
+        assert!(bad
+            .validate(4, 2, &[3, 2])
+            .unwrap_err()
+            .contains("inconsistent"));
+        let mut bad = m;
+        bad.next = 3;
+        assert!(bad
+            .validate(4, 2, &[3, 2])
+            .unwrap_err()
+            .contains("in order"));
     }
 }
