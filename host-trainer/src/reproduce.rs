@@ -5,9 +5,9 @@
 //! 2. **tuned static**: the best fixed action by coordinate descent on training seeds;
 //! 3. **train**: BDQ, MA-T and MA-S on each set, for several training seeds;
 //! 4. **evaluate**: every trained model on the evaluation seeds (greedy, no learning);
-//! 5. **sweep** (Fig. 11): set 1, BDQ and Market, initial battery 250..400 Wh;
-//! 6. **firmware**: the int8 export of a BDQ evaluated beside its float network (when the
-//!    exporter is built in);
+//! 5. **firmware**: every trained BDQ exported to int8 and run by the firmware crate (host
+//!    build) on the evaluation seeds, beside its float network;
+//! 6. **sweep** (Fig. 11): set 1, BDQ and Market, initial battery 250..400 Wh;
 //! 7. **report**: `REPORT.md`, the figures (PNG and SVG), every mission's row in CSV.
 //!
 //! The run is resumable: a phase whose outputs exist and whose recorded settings equal the
@@ -65,6 +65,8 @@ pub struct ReproducePlan {
     pub sets: Vec<u8>,
     /// Learner settings file applied to every training (as `train --learner`).
     pub learner_file: Option<PathBuf>,
+    /// Calibration missions of each int8 export.
+    pub calibration_missions: usize,
     /// Version of robocluster.
     pub version: String,
 }
@@ -85,6 +87,7 @@ impl ReproducePlan {
             learners: vec![LearnerKind::Bdq, LearnerKind::MaT, LearnerKind::MaS],
             sets: vec![1, 2, 3],
             learner_file: None,
+            calibration_missions: crate::export::DEFAULT_CALIBRATION_MISSIONS,
             version: env!("CARGO_PKG_VERSION").into(),
         }
     }
@@ -99,6 +102,7 @@ impl ReproducePlan {
             static_passes: 1,
             sweep_wh: vec![250.0, 325.0, 400.0],
             sweep_missions: 100,
+            calibration_missions: 20,
             ..Self::full(seed)
         }
     }
@@ -257,6 +261,27 @@ fn market_maker() -> impl Fn() -> Box<dyn Policy + Send> + Sync {
     || Box::new(Market::default()) as Box<dyn Policy + Send>
 }
 
+/// One trained BDQ exported to int8 (`export-weights`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ExportSummary {
+    /// Task set.
+    pub set: u8,
+    /// Training seed index.
+    pub train_seed: usize,
+    /// The weight file, relative to the output directory.
+    pub file: String,
+    /// Its size.
+    pub file_bytes: usize,
+    /// The float parameters' size.
+    pub float_bytes: usize,
+    /// Calibration states.
+    pub calibration_states: usize,
+    /// Share of branch decisions equal to the float network's on the calibration states.
+    pub branch_agreement: f64,
+    /// Share of states where all seven branches agree.
+    pub all_branch_agreement: f64,
+}
+
 /// The result of a whole run (also written as `summary.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Reproduction {
@@ -264,6 +289,8 @@ pub struct Reproduction {
     pub plan: ReproducePlan,
     /// Every evaluation.
     pub evaluations: Vec<Evaluated>,
+    /// Every int8 export of a trained BDQ.
+    pub exports: Vec<ExportSummary>,
     /// The tuned static action per set, as levels.
     pub static_actions: BTreeMap<u8, [u8; 7]>,
     /// Training time per learner run, seconds (absent for runs skipped on resume).
@@ -310,7 +337,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
     } else {
         ProgressDrawTarget::hidden()
     });
-    let total_phases = plan.sets.len() * (4 + plan.learners.len() * plan.train_seeds * 2)
+    let bdq_trained = plan.learners.contains(&LearnerKind::Bdq);
+    let firmware_phases = if bdq_trained { 2 * plan.train_seeds } else { 0 };
+    let total_phases = plan.sets.len()
+        * (4 + plan.learners.len() * plan.train_seeds * 2 + firmware_phases)
         + plan.sweep_wh.len() * 2
         + 2;
     let overall = mp.add(progress_bar(total_phases as u64, "reproduce"));
@@ -504,7 +534,70 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
         overall.inc(1);
     }
 
-    // 5. Fig. 11: set 1, BDQ (training seed 0) and Market against the initial battery.
+    // 5. The int8 firmware: every BDQ exported (calibrated on its training settings, seeds
+    // of the exporter's own), then evaluated on the evaluation seeds beside its float network.
+    let mut exports = Vec::new();
+    for &set in plan.sets.iter().filter(|_| bdq_trained) {
+        for k in 0..plan.train_seeds {
+            let dir = model_dir(out, LearnerKind::Bdq, set, k);
+            let (_, tkey) = train_key(set, LearnerKind::Bdq, k)?;
+            let file = out
+                .join("firmware")
+                .join(format!("bdq-set{set}-seed{k}.rcq8"));
+            let name = format!("export-bdq-set{set}-seed{k}");
+            overall.set_message(name.clone());
+            let key = serde_json::json!({"train": tkey, "calibration_missions": plan.calibration_missions, "version": plan.version});
+            let report = phases.run(&name, &key, || {
+                let r = crate::export::export_weights(
+                    &dir,
+                    &file,
+                    plan.calibration_missions,
+                    crate::export::DEFAULT_CALIBRATION_SEED,
+                    &settings_for(set, 325.0)?,
+                )?;
+                Ok(ExportSummary {
+                    set,
+                    train_seed: k,
+                    file: format!("firmware/bdq-set{set}-seed{k}.rcq8"),
+                    file_bytes: r.file_bytes,
+                    float_bytes: r.float_bytes,
+                    calibration_states: r.calibration_states,
+                    branch_agreement: r.branch_agreement,
+                    all_branch_agreement: r.all_branch_agreement,
+                })
+            })?;
+            exports.push(report);
+            overall.inc(1);
+            let name = format!("firmware-set{set}-seed{k}");
+            overall.set_message(name.clone());
+            let e = phases.run(
+                &name,
+                &serde_json::json!({"eval": key_eval(plan.eval_missions), "export": key}),
+                || {
+                    let policy = crate::export::FirmwarePolicy::load(&file)?;
+                    let make = move || Box::new(policy.clone()) as Box<dyn Policy + Send>;
+                    evaluate_into(
+                        out,
+                        EvalJob {
+                            name: &name,
+                            method: "firmware",
+                            set,
+                            battery_wh: 325.0,
+                            train_seed: Some(k),
+                        },
+                        &Runner::Policy(&make),
+                        plan.eval_missions,
+                        plan.seed,
+                        &pb,
+                    )
+                },
+            )?;
+            evals.push(e);
+            overall.inc(1);
+        }
+    }
+
+    // 6. Fig. 11: set 1, BDQ (training seed 0) and Market against the initial battery.
     if plan.sets.contains(&1) {
         let bdq_dir = model_dir(out, LearnerKind::Bdq, 1, 0);
         let (_, tkey) = train_key(1, LearnerKind::Bdq, 0)?;
@@ -562,6 +655,7 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
     let rep = Reproduction {
         plan: plan.clone(),
         evaluations: evals,
+        exports,
         static_actions,
         train_seconds,
         seconds: t0.elapsed().as_secs_f64(),
@@ -995,6 +1089,43 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
         writeln!(r, "- set {set}: levels {:?} (moving threshold {:.0} %, static threshold {:.0} %, keep exploration {}, search {}, rescue {}, path planning {}, merging {})", levels, 10.0 * levels[0] as f64, 10.0 * levels[1] as f64, keep(levels[2], 6), keep(levels[3], 6), keep(levels[4], 6), keep(levels[5], 6), keep(levels[6], 5))?;
     }
     writeln!(r)?;
+    if !rep.exports.is_empty() {
+        writeln!(
+            r,
+            "### The int8 firmware auctioneer
+"
+        )?;
+        writeln!(r, "Each BDQ exported by `export-weights` (int8 weights per output channel, int32 biases, fixed-point requantization; calibrated on its own missions, seed {:#x}), then run by the `no_std` firmware crate (host build) on the evaluation seeds: row \"BDQ int8 (firmware)\" in Fig. 10.\n", crate::export::DEFAULT_CALIBRATION_SEED)?;
+        writeln!(r, "| set | training seed | file (bytes) | float (bytes) | calibration states | branch agreement (%) | all 7 branches (%) | failure float (%) | failure int8 (%) |")?;
+        writeln!(r, "|---|---|---|---|---|---|---|---|---|")?;
+        let failure = |method: &str, set: u8, k: usize| {
+            rep.evaluations
+                .iter()
+                .find(|e| {
+                    e.method == method
+                        && e.set == set
+                        && e.train_seed == Some(k)
+                        && !e.csv.contains("sweep-")
+                })
+                .map_or("-".to_string(), |e| pct(e.summary.failure_rate))
+        };
+        for x in &rep.exports {
+            writeln!(
+                r,
+                "| {} | {} | {} | {} | {} | {:.2} | {:.2} | {} | {} |",
+                x.set,
+                x.train_seed,
+                x.file_bytes,
+                x.float_bytes,
+                x.calibration_states,
+                100.0 * x.branch_agreement,
+                100.0 * x.all_branch_agreement,
+                failure("bdq", x.set, x.train_seed),
+                failure("firmware", x.set, x.train_seed)
+            )?;
+        }
+        writeln!(r)?;
+    }
     if !rep.train_seconds.is_empty() {
         let total: f64 = rep.train_seconds.values().sum();
         writeln!(r, "### Training time\n\n{} training runs took {:.0} s of compute in total (two at a time).\n", rep.train_seconds.len(), total)?;
@@ -1065,6 +1196,14 @@ fn differences(rep: &Reproduction, table: &BTreeMap<(usize, u8), Vec<&Evaluated>
                 "MA-S fails {} % and MA-T {} % on set {s} (the paper: MA-S the worst learner).",
                 pct(a),
                 pct(t)
+            ));
+        }
+        if let (Some(q), Some(b)) = (mean_rate(table, "firmware", s), mean_rate(table, "bdq", s)) {
+            d.push(format!(
+                "Beyond the paper: the int8 firmware auctioneer fails {} % on set {s}, its float BDQ {} % ({:+.1} percentage points).",
+                pct(q),
+                pct(b),
+                100.0 * (q - b)
             ));
         }
         if let Some(l) = mean_rate(table, "local", s) {

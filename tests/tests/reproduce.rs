@@ -31,6 +31,7 @@ fn quick_reproduction_on_tiny_sizes() {
     plan.sweep_missions = 3;
     plan.sets = vec![1, 3];
     plan.learner_file = Some(learner);
+    plan.calibration_missions = 2;
     let out = dir.path().join("results");
     let rep = reproduce(&plan, &out, false).unwrap();
 
@@ -55,6 +56,12 @@ fn quick_reproduction_on_tiny_sizes() {
         }
     }
     assert!(out.join("summary.json").exists() && out.join("all_missions.csv").exists());
+    // Every trained BDQ was exported and its file loads in the firmware.
+    assert_eq!(rep.exports.len(), plan.sets.len() * plan.train_seeds);
+    for x in &rep.exports {
+        robocluster_trainer::export::FirmwarePolicy::load(&out.join(&x.file)).unwrap();
+        assert!(report.contains(&format!("{:.2}", 100.0 * x.branch_agreement)));
+    }
 
     // Every evaluation: its CSV holds the rows, and the report shows the CSV's failure rate.
     let methods = [
@@ -65,6 +72,7 @@ fn quick_reproduction_on_tiny_sizes() {
         "bdq",
         "ma-t",
         "ma-s",
+        "firmware",
     ];
     for m in methods {
         assert!(
