@@ -225,6 +225,24 @@ struct EvalJob<'a> {
     train_seed: Option<usize>,
 }
 
+impl<'a> EvalJob<'a> {
+    fn new(
+        name: &'a str,
+        method: &'a str,
+        set: u8,
+        battery_wh: f64,
+        train_seed: Option<usize>,
+    ) -> Self {
+        EvalJob {
+            name,
+            method,
+            set,
+            battery_wh,
+            train_seed,
+        }
+    }
+}
+
 fn evaluate_into(
     out: &Path,
     job: EvalJob<'_>,
@@ -353,6 +371,9 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
     let mut evals: Vec<Evaluated> = Vec::new();
     let market = market_maker();
     let key_eval = |missions: usize| serde_json::json!({"seed": plan.seed, "missions": missions, "version": plan.version});
+    let eval = |job: EvalJob<'_>, runner: &Runner<'_>, missions: usize| {
+        evaluate_into(out, job, runner, missions, plan.seed, &pb)
+    };
 
     // 1. Baselines.
     for &set in &plan.sets {
@@ -365,19 +386,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
                 Runner::Local
             };
             let e = phases.run(&name, &key_eval(plan.eval_missions), || {
-                evaluate_into(
-                    out,
-                    EvalJob {
-                        name: &name,
-                        method,
-                        set,
-                        battery_wh: wh,
-                        train_seed: None,
-                    },
+                eval(
+                    EvalJob::new(&name, method, set, wh, None),
                     &runner,
                     plan.eval_missions,
-                    plan.seed,
-                    &pb,
                 )
             })?;
             evals.push(e);
@@ -416,19 +428,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
             &name,
             &serde_json::json!({"eval": key_eval(plan.eval_missions), "action": found.best.levels}),
             || {
-                evaluate_into(
-                    out,
-                    EvalJob {
-                        name: &name,
-                        method: "static",
-                        set,
-                        battery_wh: 325.0,
-                        train_seed: None,
-                    },
+                eval(
+                    EvalJob::new(&name, "static", set, 325.0, None),
                     &Runner::Policy(&make),
                     plan.eval_missions,
-                    plan.seed,
-                    &pb,
                 )
             },
         )?;
@@ -514,19 +517,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
             &serde_json::json!({"eval": key_eval(plan.eval_missions), "train": tkey}),
             || {
                 let make = learned_runner(learner, &dir)?;
-                evaluate_into(
-                    out,
-                    EvalJob {
-                        name: &name,
-                        method: learner.name(),
-                        set,
-                        battery_wh: 325.0,
-                        train_seed: Some(k),
-                    },
+                eval(
+                    EvalJob::new(&name, learner.name(), set, 325.0, Some(k)),
                     &Runner::Policy(make.as_ref()),
                     plan.eval_missions,
-                    plan.seed,
-                    &pb,
                 )
             },
         )?;
@@ -576,19 +570,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
                 || {
                     let policy = crate::export::FirmwarePolicy::load(&file)?;
                     let make = move || Box::new(policy.clone()) as Box<dyn Policy + Send>;
-                    evaluate_into(
-                        out,
-                        EvalJob {
-                            name: &name,
-                            method: "firmware",
-                            set,
-                            battery_wh: 325.0,
-                            train_seed: Some(k),
-                        },
+                    eval(
+                        EvalJob::new(&name, "firmware", set, 325.0, Some(k)),
                         &Runner::Policy(&make),
                         plan.eval_missions,
-                        plan.seed,
-                        &pb,
                     )
                 },
             )?;
@@ -604,19 +589,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
         for &wh in &plan.sweep_wh {
             let name = format!("sweep-market-{wh:.0}wh");
             let e = phases.run(&name, &key_eval(plan.sweep_missions), || {
-                evaluate_into(
-                    out,
-                    EvalJob {
-                        name: &name,
-                        method: "market",
-                        set: 1,
-                        battery_wh: wh,
-                        train_seed: None,
-                    },
+                eval(
+                    EvalJob::new(&name, "market", 1, wh, None),
                     &Runner::Policy(&market),
                     plan.sweep_missions,
-                    plan.seed,
-                    &pb,
                 )
             })?;
             evals.push(e);
@@ -628,19 +604,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
                     &serde_json::json!({"eval": key_eval(plan.sweep_missions), "train": tkey}),
                     || {
                         let make = learned_runner(LearnerKind::Bdq, &bdq_dir)?;
-                        evaluate_into(
-                            out,
-                            EvalJob {
-                                name: &name,
-                                method: "bdq",
-                                set: 1,
-                                battery_wh: wh,
-                                train_seed: Some(0),
-                            },
+                        eval(
+                            EvalJob::new(&name, "bdq", 1, wh, Some(0)),
                             &Runner::Policy(make.as_ref()),
                             plan.sweep_missions,
-                            plan.seed,
-                            &pb,
                         )
                     },
                 )?;
