@@ -1,16 +1,29 @@
-//! Learner speed: one BDQ experience-replay step on a batch of 32 (targets from the target
-//! network, backward, Adam) and one greedy action at batch 1, on the reference network
-//! (trunk 512-256, value and branches 128, outputs 9, 9, 7, 7, 7, 7, 6).
+//! Learner speed: one BDQ experience-replay step on a batch of 32 (`Bdq::learn_step`: the
+//! targets from the target network, the backward pass, Adam) on the reference network (43
+//! inputs, trunk 512-256, value and branches 128, outputs 9, 9, 7, 7, 7, 7, 6), with the
+//! Table VII settings (`BdqConfig::default`), the replay memory filled with 256 random
+//! transitions; and one greedy action at batch 1 (`Bdq::act_greedy`).
 //!
-//! `cargo bench -p robocluster-trainer --bench learner`
-use std::time::Instant;
+//! - `learner/bdq_replay_step_batch32`
+//! - `learner/bdq_act_greedy`
+//!
+//! `cargo bench -p robocluster-trainer --bench learner` (wall clock; `BENCH_CPU_TIME=1` for
+//! the thread's CPU time, which for burn's multi-threaded kernels counts this thread only);
+//! `docs/PERFORMANCE.md` has the figures. Under `cargo test` each benchmark runs once.
+#[macro_use]
+#[path = "common/cpu_time.rs"]
+mod cpu_time;
 
+use std::time::Duration;
+
+use criterion::measurement::Measurement;
+use criterion::Criterion;
 use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::Rng;
 use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
 
-fn main() {
+fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let device = burn::tensor::Device::flex();
     let mut bdq =
         Bdq::new(BdqConfig::default(), STATE_LEN, &SUB_ACTIONS, &device).expect("learner");
@@ -26,25 +39,16 @@ fn main() {
         }
         bdq.observe(&s, &a, rng.next_f64() as f32, &s2, false);
     }
-    let time = |name: &str, n: usize, f: &mut dyn FnMut()| {
-        for _ in 0..n / 10 {
-            f();
-        }
-        let t0 = Instant::now();
-        for _ in 0..n {
-            f();
-        }
-        let us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
-        println!("{name:40} {us:10.1} us");
-    };
-    time("replay step, batch 32 (learn_step)", 200, &mut || {
-        bdq.learn_step();
+    let mut g = c.benchmark_group("learner");
+    g.sample_size(30);
+    g.bench_function("bdq_replay_step_batch32", |b| b.iter(|| bdq.learn_step()));
+    g.bench_function("bdq_act_greedy", |b| {
+        b.iter(|| {
+            bdq.act_greedy(&s, &mut a);
+            a[0]
+        })
     });
-    time("greedy action, batch 1 (act_greedy)", 2000, &mut || {
-        bdq.act_greedy(&s, &mut a)
-    });
-    time("observe + learn + act (one iteration)", 200, &mut || {
-        bdq.act(&s, &mut a);
-        bdq.observe(&s, &a, 0.1, &s2, false);
-    });
+    g.finish();
 }
+
+bench_main!(learner);
