@@ -15,6 +15,7 @@
 //! | [`energy`] | eqs. 11, 12 | power of a USV |
 //! | [`action`] | IV-B | the 7-dimension action grid (9 x 9 x 7 x 7 x 7 x 7 x 6) |
 //! | [`auction`] | IV-A | the book, the filter, the double-auction matching |
+//! | [`faults`] | III-A-2 | fault injection: auctioneer failure and backup, lost messages |
 //! | [`mission`] | III-A-3, VI | the iteration loop, the Market and Local baselines, metrics |
 //! | [`observation`] | IV-B | the state vector, built from the auction book |
 //!
@@ -28,6 +29,7 @@ pub mod action;
 pub mod area;
 pub mod auction;
 pub mod energy;
+pub mod faults;
 pub mod mission;
 pub mod observation;
 pub mod rng;

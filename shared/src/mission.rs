@@ -21,6 +21,7 @@ use crate::auction::{
     capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus,
 };
 use crate::energy::{energy_wh, power_mw};
+use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
 use crate::rng::Rng;
 use crate::settings::{Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
@@ -92,6 +93,26 @@ pub struct Metrics {
     pub final_battery_wh: [f64; 3],
     /// A digest of the whole trace (area and batteries after every iteration).
     pub trace_digest: u64,
+    /// Faults ([`crate::faults`]): the iteration at whose end the auctioneer's USV failed
+    /// (`None`: no failure, or the mission ended first).
+    pub auctioneer_failed_at: Option<u32>,
+    /// Faults: how the backup took over (`None`: no failover).
+    pub takeover: Option<Takeover>,
+    /// Faults: auctions decided by the backup after a failover.
+    pub backup_auctions: u32,
+    /// Faults: running tasks lost with the failed USV (it was their server, or their last
+    /// worker).
+    pub tasks_lost: u32,
+    /// Faults: worker jobs of other USVs' tasks lost with the failed USV.
+    pub worker_jobs_lost: u32,
+    /// Faults: capacity bids lost on the radio.
+    pub bids_lost: u32,
+    /// Faults: worker-job offers lost on the radio.
+    pub offers_lost: u32,
+    /// Faults: transfers of the weight file to the backup.
+    pub transfers: u32,
+    /// Faults: transfers the backup rejected (CRC or sequence number), keeping its copy.
+    pub transfers_rejected: u32,
 }
 
 impl Metrics {
@@ -144,6 +165,8 @@ struct UsvState {
     jobs: u32,
     /// Speed of the specific path it follows, if any.
     path_speed: Option<f64>,
+    /// It failed and left the fleet (fault injection).
+    failed: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -174,6 +197,46 @@ fn milli(x: f64) -> u32 {
     }
 }
 
+/// Why a mission cannot be set up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MissionError {
+    /// A setting is out of range.
+    Settings(SettingsError),
+    /// A fault specification is out of range or does not apply.
+    Faults(FaultError),
+}
+
+impl core::fmt::Display for MissionError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            MissionError::Settings(e) => e.fmt(f),
+            MissionError::Faults(e) => e.fmt(f),
+        }
+    }
+}
+
+impl From<SettingsError> for MissionError {
+    fn from(e: SettingsError) -> Self {
+        MissionError::Settings(e)
+    }
+}
+
+/// The fault state of a mission: what is injected, its own stream, who is auctioneer.
+#[derive(Clone, Debug)]
+struct FaultState {
+    faults: Faults,
+    rng: Rng,
+    /// The iteration at whose end the auctioneer's USV fails (cleared once it has).
+    fail_at: Option<u32>,
+    /// Fleet index of the auctioneer's USV and of its backup.
+    auctioneer: u8,
+    backup: u8,
+    /// A failure happened; the backup takes over at the next auction.
+    failover_pending: bool,
+    /// The backup (now the auctioneer) decides.
+    backup_acting: bool,
+}
+
 /// A mission in progress.
 #[derive(Clone, Debug)]
 pub struct Mission {
@@ -189,12 +252,48 @@ pub struct Mission {
     book_open: bool,
     moving_jobs_this_cycle: usize,
     server_milli: (u32, u32),
+    /// Fleet index of each USV of the book (the live USVs, in fleet order).
+    fleet_of_book: Vec<u8, MAX_USVS>,
+    fault: FaultState,
 }
 
 impl Mission {
     /// A new mission with `settings`, every random draw from `seed`. H and D are drawn first.
     pub fn new(settings: &Settings, seed: u64, mode: Mode) -> Result<Self, SettingsError> {
+        Self::with_faults(settings, seed, mode, &Faults::NONE).map_err(|e| match e {
+            MissionError::Settings(s) => s,
+            // Faults::NONE is always valid; keep the type total anyway.
+            MissionError::Faults(_) => SettingsError {
+                field: "faults",
+                problem: crate::settings::Problem::TooLarge,
+            },
+        })
+    }
+
+    /// A new mission suffering `faults`, drawn from the mission's own fault stream
+    /// ([`fault_rng`]); with [`Faults::NONE`] it is the mission of [`Mission::new`], bit for
+    /// bit. The USV of index 0 is the auctioneer, index 1 its backup. Faults do not apply to
+    /// the Local method (no auction, no communication).
+    pub fn with_faults(
+        settings: &Settings,
+        seed: u64,
+        mode: Mode,
+        faults: &Faults,
+    ) -> Result<Self, MissionError> {
         settings.validate()?;
+        faults.validate(settings).map_err(MissionError::Faults)?;
+        if mode == Mode::Local && faults.any() {
+            return Err(MissionError::Faults(FaultError {
+                key: "faults",
+                problem: "do not apply to the Local method (no auction, no communication)",
+            }));
+        }
+        let mut frng = fault_rng(seed);
+        let fail_at = match faults.auctioneer {
+            Some(FailureTime::Uniform { last }) => Some(1 + frng.below(last as u64) as u32),
+            Some(FailureTime::At(i)) => Some(i),
+            None => None,
+        };
         let mut rng = Rng::new(seed);
         let hazard = rng.uniform(settings.hazard_min, settings.hazard_max);
         let density = rng.uniform(settings.density_min, settings.density_max);
@@ -222,6 +321,16 @@ impl Mission {
             book_open: false,
             moving_jobs_this_cycle: 0,
             server_milli: (milli(settings.server_cpu), milli(settings.server_mem)),
+            fleet_of_book: Vec::new(),
+            fault: FaultState {
+                faults: *faults,
+                rng: frng,
+                fail_at,
+                auctioneer: 0,
+                backup: 1,
+                failover_pending: false,
+                backup_acting: false,
+            },
         })
     }
 
@@ -253,24 +362,104 @@ impl Mission {
     pub fn book(&self) -> &Book {
         &self.book
     }
-    /// Every USV's battery in Wh.
+    /// Every USV's battery in Wh (the USVs still in the fleet).
     pub fn batteries_wh(&self) -> impl Iterator<Item = f64> + '_ {
-        self.usvs.iter().map(|u| u.battery_wh)
+        self.live().map(|u| u.battery_wh)
     }
     /// Lowest battery fraction in the fleet.
     pub fn min_battery_fraction(&self) -> f64 {
-        self.usvs
-            .iter()
+        self.live()
             .map(|u| u.battery_wh)
             .fold(f64::INFINITY, f64::min)
             .max(0.0)
             / self.settings.battery_wh
     }
-    /// Each USV's (CPU, memory) load in `[0, 1]`.
+    /// Each USV's (CPU, memory) load in `[0, 1]` (the USVs still in the fleet).
     pub fn loads(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
-        self.usvs
-            .iter()
+        self.live()
             .map(|u| (u.cpu_milli as f64 / 1000.0, u.mem_milli as f64 / 1000.0))
+    }
+
+    /// The USVs still in the fleet.
+    fn live(&self) -> impl Iterator<Item = &UsvState> + '_ {
+        self.usvs.iter().filter(|u| !u.failed)
+    }
+
+    /// Fleet index of the USV of book index `b`.
+    fn fleet_index(&self, b: u8) -> u8 {
+        self.fleet_of_book
+            .get(b as usize)
+            .copied()
+            .unwrap_or(u8::MAX)
+    }
+
+    /// Fleet index of the acting auctioneer's USV.
+    pub fn auctioneer(&self) -> u8 {
+        self.fault.auctioneer
+    }
+
+    /// Fleet index of the backup's USV.
+    pub fn backup(&self) -> u8 {
+        self.fault.backup
+    }
+
+    /// Whether the USV of fleet index `i` has failed and left the fleet.
+    pub fn has_failed(&self, i: u8) -> bool {
+        self.usvs.get(i as usize).is_some_and(|u| u.failed)
+    }
+
+    /// Call after [`open_auction`](Self::open_auction): `true` once, at the first auction
+    /// after the auctioneer's USV failed; the caller then fails over to the backup
+    /// ([`Replicated::fail_over`]) and reports how with [`record_takeover`](Self::record_takeover).
+    pub fn take_failover(&mut self) -> bool {
+        let due = self.fault.failover_pending && self.book_open;
+        if due {
+            self.fault.failover_pending = false;
+            self.fault.backup_acting = true;
+        }
+        due
+    }
+
+    /// Record how the backup took over.
+    pub fn record_takeover(&mut self, t: Takeover) {
+        self.metrics.takeover = Some(t);
+    }
+
+    /// Call after the open auction is decided: the transfer of the weight file to the backup
+    /// due at this auction, if any (every `replicate_every` auctions from the first, when the
+    /// auctioneer's failure is injected), with the link's corruption drawn from the fault
+    /// stream. Report the backup's answer with [`record_transfer`](Self::record_transfer).
+    pub fn transfer_due(&mut self) -> Option<Transfer> {
+        let f = &mut self.fault;
+        if f.faults.auctioneer.is_none() || !self.book_open {
+            return None;
+        }
+        if self.metrics.auctions % f.faults.replicate_every.max(1) != 0 {
+            return None;
+        }
+        let corrupt =
+            if f.faults.transfer_corruption > 0.0 && f.rng.chance(f.faults.transfer_corruption) {
+                Some(f.rng.next_u64())
+            } else {
+                None
+            };
+        Some(Transfer {
+            seq: self.metrics.transfers + 1,
+            corrupt,
+        })
+    }
+
+    /// Record a transfer and whether the backup accepted it.
+    pub fn record_transfer(&mut self, accepted: bool) {
+        self.metrics.transfers += 1;
+        if !accepted {
+            self.metrics.transfers_rejected += 1;
+        }
+    }
+
+    /// A bid or offer is lost on the radio (fault stream).
+    fn message_lost(rng: &mut Rng, faults: &Faults) -> bool {
+        faults.message_loss > 0.0 && rng.chance(faults.message_loss)
     }
 
     fn status(&self, u: &UsvState) -> UsvStatus {
@@ -324,13 +513,25 @@ impl Mission {
         }
         let order = self.shuffled_fleet();
         let (scpu, smem) = self.server_milli;
+        // The book lists the USVs still in the fleet; `book_index` maps fleet to book indices
+        // (the identity while no USV has failed).
+        let mut book_index = [u8::MAX; MAX_USVS];
+        self.fleet_of_book.clear();
+        for (i, u) in self.usvs.iter().enumerate() {
+            if !u.failed {
+                if let Some(b) = book_index.get_mut(i) {
+                    *b = self.fleet_of_book.len() as u8;
+                }
+                let _ = self.fleet_of_book.push(i as u8);
+            }
+        }
         // A USV that opened a moving task is on its path as far as this auction goes.
         let mut tentative_path = [false; MAX_USVS];
         for &i in &order {
             let Some(u) = self.usvs.get(i as usize).copied() else {
                 continue;
             };
-            if u.cpu_milli + scpu > 1000 || u.mem_milli + smem > 1000 {
+            if u.failed || u.cpu_milli + scpu > 1000 || u.mem_milli + smem > 1000 {
                 continue;
             }
             let Some(kind) = choose_task(
@@ -357,7 +558,7 @@ impl Mission {
                 .tasks
                 .push(TaskRequest {
                     kind,
-                    server: i,
+                    server: book_index.get(i as usize).copied().unwrap_or(u8::MAX),
                     needs,
                 })
                 .is_err()
@@ -365,6 +566,10 @@ impl Mission {
                 break;
             }
             for _ in 0..self.settings.max_workers {
+                if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
+                    self.metrics.offers_lost += 1;
+                    continue;
+                }
                 let _ = book.offers.push(Offer {
                     task,
                     price: needs.cpu + needs.mem,
@@ -374,11 +579,19 @@ impl Mission {
         let step = self.settings.task_set.mean_worker_needs();
         let smallest = self.smallest_needs();
         for (i, u) in self.usvs.iter().enumerate() {
+            if u.failed {
+                continue;
+            }
             let mut status = self.status(u);
             status.on_path |= tentative_path.get(i).copied().unwrap_or(false);
             let _ = book.usvs.push(status);
-            for b in capacity_bids(i as u8, &status, step, smallest) {
-                let _ = book.bids.push(b);
+            let b = book_index.get(i).copied().unwrap_or(u8::MAX);
+            for bid in capacity_bids(b, &status, step, smallest) {
+                if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
+                    self.metrics.bids_lost += 1;
+                    continue;
+                }
+                let _ = book.bids.push(bid);
             }
         }
         for t in &self.active {
@@ -400,6 +613,9 @@ impl Mission {
         let alloc = run_auction(&self.book, action);
         let counts = self.apply_allocation(&alloc);
         self.metrics.auctions += 1;
+        if self.fault.backup_acting {
+            self.metrics.backup_auctions += 1;
+        }
         let ran = self.run_iterations();
         self.report(before, ran, counts)
     }
@@ -409,24 +625,28 @@ impl Mission {
         let (mut staffed, mut cancelled, mut disq) = (0, 0, 0);
         let tasks = self.book.tasks.clone();
         for (req, out) in tasks.iter().zip(alloc.tasks.iter()) {
+            let server = self.fleet_index(req.server);
             if out.status == TaskStatus::Staffed && !self.active.is_full() {
                 staffed += 1;
                 let needs = self.needs_milli(req.kind);
-                for &w in &out.workers {
+                let mut workers: Vec<u8, MAX_WORKERS> = Vec::new();
+                for &b in &out.workers {
+                    let w = self.fleet_index(b);
                     if let Some(u) = self.usvs.get_mut(w as usize) {
                         u.cpu_milli += needs.0;
                         u.mem_milli += needs.1;
                         u.jobs += 1;
+                        let _ = workers.push(w);
                     }
                 }
-                self.start_task(req.kind, req.server, out.workers.clone(), 0, needs);
+                self.start_task(req.kind, server, workers, 0, needs);
             } else {
                 if out.status == TaskStatus::Cancelled {
                     cancelled += 1;
                 } else {
                     disq += 1;
                 }
-                if let Some(u) = self.usvs.get_mut(req.server as usize) {
+                if let Some(u) = self.usvs.get_mut(server as usize) {
                     u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
                     u.mem_milli = u.mem_milli.saturating_sub(smem);
                     u.jobs = u.jobs.saturating_sub(1);
@@ -537,18 +757,86 @@ impl Mission {
         while ran < self.settings.auction_every && !self.is_done() {
             self.iterate();
             ran += 1;
+            if !self.is_done() && self.fault.fail_at == Some(self.iteration) {
+                self.fail_auctioneer();
+            }
         }
         ran
+    }
+
+    /// The auctioneer's USV fails at the end of this iteration (fault injection): its jobs
+    /// are lost, it leaves the fleet, the backup will take over at the next auction, and the
+    /// next USV still in the fleet becomes the backup.
+    fn fail_auctioneer(&mut self) {
+        let dead = self.fault.auctioneer;
+        self.fault.fail_at = None;
+        self.metrics.auctioneer_failed_at = Some(self.iteration);
+        let (scpu, smem) = self.server_milli;
+        let follow = self.settings.workers_follow_path;
+        let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
+        for mut t in core::mem::take(&mut self.active) {
+            let (c, m) = t.needs;
+            let mut lost = t.server == dead;
+            if !lost {
+                if let Some(pos) = t.workers.iter().position(|&w| w == dead) {
+                    t.workers.remove(pos);
+                    self.metrics.worker_jobs_lost += 1;
+                    // A task left without a worker computes nothing: lost too.
+                    lost = t.worker_count() == 0;
+                }
+            }
+            if !lost {
+                let _ = still.push(t);
+                continue;
+            }
+            self.metrics.tasks_lost += 1;
+            if let Some(u) = self.usvs.get_mut(t.server as usize) {
+                u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
+                u.mem_milli = u.mem_milli.saturating_sub(smem);
+                u.jobs = u.jobs.saturating_sub(1);
+                if t.kind.moves() {
+                    u.path_speed = None;
+                }
+            }
+            for &w in &t.workers {
+                if let Some(u) = self.usvs.get_mut(w as usize) {
+                    u.cpu_milli = u.cpu_milli.saturating_sub(c);
+                    u.mem_milli = u.mem_milli.saturating_sub(m);
+                    u.jobs = u.jobs.saturating_sub(1);
+                    if t.kind.moves() && follow {
+                        u.path_speed = None;
+                    }
+                }
+            }
+        }
+        self.active = still;
+        if let Some(u) = self.usvs.get_mut(dead as usize) {
+            *u = UsvState {
+                battery_wh: u.battery_wh,
+                failed: true,
+                ..UsvState::default()
+            };
+        }
+        let new_auctioneer = self.fault.backup;
+        self.fault.auctioneer = new_auctioneer;
+        self.fault.backup = (0..self.usvs.len() as u8)
+            .find(|&i| i != new_auctioneer && !self.has_failed(i))
+            .unwrap_or(new_auctioneer);
+        self.fault.failover_pending = true;
     }
 
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
     fn iterate(&mut self) {
         let s = self.settings;
         // Loads during this iteration, for the energy and the metrics.
-        let n = self.usvs.len().max(1) as f64;
+        let n = self.live().count().max(1) as f64;
         let mut power: Vec<f64, MAX_USVS> = Vec::new();
         let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
         for u in &self.usvs {
+            if u.failed {
+                let _ = power.push(0.0);
+                continue;
+            }
             let rho = (u.cpu_milli.min(1000) as f64) / 10.0; // percent
             let omega = if self.mode == Mode::Local {
                 0.0
@@ -605,6 +893,9 @@ impl Mission {
         // 2. Robots: energy for the iteration.
         let mut empty = false;
         for (u, p) in self.usvs.iter_mut().zip(power.iter()) {
+            if u.failed {
+                continue;
+            }
             let e = energy_wh(*p, s.iteration_minutes);
             u.battery_wh -= e;
             self.metrics.energy_used_wh += e;
@@ -643,7 +934,7 @@ impl Mission {
         };
         if self.is_done() {
             let mut fb = [f64::INFINITY, 0.0, f64::NEG_INFINITY];
-            for u in &self.usvs {
+            for u in self.usvs.iter().filter(|u| !u.failed) {
                 fb[0] = fb[0].min(u.battery_wh);
                 fb[1] += u.battery_wh / n;
                 fb[2] = fb[2].max(u.battery_wh);
@@ -662,7 +953,7 @@ impl Mission {
         for v in [a.exploration, a.search, a.rescue, a.path_need, a.merge_need] {
             mix(v.to_bits());
         }
-        for u in &self.usvs {
+        for u in self.usvs.iter().filter(|u| !u.failed) {
             mix(u.battery_wh.to_bits());
             mix(((u.cpu_milli as u64) << 32) | u.mem_milli as u64);
         }
@@ -710,6 +1001,68 @@ pub fn run_mission<P: Policy + ?Sized>(
         m.close_auction(&action);
     }
     Ok(*m.metrics())
+}
+
+/// Run a whole distributed mission suffering `faults` (docs/model.md, "Faults"): at each
+/// auction the acting auctioneer of `r` decides, the weight file is sent to the backup when a
+/// transfer is due, and after the auctioneer's USV fails the backup takes over at the next
+/// auction. With [`Faults::NONE`] this is [`run_mission`], bit for bit.
+pub fn run_mission_with_faults<R: Replicated + ?Sized>(
+    settings: &Settings,
+    seed: u64,
+    faults: &Faults,
+    r: &mut R,
+) -> Result<Metrics, MissionError> {
+    let mut m = Mission::with_faults(settings, seed, Mode::Distributed, faults)?;
+    while !m.is_done() {
+        m.open_auction();
+        if m.take_failover() {
+            let t = r.fail_over();
+            m.record_takeover(t);
+        }
+        let action = r.decide(m.book());
+        if let Some(t) = m.transfer_due() {
+            let accepted = r.replicate(t);
+            m.record_transfer(accepted);
+        }
+        m.close_auction(&action);
+    }
+    Ok(*m.metrics())
+}
+
+/// A policy with no backup copy: it never replicates, so after a failover the backup runs the
+/// static Market auction ([`Takeover::Market`]). For runs whose faults are only lost
+/// messages, and as the baseline of a backup without replication.
+pub struct NoBackup<'a, P: Policy + ?Sized> {
+    policy: &'a mut P,
+    failed_over: bool,
+}
+
+impl<'a, P: Policy + ?Sized> NoBackup<'a, P> {
+    /// Wrap `policy`.
+    pub fn new(policy: &'a mut P) -> Self {
+        NoBackup {
+            policy,
+            failed_over: false,
+        }
+    }
+}
+
+impl<P: Policy + ?Sized> Replicated for NoBackup<'_, P> {
+    fn decide(&mut self, book: &Book) -> Action {
+        if self.failed_over {
+            Action::KEEP_ALL
+        } else {
+            self.policy.decide(book)
+        }
+    }
+    fn replicate(&mut self, _transfer: Transfer) -> bool {
+        false
+    }
+    fn fail_over(&mut self) -> Takeover {
+        self.failed_over = true;
+        Takeover::Market
+    }
 }
 
 /// Run a whole mission with the Local method.
@@ -810,5 +1163,181 @@ mod tests {
         if mt.outcome == Some(Outcome::Success) {
             assert!((lost - mt.energy_used_wh).abs() < 1e-6);
         }
+    }
+
+    fn failure_at(i: u32) -> Faults {
+        Faults {
+            auctioneer: Some(FailureTime::At(i)),
+            ..Faults::NONE
+        }
+    }
+
+    /// Faults off, or faults that never act (no message loss, a failure after the mission's
+    /// end), give the fault-free mission bit for bit.
+    #[test]
+    fn inactive_faults_are_bit_identical() {
+        let s = Settings::paper(TaskSet::Set1);
+        for seed in [1, 7, 9] {
+            let plain = run_mission(&s, seed, &mut Market::default()).unwrap();
+            let mut p = Market::default();
+            let none = run_mission_with_faults(&s, seed, &Faults::NONE, &mut NoBackup::new(&mut p))
+                .unwrap();
+            assert_eq!(plain, none);
+            let zero = Faults {
+                message_loss: 0.0,
+                ..Faults::NONE
+            };
+            let z = run_mission_with_faults(&s, seed, &zero, &mut NoBackup::new(&mut p)).unwrap();
+            assert_eq!(plain, z);
+            let late = run_mission_with_faults(
+                &s,
+                seed,
+                &failure_at(s.max_iterations + 1),
+                &mut NoBackup::new(&mut p),
+            )
+            .unwrap();
+            assert_eq!(late.auctioneer_failed_at, None);
+            assert!(late.transfers > 0);
+            assert_eq!(
+                Metrics {
+                    transfers: 0,
+                    transfers_rejected: 0,
+                    ..late
+                },
+                plain
+            );
+        }
+    }
+
+    #[test]
+    fn message_loss_changes_the_mission_and_is_deterministic() {
+        let s = Settings::paper(TaskSet::Set1);
+        let f = Faults {
+            message_loss: 0.1,
+            ..Faults::NONE
+        };
+        let mut p = Market::default();
+        let plain = run_mission(&s, 7, &mut p).unwrap();
+        let a = run_mission_with_faults(&s, 7, &f, &mut NoBackup::new(&mut p)).unwrap();
+        let b = run_mission_with_faults(&s, 7, &f, &mut NoBackup::new(&mut p)).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a.trace_digest, plain.trace_digest);
+        assert!(a.bids_lost > 0 && a.offers_lost > 0, "{a:?}");
+        // About one message in ten: bids and offers lost against those sent.
+        let mut m = Mission::with_faults(&s, 7, Mode::Distributed, &f).unwrap();
+        let (mut sent, mut lost) = (0u32, 0u32);
+        while !m.is_done() {
+            let before = m.metrics().bids_lost + m.metrics().offers_lost;
+            let book = m.open_auction().clone();
+            let now = m.metrics().bids_lost + m.metrics().offers_lost;
+            lost += now - before;
+            sent += (book.bids.len() + book.offers.len()) as u32 + (now - before);
+            m.close_auction(&Action::KEEP_ALL);
+        }
+        let rate = lost as f64 / sent as f64;
+        assert!((0.07..0.13).contains(&rate), "loss rate {rate}");
+    }
+
+    /// The auctioneer's USV fails at the end of iteration 10: from the next auction it is out
+    /// of the book, its jobs are gone, the backup (USV 1) decides and USV 2 is the new backup.
+    #[test]
+    fn auctioneer_failure_removes_the_usv_and_hands_over() {
+        let s = Settings::paper(TaskSet::Set1);
+        let mut m = Mission::with_faults(&s, 3, Mode::Distributed, &failure_at(10)).unwrap();
+        assert_eq!((m.auctioneer(), m.backup()), (0, 1));
+        let mut failovers = 0;
+        let mut auctions_after = 0;
+        while !m.is_done() {
+            let n = m.open_auction().usvs.len();
+            if m.take_failover() {
+                failovers += 1;
+                assert_eq!(m.iteration(), 10);
+                m.record_takeover(Takeover::Market);
+            }
+            if m.iteration() >= 10 {
+                auctions_after += 1;
+                assert_eq!(n, s.usvs - 1);
+                assert!(m.has_failed(0) && !m.has_failed(1));
+                assert_eq!((m.auctioneer(), m.backup()), (1, 2));
+                assert!(m.book().validate().is_ok());
+            } else {
+                assert_eq!(n, s.usvs);
+            }
+            m.close_auction(&Action::KEEP_ALL);
+        }
+        let mt = *m.metrics();
+        assert_eq!(failovers, 1);
+        assert_eq!(mt.auctioneer_failed_at, Some(10));
+        assert_eq!(mt.takeover, Some(Takeover::Market));
+        assert_eq!(mt.backup_auctions, auctions_after);
+        // USV 0 ran jobs at iteration 10 in this mission (20 USVs, Market keeps everything).
+        assert!(mt.tasks_lost + mt.worker_jobs_lost > 0, "{mt:?}");
+        assert_eq!(m.batteries_wh().count(), s.usvs - 1);
+        // The same seed gives the same faulty mission (the loop above made no transfers).
+        let mut p = Market::default();
+        let again =
+            run_mission_with_faults(&s, 3, &failure_at(10), &mut NoBackup::new(&mut p)).unwrap();
+        assert_eq!(
+            Metrics {
+                transfers: 0,
+                transfers_rejected: 0,
+                ..again
+            },
+            mt
+        );
+    }
+
+    #[test]
+    fn random_failure_time_comes_from_the_fault_stream() {
+        let s = Settings::paper(TaskSet::Set1);
+        let f = Faults {
+            auctioneer: Some(FailureTime::Uniform { last: 40 }),
+            ..Faults::NONE
+        };
+        let mut p = Market::default();
+        let mut times = [0u32; 8];
+        for (seed, t) in times.iter_mut().enumerate() {
+            let m =
+                run_mission_with_faults(&s, seed as u64, &f, &mut NoBackup::new(&mut p)).unwrap();
+            *t = m.auctioneer_failed_at.unwrap();
+            assert!((1..=40).contains(t));
+        }
+        assert!(times.iter().any(|&t| t != times[0]), "{times:?}");
+    }
+
+    #[test]
+    fn transfers_every_k_auctions_with_drawn_corruption() {
+        let s = Settings::paper(TaskSet::Set1);
+        let f = Faults {
+            auctioneer: Some(FailureTime::At(s.max_iterations)),
+            transfer_corruption: 1.0,
+            replicate_every: 3,
+            ..Faults::NONE
+        };
+        let mut m = Mission::with_faults(&s, 5, Mode::Distributed, &f).unwrap();
+        let mut seqs = [0u32; 3];
+        for (k, seq) in seqs.iter_mut().enumerate() {
+            for a in 0..3 {
+                m.open_auction();
+                let t = m.transfer_due();
+                assert_eq!(t.is_some(), a == 0, "auction {}", 3 * k + a);
+                if let Some(t) = t {
+                    assert!(t.corrupt.is_some());
+                    *seq = t.seq;
+                    m.record_transfer(false);
+                }
+                m.close_auction(&Action::KEEP_ALL);
+            }
+        }
+        assert_eq!(seqs, [1, 2, 3]);
+        assert_eq!(m.metrics().transfers_rejected, 3);
+    }
+
+    #[test]
+    fn faults_do_not_apply_to_local() {
+        let s = Settings::paper(TaskSet::Set1);
+        let e = Mission::with_faults(&s, 0, Mode::Local, &failure_at(3)).unwrap_err();
+        assert!(matches!(e, MissionError::Faults(f) if f.key == "faults"));
+        assert!(Mission::with_faults(&s, 0, Mode::Local, &Faults::NONE).is_ok());
     }
 }
