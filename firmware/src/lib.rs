@@ -14,6 +14,7 @@
 //! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
 //! | [`ptq`] | post-training quantization, the exporter's recipe: calibration ranges to quantized layers (used by the host trainer) |
+//! | [`replica`] | the backup auctioneer's transfer frame: a weight file with a sequence number and CRC-32, and the backup's rule for keeping a copy (III-A-2) |
 //! | [`statefile`] | files of state vectors (text or `.f32`), written by the host and read by the harness |
 //!
 //! A typical use (a host test with a `Box`; firmware keeps the model in a `static`):
@@ -47,6 +48,7 @@ pub mod kernel;
 pub mod model;
 pub mod ptq;
 pub mod quant;
+pub mod replica;
 pub mod statefile;
 
 pub use auctioneer::{AuctionError, AuctionOutcome, Auctioneer};
