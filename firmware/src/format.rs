@@ -76,7 +76,10 @@ pub const HEADER_LEN: usize = 10;
 /// Bytes of the trailing CRC-32.
 pub const CRC_LEN: usize = 4;
 
-const CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+/// Slice-by-16 tables (16 KiB of read-only data): the same checksum as the bytewise table,
+/// several times faster on the backup auctioneer's megabyte-sized float weight files.
+const CRC32: crc::Crc<u32, crc::Table<16>> =
+    crc::Crc::<u32, crc::Table<16>>::new(&crc::CRC_32_ISO_HDLC);
 
 /// CRC-32/ISO-HDLC (the zlib / Ethernet CRC) of `bytes`, the checksum of the file.
 pub fn crc32(bytes: &[u8]) -> u32 {

@@ -11,13 +11,66 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use robocluster_shared::mission::{run_local_mission, run_mission, Metrics, Policy};
+use robocluster_shared::faults::{Faults, Takeover};
+use robocluster_shared::mission::{
+    run_local_mission, run_mission, run_mission_with_faults, Metrics, NoBackup, Policy,
+};
 use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::Settings;
 use robocluster_shared::task::TaskType;
 use serde::{Deserialize, Serialize};
 
+use crate::failover::Failover;
 use crate::fsutil::write_atomic_with;
+
+/// A mission's fault columns (present only in runs with `--faults`; docs/results.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FaultRow {
+    /// Iteration at whose end the auctioneer's USV failed (empty: no failure before the end).
+    pub auctioneer_failed_at: Option<u32>,
+    /// How the backup took over: `none`, `copy` (its last good copy) or `market` (no good
+    /// copy: the static Market auction).
+    pub takeover: String,
+    /// Sequence number of the copy the backup took over with.
+    pub takeover_seq: Option<u32>,
+    /// Auctions decided by the backup.
+    pub backup_auctions: u32,
+    /// Running tasks lost with the failed USV.
+    pub tasks_lost: u32,
+    /// Worker jobs of other tasks lost with the failed USV.
+    pub worker_jobs_lost: u32,
+    /// Capacity bids lost on the radio.
+    pub bids_lost: u32,
+    /// Worker-job offers lost on the radio.
+    pub offers_lost: u32,
+    /// Transfers of the weight file to the backup.
+    pub transfers: u32,
+    /// Transfers the backup rejected (corrupted), keeping its previous copy.
+    pub transfers_rejected: u32,
+}
+
+impl FaultRow {
+    /// The fault columns of metrics `m`.
+    pub fn of(m: &Metrics) -> Self {
+        let (takeover, takeover_seq) = match m.takeover {
+            None => ("none", None),
+            Some(Takeover::Copy(s)) => ("copy", Some(s)),
+            Some(Takeover::Market) => ("market", None),
+        };
+        FaultRow {
+            auctioneer_failed_at: m.auctioneer_failed_at,
+            takeover: takeover.to_string(),
+            takeover_seq,
+            backup_auctions: m.backup_auctions,
+            tasks_lost: m.tasks_lost,
+            worker_jobs_lost: m.worker_jobs_lost,
+            bids_lost: m.bids_lost,
+            offers_lost: m.offers_lost,
+            transfers: m.transfers,
+            transfers_rejected: m.transfers_rejected,
+        }
+    }
+}
 
 /// One mission's results (one CSV row).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -60,6 +113,9 @@ pub struct MissionRow {
     pub final_battery_max_wh: f64,
     /// Energy drawn by the fleet, Wh.
     pub energy_wh: f64,
+    /// The fault columns, in runs with `--faults` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<FaultRow>,
 }
 
 impl MissionRow {
@@ -86,6 +142,15 @@ impl MissionRow {
             final_battery_mean_wh: m.final_battery_wh[1],
             final_battery_max_wh: m.final_battery_wh[2],
             energy_wh: m.energy_used_wh,
+            faults: None,
+        }
+    }
+
+    /// The row of a mission run with faults: [`MissionRow::new`] and the fault columns.
+    pub fn with_faults(mission: usize, seed: u64, m: &Metrics) -> Self {
+        MissionRow {
+            faults: Some(FaultRow::of(m)),
+            ..MissionRow::new(mission, seed, m)
         }
     }
 
@@ -195,6 +260,70 @@ pub struct Summary {
     pub mean_cancelled: f64,
     /// Tasks disqualified per mission.
     pub mean_disqualified: f64,
+    /// What the faults did, in runs with `--faults` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<FaultSummary>,
+}
+
+/// What the faults of a run did (runs with `--faults` only).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct FaultSummary {
+    /// The `--faults` specification, every key spelled out.
+    pub spec: String,
+    /// Missions in which the auctioneer's USV failed before the mission ended.
+    pub failovers: usize,
+    /// Of which the backup took over with a good copy of the weight file.
+    pub takeovers_from_copy: usize,
+    /// Of which the backup held no good copy and ran the static Market auction.
+    pub takeovers_to_market: usize,
+    /// Failure rate of the missions with a failover (0 when none).
+    pub failure_rate_with_failover: f64,
+    /// Auctions decided by the backup, per mission.
+    pub mean_backup_auctions: f64,
+    /// Running tasks lost with the failed USV, per mission.
+    pub mean_tasks_lost: f64,
+    /// Worker jobs lost with the failed USV, per mission.
+    pub mean_worker_jobs_lost: f64,
+    /// Capacity bids lost, per mission.
+    pub mean_bids_lost: f64,
+    /// Worker-job offers lost, per mission.
+    pub mean_offers_lost: f64,
+    /// Transfers of the weight file, over the run.
+    pub transfers: u64,
+    /// Transfers the backup rejected, over the run.
+    pub transfers_rejected: u64,
+}
+
+fn summarize_faults(rows: &[MissionRow]) -> Option<FaultSummary> {
+    let f: Vec<(&MissionRow, &FaultRow)> = rows
+        .iter()
+        .filter_map(|r| r.faults.as_ref().map(|f| (r, f)))
+        .collect();
+    if f.is_empty() {
+        return None;
+    }
+    let n = f.len() as f64;
+    let mean = |g: fn(&FaultRow) -> u32| f.iter().map(|(_, x)| g(x) as f64).sum::<f64>() / n;
+    let over: Vec<&(&MissionRow, &FaultRow)> =
+        f.iter().filter(|(_, x)| x.takeover != "none").collect();
+    Some(FaultSummary {
+        spec: String::new(),
+        failovers: over.len(),
+        takeovers_from_copy: over.iter().filter(|(_, x)| x.takeover == "copy").count(),
+        takeovers_to_market: over.iter().filter(|(_, x)| x.takeover == "market").count(),
+        failure_rate_with_failover: if over.is_empty() {
+            0.0
+        } else {
+            over.iter().filter(|(r, _)| !r.success).count() as f64 / over.len() as f64
+        },
+        mean_backup_auctions: mean(|x| x.backup_auctions),
+        mean_tasks_lost: mean(|x| x.tasks_lost),
+        mean_worker_jobs_lost: mean(|x| x.worker_jobs_lost),
+        mean_bids_lost: mean(|x| x.bids_lost),
+        mean_offers_lost: mean(|x| x.offers_lost),
+        transfers: f.iter().map(|(_, x)| x.transfers as u64).sum(),
+        transfers_rejected: f.iter().map(|(_, x)| x.transfers_rejected as u64).sum(),
+    })
 }
 
 /// 95 % Wilson score interval for `k` successes in `n` trials.
@@ -256,6 +385,7 @@ pub fn summarize(rows: &[MissionRow]) -> Summary {
         },
         mean_cancelled: rows.iter().map(|r| r.cancelled as f64).sum::<f64>() / nf,
         mean_disqualified: rows.iter().map(|r| r.disqualified as f64).sum::<f64>() / nf,
+        faults: summarize_faults(rows),
     }
 }
 
@@ -267,6 +397,9 @@ pub enum Runner<'a> {
     /// must decide from the book alone (no state carried between missions), so results do
     /// not depend on how missions are spread over threads.
     Policy(&'a (dyn Fn() -> Box<dyn Policy + Send> + Sync)),
+    /// A policy with a weight file and a backup (the auctioneer's failure needs one); the
+    /// closure makes a fresh auctioneer and backup for every mission.
+    Replicated(&'a (dyn Fn() -> Failover + Sync)),
 }
 
 /// A progress bar for `len` items, with a message and a time estimate; hidden when stderr
@@ -292,7 +425,71 @@ pub fn run_missions(
     seed: u64,
     pb: Option<&ProgressBar>,
 ) -> Result<Vec<MissionRow>> {
+    run_missions_with_faults(settings, runner, &Faults::NONE, missions, seed, pb)
+}
+
+/// [`run_missions`] with `faults` injected into every mission (each mission draws its faults
+/// from its own fault stream). With [`Faults::NONE`] the rows are those of [`run_missions`];
+/// otherwise they carry the fault columns.
+pub fn run_missions_with_faults(
+    settings: &Settings,
+    runner: &Runner<'_>,
+    faults: &Faults,
+    missions: usize,
+    seed: u64,
+    pb: Option<&ProgressBar>,
+) -> Result<Vec<MissionRow>> {
     settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    faults
+        .validate(settings)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    if faults.any() {
+        let row = |i: usize,
+                   s: u64,
+                   m: Result<Metrics, robocluster_shared::mission::MissionError>|
+         -> Result<MissionRow> {
+            let m = m.map_err(|e| anyhow::anyhow!("{e}"))?;
+            if let Some(pb) = pb {
+                pb.inc(1);
+            }
+            Ok(MissionRow::with_faults(i, s, &m))
+        };
+        return match runner {
+            Runner::Local => anyhow::bail!(
+                "--faults does not apply to the Local method (no auction, no communication)"
+            ),
+            Runner::Policy(make) => {
+                anyhow::ensure!(
+                    faults.auctioneer.is_none(),
+                    "this method has no weight file to replicate: the auctioneer's failure is available for market, static, bdq and firmware"
+                );
+                (0..missions)
+                    .into_par_iter()
+                    .map_init(make, |p, i| {
+                        let s = derive_seed(seed, i as u64);
+                        row(
+                            i,
+                            s,
+                            run_mission_with_faults(
+                                settings,
+                                s,
+                                faults,
+                                &mut NoBackup::new(p.as_mut()),
+                            ),
+                        )
+                    })
+                    .collect()
+            }
+            Runner::Replicated(make) => (0..missions)
+                .into_par_iter()
+                .map(|i| {
+                    let s = derive_seed(seed, i as u64);
+                    let mut f = make();
+                    row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
+                })
+                .collect(),
+        };
+    }
     let one = |policy: Option<&mut Box<dyn Policy + Send>>, i: usize| -> Result<MissionRow> {
         let s = derive_seed(seed, i as u64);
         let m = match policy {
@@ -314,8 +511,28 @@ pub fn run_missions(
             .into_par_iter()
             .map_init(make, |p, i| one(Some(p), i))
             .collect(),
+        // No fault: the auctioneer alone decides, as any policy.
+        Runner::Replicated(make) => (0..missions)
+            .into_par_iter()
+            .map_init(
+                || Box::new(PlainFailover(make())) as Box<dyn Policy + Send>,
+                |p, i| one(Some(p), i),
+            )
+            .collect(),
     };
     rows
+}
+
+/// A [`Failover`] used as a plain policy (no fault: the auctioneer decides every auction).
+struct PlainFailover(Failover);
+
+impl Policy for PlainFailover {
+    fn decide(
+        &mut self,
+        book: &robocluster_shared::auction::Book,
+    ) -> robocluster_shared::action::Action {
+        robocluster_shared::faults::Replicated::decide(&mut self.0, book)
+    }
 }
 
 /// Write the rows (and summary) to `path`: JSON `{"summary", "missions"}` for `.json`, one
@@ -342,7 +559,17 @@ pub fn write_results(path: &Path, summary: &Summary, rows: &[MissionRow]) -> Res
         "csv" => write_atomic_with(path, |f| {
             let mut w = csv::Writer::from_writer(f);
             for r in rows {
-                w.serialize(r)?;
+                match &r.faults {
+                    // The fault columns after the others (csv flattens a tuple of structs).
+                    Some(fr) => w.serialize((
+                        MissionRow {
+                            faults: None,
+                            ..r.clone()
+                        },
+                        fr,
+                    ))?,
+                    None => w.serialize(r)?,
+                }
             }
             w.flush()?;
             Ok(())
@@ -382,7 +609,23 @@ pub fn format_summary(name: &str, s: &Summary) -> String {
         s.final_battery_wh.max,
         s.mean_cancelled,
         s.mean_disqualified,
-    )
+    ) + &s.faults.as_ref().map_or(String::new(), |f| {
+        format!(
+            "  faults            {}\n  failover          {} missions ({} from a copy, {} to Market), failure rate among them {:.1} %; backup decided {:.1} auctions per mission\n  lost per mission  tasks {:.2}  worker jobs {:.2}  bids {:.1}  offers {:.1}\n  transfers         {} ({} rejected)\n",
+            f.spec,
+            f.failovers,
+            f.takeovers_from_copy,
+            f.takeovers_to_market,
+            100.0 * f.failure_rate_with_failover,
+            f.mean_backup_auctions,
+            f.mean_tasks_lost,
+            f.mean_worker_jobs_lost,
+            f.mean_bids_lost,
+            f.mean_offers_lost,
+            f.transfers,
+            f.transfers_rejected,
+        )
+    })
 }
 
 #[cfg(test)]

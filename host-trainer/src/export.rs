@@ -1238,6 +1238,8 @@ impl ExportReport {
 #[derive(Clone, Debug)]
 pub struct FirmwarePolicy {
     model: Arc<Model>,
+    /// The weight file it was loaded from (what a backup receives).
+    file: Arc<[u8]>,
     errors: u64,
     last_error: Option<AuctionError>,
 }
@@ -1260,6 +1262,7 @@ impl FirmwarePolicy {
             .map_err(|e| anyhow::anyhow!("the firmware cannot auction with it: {e} ({e:?})"))?;
         Ok(FirmwarePolicy {
             model,
+            file: Arc::from(bytes),
             errors: 0,
             last_error: None,
         })
@@ -1283,6 +1286,19 @@ impl FirmwarePolicy {
     /// The auctioneer's action for `book`, or its error.
     pub fn try_decide(&self, book: &Book) -> std::result::Result<Action, AuctionError> {
         Auctioneer::new(&self.model)?.decide(book).map(|(a, _)| a)
+    }
+}
+
+impl crate::failover::WeightFile for FirmwarePolicy {
+    fn weight_file(&self) -> Arc<[u8]> {
+        Arc::clone(&self.file)
+    }
+}
+
+impl FirmwarePolicy {
+    /// [`from_bytes`](Self::from_bytes) as a [`crate::failover::Restore`].
+    pub fn restore(bytes: &[u8]) -> Result<Box<dyn crate::failover::ReplicaPolicy>> {
+        Ok(Box::new(Self::from_bytes(bytes)?))
     }
 }
 

@@ -8,6 +8,8 @@
 
 pub mod eval;
 pub mod export;
+pub mod failover;
+pub mod fault_spec;
 pub mod fsutil;
 pub mod mission_env;
 pub mod plots;

@@ -4,14 +4,16 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use robocluster_shared::faults::Faults;
 use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval::{self, Runner};
+use robocluster_trainer::failover::{restore_market, Failover, Restore};
 use robocluster_trainer::policies::{BdqPolicy, MaPolicy};
 use robocluster_trainer::rl::multi::MultiPolicy;
 use robocluster_trainer::rl::net::BranchingQNet;
 use robocluster_trainer::train::{self, LearnerKind, TrainPlan};
-use robocluster_trainer::{settings_io, static_search};
+use robocluster_trainer::{fault_spec, settings_io, static_search};
 
 /// Learned task distribution for a robotic cluster of USVs (Gautier et al., T-ASE 2022).
 #[derive(Parser, Debug)]
@@ -178,6 +180,11 @@ struct EvaluateArgs {
     /// The fixed action of `--method static`: seven levels, e.g. `2,0,6,6,6,6,5`.
     #[arg(long)]
     action: Option<String>,
+    /// Inject faults, e.g. `auctioneer,comms=0.1`: `auctioneer[=ITERATION]` (its USV fails,
+    /// the backup takes over), `window=N`, `every=K`, `corrupt=P` (the backup's transfers),
+    /// `comms=P` (each bid and offer lost with probability P), or `none`. See docs/model.md.
+    #[arg(long, value_name = "SPEC", value_parser = fault_spec::parse)]
+    faults: Option<Faults>,
 }
 
 #[derive(Args, Debug)]
@@ -238,6 +245,18 @@ struct ConfigArgs {
 
 fn evaluate(args: &EvaluateArgs) -> Result<()> {
     let settings = args.mission.settings()?;
+    let faults = args.faults.unwrap_or(Faults::NONE);
+    faults
+        .validate(&settings)
+        .map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    anyhow::ensure!(
+        !(faults.any() && args.method == Method::Local),
+        "--faults does not apply to --method local (no auction, no communication)"
+    );
+    anyhow::ensure!(
+        faults.auctioneer.is_none() || !matches!(args.method, Method::MaS | Method::MaT),
+        "--faults auctioneer needs a weight file the backup can restore: available for market, static, bdq and firmware, not ma-s / ma-t"
+    );
     if let Some(out) = &args.out {
         let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
         anyhow::ensure!(
@@ -254,13 +273,21 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             .context("thread pool")?;
     }
     type MakePolicy = Box<dyn Fn() -> Box<dyn Policy + Send> + Sync>;
+    type MakeFailover = Box<dyn Fn() -> Failover + Sync>;
+    let mut replicated: Option<MakeFailover> = None;
     let (name, make): (&str, Option<MakePolicy>) = match args.method {
-        Method::Market => (
-            "market",
-            Some(Box::new(|| {
-                Box::new(Market::default()) as Box<dyn Policy + Send>
-            })),
-        ),
+        Method::Market => {
+            let restore: Restore = std::sync::Arc::new(restore_market);
+            replicated = Some(Box::new(move || {
+                Failover::new(Box::new(Market::default()), restore.clone())
+            }));
+            (
+                "market",
+                Some(Box::new(|| {
+                    Box::new(Market::default()) as Box<dyn Policy + Send>
+                })),
+            )
+        }
         Method::Local => ("local", None),
         Method::Static => {
             let text = args
@@ -268,6 +295,10 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
                 .as_deref()
                 .context("--method static needs --action L0,L1,L2,L3,L4,L5,L6")?;
             let action = static_search::parse_action(text)?;
+            let restore: Restore = std::sync::Arc::new(restore_market);
+            replicated = Some(Box::new(move || {
+                Failover::new(Box::new(Market { action }), restore.clone())
+            }));
             (
                 "static",
                 Some(Box::new(move || {
@@ -281,6 +312,11 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
                 .as_ref()
                 .context("--method bdq needs --model DIR (the output of `robocluster train`)")?;
             let policy = BdqPolicy::new(load_net(dir)?)?;
+            let restore: Restore = std::sync::Arc::new(BdqPolicy::restore);
+            let primary = policy.clone();
+            replicated = Some(Box::new(move || {
+                Failover::new(Box::new(primary.clone()), restore.clone())
+            }));
             (
                 "bdq",
                 Some(Box::new(move || {
@@ -310,6 +346,12 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
                 "--method firmware needs --model FILE (a weight file from `robocluster export-weights`)",
             )?;
             let policy = robocluster_trainer::export::FirmwarePolicy::load(file)?;
+            let restore: Restore =
+                std::sync::Arc::new(robocluster_trainer::export::FirmwarePolicy::restore);
+            let primary = policy.clone();
+            replicated = Some(Box::new(move || {
+                Failover::new(Box::new(primary.clone()), restore.clone())
+            }));
             (
                 "firmware",
                 Some(Box::new(move || {
@@ -318,22 +360,28 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             )
         }
     };
-    let runner = match &make {
-        Some(f) => Runner::Policy(f.as_ref()),
-        None => Runner::Local,
+    let runner = match (&replicated, &make) {
+        // The auctioneer's failure needs the backup's copy: the replicated runner.
+        (Some(r), _) if faults.auctioneer.is_some() => Runner::Replicated(r.as_ref()),
+        (_, Some(f)) => Runner::Policy(f.as_ref()),
+        _ => Runner::Local,
     };
     let pb = eval::progress_bar(args.missions, name);
     let t0 = std::time::Instant::now();
-    let rows = eval::run_missions(
+    let rows = eval::run_missions_with_faults(
         &settings,
         &runner,
+        &faults,
         args.missions as usize,
         args.seed,
         Some(&pb),
     )?;
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
-    let summary = eval::summarize(&rows);
+    let mut summary = eval::summarize(&rows);
+    if let Some(f) = summary.faults.as_mut() {
+        f.spec = fault_spec::describe(&faults);
+    }
     // Results reach the disk before anything is printed (a closed pipe cannot lose them).
     if let Some(out) = &args.out {
         eval::write_results(out, &summary, &rows)?;
