@@ -610,6 +610,12 @@ pub fn format_summary(name: &str, s: &Summary) -> String {
         s.mean_cancelled,
         s.mean_disqualified,
     ) + &s.faults.as_ref().map_or(String::new(), |f| {
+        if !f.spec.contains("auctioneer") {
+            return format!(
+                "  faults            {}\n  lost per mission  bids {:.1}  offers {:.1}\n",
+                f.spec, f.mean_bids_lost, f.mean_offers_lost
+            );
+        }
         format!(
             "  faults            {}\n  failover          {} missions ({} from a copy, {} to Market), failure rate among them {:.1} %; backup decided {:.1} auctions per mission\n  lost per mission  tasks {:.2}  worker jobs {:.2}  bids {:.1}  offers {:.1}\n  transfers         {} ({} rejected)\n",
             f.spec,
