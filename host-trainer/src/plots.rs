@@ -91,8 +91,9 @@ fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>) -> f64 {
     let m = bars
         .map(|b| b.whisker.map_or(b.value, |w| w.1.max(b.value)))
         .fold(0.0f64, f64::max);
+    // Headroom above the tallest bar for the legend (up to eight rows at the top).
     if m > 0.0 {
-        m * 1.4
+        m * 1.8
     } else {
         1.0
     }
@@ -167,6 +168,7 @@ where
     }
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperMiddle)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 14))
