@@ -10,6 +10,7 @@
 //! |---|---|
 //! | [`quant`] | the int8 scheme: per-channel symmetric weights, int32 bias, asymmetric activations, Q31 requantization (shared with the host exporter) |
 //! | [`kernel`] | the int8 dot product (auto-vectorized) and the two fully connected layer kinds |
+//! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD`, bit-exact; the crate's only `unsafe` |
 //! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
 //! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
@@ -33,12 +34,13 @@
 //! [`Model::forward`] runs the network alone on a state vector.
 //!
 //! Nothing here allocates, nothing panics on any input (files, states, buffers), and there is
-//! no `unsafe`. The integer forward pass gives the same bits on x86-64 and aarch64; the tests
+//! no `unsafe` outside the x86-64 `simd` module (compiled only when the build enables
+//! AVX-VNNI; `docs/firmware.md` gives the measured need). The integer forward pass gives the same bits on x86-64 and aarch64; the tests
 //! check it with a digest that must be equal on both (`cargo test --target
 //! aarch64-unknown-linux-gnu` runs them under qemu). `docs/firmware.md` gives the file format,
 //! the RAM and the stack the firmware needs.
 #![no_std]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod auctioneer;
@@ -47,6 +49,9 @@ pub mod kernel;
 pub mod model;
 pub mod ptq;
 pub mod quant;
+#[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+#[allow(unsafe_code)]
+pub mod simd;
 pub mod statefile;
 
 pub use auctioneer::{AuctionError, AuctionOutcome, Auctioneer};

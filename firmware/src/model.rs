@@ -49,6 +49,8 @@ use robocluster_shared::action::{Action, ActionOutOfRange, DIMS};
 use crate::format::{self, FormatError, LayerPlan, Topology};
 use crate::kernel::{self, blocks_for, lanes_mut, Block, LayerTensors, LANES};
 use crate::quant::QuantParams;
+#[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+use crate::simd::{self, Tile, MAX_TILES};
 
 /// Largest input (state) vector.
 pub const MAX_INPUTS: usize = 128;
@@ -73,6 +75,17 @@ pub const MAX_LAYERS: usize = MAX_TRUNK_LAYERS + 2 + 2 * MAX_BRANCHES;
 
 /// Bytes of a [`Model`] (weights, channel pools, layer table).
 pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
+/// Bytes the VNNI kernel's tiled weights add to a [`Model`] (included in [`MODEL_BYTES`]):
+/// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
+#[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+pub const TILED_BYTES: usize = core::mem::size_of::<Tiled>();
+/// Bytes the VNNI kernel's tiled weights add to a [`Model`] (included in [`MODEL_BYTES`]):
+/// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
+#[cfg(not(all(target_arch = "x86_64", target_feature = "avxvnni")))]
+pub const TILED_BYTES: usize = 0;
+/// `true` if this build's forward pass runs the x86-64 VNNI kernel (`crate::simd`, when
+/// AVX-VNNI is enabled at compile time), `false` for the portable kernel.
+pub const VNNI_KERNEL: bool = cfg!(all(target_arch = "x86_64", target_feature = "avxvnni"));
 /// Bytes of a [`Scratch`].
 pub const SCRATCH_BYTES: usize = core::mem::size_of::<Scratch>();
 
@@ -250,6 +263,56 @@ fn div_round_half_away(sum: i64, n: i64) -> i64 {
     }
 }
 
+/// The weights again in the VNNI kernel's tiled layout, built at load time.
+#[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+struct Tiled {
+    /// Every layer's tiles, layer after layer ([`simd::fill_tiles`]).
+    tiles: [Tile; MAX_TILES],
+    /// Per-channel bias for the offset input ([`simd::tile_bias`]), in the channel order of
+    /// the other pools.
+    bias: [i32; MAX_CHANNELS],
+    /// Offset of each layer's tiles.
+    at: [usize; MAX_LAYERS],
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+impl Tiled {
+    const fn new() -> Self {
+        Tiled {
+            tiles: [Tile::ZERO; MAX_TILES],
+            bias: [0; MAX_CHANNELS],
+            at: [0; MAX_LAYERS],
+        }
+    }
+
+    /// Lays out one validated layer: its tiles from `at` on, its biases from the folded
+    /// ones. Returns the offset past its tiles.
+    fn fill(
+        &mut self,
+        index: usize,
+        at: usize,
+        p: &LayerPlan,
+        weights: &[u8],
+        folded: &[i32],
+    ) -> Result<usize, FormatError> {
+        let n = simd::tile_count(p.rows, p.cols).ok_or(FormatError::TooLarge)?;
+        let end = at.checked_add(n).ok_or(FormatError::TooLarge)?;
+        let tiles = self.tiles.get_mut(at..end).ok_or(FormatError::TooLarge)?;
+        simd::fill_tiles(tiles, p.rows, p.cols, weights).map_err(|_| FormatError::TooLarge)?;
+        let c = p.channel_range().ok_or(FormatError::TooLarge)?;
+        let bias = self.bias.get_mut(c).ok_or(FormatError::TooLarge)?;
+        for ((b, &f), row) in bias
+            .iter_mut()
+            .zip(folded)
+            .zip(weights.chunks_exact(p.cols.max(1)))
+        {
+            *b = simd::tile_bias(f, row);
+        }
+        *self.at.get_mut(index).ok_or(FormatError::TooLarge)? = at;
+        Ok(end)
+    }
+}
+
 /// The int8 BDQ network in fixed buffers, loaded from a weight file.
 ///
 /// [`MODEL_BYTES`] large: create it in place, `static MODEL: ... = Model::new()` (it goes to
@@ -265,6 +328,8 @@ pub struct Model {
     input: QuantParams,
     q_scale: f32,
     loaded: bool,
+    #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+    tiled: Tiled,
 }
 
 impl Default for Model {
@@ -300,6 +365,8 @@ impl Model {
             },
             q_scale: 1.0,
             loaded: false,
+            #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+            tiled: Tiled::new(),
         }
     }
 
@@ -315,7 +382,10 @@ impl Model {
         // Past this point nothing can fail for a validated plan; should it, the model is left
         // unloaded rather than half-loaded.
         self.loaded = false;
-        for (p, l) in plan.layers.iter().zip(wire.layers()) {
+        #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+        let mut tile_at = 0usize;
+        #[allow(clippy::unused_enumerate_index)] // the index is the VNNI kernel's
+        for (_i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
             let dst = p
                 .weight_range()
                 .and_then(|r| self.weights.get_mut(r))
@@ -347,6 +417,12 @@ impl Model {
                     format::fold_bias(wb, p.in_zero_point, row).ok_or(FormatError::BiasOverflow)?;
                 *m = wm;
                 *s = ws;
+            }
+            #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+            {
+                let c = p.channel_range().ok_or(FormatError::TooLarge)?;
+                let folded = self.bias.get(c).ok_or(FormatError::TooLarge)?;
+                tile_at = self.tiled.fill(_i, tile_at, p, l.weights, folded)?;
             }
         }
         self.layers = plan.layers;
@@ -400,7 +476,7 @@ impl Model {
             }
             *q = self.input.quantize(x);
         }
-        self.run(scratch)
+        self.run(scratch, false)
     }
 
     /// Runs the network on an already quantized input (`inputs` values on the input scale).
@@ -417,7 +493,26 @@ impl Model {
         for (q, &x) in lanes_mut(buf).zip(input) {
             *q = x;
         }
-        self.run(scratch)
+        self.run(scratch, false)
+    }
+
+    /// [`forward_quantized`](Model::forward_quantized) with the portable kernel whatever the
+    /// build's target features: the reference the VNNI kernel is tested against (the two
+    /// give the same bits).
+    pub fn forward_quantized_portable(
+        &self,
+        input: &[i8],
+        scratch: &mut Scratch,
+    ) -> Result<Decision, ForwardError> {
+        let n = self.check_input(input.len())?;
+        let buf = scratch
+            .a
+            .get_mut(..blocks_for(n))
+            .ok_or(ForwardError::Corrupt)?;
+        for (q, &x) in lanes_mut(buf).zip(input) {
+            *q = x;
+        }
+        self.run(scratch, true)
     }
 
     fn check_input(&self, got: usize) -> Result<usize, ForwardError> {
@@ -448,8 +543,77 @@ impl Model {
         Ok((t, p))
     }
 
+    /// The VNNI kernel's view of layer `i`, whose portable tensors are `t`.
+    #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+    fn tile_tensors<'m>(
+        &'m self,
+        i: usize,
+        t: &LayerTensors<'m>,
+    ) -> Result<simd::TileLayer<'m>, ForwardError> {
+        let p = self.layers.get(i).ok_or(ForwardError::Corrupt)?;
+        let at = *self.tiled.at.get(i).ok_or(ForwardError::Corrupt)?;
+        let n = simd::tile_count(p.rows, p.cols).ok_or(ForwardError::Corrupt)?;
+        let end = at.checked_add(n).ok_or(ForwardError::Corrupt)?;
+        let c = p.channel_range().ok_or(ForwardError::Corrupt)?;
+        Ok(simd::TileLayer {
+            tiles: self.tiled.tiles.get(at..end).ok_or(ForwardError::Corrupt)?,
+            bias: self.tiled.bias.get(c).ok_or(ForwardError::Corrupt)?,
+            multiplier: t.multiplier,
+            shift: t.shift,
+            quads: simd::quads(p.cols),
+        })
+    }
+
+    /// A hidden layer (`i`, tensors `t`, plan `p`) with the build's kernel, or the portable
+    /// one if `portable`.
+    fn hidden(
+        &self,
+        i: usize,
+        (t, p): (&LayerTensors<'_>, &LayerPlan),
+        portable: bool,
+        input: &[Block],
+        out: &mut [Block],
+    ) -> Result<(), ForwardError> {
+        #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+        if !portable {
+            let s = self.tile_tensors(i, t)?;
+            return Ok(simd::fully_connected_relu_i8(
+                &s,
+                input,
+                p.out_zero_point,
+                out,
+            )?);
+        }
+        let _ = (i, portable);
+        Ok(kernel::fully_connected_relu_i8(
+            t,
+            input,
+            p.out_zero_point,
+            out,
+        )?)
+    }
+
+    /// An output layer (`i`, tensors `t`) with the build's kernel, or the portable one if
+    /// `portable`.
+    fn output(
+        &self,
+        i: usize,
+        t: &LayerTensors<'_>,
+        portable: bool,
+        input: &[Block],
+        out: &mut [i32],
+    ) -> Result<(), ForwardError> {
+        #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+        if !portable {
+            let s = self.tile_tensors(i, t)?;
+            return Ok(simd::fully_connected_i32(&s, input, out)?);
+        }
+        let _ = (i, portable);
+        Ok(kernel::fully_connected_i32(t, input, out)?)
+    }
+
     /// The network on the quantized input in `scratch.a`.
-    fn run(&self, scratch: &mut Scratch) -> Result<Decision, ForwardError> {
+    fn run(&self, scratch: &mut Scratch, portable: bool) -> Result<Decision, ForwardError> {
         let Scratch { a, b, hidden } = scratch;
         let mut cur: &mut [Block; MAX_WIDTH / LANES] = a;
         let mut next: &mut [Block; MAX_WIDTH / LANES] = b;
@@ -461,7 +625,7 @@ impl Model {
             let out = next
                 .get_mut(..blocks_for(p.rows))
                 .ok_or(ForwardError::Corrupt)?;
-            kernel::fully_connected_relu_i8(&t, input, p.out_zero_point, out)?;
+            self.hidden(i, (&t, p), portable, input, out)?;
             core::mem::swap(&mut cur, &mut next);
             width = p.rows;
         }
@@ -476,10 +640,10 @@ impl Model {
         let h = hidden
             .get_mut(..blocks_for(p.rows))
             .ok_or(ForwardError::Corrupt)?;
-        kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
+        self.hidden(trunk, (&t, p), portable, features, h)?;
         let (t, _) = self.tensors(trunk + 1)?;
         let mut v = [0i32; 1];
-        kernel::fully_connected_i32(&t, h, &mut v)?;
+        self.output(trunk + 1, &t, portable, h, &mut v)?;
         let [v] = v;
         d.value = v;
         let value = i64::from(d.value);
@@ -496,10 +660,10 @@ impl Model {
             let h = hidden
                 .get_mut(..blocks_for(p.rows))
                 .ok_or(ForwardError::Corrupt)?;
-            kernel::fully_connected_relu_i8(&t, features, p.out_zero_point, h)?;
+            self.hidden(trunk + 2 + 2 * k, (&t, p), portable, features, h)?;
             let (t, _) = self.tensors(trunk + 3 + 2 * k)?;
             let adv = q.get_mut(..n).ok_or(ForwardError::Corrupt)?;
-            kernel::fully_connected_i32(&t, h, adv)?;
+            self.output(trunk + 3 + 2 * k, &t, portable, h, adv)?;
             // argmax of A_d = argmax of the exact Q_d; lowest index on ties.
             let mut best = 0usize;
             let mut best_a = i32::MIN;
@@ -544,7 +708,7 @@ mod tests {
         assert_eq!(MAX_CHANNELS, 2817);
         assert_eq!(MAX_LAYERS, 21);
         // weights + 9 bytes per channel + the layer table and a few scalars.
-        let pools = MAX_WEIGHTS + 9 * MAX_CHANNELS;
+        let pools = MAX_WEIGHTS + 9 * MAX_CHANNELS + TILED_BYTES;
         assert!(
             MODEL_BYTES >= pools && MODEL_BYTES < pools + 2048,
             "{MODEL_BYTES}"

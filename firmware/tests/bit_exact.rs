@@ -10,7 +10,7 @@ mod common;
 
 use common::{load, random_int8_net, Lcg};
 use robocluster_firmware::format;
-use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES};
+use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES, TILED_BYTES};
 use robocluster_firmware::{Decision, Model, Scratch};
 use robocluster_shared::action::SUB_ACTIONS;
 
@@ -99,7 +99,8 @@ fn reference_network_fits_and_is_target_independent() {
     let t = format::check(&file).unwrap();
     assert_eq!(t.weight_count(), 432_768);
     assert!(t.weight_count() <= MAX_WEIGHTS);
-    const { assert!(MODEL_BYTES < 560 * 1024) };
+    // The VNNI build's tiled copy of the weights comes on top (0 bytes elsewhere).
+    const { assert!(MODEL_BYTES - TILED_BYTES < 560 * 1024) };
     let model = load(&file);
     let (digest, decisions) = run(&model, 43, 4);
     for d in &decisions {

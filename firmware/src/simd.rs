@@ -1,0 +1,476 @@
+//! The x86-64 VNNI kernel: the two fully connected layer kinds of [`crate::kernel`] on a
+//! tiled weight layout with `VPDPBUSD` (AVX-VNNI), bit-exact with the portable kernel.
+//!
+//! Compiled only when `cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))`, i.e.
+//! for a build with `-C target-cpu=native` (or `-C target-feature=+avxvnni`) on a CPU that
+//! has it (Sapphire Rapids, Alder Lake and later); everywhere else the model runs the
+//! portable kernel. This is the only module of the crate with `unsafe`.
+//!
+//! # The measured need
+//!
+//! Issue 8 asks the int8 forward pass to be 10x faster than burn f32 at batch 1 (70 µs in
+//! the same bench run). The portable kernel computes one dot product per output row and
+//! needs a horizontal reduction per row: 1 845 rows for the reference network. Its best
+//! safe, auto-vectorized forms measured ~20 µs (52.9 µs as merged; `docs/PERFORMANCE.md`):
+//! LLVM emits 128/256-bit `VPMADDWD` and the per-row reductions dominate. The intrinsics
+//! that remove them are not callable without `unsafe`.
+//!
+//! # Layout
+//!
+//! At load time every layer's weights are copied once more into [`Tile`]s: 8 output
+//! channels x 4 consecutive inputs, channel `c` in bytes `4c..4c + 4` (one `i32` lane of a
+//! `ymm` register), rows padded to a multiple of 8 and inputs to a multiple of 4 with zero
+//! weights. Out-blocks of 8 channels are grouped by [`GROUP`]: within a full group the tiles
+//! run input quad after input quad, the group's tiles of one quad adjacent, so the kernel
+//! streams the layer's tiles in order; the remaining out-blocks follow, one after another.
+//!
+//! # The kernel
+//!
+//! For each group: [`GROUP`] accumulators of 8 `i32` lanes; for each input quad, its 4 bytes
+//! are broadcast as one `i32` and `VPDPBUSD` adds, in every lane `c`, the 4 products of the
+//! quad with channel `c`'s 4 weights. There is no horizontal reduction: the 8 lanes are the
+//! 8 outputs. `VPDPBUSD` multiplies unsigned by signed bytes, so the input is offset to
+//! `u = x + 128 = x ^ 0x80` in `[0, 255]` (any `i8`, whatever the zero point), and the
+//! layer's bias is `bias_folded - 128 * sum_j W[c][j]`:
+//!
+//! `bias_folded + sum_j W x = (bias_folded - 128 sum_j W) + sum_j W (x + 128)`.
+//!
+//! Each product `W * u` fits an `i32` exactly and `VPDPBUSD` accumulates without saturation,
+//! wrapping like the portable kernel's `wrapping_add`; both results are the same integer
+//! modulo 2^32, so they are equal bit for bit (also under an overflow, which the capacities
+//! rule out). The requantization and clamp after the loop are the portable kernel's.
+//!
+//! # Safety
+//!
+//! The `unsafe` is: calling the `#[target_feature]` functions (the `cfg` of this module
+//! guarantees the features are enabled for the whole build), and the aligned 32-byte loads
+//! and stores through references to [`Tile`]s and to `chunks_exact(8)` of `i32`. Every
+//! length is checked once per layer, before the kernel runs; nothing here panics.
+
+use core::arch::x86_64::{
+    __m256i, _mm256_dpbusd_avx_epi32, _mm256_load_si256, _mm256_set1_epi32, _mm256_setzero_si256,
+    _mm256_storeu_si256,
+};
+
+use crate::kernel::{Block, ShapeError, LANES};
+use crate::model::{MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
+use crate::quant::multiply_by_quantized_multiplier;
+
+/// Output channels of a tile: the 8 `i32` lanes of a `ymm` register.
+pub const OUT_BLOCK: usize = 8;
+/// Inputs of a tile: the 4 bytes `VPDPBUSD` sums into each lane.
+pub const QUAD: usize = 4;
+/// Out-blocks computed together (accumulators in flight per input broadcast).
+pub const GROUP: usize = 8;
+/// Input quads of the widest layer input.
+pub const MAX_QUADS: usize = MAX_WIDTH / QUAD;
+
+/// Tiles of the tile pool. Every layer needs `ceil(rows / 8) * ceil(cols / 4)` tiles of 32
+/// bytes, at most `rows * ceil16(cols) + 7 * ceil16(cols)` bytes: the row-major pool's
+/// bytes plus 7 padding rows of at most [`MAX_WIDTH`] inputs per layer.
+pub const MAX_TILES: usize = (MAX_WEIGHTS + (OUT_BLOCK - 1) * MAX_LAYERS * MAX_WIDTH) / 32;
+
+const _: () = assert!(MAX_WIDTH % (QUAD * OUT_BLOCK) == 0 && LANES % QUAD == 0);
+
+/// 8 output channels x 4 inputs of `i8` weights, aligned to 32 bytes: one `ymm` register.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(C, align(32))]
+pub struct Tile(pub [i8; OUT_BLOCK * QUAD]);
+
+impl Tile {
+    /// All weights zero.
+    pub const ZERO: Tile = Tile([0; OUT_BLOCK * QUAD]);
+}
+
+/// Out-blocks of a layer of `rows` channels: `ceil(rows / 8)`.
+pub const fn out_blocks(rows: usize) -> usize {
+    rows.div_ceil(OUT_BLOCK)
+}
+
+/// Input quads of a layer of `cols` inputs: `ceil(cols / 4)`.
+pub const fn quads(cols: usize) -> usize {
+    cols.div_ceil(QUAD)
+}
+
+/// Tiles of a layer: `out_blocks(rows) * quads(cols)` (`None` on overflow).
+pub fn tile_count(rows: usize, cols: usize) -> Option<usize> {
+    out_blocks(rows).checked_mul(quads(cols))
+}
+
+/// Where out-block `ob`, input quad `q` lives among a layer's tiles.
+fn tile_index(ob: usize, q: usize, blocks: usize, quads: usize) -> usize {
+    let full = blocks / GROUP * GROUP;
+    if ob < full {
+        (ob / GROUP) * GROUP * quads + q * GROUP + ob % GROUP
+    } else {
+        ob * quads + q
+    }
+}
+
+/// Lays out one layer's row-major `rows x cols` weights (bytes of `i8`, as in the file)
+/// into `tiles` (exactly [`tile_count`] tiles), zero padded.
+pub fn fill_tiles(
+    tiles: &mut [Tile],
+    rows: usize,
+    cols: usize,
+    weights: &[u8],
+) -> Result<(), ShapeError> {
+    let (blocks, nq) = (out_blocks(rows), quads(cols));
+    if cols == 0 || Some(tiles.len()) != tile_count(rows, cols) || weights.len() / cols != rows {
+        return Err(ShapeError);
+    }
+    tiles.fill(Tile::ZERO);
+    for (r, row) in weights.chunks_exact(cols).enumerate() {
+        for (j, &w) in row.iter().enumerate() {
+            let t = tiles
+                .get_mut(tile_index(r / OUT_BLOCK, j / QUAD, blocks, nq))
+                .ok_or(ShapeError)?;
+            let b =
+                t.0.get_mut((r % OUT_BLOCK) * QUAD + j % QUAD)
+                    .ok_or(ShapeError)?;
+            *b = i8::from_le_bytes([w]);
+        }
+    }
+    Ok(())
+}
+
+/// The bias of the tiled kernel from the portable one's: `folded - 128 * sum_j W[c][j]`,
+/// wrapping (exact modulo 2^32, which is all the kernels' wrapping sums need).
+pub fn tile_bias(folded: i32, row: &[u8]) -> i32 {
+    let sum = row.iter().fold(0i32, |s, &w| {
+        s.wrapping_add(i32::from(i8::from_le_bytes([w])))
+    });
+    folded.wrapping_sub(sum.wrapping_mul(128))
+}
+
+/// One layer's tensors for the tiled kernel.
+#[derive(Clone, Copy, Debug)]
+pub struct TileLayer<'a> {
+    /// `out_blocks(rows) * quads` tiles ([`fill_tiles`]).
+    pub tiles: &'a [Tile],
+    /// Per-channel bias of the offset input ([`tile_bias`]).
+    pub bias: &'a [i32],
+    /// Per-channel Q31 multipliers.
+    pub multiplier: &'a [i32],
+    /// Per-channel shifts.
+    pub shift: &'a [i8],
+    /// Input quads: `ceil(cols / 4)`.
+    pub quads: usize,
+}
+
+impl TileLayer<'_> {
+    /// Checks the shapes, offsets the input into quads and runs the kernel: the raw sums
+    /// `sum_j W[c][j] * (x_j + 128)` of every (padded) channel in `raw`.
+    fn raw_sums<'r>(
+        &self,
+        input: &[Block],
+        out_len: usize,
+        expected: usize,
+        raw: &'r mut [i32; MAX_WIDTH],
+    ) -> Result<&'r [i32], ShapeError> {
+        let rows = self.bias.len();
+        let nq = self.quads;
+        let blocks = out_blocks(rows);
+        let channels = blocks * OUT_BLOCK;
+        if nq == 0
+            || nq > MAX_QUADS
+            || nq.div_ceil(LANES / QUAD) != input.len()
+            || blocks.checked_mul(nq) != Some(self.tiles.len())
+            || self.multiplier.len() != rows
+            || self.shift.len() != rows
+            || channels > MAX_WIDTH
+            || out_len != expected
+        {
+            return Err(ShapeError);
+        }
+        let mut u = [0i32; MAX_QUADS];
+        for (dst, blk) in u.chunks_mut(LANES / QUAD).zip(input) {
+            for (d, x) in dst.iter_mut().zip(blk.0.chunks_exact(QUAD)) {
+                let mut b = [0u8; QUAD];
+                for (o, &v) in b.iter_mut().zip(x) {
+                    *o = v.to_le_bytes()[0] ^ 0x80;
+                }
+                *d = i32::from_le_bytes(b);
+            }
+        }
+        let (u, out) = (
+            u.get(..nq).ok_or(ShapeError)?,
+            raw.get_mut(..channels).ok_or(ShapeError)?,
+        );
+        // SAFETY: this module is compiled only with `target_feature = "avxvnni"` enabled for
+        // the whole build (which implies AVX2), so the CPU running it has the features.
+        // `layer_sums` needs `tiles.len() == (out.len() / 8) * u.len()`, checked above.
+        unsafe { layer_sums(self.tiles, u, out) };
+        Ok(out)
+    }
+}
+
+/// The raw sums of a layer: `out` holds 8 channels per out-block, `tiles` its tiles in the
+/// order of [`tile_index`], `u` the offset input quads. Lengths are the caller's to check;
+/// a mismatch leaves outputs unwritten, it cannot read or write out of bounds.
+#[target_feature(enable = "avx2,avxvnni")]
+fn layer_sums(tiles: &[Tile], u: &[i32], out: &mut [i32]) {
+    let nq = u.len();
+    let blocks = out.len() / OUT_BLOCK;
+    let full = blocks / GROUP * GROUP;
+    let (Some((head, tail)), Some((out_head, out_tail))) = (
+        tiles.split_at_checked(full * nq),
+        out.split_at_mut_checked(full * OUT_BLOCK),
+    ) else {
+        return;
+    };
+    for (t, o) in head
+        .chunks_exact(GROUP * nq)
+        .zip(out_head.chunks_exact_mut(GROUP * OUT_BLOCK))
+    {
+        group::<GROUP>(t, u, o);
+    }
+    for (t, o) in tail
+        .chunks_exact(nq)
+        .zip(out_tail.chunks_exact_mut(OUT_BLOCK))
+    {
+        group::<1>(t, u, o);
+    }
+}
+
+/// `N` out-blocks: `tiles` holds `N` tiles per input quad, `out` `8 * N` sums.
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline]
+fn group<const N: usize>(tiles: &[Tile], u: &[i32], out: &mut [i32]) {
+    let mut acc: [__m256i; N] = [_mm256_setzero_si256(); N];
+    for (ts, &x) in tiles.chunks_exact(N).zip(u) {
+        let b = _mm256_set1_epi32(x);
+        for (a, t) in acc.iter_mut().zip(ts) {
+            // SAFETY: `t` is a reference to a `Tile`: 32 readable bytes aligned to 32.
+            let w = unsafe { _mm256_load_si256((&raw const t.0).cast::<__m256i>()) };
+            *a = _mm256_dpbusd_avx_epi32(*a, b, w);
+        }
+    }
+    for (a, o) in acc.iter().zip(out.chunks_exact_mut(OUT_BLOCK)) {
+        // SAFETY: `o` is a chunk of exactly 8 `i32`: 32 writable bytes (unaligned store).
+        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast::<__m256i>(), *a) };
+    }
+}
+
+/// [`crate::kernel::fully_connected_relu_i8`] on the tiled layout, bit for bit.
+pub fn fully_connected_relu_i8(
+    layer: &TileLayer<'_>,
+    input: &[Block],
+    out_zero_point: i8,
+    out: &mut [Block],
+) -> Result<(), ShapeError> {
+    let mut raw = [0i32; MAX_WIDTH];
+    let expected = crate::kernel::blocks_for(layer.bias.len());
+    let sums = layer.raw_sums(input, out.len(), expected, &mut raw)?;
+    let zp = i32::from(out_zero_point);
+    for ((((&r, &b), &m), &s), o) in sums
+        .iter()
+        .zip(layer.bias)
+        .zip(layer.multiplier)
+        .zip(layer.shift)
+        .zip(crate::kernel::lanes_mut(out))
+    {
+        let acc = b.wrapping_add(r);
+        let q = multiply_by_quantized_multiplier(acc, m, i32::from(s)).saturating_add(zp);
+        // zp >= -128 and the clamp keeps the value in [zp, 127]: it fits an i8.
+        *o = q.clamp(zp, 127) as i8;
+    }
+    Ok(())
+}
+
+/// [`crate::kernel::fully_connected_i32`] on the tiled layout, bit for bit.
+pub fn fully_connected_i32(
+    layer: &TileLayer<'_>,
+    input: &[Block],
+    out: &mut [i32],
+) -> Result<(), ShapeError> {
+    let mut raw = [0i32; MAX_WIDTH];
+    let sums = layer.raw_sums(input, out.len(), layer.bias.len(), &mut raw)?;
+    for ((((&r, &b), &m), &s), o) in sums
+        .iter()
+        .zip(layer.bias)
+        .zip(layer.multiplier)
+        .zip(layer.shift)
+        .zip(out.iter_mut())
+    {
+        *o = multiply_by_quantized_multiplier(b.wrapping_add(r), m, i32::from(s));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use std::vec;
+    use std::vec::Vec;
+
+    use super::*;
+    use crate::kernel::{blocks_for, lanes_mut, LayerTensors};
+
+    struct Lcg(u64);
+
+    impl Lcg {
+        fn next(&mut self) -> u32 {
+            self.0 = self
+                .0
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (self.0 >> 32) as u32
+        }
+        fn below(&mut self, n: usize) -> usize {
+            self.next() as usize % n
+        }
+        fn i8(&mut self) -> i8 {
+            (self.next() >> 24) as u8 as i8
+        }
+    }
+
+    /// A random layer in both layouts, checked against each other on random inputs.
+    fn check_layer(g: &mut Lcg, rows: usize, cols: usize) {
+        // Extremes included: every weight value, -128 among them.
+        let w: Vec<u8> = (0..rows * cols)
+            .map(|_| match g.below(8) {
+                0 => 0x80,
+                1 => 0x7f,
+                _ => g.i8().to_le_bytes()[0],
+            })
+            .collect();
+        let z_in = g.i8();
+        let rb = blocks_for(cols);
+        let mut blocks = vec![Block::ZERO; rows * rb];
+        for (row, src) in blocks.chunks_exact_mut(rb).zip(w.chunks_exact(cols)) {
+            for (d, &s) in lanes_mut(row).zip(src) {
+                *d = i8::from_le_bytes([s]);
+            }
+        }
+        let mut bias = Vec::new();
+        let mut tbias = Vec::new();
+        for row in w.chunks_exact(cols) {
+            let b = (g.next() as i32) >> g.below(20);
+            let folded = crate::format::fold_bias(b, z_in, row).unwrap_or(b);
+            bias.push(folded);
+            tbias.push(tile_bias(folded, row));
+        }
+        let multiplier: Vec<i32> = (0..rows)
+            .map(|_| (1 << 30) + (g.next() >> 2) as i32)
+            .collect();
+        let shift: Vec<i8> = (0..rows).map(|_| -(g.below(16) as i8)).collect();
+        let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
+        fill_tiles(&mut tiles, rows, cols, &w).unwrap();
+        let safe = LayerTensors {
+            weights: &blocks,
+            bias: &bias,
+            multiplier: &multiplier,
+            shift: &shift,
+            row_blocks: rb,
+        };
+        let fast = TileLayer {
+            tiles: &tiles,
+            bias: &tbias,
+            multiplier: &multiplier,
+            shift: &shift,
+            quads: quads(cols),
+        };
+        for _ in 0..4 {
+            // Any input byte, padding lanes included (they meet zero weights).
+            let mut x = vec![Block::ZERO; rb];
+            for v in lanes_mut(&mut x) {
+                *v = g.i8();
+            }
+            let zp = g.i8();
+            let mut a = vec![Block([3; LANES]); blocks_for(rows)];
+            let mut b = a.clone();
+            crate::kernel::fully_connected_relu_i8(&safe, &x, zp, &mut a).unwrap();
+            fully_connected_relu_i8(&fast, &x, zp, &mut b).unwrap();
+            assert_eq!(a, b, "relu, {rows} x {cols}");
+            let mut a = vec![0i32; rows];
+            let mut b = vec![1i32; rows];
+            crate::kernel::fully_connected_i32(&safe, &x, &mut a).unwrap();
+            fully_connected_i32(&fast, &x, &mut b).unwrap();
+            assert_eq!(a, b, "i32, {rows} x {cols}");
+        }
+    }
+
+    #[test]
+    fn tiled_layers_equal_the_portable_kernel_bit_for_bit() {
+        let mut g = Lcg(2026);
+        for (rows, cols) in [
+            (1, 1),
+            (1, 3),
+            (7, 5),
+            (8, 4),
+            (9, 17),
+            (63, 43),
+            (64, 64),
+            (65, 127),
+            (128, 512),
+            (512, 128),
+            (512, 43),
+            (9, 128),
+            (16, 128),
+        ] {
+            check_layer(&mut g, rows, cols);
+        }
+        for _ in 0..200 {
+            let rows = 1 + g.below(MAX_WIDTH);
+            let cols = 1 + g.below(MAX_WIDTH);
+            check_layer(&mut g, rows, cols);
+        }
+    }
+
+    #[test]
+    fn extreme_sums_are_exact() {
+        // -128 weights against u = 255 (x = 127) on the widest row: no saturation.
+        let (rows, cols) = (8, MAX_WIDTH);
+        let w = vec![0x80u8; rows * cols];
+        let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
+        fill_tiles(&mut tiles, rows, cols, &w).unwrap();
+        let bias = [tile_bias(0, &w[..cols]); 8];
+        let layer = TileLayer {
+            tiles: &tiles,
+            bias: &bias,
+            multiplier: &[i32::MAX; 8],
+            shift: &[0; 8],
+            quads: quads(cols),
+        };
+        let x = vec![Block([127; LANES]); blocks_for(cols)];
+        let mut raw = [0i32; MAX_WIDTH];
+        let sums = layer.raw_sums(&x, 8, 8, &mut raw).unwrap();
+        assert!(sums.iter().all(|&s| s == -128 * 255 * MAX_WIDTH as i32));
+        let mut out = [0i32; 8];
+        fully_connected_i32(&layer, &x, &mut out).unwrap();
+        let exact = multiply_by_quantized_multiplier(-128 * 127 * MAX_WIDTH as i32, i32::MAX, 0);
+        assert_eq!(out, [exact; 8]);
+    }
+
+    #[test]
+    fn shapes_are_checked() {
+        let tiles = [Tile::ZERO; 2];
+        let layer = TileLayer {
+            tiles: &tiles,
+            bias: &[0; 3],
+            multiplier: &[0; 3],
+            shift: &[0; 3],
+            quads: 2,
+        };
+        let x = [Block::ZERO];
+        let mut o = [0i32; 3];
+        assert_eq!(fully_connected_i32(&layer, &x, &mut o), Ok(()));
+        assert_eq!(fully_connected_i32(&layer, &[], &mut o), Err(ShapeError));
+        assert_eq!(
+            fully_connected_i32(&layer, &x, &mut o[..2]),
+            Err(ShapeError)
+        );
+        let bad = TileLayer {
+            tiles: &tiles[..1],
+            ..layer
+        };
+        assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
+        let bad = TileLayer { quads: 0, ..layer };
+        assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
+        assert_eq!(
+            fill_tiles(&mut [Tile::ZERO; 1], 3, 8, &[0; 24]),
+            Err(ShapeError)
+        );
+    }
+}
