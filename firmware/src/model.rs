@@ -50,7 +50,7 @@ use crate::format::{self, FormatError, LayerPlan, Topology};
 use crate::kernel::{self, blocks_for, lanes_mut, Block, LayerTensors, LANES};
 use crate::quant::QuantParams;
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
-use crate::simd::{self, Tile, MAX_TILES};
+use crate::simd::{self, BlockParams, Tile, MAX_OUT_BLOCKS, MAX_TILES};
 
 /// Largest input (state) vector.
 pub const MAX_INPUTS: usize = 128;
@@ -268,11 +268,10 @@ fn div_round_half_away(sum: i64, n: i64) -> i64 {
 struct Tiled {
     /// Every layer's tiles, layer after layer ([`simd::fill_tiles`]).
     tiles: [Tile; MAX_TILES],
-    /// Per-channel bias for the offset input ([`simd::tile_bias`]), in the channel order of
-    /// the other pools.
-    bias: [i32; MAX_CHANNELS],
-    /// Offset of each layer's tiles.
-    at: [usize; MAX_LAYERS],
+    /// Every layer's requantization blocks, layer after layer ([`simd::fill_params`]).
+    params: [BlockParams; MAX_OUT_BLOCKS],
+    /// Offsets of each layer's tiles and blocks.
+    at: [(usize, usize); MAX_LAYERS],
 }
 
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
@@ -280,34 +279,39 @@ impl Tiled {
     const fn new() -> Self {
         Tiled {
             tiles: [Tile::ZERO; MAX_TILES],
-            bias: [0; MAX_CHANNELS],
-            at: [0; MAX_LAYERS],
+            params: [BlockParams::ZERO; MAX_OUT_BLOCKS],
+            at: [(0, 0); MAX_LAYERS],
         }
     }
 
-    /// Lays out one validated layer: its tiles from `at` on, its biases from the folded
-    /// ones. Returns the offset past its tiles.
+    /// Lays out one validated layer `index` from offsets `at` on: its tiles from the
+    /// file's weights, its blocks from the portable pools' channels. Returns the offsets
+    /// past it.
     fn fill(
         &mut self,
         index: usize,
-        at: usize,
+        at: (usize, usize),
         p: &LayerPlan,
         weights: &[u8],
-        folded: &[i32],
-    ) -> Result<usize, FormatError> {
+        (folded, multiplier, shift): (&[i32], &[i32], &[i8]),
+    ) -> Result<(usize, usize), FormatError> {
         let n = simd::tile_count(p.rows, p.cols).ok_or(FormatError::TooLarge)?;
-        let end = at.checked_add(n).ok_or(FormatError::TooLarge)?;
-        let tiles = self.tiles.get_mut(at..end).ok_or(FormatError::TooLarge)?;
+        let end = (
+            at.0.checked_add(n).ok_or(FormatError::TooLarge)?,
+            at.1.checked_add(simd::out_blocks(p.rows))
+                .ok_or(FormatError::TooLarge)?,
+        );
+        let tiles = self
+            .tiles
+            .get_mut(at.0..end.0)
+            .ok_or(FormatError::TooLarge)?;
         simd::fill_tiles(tiles, p.rows, p.cols, weights).map_err(|_| FormatError::TooLarge)?;
-        let c = p.channel_range().ok_or(FormatError::TooLarge)?;
-        let bias = self.bias.get_mut(c).ok_or(FormatError::TooLarge)?;
-        for ((b, &f), row) in bias
-            .iter_mut()
-            .zip(folded)
-            .zip(weights.chunks_exact(p.cols.max(1)))
-        {
-            *b = simd::tile_bias(f, row);
-        }
+        let params = self
+            .params
+            .get_mut(at.1..end.1)
+            .ok_or(FormatError::TooLarge)?;
+        simd::fill_params(params, folded, multiplier, shift, weights, p.cols)
+            .map_err(|_| FormatError::TooLarge)?;
         *self.at.get_mut(index).ok_or(FormatError::TooLarge)? = at;
         Ok(end)
     }
@@ -383,7 +387,7 @@ impl Model {
         // unloaded rather than half-loaded.
         self.loaded = false;
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
-        let mut tile_at = 0usize;
+        let mut tile_at = (0usize, 0usize);
         #[allow(clippy::unused_enumerate_index)] // the index is the VNNI kernel's
         for (_i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
             let dst = p
@@ -421,8 +425,14 @@ impl Model {
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             {
                 let c = p.channel_range().ok_or(FormatError::TooLarge)?;
-                let folded = self.bias.get(c).ok_or(FormatError::TooLarge)?;
-                tile_at = self.tiled.fill(_i, tile_at, p, l.weights, folded)?;
+                let channels = (
+                    self.bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
+                    self.multiplier
+                        .get(c.clone())
+                        .ok_or(FormatError::TooLarge)?,
+                    self.shift.get(c).ok_or(FormatError::TooLarge)?,
+                );
+                tile_at = self.tiled.fill(_i, tile_at, p, l.weights, channels)?;
             }
         }
         self.layers = plan.layers;
@@ -543,23 +553,28 @@ impl Model {
         Ok((t, p))
     }
 
-    /// The VNNI kernel's view of layer `i`, whose portable tensors are `t`.
+    /// The VNNI kernel's view of layer `i`.
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
-    fn tile_tensors<'m>(
-        &'m self,
-        i: usize,
-        t: &LayerTensors<'m>,
-    ) -> Result<simd::TileLayer<'m>, ForwardError> {
+    fn tile_tensors(&self, i: usize) -> Result<simd::TileLayer<'_>, ForwardError> {
         let p = self.layers.get(i).ok_or(ForwardError::Corrupt)?;
-        let at = *self.tiled.at.get(i).ok_or(ForwardError::Corrupt)?;
+        let (t, b) = *self.tiled.at.get(i).ok_or(ForwardError::Corrupt)?;
         let n = simd::tile_count(p.rows, p.cols).ok_or(ForwardError::Corrupt)?;
-        let end = at.checked_add(n).ok_or(ForwardError::Corrupt)?;
-        let c = p.channel_range().ok_or(ForwardError::Corrupt)?;
+        let t_end = t.checked_add(n).ok_or(ForwardError::Corrupt)?;
+        let b_end = b
+            .checked_add(simd::out_blocks(p.rows))
+            .ok_or(ForwardError::Corrupt)?;
         Ok(simd::TileLayer {
-            tiles: self.tiled.tiles.get(at..end).ok_or(ForwardError::Corrupt)?,
-            bias: self.tiled.bias.get(c).ok_or(ForwardError::Corrupt)?,
-            multiplier: t.multiplier,
-            shift: t.shift,
+            tiles: self
+                .tiled
+                .tiles
+                .get(t..t_end)
+                .ok_or(ForwardError::Corrupt)?,
+            params: self
+                .tiled
+                .params
+                .get(b..b_end)
+                .ok_or(ForwardError::Corrupt)?,
+            rows: p.rows,
             quads: simd::quads(p.cols),
         })
     }
@@ -576,7 +591,7 @@ impl Model {
     ) -> Result<(), ForwardError> {
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         if !portable {
-            let s = self.tile_tensors(i, t)?;
+            let s = self.tile_tensors(i)?;
             return Ok(simd::fully_connected_relu_i8(
                 &s,
                 input,
@@ -605,7 +620,7 @@ impl Model {
     ) -> Result<(), ForwardError> {
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         if !portable {
-            let s = self.tile_tensors(i, t)?;
+            let s = self.tile_tensors(i)?;
             return Ok(simd::fully_connected_i32(&s, input, out)?);
         }
         let _ = (i, portable);

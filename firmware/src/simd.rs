@@ -48,13 +48,16 @@
 //! length is checked once per layer, before the kernel runs; nothing here panics.
 
 use core::arch::x86_64::{
-    __m256i, _mm256_dpbusd_avx_epi32, _mm256_load_si256, _mm256_set1_epi32, _mm256_setzero_si256,
-    _mm256_storeu_si256,
+    __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_and_si256, _mm256_blend_epi32,
+    _mm256_blendv_epi8, _mm256_cmpeq_epi32, _mm256_cmpgt_epi32, _mm256_dpbusd_avx_epi32,
+    _mm256_load_si256, _mm256_mul_epi32, _mm256_set1_epi32, _mm256_set1_epi64x,
+    _mm256_setzero_si256, _mm256_slli_epi64, _mm256_sllv_epi32, _mm256_srai_epi32,
+    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi32,
 };
 
 use crate::kernel::{Block, ShapeError, LANES};
-use crate::model::{MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
-use crate::quant::multiply_by_quantized_multiplier;
+use crate::model::{MAX_CHANNELS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
+use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 
 /// Output channels of a tile: the 8 `i32` lanes of a `ymm` register.
 pub const OUT_BLOCK: usize = 8;
@@ -69,6 +72,8 @@ pub const MAX_QUADS: usize = MAX_WIDTH / QUAD;
 /// bytes, at most `rows * ceil16(cols) + 7 * ceil16(cols)` bytes: the row-major pool's
 /// bytes plus 7 padding rows of at most [`MAX_WIDTH`] inputs per layer.
 pub const MAX_TILES: usize = (MAX_WEIGHTS + (OUT_BLOCK - 1) * MAX_LAYERS * MAX_WIDTH) / 32;
+/// Out-blocks of the whole network: every layer's channels rounded up to 8.
+pub const MAX_OUT_BLOCKS: usize = MAX_CHANNELS / OUT_BLOCK + MAX_LAYERS;
 
 const _: () = assert!(MAX_WIDTH % (QUAD * OUT_BLOCK) == 0 && LANES % QUAD == 0);
 
@@ -80,6 +85,30 @@ pub struct Tile(pub [i8; OUT_BLOCK * QUAD]);
 impl Tile {
     /// All weights zero.
     pub const ZERO: Tile = Tile([0; OUT_BLOCK * QUAD]);
+}
+
+/// The requantization of one out-block, lane `c` for channel `c` (zero in padding lanes).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(C, align(32))]
+pub struct BlockParams {
+    /// Bias of the offset input ([`tile_bias`]).
+    pub bias: [i32; OUT_BLOCK],
+    /// Q31 multipliers.
+    pub multiplier: [i32; OUT_BLOCK],
+    /// Left shifts, `max(shift, 0)` of the shift clamped to `[MIN_SHIFT, MAX_SHIFT]`.
+    pub left: [i32; OUT_BLOCK],
+    /// Right shifts, `max(-shift, 0)` of the clamped shift.
+    pub right: [i32; OUT_BLOCK],
+}
+
+impl BlockParams {
+    /// All zero (a padding block).
+    pub const ZERO: BlockParams = BlockParams {
+        bias: [0; OUT_BLOCK],
+        multiplier: [0; OUT_BLOCK],
+        left: [0; OUT_BLOCK],
+        right: [0; OUT_BLOCK],
+    };
 }
 
 /// Out-blocks of a layer of `rows` channels: `ceil(rows / 8)`.
@@ -143,41 +172,80 @@ pub fn tile_bias(folded: i32, row: &[u8]) -> i32 {
     folded.wrapping_sub(sum.wrapping_mul(128))
 }
 
+/// Fills the requantization blocks of one layer (`params`: exactly `out_blocks(rows)`)
+/// from the portable kernel's per-channel folded bias, multiplier and shift, and the
+/// row-major weights (`cols` per row) for the bias offset.
+pub fn fill_params(
+    params: &mut [BlockParams],
+    folded: &[i32],
+    multiplier: &[i32],
+    shift: &[i8],
+    weights: &[u8],
+    cols: usize,
+) -> Result<(), ShapeError> {
+    let rows = folded.len();
+    if cols == 0
+        || params.len() != out_blocks(rows)
+        || multiplier.len() != rows
+        || shift.len() != rows
+        || weights.len() / cols != rows
+    {
+        return Err(ShapeError);
+    }
+    params.fill(BlockParams::ZERO);
+    for (r, (((&b, &m), &s), row)) in folded
+        .iter()
+        .zip(multiplier)
+        .zip(shift)
+        .zip(weights.chunks_exact(cols))
+        .enumerate()
+    {
+        let p = params.get_mut(r / OUT_BLOCK).ok_or(ShapeError)?;
+        let c = r % OUT_BLOCK;
+        let s = i32::from(s).clamp(MIN_SHIFT, MAX_SHIFT);
+        let lanes = [&mut p.bias, &mut p.multiplier, &mut p.left, &mut p.right];
+        for (lane, v) in lanes
+            .into_iter()
+            .zip([tile_bias(b, row), m, s.max(0), (-s).max(0)])
+        {
+            *lane.get_mut(c).ok_or(ShapeError)? = v;
+        }
+    }
+    Ok(())
+}
+
 /// One layer's tensors for the tiled kernel.
 #[derive(Clone, Copy, Debug)]
 pub struct TileLayer<'a> {
     /// `out_blocks(rows) * quads` tiles ([`fill_tiles`]).
     pub tiles: &'a [Tile],
-    /// Per-channel bias of the offset input ([`tile_bias`]).
-    pub bias: &'a [i32],
-    /// Per-channel Q31 multipliers.
-    pub multiplier: &'a [i32],
-    /// Per-channel shifts.
-    pub shift: &'a [i8],
+    /// `out_blocks(rows)` requantization blocks ([`fill_params`]).
+    pub params: &'a [BlockParams],
+    /// Output channels.
+    pub rows: usize,
     /// Input quads: `ceil(cols / 4)`.
     pub quads: usize,
 }
 
 impl TileLayer<'_> {
-    /// Checks the shapes, offsets the input into quads and runs the kernel: the raw sums
-    /// `sum_j W[c][j] * (x_j + 128)` of every (padded) channel in `raw`.
-    fn raw_sums<'r>(
+    /// Checks the shapes, offsets the input into quads and runs the kernel: the
+    /// requantized `i32` of every (padded) channel in `raw`, as the portable kernel's
+    /// `multiply_by_quantized_multiplier(bias + W . x, m, shift)`.
+    fn requantized<'r>(
         &self,
         input: &[Block],
         out_len: usize,
         expected: usize,
         raw: &'r mut [i32; MAX_WIDTH],
     ) -> Result<&'r [i32], ShapeError> {
-        let rows = self.bias.len();
         let nq = self.quads;
-        let blocks = out_blocks(rows);
+        let blocks = out_blocks(self.rows);
         let channels = blocks * OUT_BLOCK;
         if nq == 0
             || nq > MAX_QUADS
             || nq.div_ceil(LANES / QUAD) != input.len()
             || blocks.checked_mul(nq) != Some(self.tiles.len())
-            || self.multiplier.len() != rows
-            || self.shift.len() != rows
+            || self.params.len() != blocks
             || channels > MAX_WIDTH
             || out_len != expected
         {
@@ -199,44 +267,50 @@ impl TileLayer<'_> {
         );
         // SAFETY: this module is compiled only with `target_feature = "avxvnni"` enabled for
         // the whole build (which implies AVX2), so the CPU running it has the features.
-        // `layer_sums` needs `tiles.len() == (out.len() / 8) * u.len()`, checked above.
-        unsafe { layer_sums(self.tiles, u, out) };
+        // The lengths `layer` relies on (`tiles`: blocks x quads, `params`: blocks, `out`:
+        // 8 x blocks) are checked above; it is memory safe for any lengths anyway.
+        unsafe { layer(self.tiles, self.params, u, out) };
         Ok(out)
     }
 }
 
-/// The raw sums of a layer: `out` holds 8 channels per out-block, `tiles` its tiles in the
-/// order of [`tile_index`], `u` the offset input quads. Lengths are the caller's to check;
-/// a mismatch leaves outputs unwritten, it cannot read or write out of bounds.
+/// A layer: `out` holds 8 channels per out-block, `tiles` its tiles in the order of
+/// [`tile_index`], `params` one block per out-block, `u` the offset input quads. Lengths are
+/// the caller's to check; a mismatch leaves outputs unwritten, it cannot read or write out
+/// of bounds.
 #[target_feature(enable = "avx2,avxvnni")]
-fn layer_sums(tiles: &[Tile], u: &[i32], out: &mut [i32]) {
+fn layer(tiles: &[Tile], params: &[BlockParams], u: &[i32], out: &mut [i32]) {
     let nq = u.len();
     let blocks = out.len() / OUT_BLOCK;
     let full = blocks / GROUP * GROUP;
-    let (Some((head, tail)), Some((out_head, out_tail))) = (
+    let (Some((head, tail)), Some((out_head, out_tail)), Some((p_head, p_tail))) = (
         tiles.split_at_checked(full * nq),
         out.split_at_mut_checked(full * OUT_BLOCK),
+        params.split_at_checked(full),
     ) else {
         return;
     };
-    for (t, o) in head
+    for ((t, o), p) in head
         .chunks_exact(GROUP * nq)
         .zip(out_head.chunks_exact_mut(GROUP * OUT_BLOCK))
+        .zip(p_head.chunks_exact(GROUP))
     {
-        group::<GROUP>(t, u, o);
+        group::<GROUP>(t, p, u, o);
     }
-    for (t, o) in tail
+    for ((t, o), p) in tail
         .chunks_exact(nq)
         .zip(out_tail.chunks_exact_mut(OUT_BLOCK))
+        .zip(p_tail.chunks_exact(1))
     {
-        group::<1>(t, u, o);
+        group::<1>(t, p, u, o);
     }
 }
 
-/// `N` out-blocks: `tiles` holds `N` tiles per input quad, `out` `8 * N` sums.
+/// `N` out-blocks: `tiles` holds `N` tiles per input quad, `params` `N` blocks, `out`
+/// `8 * N` requantized sums.
 #[target_feature(enable = "avx2,avxvnni")]
 #[inline]
-fn group<const N: usize>(tiles: &[Tile], u: &[i32], out: &mut [i32]) {
+fn group<const N: usize>(tiles: &[Tile], params: &[BlockParams], u: &[i32], out: &mut [i32]) {
     let mut acc: [__m256i; N] = [_mm256_setzero_si256(); N];
     for (ts, &x) in tiles.chunks_exact(N).zip(u) {
         let b = _mm256_set1_epi32(x);
@@ -246,10 +320,57 @@ fn group<const N: usize>(tiles: &[Tile], u: &[i32], out: &mut [i32]) {
             *a = _mm256_dpbusd_avx_epi32(*a, b, w);
         }
     }
-    for (a, o) in acc.iter().zip(out.chunks_exact_mut(OUT_BLOCK)) {
+    for ((a, p), o) in acc.iter().zip(params).zip(out.chunks_exact_mut(OUT_BLOCK)) {
+        let r = requantize(*a, p);
         // SAFETY: `o` is a chunk of exactly 8 `i32`: 32 writable bytes (unaligned store).
-        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast::<__m256i>(), *a) };
+        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast::<__m256i>(), r) };
     }
+}
+
+/// 8 lanes of 32 aligned bytes.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn load(lanes: &[i32; OUT_BLOCK]) -> __m256i {
+    // SAFETY: `lanes` is a reference to 32 readable bytes, aligned to 32 as every field of
+    // the `#[repr(C, align(32))]` `BlockParams` (each field is 32 bytes).
+    unsafe { _mm256_load_si256((&raw const *lanes).cast::<__m256i>()) }
+}
+
+/// `multiply_by_quantized_multiplier(sum + bias, m, shift)` on 8 lanes, step for step:
+/// the saturating left shift, `saturating_rounding_doubling_high_mul` (the 64-bit product
+/// plus `2^30`, bits 31 to 62; `i32::MIN * i32::MIN` saturated), `rounding_divide_by_pot`.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn requantize(sum: __m256i, p: &BlockParams) -> __m256i {
+    let (max, min) = (_mm256_set1_epi32(i32::MAX), _mm256_set1_epi32(i32::MIN));
+    let (zero, one) = (_mm256_setzero_si256(), _mm256_set1_epi32(1));
+    let (m, left, right) = (load(&p.multiplier), load(&p.left), load(&p.right));
+    let x = _mm256_add_epi32(sum, load(&p.bias));
+    // (x << left) saturated: x > MAX >> left overflows up, x < MIN >> left down.
+    let mut s = _mm256_sllv_epi32(x, left);
+    s = _mm256_blendv_epi8(s, max, _mm256_cmpgt_epi32(x, _mm256_srav_epi32(max, left)));
+    s = _mm256_blendv_epi8(s, min, _mm256_cmpgt_epi32(_mm256_srav_epi32(min, left), x));
+    // floor((s * m + 2^30) / 2^31): even lanes from the low halves, odd from the high ones.
+    let nudge = _mm256_set1_epi64x(1 << 30);
+    let even = _mm256_add_epi64(_mm256_mul_epi32(s, m), nudge);
+    let odd = _mm256_add_epi64(
+        _mm256_mul_epi32(_mm256_srli_epi64::<32>(s), _mm256_srli_epi64::<32>(m)),
+        nudge,
+    );
+    let h = _mm256_blend_epi32::<0b1010_1010>(
+        _mm256_srli_epi64::<31>(even),
+        _mm256_slli_epi64::<1>(odd),
+    );
+    let both_min = _mm256_and_si256(_mm256_cmpeq_epi32(s, min), _mm256_cmpeq_epi32(m, min));
+    let h = _mm256_blendv_epi8(h, max, both_min);
+    // Rounding division by 2^right, ties away from zero.
+    let mask = _mm256_sub_epi32(_mm256_sllv_epi32(one, right), one);
+    let rem = _mm256_and_si256(h, mask);
+    let threshold = _mm256_sub_epi32(_mm256_srai_epi32::<1>(mask), _mm256_cmpgt_epi32(zero, h));
+    _mm256_sub_epi32(
+        _mm256_srav_epi32(h, right),
+        _mm256_cmpgt_epi32(rem, threshold),
+    )
 }
 
 /// [`crate::kernel::fully_connected_relu_i8`] on the tiled layout, bit for bit.
@@ -260,20 +381,12 @@ pub fn fully_connected_relu_i8(
     out: &mut [Block],
 ) -> Result<(), ShapeError> {
     let mut raw = [0i32; MAX_WIDTH];
-    let expected = crate::kernel::blocks_for(layer.bias.len());
-    let sums = layer.raw_sums(input, out.len(), expected, &mut raw)?;
+    let expected = crate::kernel::blocks_for(layer.rows);
+    let q = layer.requantized(input, out.len(), expected, &mut raw)?;
     let zp = i32::from(out_zero_point);
-    for ((((&r, &b), &m), &s), o) in sums
-        .iter()
-        .zip(layer.bias)
-        .zip(layer.multiplier)
-        .zip(layer.shift)
-        .zip(crate::kernel::lanes_mut(out))
-    {
-        let acc = b.wrapping_add(r);
-        let q = multiply_by_quantized_multiplier(acc, m, i32::from(s)).saturating_add(zp);
-        // zp >= -128 and the clamp keeps the value in [zp, 127]: it fits an i8.
-        *o = q.clamp(zp, 127) as i8;
+    for (&q, o) in q.iter().take(layer.rows).zip(crate::kernel::lanes_mut(out)) {
+        // clamp(q.saturating_add(zp), zp, 127) without the overflow: in [zp, 127].
+        *o = (zp + q.clamp(0, 127 - zp)) as i8;
     }
     Ok(())
 }
@@ -285,15 +398,9 @@ pub fn fully_connected_i32(
     out: &mut [i32],
 ) -> Result<(), ShapeError> {
     let mut raw = [0i32; MAX_WIDTH];
-    let sums = layer.raw_sums(input, out.len(), layer.bias.len(), &mut raw)?;
-    for ((((&r, &b), &m), &s), o) in sums
-        .iter()
-        .zip(layer.bias)
-        .zip(layer.multiplier)
-        .zip(layer.shift)
-        .zip(out.iter_mut())
-    {
-        *o = multiply_by_quantized_multiplier(b.wrapping_add(r), m, i32::from(s));
+    let q = layer.requantized(input, out.len(), layer.rows, &mut raw)?;
+    for (o, &q) in out.iter_mut().zip(q) {
+        *o = q;
     }
     Ok(())
 }
@@ -306,6 +413,7 @@ mod tests {
 
     use super::*;
     use crate::kernel::{blocks_for, lanes_mut, LayerTensors};
+    use crate::quant::multiply_by_quantized_multiplier;
 
     struct Lcg(u64);
 
@@ -323,6 +431,32 @@ mod tests {
         fn i8(&mut self) -> i8 {
             (self.next() >> 24) as u8 as i8
         }
+        /// Any `i32`, the extremes and small values often.
+        fn i32(&mut self) -> i32 {
+            match self.below(8) {
+                0 => i32::MIN,
+                1 => i32::MAX,
+                2 => self.i8().into(),
+                3 => (self.next() as i32) >> 16,
+                _ => self.next() as i32,
+            }
+        }
+    }
+
+    /// A tiled layer: tiles and requantization blocks.
+    fn tiled(
+        w: &[u8],
+        rows: usize,
+        cols: usize,
+        folded: &[i32],
+        multiplier: &[i32],
+        shift: &[i8],
+    ) -> (Vec<Tile>, Vec<BlockParams>) {
+        let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
+        fill_tiles(&mut tiles, rows, cols, w).unwrap();
+        let mut params = vec![BlockParams::ZERO; out_blocks(rows)];
+        fill_params(&mut params, folded, multiplier, shift, w, cols).unwrap();
+        (tiles, params)
     }
 
     /// A random layer in both layouts, checked against each other on random inputs.
@@ -343,20 +477,28 @@ mod tests {
                 *d = i8::from_le_bytes([s]);
             }
         }
-        let mut bias = Vec::new();
-        let mut tbias = Vec::new();
-        for row in w.chunks_exact(cols) {
-            let b = (g.next() as i32) >> g.below(20);
-            let folded = crate::format::fold_bias(b, z_in, row).unwrap_or(b);
-            bias.push(folded);
-            tbias.push(tile_bias(folded, row));
-        }
-        let multiplier: Vec<i32> = (0..rows)
-            .map(|_| (1 << 30) + (g.next() >> 2) as i32)
+        let bias: Vec<i32> = w
+            .chunks_exact(cols)
+            .map(|row| {
+                let b = (g.next() as i32) >> g.below(20);
+                crate::format::fold_bias(b, z_in, row).unwrap_or(b)
+            })
             .collect();
-        let shift: Vec<i8> = (0..rows).map(|_| -(g.below(16) as i8)).collect();
-        let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
-        fill_tiles(&mut tiles, rows, cols, &w).unwrap();
+        // Realistic multipliers mostly, any value sometimes; any shift in range.
+        let multiplier: Vec<i32> = (0..rows)
+            .map(|_| match g.below(6) {
+                0 => g.i32(),
+                1 => 0,
+                _ => (1 << 30) + (g.next() >> 2) as i32,
+            })
+            .collect();
+        let shift: Vec<i8> = (0..rows)
+            .map(|_| match g.below(4) {
+                0 => (g.below(62) as i8) - 31,
+                _ => -(g.below(16) as i8),
+            })
+            .collect();
+        let (tiles, params) = tiled(&w, rows, cols, &bias, &multiplier, &shift);
         let safe = LayerTensors {
             weights: &blocks,
             bias: &bias,
@@ -366,9 +508,8 @@ mod tests {
         };
         let fast = TileLayer {
             tiles: &tiles,
-            bias: &tbias,
-            multiplier: &multiplier,
-            shift: &shift,
+            params: &params,
+            rows,
             quads: quads(cols),
         };
         for _ in 0..4 {
@@ -419,38 +560,60 @@ mod tests {
     }
 
     #[test]
+    fn vector_requantization_is_the_scalar_one() {
+        let mut g = Lcg(31);
+        for _ in 0..20_000 {
+            let mut p = BlockParams::ZERO;
+            let mut sums = [0i32; OUT_BLOCK];
+            let mut want = [0i32; OUT_BLOCK];
+            for c in 0..OUT_BLOCK {
+                let (sum, bias, m) = (g.i32(), g.i32(), g.i32());
+                let shift = (g.below(80) as i32) - 40;
+                let s = shift.clamp(MIN_SHIFT, MAX_SHIFT);
+                p.bias[c] = bias;
+                p.multiplier[c] = m;
+                p.left[c] = s.max(0);
+                p.right[c] = (-s).max(0);
+                sums[c] = sum;
+                want[c] = multiply_by_quantized_multiplier(sum.wrapping_add(bias), m, shift);
+            }
+            let mut got = [0i32; OUT_BLOCK];
+            // SAFETY: the module's cfg enables AVX2; both arrays are 32 bytes.
+            unsafe {
+                let x = core::arch::x86_64::_mm256_loadu_si256(sums.as_ptr().cast());
+                _mm256_storeu_si256(got.as_mut_ptr().cast(), requantize(x, &p));
+            }
+            assert_eq!(got, want, "{p:?} {sums:?}");
+        }
+    }
+
+    #[test]
     fn extreme_sums_are_exact() {
         // -128 weights against u = 255 (x = 127) on the widest row: no saturation.
         let (rows, cols) = (8, MAX_WIDTH);
         let w = vec![0x80u8; rows * cols];
-        let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
-        fill_tiles(&mut tiles, rows, cols, &w).unwrap();
-        let bias = [tile_bias(0, &w[..cols]); 8];
+        let (tiles, params) = tiled(&w, rows, cols, &[0; 8], &[1 << 30; 8], &[1; 8]);
         let layer = TileLayer {
             tiles: &tiles,
-            bias: &bias,
-            multiplier: &[i32::MAX; 8],
-            shift: &[0; 8],
+            params: &params,
+            rows,
             quads: quads(cols),
         };
         let x = vec![Block([127; LANES]); blocks_for(cols)];
-        let mut raw = [0i32; MAX_WIDTH];
-        let sums = layer.raw_sums(&x, 8, 8, &mut raw).unwrap();
-        assert!(sums.iter().all(|&s| s == -128 * 255 * MAX_WIDTH as i32));
         let mut out = [0i32; 8];
         fully_connected_i32(&layer, &x, &mut out).unwrap();
-        let exact = multiply_by_quantized_multiplier(-128 * 127 * MAX_WIDTH as i32, i32::MAX, 0);
-        assert_eq!(out, [exact; 8]);
+        // -128 * 127 * 512 times 2^30 / 2^31 * 2^1.
+        assert_eq!(out, [-128 * 127 * MAX_WIDTH as i32; 8]);
     }
 
     #[test]
     fn shapes_are_checked() {
         let tiles = [Tile::ZERO; 2];
+        let params = [BlockParams::ZERO; 1];
         let layer = TileLayer {
             tiles: &tiles,
-            bias: &[0; 3],
-            multiplier: &[0; 3],
-            shift: &[0; 3],
+            params: &params,
+            rows: 3,
             quads: 2,
         };
         let x = [Block::ZERO];
@@ -468,8 +631,17 @@ mod tests {
         assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
         let bad = TileLayer { quads: 0, ..layer };
         assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
+        let bad = TileLayer {
+            params: &[],
+            ..layer
+        };
+        assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
         assert_eq!(
             fill_tiles(&mut [Tile::ZERO; 1], 3, 8, &[0; 24]),
+            Err(ShapeError)
+        );
+        assert_eq!(
+            fill_params(&mut [], &[0], &[0], &[0], &[0], 1),
             Err(ShapeError)
         );
     }
