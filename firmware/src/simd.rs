@@ -48,11 +48,12 @@
 //! length is checked once per layer, before the kernel runs; nothing here panics.
 
 use core::arch::x86_64::{
-    __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_and_si256, _mm256_blend_epi32,
+    __m128i, __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_and_si256, _mm256_blend_epi32,
     _mm256_blendv_epi8, _mm256_cmpeq_epi32, _mm256_cmpgt_epi32, _mm256_dpbusd_avx_epi32,
     _mm256_load_si256, _mm256_mul_epi32, _mm256_set1_epi32, _mm256_set1_epi64x,
     _mm256_setzero_si256, _mm256_slli_epi64, _mm256_sllv_epi32, _mm256_srai_epi32,
-    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi32,
+    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi32, _mm_load_si128,
+    _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
 };
 
 use crate::kernel::{Block, ShapeError, LANES};
@@ -252,15 +253,8 @@ impl TileLayer<'_> {
             return Err(ShapeError);
         }
         let mut u = [0i32; MAX_QUADS];
-        for (dst, blk) in u.chunks_mut(LANES / QUAD).zip(input) {
-            for (d, x) in dst.iter_mut().zip(blk.0.chunks_exact(QUAD)) {
-                let mut b = [0u8; QUAD];
-                for (o, &v) in b.iter_mut().zip(x) {
-                    *o = v.to_le_bytes()[0] ^ 0x80;
-                }
-                *d = i32::from_le_bytes(b);
-            }
-        }
+        // SAFETY: as below, the features are enabled for the whole build.
+        unsafe { offset_input(input, &mut u) };
         let (u, out) = (
             u.get(..nq).ok_or(ShapeError)?,
             raw.get_mut(..channels).ok_or(ShapeError)?,
@@ -271,6 +265,21 @@ impl TileLayer<'_> {
         // 8 x blocks) are checked above; it is memory safe for any lengths anyway.
         unsafe { layer(self.tiles, self.params, u, out) };
         Ok(out)
+    }
+}
+
+/// `u = x ^ 0x80 = x + 128` byte for byte, one block (4 quads) at a time; blocks past the
+/// end of `u` are ignored.
+#[target_feature(enable = "avx2")]
+fn offset_input(input: &[Block], u: &mut [i32; MAX_QUADS]) {
+    let bias = _mm_set1_epi8(-128);
+    for (d, b) in u.chunks_exact_mut(LANES / QUAD).zip(input) {
+        // SAFETY: `b` is a reference to a `Block`: 16 readable bytes aligned to 16; `d` is a
+        // chunk of exactly 4 `i32`, 16 writable bytes (unaligned store).
+        unsafe {
+            let x = _mm_load_si128((&raw const b.0).cast::<__m128i>());
+            _mm_storeu_si128(d.as_mut_ptr().cast::<__m128i>(), _mm_xor_si128(x, bias));
+        }
     }
 }
 
@@ -384,9 +393,12 @@ pub fn fully_connected_relu_i8(
     let expected = crate::kernel::blocks_for(layer.rows);
     let q = layer.requantized(input, out.len(), expected, &mut raw)?;
     let zp = i32::from(out_zero_point);
-    for (&q, o) in q.iter().take(layer.rows).zip(crate::kernel::lanes_mut(out)) {
-        // clamp(q.saturating_add(zp), zp, 127) without the overflow: in [zp, 127].
-        *o = (zp + q.clamp(0, 127 - zp)) as i8;
+    let q = q.get(..layer.rows).ok_or(ShapeError)?;
+    for (ob, qs) in out.iter_mut().zip(q.chunks(LANES)) {
+        for (o, &q) in ob.0.iter_mut().zip(qs) {
+            // clamp(q.saturating_add(zp), zp, 127) without the overflow: in [zp, 127].
+            *o = (zp + q.clamp(0, 127 - zp)) as i8;
+        }
     }
     Ok(())
 }
