@@ -311,7 +311,36 @@ fn layer(tiles: &[Tile], params: &[BlockParams], u: &[i32], out: &mut [i32]) {
         .zip(out_tail.chunks_exact_mut(OUT_BLOCK))
         .zip(p_tail.chunks_exact(1))
     {
-        group::<1>(t, p, u, o);
+        single(t, p, u, o);
+    }
+}
+
+/// One out-block (a layer's last `rows % 64` channels, the output layers): the quads split
+/// over 4 accumulators, so that the `VPDPBUSD` latency does not serialize them (the sum of
+/// wrapping `i32` partial sums is the same integer modulo 2^32).
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline]
+fn single(tiles: &[Tile], params: &[BlockParams], u: &[i32], out: &mut [i32]) {
+    let mut acc = [_mm256_setzero_si256(); 4];
+    let (t4, u4) = (tiles.chunks_exact(4), u.chunks_exact(4));
+    let (t_rest, u_rest) = (t4.remainder(), u4.remainder());
+    for (ts, xs) in t4.zip(u4) {
+        for ((a, t), &x) in acc.iter_mut().zip(ts).zip(xs) {
+            // SAFETY: `t` is a reference to a `Tile`: 32 readable bytes aligned to 32.
+            let w = unsafe { _mm256_load_si256((&raw const t.0).cast::<__m256i>()) };
+            *a = _mm256_dpbusd_avx_epi32(*a, _mm256_set1_epi32(x), w);
+        }
+    }
+    for ((a, t), &x) in acc.iter_mut().zip(t_rest).zip(u_rest) {
+        // SAFETY: as above.
+        let w = unsafe { _mm256_load_si256((&raw const t.0).cast::<__m256i>()) };
+        *a = _mm256_dpbusd_avx_epi32(*a, _mm256_set1_epi32(x), w);
+    }
+    let [a0, a1, a2, a3] = acc;
+    let sum = _mm256_add_epi32(_mm256_add_epi32(a0, a1), _mm256_add_epi32(a2, a3));
+    for (p, o) in params.iter().zip(out.chunks_exact_mut(OUT_BLOCK)) {
+        // SAFETY: `o` is a chunk of exactly 8 `i32`: 32 writable bytes (unaligned store).
+        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast::<__m256i>(), requantize(sum, p)) };
     }
 }
 
