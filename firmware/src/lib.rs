@@ -51,6 +51,7 @@ pub mod ptq;
 pub mod quant;
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 #[allow(unsafe_code)]
+#[clippy::msrv = "1.89"] // the AVX-VNNI intrinsics; only this build needs them
 pub mod simd;
 pub mod statefile;
 

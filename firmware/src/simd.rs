@@ -46,6 +46,11 @@
 //! guarantees the features are enabled for the whole build), and the aligned 32-byte loads
 //! and stores through references to [`Tile`]s and to `chunks_exact(8)` of `i32`. Every
 //! length is checked once per layer, before the kernel runs; nothing here panics.
+//!
+//! # Toolchain
+//!
+//! The AVX-VNNI intrinsics are stable since Rust 1.89: a build that enables the feature
+//! needs that rustc; every other build keeps the workspace's MSRV.
 
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_and_si256, _mm256_blend_epi32,
@@ -76,7 +81,7 @@ pub const MAX_TILES: usize = (MAX_WEIGHTS + (OUT_BLOCK - 1) * MAX_LAYERS * MAX_W
 /// Out-blocks of the whole network: every layer's channels rounded up to 8.
 pub const MAX_OUT_BLOCKS: usize = MAX_CHANNELS / OUT_BLOCK + MAX_LAYERS;
 
-const _: () = assert!(MAX_WIDTH % (QUAD * OUT_BLOCK) == 0 && LANES % QUAD == 0);
+const _: () = assert!(MAX_WIDTH.is_multiple_of(QUAD * OUT_BLOCK) && LANES.is_multiple_of(QUAD));
 
 /// 8 output channels x 4 inputs of `i8` weights, aligned to 32 bytes: one `ymm` register.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

@@ -24,7 +24,7 @@ fn same_decisions(file: &[u8], inputs: usize, states: usize, g: &mut Lcg) {
 
 #[test]
 fn the_reference_network_gives_the_portable_bits() {
-    assert!(VNNI_KERNEL);
+    const { assert!(VNNI_KERNEL) };
     let mut g = Lcg(8);
     for seed in 0..3 {
         let net = random_int8_net(seed, 43, &[512, 256], 128, 128, &SUB_ACTIONS);
