@@ -43,6 +43,17 @@ run "cargo clippy (all targets, -D warnings)" cargo clippy --workspace --all-tar
 # --- 3. Host tests ------------------------------------------------------------------------
 run "cargo test --workspace (host, x86-64)" cargo test --workspace
 
+# --- 3b. The x86-64 VNNI kernel (firmware/src/simd.rs), on a CPU that has AVX-VNNI --------
+# Only the firmware crate, with the native flags in its own target dir (the workspace's
+# artifacts are not rebuilt); its tests compare the VNNI kernel with the portable one.
+if grep -qw avx_vnni /proc/cpuinfo 2>/dev/null; then
+  run "cargo test -p robocluster-firmware, -C target-cpu=native (AVX-VNNI kernel)" \
+    env RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}/native" \
+    cargo test -p robocluster-firmware
+else
+  step "no AVX-VNNI on this CPU: the VNNI kernel's tests are skipped"
+fi
+
 # --- 4. The no_std proof: no std exists for aarch64-unknown-none ---------------------------
 run "cargo build --target aarch64-unknown-none (shared, firmware)" \
   cargo build -p robocluster-shared -p robocluster-firmware --target aarch64-unknown-none

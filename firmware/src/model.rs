@@ -27,6 +27,10 @@
 //! heads of 128, branches 9-9-7-7-7-7-6) uses 432 768 bytes of the weight pool and 1 845
 //! channels; [`Scratch`] is 1 152 bytes and a [`Decision`] 656.
 //!
+//! An x86-64 build with AVX-VNNI enabled ([`VNNI_KERNEL`]) also keeps the weights in the
+//! tiled layout of its kernel (`crate::simd`): [`TILED_BYTES`] = 647 648 more bytes in the
+//! `Model`, 1 198 464 in all.
+//!
 //! # The forward pass
 //!
 //! Integer only after the input quantization: every layer is `i8 x i8` products summed in
@@ -729,6 +733,9 @@ mod tests {
             "{MODEL_BYTES}"
         );
         assert_eq!(SCRATCH_BYTES, 2 * MAX_WIDTH + MAX_HIDDEN);
+        // The VNNI build's tiles, requantization blocks and offsets (docs/firmware.md).
+        #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+        assert_eq!(TILED_BYTES, 647_648);
         assert!(core::mem::size_of::<Decision>() <= 768);
     }
 
