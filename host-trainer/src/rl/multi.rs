@@ -1369,8 +1369,6 @@ mod tests {
         assert!(after > 0.3, "greedy accuracy after training {after}");
     }
 
-    /// Save, load (learner and frozen policy): same greedy actions and Q-values, bit for bit,
-    /// same counters and masks; no temporary file left.
     /// MA-S and MA-T resumed from a resumable checkpoint continue bit for bit.
     #[test]
     fn resumable_checkpoint_continues_bit_for_bit() {
@@ -1396,6 +1394,8 @@ mod tests {
         }
     }
 
+    /// Save, load (learner and frozen policy): same greedy actions and Q-values, bit for bit,
+    /// same counters and masks; no temporary file left.
     #[test]
     fn checkpoint_round_trip() {
         let mut env = bandits_allowed_by_ma_t(3, 0);
