@@ -87,13 +87,13 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>) -> f64 {
+/// The top of the y axis: the tallest bar or whisker times `headroom` (1 if all are zero).
+fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>, headroom: f64) -> f64 {
     let m = bars
         .map(|b| b.whisker.map_or(b.value, |w| w.1.max(b.value)))
         .fold(0.0f64, f64::max);
-    // Headroom above the tallest bar for the legend (up to eight rows at the top).
     if m > 0.0 {
-        m * 1.8
+        m * headroom
     } else {
         1.0
     }
@@ -104,7 +104,8 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let top = y_max(c.bars.iter().flatten().flatten());
+    // Room above the bars for the legend (up to eight rows at the top).
+    let top = y_max(c.bars.iter().flatten().flatten(), 1.8);
     let n_groups = c.groups.len().max(1);
     let n_series = c.series.len().max(1);
     let mut chart = ChartBuilder::on(root)
@@ -183,7 +184,7 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let top = y_max(c.ys.iter().flatten());
+    let top = y_max(c.ys.iter().flatten(), 1.1);
     let (x0, x1) = match (c.xs.first(), c.xs.last()) {
         (Some(&a), Some(&b)) if b > a => (a, b),
         (Some(&a), _) => (a - 1.0, a + 1.0),
