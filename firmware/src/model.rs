@@ -499,15 +499,7 @@ impl Model {
         input: &[i8],
         scratch: &mut Scratch,
     ) -> Result<Decision, ForwardError> {
-        let n = self.check_input(input.len())?;
-        let buf = scratch
-            .a
-            .get_mut(..blocks_for(n))
-            .ok_or(ForwardError::Corrupt)?;
-        for (q, &x) in lanes_mut(buf).zip(input) {
-            *q = x;
-        }
-        self.run(scratch, false)
+        self.forward_quantized_with(input, scratch, false)
     }
 
     /// [`forward_quantized`](Model::forward_quantized) with the portable kernel whatever the
@@ -518,6 +510,17 @@ impl Model {
         input: &[i8],
         scratch: &mut Scratch,
     ) -> Result<Decision, ForwardError> {
+        self.forward_quantized_with(input, scratch, true)
+    }
+
+    /// Copies the quantized input into the scratch and runs the network (`portable`: the
+    /// portable kernel whatever the build).
+    fn forward_quantized_with(
+        &self,
+        input: &[i8],
+        scratch: &mut Scratch,
+        portable: bool,
+    ) -> Result<Decision, ForwardError> {
         let n = self.check_input(input.len())?;
         let buf = scratch
             .a
@@ -526,7 +529,7 @@ impl Model {
         for (q, &x) in lanes_mut(buf).zip(input) {
             *q = x;
         }
-        self.run(scratch, true)
+        self.run(scratch, portable)
     }
 
     fn check_input(&self, got: usize) -> Result<usize, ForwardError> {
