@@ -158,6 +158,9 @@ pub struct Evaluated {
 struct PhaseRecord<T> {
     key: serde_json::Value,
     result: T,
+    /// Wall time the phase took when it was computed (0 in records of older versions).
+    #[serde(default)]
+    seconds: f64,
 }
 
 /// Runs phases into an output directory, skipping those already done with the same key.
@@ -165,6 +168,8 @@ struct Phases {
     dir: PathBuf,
     done: usize,
     redone: usize,
+    /// The recorded wall time of every phase, computed now or reused.
+    seconds: f64,
 }
 
 impl Phases {
@@ -183,20 +188,25 @@ impl Phases {
             if let Ok(rec) = serde_json::from_slice::<PhaseRecord<T>>(&bytes) {
                 if rec.key == key {
                     self.done += 1;
+                    self.seconds += rec.seconds;
                     log::info!("phase {name}: done before, skipped");
                     return Ok(rec.result);
                 }
             }
         }
+        let t = Instant::now();
         let result = f().with_context(|| format!("phase {name}"))?;
+        let seconds = t.elapsed().as_secs_f64();
         write_atomic(
             &path,
             &serde_json::to_vec_pretty(&PhaseRecord {
                 key,
                 result: &result,
+                seconds,
             })?,
         )?;
         self.redone += 1;
+        self.seconds += seconds;
         Ok(result)
     }
 }
@@ -317,6 +327,10 @@ pub struct Reproduction {
     pub seconds: f64,
     /// Phases skipped because they were done before.
     pub phases_skipped: usize,
+    /// The recorded wall time of every phase, those of this invocation and those reused
+    /// (phases that ran in parallel count each; records of older versions count 0).
+    #[serde(default)]
+    pub phase_seconds: f64,
 }
 
 fn model_dir(out: &Path, learner: LearnerKind, set: u8, k: usize) -> PathBuf {
@@ -367,6 +381,7 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
         dir: out.to_path_buf(),
         done: 0,
         redone: 0,
+        seconds: 0.0,
     };
     let mut evals: Vec<Evaluated> = Vec::new();
     let market = market_maker();
@@ -464,7 +479,8 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
         };
     overall.set_message("training".to_string());
     let train_bar = mp.add(progress_bar(jobs.len() as u64, "train"));
-    let trained: Vec<Result<(String, Option<f64>)>> = jobs
+    // (name, recorded seconds, computed now rather than reused)
+    let trained: Vec<Result<(String, f64, bool)>> = jobs
         .par_iter()
         .map(|&(set, learner, k)| {
             let name = format!("train-{}-set{set}-seed{k}", learner.name());
@@ -474,33 +490,36 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
             let done = std::fs::read(&marker)
                 .ok()
                 .and_then(|b| serde_json::from_slice::<PhaseRecord<f64>>(&b).ok())
-                .is_some_and(|r| r.key == key)
-                && dir.join("train_log.csv").exists();
-            if done {
+                .filter(|r| r.key == key && dir.join("train_log.csv").exists());
+            if let Some(r) = done {
                 train_bar.inc(1);
-                return Ok((name, None));
+                return Ok((name, r.result, false));
             }
             let t = Instant::now();
             train::train(&tp, &dir, false)?;
             let secs = t.elapsed().as_secs_f64();
             write_atomic(
                 &marker,
-                &serde_json::to_vec_pretty(&PhaseRecord { key, result: secs })?,
+                &serde_json::to_vec_pretty(&PhaseRecord {
+                    key,
+                    result: secs,
+                    seconds: secs,
+                })?,
             )?;
             train_bar.inc(1);
             train_bar.set_message(format!("{name} in {secs:.0} s"));
-            Ok((name, Some(secs)))
+            Ok((name, secs, true))
         })
         .collect();
     let mut train_seconds = BTreeMap::new();
     for r in trained {
-        let (name, secs) = r?;
-        match secs {
-            Some(s) => {
-                train_seconds.insert(name, s);
-                phases.redone += 1;
-            }
-            None => phases.done += 1,
+        let (name, secs, fresh) = r?;
+        phases.seconds += secs;
+        if fresh {
+            train_seconds.insert(name, secs);
+            phases.redone += 1;
+        } else {
+            phases.done += 1;
         }
         overall.inc(1);
     }
@@ -627,6 +646,7 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
         train_seconds,
         seconds: t0.elapsed().as_secs_f64(),
         phases_skipped: phases.done,
+        phase_seconds: phases.seconds,
     };
     write_report(out, &rep)?;
     Ok(rep)
@@ -701,8 +721,8 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
     writeln!(r, "- training seed k of a learner: `derive_seed({}, 1000 + k)`; static search on seeds tagged `SEARCH_SEED_TAG` (never evaluation seeds)", p.seed)?;
     writeln!(
         r,
-        "- wall time of this run: {:.0} s ({} phases reused from an earlier run)",
-        rep.seconds, rep.phases_skipped
+        "- wall time of this invocation: {:.0} s ({} phases reused from an earlier run); the phases' recorded times sum to {:.0} s (the trainings ran two at a time)",
+        rep.seconds, rep.phases_skipped, rep.phase_seconds
     )?;
     writeln!(r, "- settings: the paper's (Table VI, VIII) and docs/model.md's choices; `robocluster config --default --set N` prints them\n")?;
     writeln!(r, "Learned methods are shown as the mean over training seeds, with the standard deviation across seeds after `±`; each seed's own evaluation is in `summary.json` and `missions/`.\n")?;

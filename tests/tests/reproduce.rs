@@ -114,4 +114,13 @@ fn quick_reproduction_on_tiny_sizes() {
             .collect()
     };
     assert_eq!(rates(&rep), rates(&again));
+    // The reused phases bring their recorded times: the report of the re-run shows the
+    // first run's phase time, not only its own few milliseconds.
+    assert!(rep.phase_seconds > 0.0);
+    assert_eq!(again.phase_seconds, rep.phase_seconds);
+    let report = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
+    assert!(report.contains(&format!(
+        "the phases' recorded times sum to {:.0} s",
+        rep.phase_seconds
+    )));
 }
