@@ -771,11 +771,8 @@ impl Mission {
         let dead = self.fault.auctioneer;
         self.fault.fail_at = None;
         self.metrics.auctioneer_failed_at = Some(self.iteration);
-        let (scpu, smem) = self.server_milli;
-        let follow = self.settings.workers_follow_path;
         let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
         for mut t in core::mem::take(&mut self.active) {
-            let (c, m) = t.needs;
             let mut lost = t.server == dead;
             if !lost {
                 if let Some(pos) = t.workers.iter().position(|&w| w == dead) {
@@ -790,24 +787,8 @@ impl Mission {
                 continue;
             }
             self.metrics.tasks_lost += 1;
-            if let Some(u) = self.usvs.get_mut(t.server as usize) {
-                u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
-                u.mem_milli = u.mem_milli.saturating_sub(smem);
-                u.jobs = u.jobs.saturating_sub(1);
-                if t.kind.moves() {
-                    u.path_speed = None;
-                }
-            }
-            for &w in &t.workers {
-                if let Some(u) = self.usvs.get_mut(w as usize) {
-                    u.cpu_milli = u.cpu_milli.saturating_sub(c);
-                    u.mem_milli = u.mem_milli.saturating_sub(m);
-                    u.jobs = u.jobs.saturating_sub(1);
-                    if t.kind.moves() && follow {
-                        u.path_speed = None;
-                    }
-                }
-            }
+            // A lost task was auctioned (fault injection runs distributed missions only).
+            self.release(&t, false);
         }
         self.active = still;
         if let Some(u) = self.usvs.get_mut(dead as usize) {
@@ -823,6 +804,39 @@ impl Mission {
             .find(|&i| i != new_auctioneer && !self.has_failed(i))
             .unwrap_or(new_auctioneer);
         self.fault.failover_pending = true;
+    }
+
+    /// Gives back what task `t` holds: its server's share (the whole task's load on the server
+    /// when it ran `local`ly, else the server's coordination share and one job) and each
+    /// worker's job; a moving task ends its server's path, and its workers' when they follow
+    /// it. Used when a task completes and when it is lost with a failed USV.
+    fn release(&mut self, t: &ActiveTask, local: bool) {
+        let (c, m) = t.needs;
+        let (scpu, smem) = self.server_milli;
+        let follow = self.settings.workers_follow_path;
+        if let Some(u) = self.usvs.get_mut(t.server as usize) {
+            if local {
+                u.cpu_milli = u.cpu_milli.saturating_sub(t.local_workers * c);
+                u.mem_milli = u.mem_milli.saturating_sub(t.local_workers * m);
+            } else {
+                u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
+                u.mem_milli = u.mem_milli.saturating_sub(smem);
+                u.jobs = u.jobs.saturating_sub(1);
+            }
+            if t.kind.moves() {
+                u.path_speed = None;
+            }
+        }
+        for &w in &t.workers {
+            if let Some(u) = self.usvs.get_mut(w as usize) {
+                u.cpu_milli = u.cpu_milli.saturating_sub(c);
+                u.mem_milli = u.mem_milli.saturating_sub(m);
+                u.jobs = u.jobs.saturating_sub(1);
+                if t.kind.moves() && follow {
+                    u.path_speed = None;
+                }
+            }
+        }
     }
 
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
@@ -852,7 +866,6 @@ impl Mission {
         self.metrics.mem_load_sum += mem_sum / n;
 
         // 1. Tasks: advance; the completed ones release their jobs.
-        let (scpu, smem) = self.server_milli;
         let local = self.mode == Mode::Local;
         let mut completed: Vec<(TaskType, usize, StartSnapshot), MAX_ACTIVE> = Vec::new();
         let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
@@ -862,30 +875,7 @@ impl Mission {
                 let _ = still.push(t);
                 continue;
             }
-            let (c, m) = t.needs;
-            if let Some(u) = self.usvs.get_mut(t.server as usize) {
-                if local {
-                    u.cpu_milli = u.cpu_milli.saturating_sub(t.local_workers * c);
-                    u.mem_milli = u.mem_milli.saturating_sub(t.local_workers * m);
-                } else {
-                    u.cpu_milli = u.cpu_milli.saturating_sub(scpu);
-                    u.mem_milli = u.mem_milli.saturating_sub(smem);
-                    u.jobs = u.jobs.saturating_sub(1);
-                }
-                if t.kind.moves() {
-                    u.path_speed = None;
-                }
-            }
-            for &w in &t.workers {
-                if let Some(u) = self.usvs.get_mut(w as usize) {
-                    u.cpu_milli = u.cpu_milli.saturating_sub(c);
-                    u.mem_milli = u.mem_milli.saturating_sub(m);
-                    u.jobs = u.jobs.saturating_sub(1);
-                    if t.kind.moves() && self.settings.workers_follow_path {
-                        u.path_speed = None;
-                    }
-                }
-            }
+            self.release(&t, local);
             let _ = completed.push((t.kind, t.worker_count(), t.start));
         }
         self.active = still;
