@@ -461,18 +461,18 @@ mod tests {
     use crate::kernel::{blocks_for, lanes_mut, LayerTensors};
     use crate::quant::multiply_by_quantized_multiplier;
 
-    struct Lcg(u64);
+    /// The project's generator with the draws these tests need.
+    struct Draws(robocluster_shared::rng::Rng);
 
-    impl Lcg {
+    impl Draws {
+        fn new(seed: u64) -> Self {
+            Draws(robocluster_shared::rng::Rng::new(seed))
+        }
         fn next(&mut self) -> u32 {
-            self.0 = self
-                .0
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            (self.0 >> 32) as u32
+            (self.0.next_u64() >> 32) as u32
         }
         fn below(&mut self, n: usize) -> usize {
-            self.next() as usize % n
+            self.0.below(n as u64) as usize
         }
         fn i8(&mut self) -> i8 {
             (self.next() >> 24) as u8 as i8
@@ -506,7 +506,7 @@ mod tests {
     }
 
     /// A random layer in both layouts, checked against each other on random inputs.
-    fn check_layer(g: &mut Lcg, rows: usize, cols: usize) {
+    fn check_layer(g: &mut Draws, rows: usize, cols: usize) {
         // Extremes included: every weight value, -128 among them.
         let w: Vec<u8> = (0..rows * cols)
             .map(|_| match g.below(8) {
@@ -580,7 +580,7 @@ mod tests {
 
     #[test]
     fn tiled_layers_equal_the_portable_kernel_bit_for_bit() {
-        let mut g = Lcg(2026);
+        let mut g = Draws::new(2026);
         for (rows, cols) in [
             (1, 1),
             (1, 3),
@@ -607,7 +607,7 @@ mod tests {
 
     #[test]
     fn vector_requantization_is_the_scalar_one() {
-        let mut g = Lcg(31);
+        let mut g = Draws::new(31);
         for _ in 0..20_000 {
             let mut p = BlockParams::ZERO;
             let mut sums = [0i32; OUT_BLOCK];
