@@ -356,9 +356,9 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     train(plan, dir, show_progress)
 }
 
-/// Train the learner of `plan`, writing everything into `dir` (a fresh run: checkpoints of an
-/// earlier run in `dir` are removed). Returns the log rows.
-pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
+/// The checks a plan passes before a run starts: valid settings, at least one mission, a
+/// checkpoint period of at least one mission.
+fn check_plan(plan: &TrainPlan) -> Result<()> {
     plan.settings
         .validate()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -367,6 +367,13 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
         plan.checkpoint_every >= 1,
         "--checkpoint-every must be at least 1"
     );
+    Ok(())
+}
+
+/// Train the learner of `plan`, writing everything into `dir` (a fresh run: checkpoints of an
+/// earlier run in `dir` are removed). Returns the log rows.
+pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
+    check_plan(plan)?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
     let learner = AnyLearner::new(plan, &env)?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -393,14 +400,7 @@ pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>
     })?;
     let plan: TrainPlan = serde_json::from_slice(&bytes)
         .with_context(|| format!("{} is not a training plan", plan_path.display()))?;
-    plan.settings
-        .validate()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
-    anyhow::ensure!(
-        plan.missions >= 1 && plan.checkpoint_every >= 1,
-        "{}: missions and checkpoint_every must be at least 1",
-        plan_path.display()
-    );
+    check_plan(&plan).with_context(|| format!("{}", plan_path.display()))?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
     let (learner, rows) = match latest_checkpoint(&plan, dir) {
         Some(found) => found,
