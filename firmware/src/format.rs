@@ -1,11 +1,11 @@
 //! The weight file: an int8 BDQ network as bytes, written by the host trainer and read by the
 //! firmware.
 //!
-//! # Layout (version 1)
+//! # Layout (version 2)
 //!
 //! ```text
 //! file    = header payload crc
-//! header  = magic:[u8; 4] = "RCQ8" | version: u16 LE = 1 | payload_len: u32 LE     (10 bytes)
+//! header  = magic:[u8; 4] = "RCQ8" | version: u16 LE = 2 | payload_len: u32 LE     (10 bytes)
 //! payload = postcard(Payload)                                          (payload_len bytes)
 //! crc     = u32 LE: CRC-32/ISO-HDLC of header and payload (every byte before it)  (4 bytes)
 //! ```
@@ -18,6 +18,7 @@
 //!
 //! ```text
 //! Payload  = topology:Topology input:QuantParams trunk:seq<Layer> value:Head branches:seq<Head>
+//!            head_activations:u8                          (8 or 16; absent in version 1)
 //! Topology = inputs:varint trunk:seq<varint> value_hidden:varint branch_hidden:varint
 //!            sub_actions:seq<varint>
 //! Head     = hidden:Layer out:Layer
@@ -38,6 +39,20 @@
 //! value head and of every branch requantize into `i32` on one shared scale `q_scale`: their
 //! `output` must all be `{ scale: q_scale, zero_point: 0 }` (bit-identical scales), so that
 //! eq. 13, `Q_d = V + A_d - mean A_d`, is integer arithmetic.
+//!
+//! `head_activations` is the width of the heads' hidden activations
+//! ([`ActivationWidth`]): 8, the `i8` scheme of the trunk; or 16, TensorFlow Lite Micro's
+//! 16x8 scheme on the heads only: each head's hidden layer writes `i16` in `[0, 32767]`
+//! (its `output` must have zero point 0), and the head's output layer multiplies those
+//! `i16` by its `i8` weights into `i32`. For such a layer the loader checks that
+//! `|bias[c]| + 32767 * sum_j |W[c][j]|` fits an `i32` (`AccumulatorOverflow` if not), so
+//! the accumulation is exact. The trunk and the network input are `i8` in both.
+//!
+//! # Versions
+//!
+//! Version 2 added `head_activations`. The loader reads versions 1 and 2 (a version 1 file
+//! is a version 2 file with `i8` heads, byte for byte the same tensors) and rejects every
+//! other as `UnsupportedVersion`; [`encode`] writes version 2.
 //!
 //! # Writing and checking
 //!
@@ -62,13 +77,18 @@ use crate::model::{
     MAX_BRANCHES, MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_SUB_ACTIONS,
     MAX_TRUNK_LAYERS, MAX_WEIGHTS, MAX_WIDTH,
 };
-use crate::quant::{is_valid_scale, QuantParams, MAX_SHIFT, MIN_MULTIPLIER, MIN_SHIFT};
+use crate::quant::{
+    is_valid_scale, ActivationWidth, QuantParams, MAX_SHIFT, MIN_MULTIPLIER, MIN_SHIFT,
+};
 
 /// The four bytes a weight file starts with.
 pub const MAGIC: [u8; 4] = *b"RCQ8";
 
-/// The format version this firmware reads and writes.
-pub const VERSION: u16 = 1;
+/// The format version this firmware writes (and the newest it reads).
+pub const VERSION: u16 = 2;
+
+/// The oldest format version this firmware reads.
+pub const MIN_VERSION: u16 = 1;
 
 /// Bytes of the header: magic, version, payload length.
 pub const HEADER_LEN: usize = 10;
@@ -93,7 +113,8 @@ pub enum FormatError {
     Truncated,
     /// The file does not start with [`MAGIC`].
     BadMagic,
-    /// The file's version is not [`VERSION`] (a newer writer, or garbage).
+    /// The file's version is not in [`MIN_VERSION`]`..=`[`VERSION`] (a newer writer, or
+    /// garbage).
     UnsupportedVersion(u16),
     /// The CRC-32 does not match the header and payload.
     CrcMismatch,
@@ -115,6 +136,11 @@ pub enum FormatError {
     InvalidMultiplier,
     /// Folding the input zero point into a bias overflows `i32`.
     BiasOverflow,
+    /// The width of the heads' activations is neither 8 nor 16 bits.
+    UnsupportedActivation(u8),
+    /// A layer reading `i16` activations could overflow its `i32` accumulator:
+    /// `|bias| + 32767 * sum |W|` of a row exceeds `i32::MAX`.
+    AccumulatorOverflow,
     /// The output buffer of [`encode`] is too small.
     BufferTooSmall,
     /// The encoder failed for another reason (a sequence longer than the format allows).
@@ -136,6 +162,12 @@ impl fmt::Display for FormatError {
             FormatError::InvalidScale => f.write_str("invalid quantization scale"),
             FormatError::InvalidMultiplier => f.write_str("invalid requantization multiplier"),
             FormatError::BiasOverflow => f.write_str("bias overflows when folding zero point"),
+            FormatError::UnsupportedActivation(b) => {
+                write!(f, "unsupported {b}-bit head activations (8 or 16)")
+            }
+            FormatError::AccumulatorOverflow => {
+                f.write_str("an int16-input layer could overflow its int32 accumulator")
+            }
             FormatError::BufferTooSmall => f.write_str("output buffer too small"),
             FormatError::Encode => f.write_str("network could not be encoded"),
         }
@@ -369,6 +401,14 @@ pub struct NetworkRef<'a> {
     pub value: HeadRef<'a>,
     /// One advantage stream per action dimension.
     pub branches: &'a [HeadRef<'a>],
+    /// Width of the heads' hidden activations (written as its number of bits).
+    #[serde(serialize_with = "width_bits")]
+    pub head_activations: ActivationWidth,
+}
+
+/// Writes an [`ActivationWidth`] as its one byte, the number of bits.
+fn width_bits<S: Serializer>(w: &ActivationWidth, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_u8(w.bits())
 }
 
 /// The topology as written in the file (see the module docs).
@@ -389,7 +429,8 @@ pub struct TopologyRef<'a> {
 /// A dueling head: a hidden layer with ReLU, then the linear output layer.
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct HeadRef<'a> {
-    /// `hidden x trunk_out`, ReLU, int8 output.
+    /// `hidden x trunk_out`, ReLU, `i8` or `i16` output (the network's
+    /// `head_activations`).
     pub hidden: LayerRef<'a>,
     /// `n x hidden` (n = 1 for the value), int32 output on the Q scale.
     pub out: LayerRef<'a>,
@@ -408,8 +449,9 @@ pub struct LayerRef<'a> {
     pub multiplier: &'a [i32],
     /// `rows` shifts.
     pub shift: &'a [i8],
-    /// Scale and zero point of this layer's output: int8 for a hidden layer;
-    /// `{ q_scale, 0 }` for a head's output layer.
+    /// Scale and zero point of this layer's output: `i8` for a trunk layer; `i8`, or `i16`
+    /// with zero point 0, for a head's hidden layer; `{ q_scale, 0 }` for a head's output
+    /// layer.
     pub output: QuantParams,
 }
 
@@ -483,14 +525,14 @@ pub fn encode(net: &NetworkRef<'_>, out: &mut [u8]) -> Result<usize, FormatError
 // Decoder side: the container, then borrowed wire structs, then validation
 // ---------------------------------------------------------------------------------------------
 
-/// Checks header, length and CRC and returns the payload.
-pub(crate) fn open(bytes: &[u8]) -> Result<&[u8], FormatError> {
+/// Checks header, length and CRC and returns the version and the payload.
+pub(crate) fn open(bytes: &[u8]) -> Result<(u16, &[u8]), FormatError> {
     let (header, rest) =
         postcard::take_from_bytes::<Header>(bytes).map_err(|_| FormatError::Truncated)?;
     if header.magic != MAGIC {
         return Err(FormatError::BadMagic);
     }
-    if header.version != VERSION {
+    if !(MIN_VERSION..=VERSION).contains(&header.version) {
         return Err(FormatError::UnsupportedVersion(header.version));
     }
     let len = usize::try_from(header.payload_len).map_err(|_| FormatError::Truncated)?;
@@ -509,7 +551,7 @@ pub(crate) fn open(bytes: &[u8]) -> Result<&[u8], FormatError> {
     if crc32(covered) != u32::from_le_bytes(stored) {
         return Err(FormatError::CrcMismatch);
     }
-    Ok(payload)
+    Ok((header.version, payload))
 }
 
 /// A sequence decoded into at most `N` items, with the true element count kept, so that a
@@ -583,6 +625,9 @@ pub(crate) struct PayloadWire<'a> {
     value: HeadWire<'a>,
     #[serde(borrow)]
     branches: Capped<HeadWire<'a>, MAX_BRANCHES>,
+    /// Not part of the version 1 structure: read after it in version 2 ([`decode`]).
+    #[serde(skip)]
+    pub head_activations: ActivationWidth,
 }
 
 impl<'a> PayloadWire<'a> {
@@ -598,9 +643,15 @@ impl<'a> PayloadWire<'a> {
 
 /// Decodes the payload of a file whose container is valid.
 pub(crate) fn decode(bytes: &[u8]) -> Result<PayloadWire<'_>, FormatError> {
-    let payload = open(bytes)?;
-    let (wire, rest) =
+    let (version, payload) = open(bytes)?;
+    let (mut wire, mut rest) =
         postcard::take_from_bytes::<PayloadWire<'_>>(payload).map_err(|_| FormatError::Decode)?;
+    if version >= 2 {
+        let (bits, r) = postcard::take_from_bytes::<u8>(rest).map_err(|_| FormatError::Decode)?;
+        wire.head_activations =
+            ActivationWidth::from_bits(bits).ok_or(FormatError::UnsupportedActivation(bits))?;
+        rest = r;
+    }
     if !rest.is_empty() {
         return Err(FormatError::TrailingBytes);
     }
@@ -654,6 +705,7 @@ pub(crate) struct Plan {
     pub topology: Topology,
     pub input: QuantParams,
     pub q_scale: f32,
+    pub head_activations: ActivationWidth,
     pub layers: [LayerPlan; MAX_LAYERS],
 }
 
@@ -682,11 +734,31 @@ pub(crate) fn fold_bias(bias: i32, in_zero_point: i8, row: &[u8]) -> Option<i32>
     i32::try_from(i64::from(bias) - i64::from(in_zero_point) * sum).ok()
 }
 
+/// `|bias| + 32767 * sum |W|` of every row fits an `i32`: the row's sum of `i16 x i8`
+/// products, plus its bias, cannot overflow.
+fn i16_accumulator_fits(bias: i32, row: &[u8]) -> bool {
+    let sum: i64 = row
+        .iter()
+        .map(|&w| i64::from(i8::from_le_bytes([w])).abs())
+        .sum();
+    i64::from(bias).abs() + i64::from(i16::MAX) * sum <= i64::from(i32::MAX)
+}
+
+/// Where a layer sits in a head, and the width of its input and output activations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Widths {
+    /// The layer reads `i16` activations.
+    input_i16: bool,
+    /// The layer writes `i16` activations.
+    output_i16: bool,
+}
+
 fn check_layer(
     shape: LayerShape,
     l: &LayerWire<'_>,
     in_zero_point: i8,
     q_scale: f32,
+    widths: Widths,
 ) -> Result<(), FormatError> {
     let n = shape
         .rows
@@ -702,6 +774,7 @@ fn check_layer(
     }
     let scale_ok = is_valid_scale(l.output.scale);
     let ok = match shape.kind {
+        LayerKind::Hidden if widths.output_i16 => scale_ok && l.output.zero_point == 0,
         LayerKind::Hidden => scale_ok,
         LayerKind::Output => {
             scale_ok && l.output.zero_point == 0 && l.output.scale.to_bits() == q_scale.to_bits()
@@ -719,6 +792,9 @@ fn check_layer(
     }
     for ((b, _, _), row) in wire_channels(l).zip(l.weights.chunks_exact(shape.cols.max(1))) {
         fold_bias(b, in_zero_point, row).ok_or(FormatError::BiasOverflow)?;
+        if widths.input_i16 && !i16_accumulator_fits(b, row) {
+            return Err(FormatError::AccumulatorOverflow);
+        }
     }
     Ok(())
 }
@@ -751,10 +827,12 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
         return Err(FormatError::InvalidScale);
     }
     let q_scale = w.value.out.output.scale;
+    let heads_i16 = w.head_activations == ActivationWidth::I16;
     let mut plan = Plan {
         topology,
         input: w.input,
         q_scale,
+        head_activations: w.head_activations,
         layers: [LayerPlan::EMPTY; MAX_LAYERS],
     };
     let trunk_layers = topology.trunk().len();
@@ -770,12 +848,13 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
         .enumerate()
     {
         // A head's hidden layer reads the trunk's output; every other layer the one before.
-        let in_zp = if i >= trunk_layers && (i - trunk_layers) % 2 == 0 {
-            features_zp
-        } else {
-            prev_zp
+        let head_hidden = i >= trunk_layers && (i - trunk_layers) % 2 == 0;
+        let in_zp = if head_hidden { features_zp } else { prev_zp };
+        let widths = Widths {
+            input_i16: heads_i16 && i >= trunk_layers && !head_hidden,
+            output_i16: heads_i16 && head_hidden,
         };
-        check_layer(shape, l, in_zp, q_scale)?;
+        check_layer(shape, l, in_zp, q_scale, widths)?;
         let out_zp = match shape.kind {
             LayerKind::Hidden => l.output.zero_point,
             LayerKind::Output => 0,

@@ -1,6 +1,7 @@
-//! The int8 fully connected kernels: a dot product written for the auto-vectorizer, and the
-//! two layer kinds of the network (int8 output with ReLU folded into the clamp, and int32
-//! output on the shared Q scale).
+//! The fully connected kernels: dot products written for the auto-vectorizer, and the layer
+//! kinds of the network: a ReLU layer with `i8` or `i16` output (the ReLU folded into the
+//! clamp), and an output layer into `i32` on the shared Q scale, reading `i8` or `i16`
+//! activations (the 16x8 heads: `i16` activations, `i8` weights).
 //!
 //! # Layout
 //!
@@ -22,6 +23,13 @@
 //! change a bit: the result is the exact sum on every target (wrapping on overflow, which
 //! needs rows of more than 131 072 inputs and cannot happen within the capacities).
 //!
+//! The `i16 x i8` dot product of the 16x8 heads keeps the same 16 `i32` lanes (an `i16` times
+//! an `i8` always fits an `i32`): `SMLAL`/`SMLAL2` on NEON after widening the weights,
+//! `PMADDWD` on x86-64. A row of `n` such products is within `n * 32767 * 127`, so it cannot
+//! overflow for rows up to 516 inputs; the loader also checks that every bias plus its
+//! row's extreme sum fits an `i32` (`FormatError::AccumulatorOverflow`), so the `i32` result
+//! is the exact integer.
+//!
 //! Shapes are checked once per layer and reported as [`ShapeError`]; nothing here panics.
 
 use crate::quant::multiply_by_quantized_multiplier;
@@ -37,6 +45,48 @@ pub struct Block(pub [i8; LANES]);
 impl Block {
     /// All lanes zero.
     pub const ZERO: Block = Block([0; LANES]);
+}
+
+/// 16 `i16` activations aligned to 32 bytes: the unit of the 16x8 heads' hidden buffers
+/// (two NEON registers, one AVX2 register).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(C, align(32))]
+pub struct Block16(pub [i16; LANES]);
+
+impl Block16 {
+    /// All lanes zero.
+    pub const ZERO: Block16 = Block16([0; LANES]);
+}
+
+/// A block of activations a ReLU layer writes: [`Block`] (`i8`) or [`Block16`] (`i16`).
+pub trait ActivationBlock: Copy {
+    /// The largest code: 127 or 32 767.
+    const MAX: i32;
+    /// Stores lane `l` (`< 16`; others are ignored) from a value already clamped to
+    /// `[i8::MIN, MAX]` or `[0, MAX]`, which always fits the lane type.
+    fn set(&mut self, l: usize, v: i32);
+}
+
+impl ActivationBlock for Block {
+    const MAX: i32 = i8::MAX as i32;
+    #[inline]
+    fn set(&mut self, l: usize, v: i32) {
+        if let Some(x) = self.0.get_mut(l) {
+            // The callers clamp into [-128, 127].
+            *x = v as i8;
+        }
+    }
+}
+
+impl ActivationBlock for Block16 {
+    const MAX: i32 = i16::MAX as i32;
+    #[inline]
+    fn set(&mut self, l: usize, v: i32) {
+        if let Some(x) = self.0.get_mut(l) {
+            // The callers clamp into [-128, 32767].
+            *x = v as i16;
+        }
+    }
 }
 
 /// Blocks needed for `n` values: `ceil(n / 16)`.
@@ -61,6 +111,19 @@ pub fn dot_blocks(a: &[Block], b: &[Block]) -> i32 {
     for (x, y) in a.iter().zip(b) {
         for ((l, &p), &q) in acc.iter_mut().zip(&x.0).zip(&y.0) {
             *l = l.wrapping_add(i32::from(i16::from(p) * i16::from(q)));
+        }
+    }
+    acc.iter().fold(0i32, |s, &l| s.wrapping_add(l))
+}
+
+/// `sum_j x[j] * w[j]` of `i16` activations and `i8` weights over the common number of
+/// blocks, exact (wrapping) in `i32`.
+#[inline]
+pub fn dot_blocks_i16(x: &[Block16], w: &[Block]) -> i32 {
+    let mut acc = [0i32; LANES];
+    for (a, b) in x.iter().zip(w) {
+        for ((l, &p), &q) in acc.iter_mut().zip(&a.0).zip(&b.0) {
+            *l = l.wrapping_add(i32::from(p) * i32::from(q));
         }
     }
     acc.iter().fold(0i32, |s, &l| s.wrapping_add(l))
@@ -106,15 +169,15 @@ pub struct LayerTensors<'a> {
 }
 
 impl<'a> LayerTensors<'a> {
-    /// Checks the shapes against `input` (blocks) and the output's length.
-    fn check(&self, input: &[Block], out_len: usize, expected: usize) -> Result<(), ShapeError> {
+    /// Checks the shapes against the input's blocks and the output's length.
+    fn check(&self, input: usize, out_len: usize, expected: usize) -> Result<(), ShapeError> {
         let rows = self.bias.len();
         let n = rows.checked_mul(self.row_blocks).ok_or(ShapeError)?;
         if self.row_blocks == 0
             || self.weights.len() != n
             || self.multiplier.len() != rows
             || self.shift.len() != rows
-            || input.len() != self.row_blocks
+            || input != self.row_blocks
             || out_len != expected
         {
             return Err(ShapeError);
@@ -136,26 +199,52 @@ impl<'a> LayerTensors<'a> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ShapeError;
 
-/// A hidden layer: `out[c] = clamp(z_out + requant(bias[c] + W[c] . x), z_out, 127)`.
+/// A hidden layer: `out[c] = clamp(z_out + requant(bias[c] + W[c] . x), z_out, MAX)`, with
+/// `MAX` 127 for `i8` output ([`Block`]) and 32 767 for `i16` ([`Block16`], zero point 0).
 ///
 /// The lower bound `z_out` is the quantized real 0, so the clamp *is* the ReLU. `input` must
 /// hold `row_blocks` blocks and `out` `ceil(rows / 16)` blocks; the padding lanes of `out` are
 /// left as they were.
+pub fn fully_connected_relu<B: ActivationBlock>(
+    layer: &LayerTensors<'_>,
+    input: &[Block],
+    out_zero_point: i8,
+    out: &mut [B],
+) -> Result<(), ShapeError> {
+    layer.check(input.len(), out.len(), blocks_for(layer.bias.len()))?;
+    let zp = i32::from(out_zero_point);
+    let rows = layer.channels().map(|(row, b, m, s)| {
+        let acc = b.wrapping_add(dot_blocks(row, input));
+        multiply_by_quantized_multiplier(acc, m, s)
+    });
+    store_relu(rows, zp, out);
+    Ok(())
+}
+
+/// Writes requantized values as ReLU activations: `zp + clamp(q, 0, MAX - zp)`, the same as
+/// `clamp(q.saturating_add(zp), zp, MAX)` without the overflow, in `[zp, MAX]`.
+pub(crate) fn store_relu<B: ActivationBlock>(
+    q: impl IntoIterator<Item = i32>,
+    zp: i32,
+    out: &mut [B],
+) {
+    let mut q = q.into_iter();
+    for b in out.iter_mut() {
+        for l in 0..LANES {
+            let Some(v) = q.next() else { return };
+            b.set(l, zp + v.clamp(0, B::MAX - zp));
+        }
+    }
+}
+
+/// [`fully_connected_relu`] into `i8` blocks.
 pub fn fully_connected_relu_i8(
     layer: &LayerTensors<'_>,
     input: &[Block],
     out_zero_point: i8,
     out: &mut [Block],
 ) -> Result<(), ShapeError> {
-    layer.check(input, out.len(), blocks_for(layer.bias.len()))?;
-    let zp = i32::from(out_zero_point);
-    for ((row, b, m, s), o) in layer.channels().zip(lanes_mut(out)) {
-        let acc = b.wrapping_add(dot_blocks(row, input));
-        let q = multiply_by_quantized_multiplier(acc, m, s).saturating_add(zp);
-        // zp >= -128 and the clamp keeps the value in [zp, 127]: it fits an i8.
-        *o = q.clamp(zp, 127) as i8;
-    }
-    Ok(())
+    fully_connected_relu(layer, input, out_zero_point, out)
 }
 
 /// An output layer: `out[c] = requant(bias[c] + W[c] . x)` as `i32` on the shared Q scale
@@ -165,9 +254,24 @@ pub fn fully_connected_i32(
     input: &[Block],
     out: &mut [i32],
 ) -> Result<(), ShapeError> {
-    layer.check(input, out.len(), layer.bias.len())?;
+    layer.check(input.len(), out.len(), layer.bias.len())?;
     for ((row, b, m, s), o) in layer.channels().zip(out.iter_mut()) {
         let acc = b.wrapping_add(dot_blocks(row, input));
+        *o = multiply_by_quantized_multiplier(acc, m, s);
+    }
+    Ok(())
+}
+
+/// An output layer of a 16x8 head: [`fully_connected_i32`] on `i16` activations
+/// (`i16 x i8` products into `i32`; the input's zero point is 0, so the bias is the file's).
+pub fn fully_connected_i32_from_i16(
+    layer: &LayerTensors<'_>,
+    input: &[Block16],
+    out: &mut [i32],
+) -> Result<(), ShapeError> {
+    layer.check(input.len(), out.len(), layer.bias.len())?;
+    for ((row, b, m, s), o) in layer.channels().zip(out.iter_mut()) {
+        let acc = b.wrapping_add(dot_blocks_i16(input, row));
         *o = multiply_by_quantized_multiplier(acc, m, s);
     }
     Ok(())
@@ -272,6 +376,38 @@ mod tests {
         let mut o8 = [Block([7; LANES])];
         fully_connected_relu_i8(&layer, &x, -5, &mut o8).unwrap();
         assert_eq!(o8[0].0[..3], [16, -5, 7]);
+        // The same layer into i16 (zero point 0): 21 and -11 -> 0; a large sum saturates
+        // at 32767, not at 127.
+        let mut o16 = [Block16([7; LANES])];
+        fully_connected_relu(&layer, &x, 0, &mut o16).unwrap();
+        assert_eq!(o16[0].0[..3], [21, 0, 7]);
+        let big = LayerTensors {
+            bias: &[40_000, 100_000],
+            ..layer
+        };
+        fully_connected_relu(&big, &x, 0, &mut o16).unwrap();
+        // (40 000 + 32) / 2 = 20 016; (100 000 - 32) / 4 = 24 992.
+        assert_eq!(o16[0].0[..2], [20_016, 24_992]);
+        let huge = LayerTensors {
+            bias: &[70_000, 0],
+            ..layer
+        };
+        fully_connected_relu(&huge, &x, 0, &mut o16).unwrap();
+        assert_eq!(o16[0].0[0], 32_767);
+        // i16 activations into i32: x = (1000, -2, 300) meets rows (1, 2, 3) and (-1, -2, -3):
+        // 10 + 1000 - 4 + 900 = 1906 -> 953; -10 - 1896 = -1906 -> -476.5 -> -477.
+        let mut x16 = [Block16([-9; LANES])];
+        x16[0].0[..3].copy_from_slice(&[1000, -2, 300]);
+        fully_connected_i32_from_i16(&layer, &x16, &mut o32).unwrap();
+        assert_eq!(o32, [953, -477]);
+        assert_eq!(
+            dot_blocks_i16(&[Block16([i16::MAX; LANES])], &[Block([-127; LANES])]),
+            16 * 32767 * -127
+        );
+        assert_eq!(
+            fully_connected_i32_from_i16(&layer, &[], &mut o32),
+            Err(ShapeError)
+        );
         // Shapes are checked.
         assert_eq!(fully_connected_i32(&layer, &[], &mut o32), Err(ShapeError));
         assert_eq!(

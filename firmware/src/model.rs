@@ -51,8 +51,10 @@ use core::fmt;
 use robocluster_shared::action::{Action, ActionOutOfRange, DIMS};
 
 use crate::format::{self, FormatError, LayerPlan, Topology};
-use crate::kernel::{self, blocks_for, lanes_mut, Block, LayerTensors, LANES};
-use crate::quant::QuantParams;
+use crate::kernel::{
+    self, blocks_for, lanes_mut, ActivationBlock, Block, Block16, LayerTensors, LANES,
+};
+use crate::quant::{ActivationWidth, QuantParams};
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 use crate::simd::{self, BlockParams, Tile, MAX_OUT_BLOCKS, MAX_TILES};
 
@@ -144,14 +146,16 @@ impl From<kernel::ShapeError> for ForwardError {
     }
 }
 
-/// The activation buffers of a forward pass ([`SCRATCH_BYTES`] = 1 152 bytes): two trunk
-/// buffers used in turn and one for a head's hidden layer, as 16-byte [`Block`]s. Reuse one
-/// across calls; it holds no state between them.
+/// The activation buffers of a forward pass ([`SCRATCH_BYTES`] = 1 408 bytes): two trunk
+/// buffers used in turn, as 16-byte [`Block`]s, and one for a head's hidden layer in each
+/// activation width (`i8` [`Block`]s, `i16` [`Block16`]s). Reuse one across calls; it holds
+/// no state between them.
 #[derive(Clone)]
 pub struct Scratch {
     a: [Block; MAX_WIDTH / LANES],
     b: [Block; MAX_WIDTH / LANES],
     hidden: [Block; MAX_HIDDEN / LANES],
+    hidden16: [Block16; MAX_HIDDEN / LANES],
 }
 
 impl Scratch {
@@ -161,6 +165,7 @@ impl Scratch {
             a: [Block::ZERO; MAX_WIDTH / LANES],
             b: [Block::ZERO; MAX_WIDTH / LANES],
             hidden: [Block::ZERO; MAX_HIDDEN / LANES],
+            hidden16: [Block16::ZERO; MAX_HIDDEN / LANES],
         }
     }
 }
@@ -335,6 +340,7 @@ pub struct Model {
     topology: Topology,
     input: QuantParams,
     q_scale: f32,
+    head_activations: ActivationWidth,
     loaded: bool,
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     tiled: Tiled,
@@ -353,6 +359,7 @@ impl fmt::Debug for Model {
             .field("topology", &self.topology)
             .field("input", &self.input)
             .field("q_scale", &self.q_scale)
+            .field("head_activations", &self.head_activations)
             .finish_non_exhaustive()
     }
 }
@@ -372,6 +379,7 @@ impl Model {
                 zero_point: 0,
             },
             q_scale: 1.0,
+            head_activations: ActivationWidth::I8,
             loaded: false,
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             tiled: Tiled::new(),
@@ -443,6 +451,7 @@ impl Model {
         self.topology = plan.topology;
         self.input = plan.input;
         self.q_scale = plan.q_scale;
+        self.head_activations = plan.head_activations;
         self.loaded = true;
         Ok(())
     }
@@ -471,6 +480,11 @@ impl Model {
     /// The real value of one unit of the integer Q-values.
     pub fn q_scale(&self) -> f32 {
         self.q_scale
+    }
+
+    /// The width of the heads' hidden activations: `i8`, or `i16` for a 16x8 file.
+    pub fn head_activations(&self) -> ActivationWidth {
+        self.head_activations
     }
 
     /// Quantizes `state` with the file's input scale and zero point, then runs
@@ -586,20 +600,20 @@ impl Model {
         })
     }
 
-    /// A hidden layer (`i`, tensors `t`, plan `p`) with the build's kernel, or the portable
-    /// one if `portable`.
-    fn hidden(
+    /// A hidden layer (`i`, tensors `t`, plan `p`) into `i8` or `i16` blocks with the
+    /// build's kernel, or the portable one if `portable`.
+    fn hidden<B: ActivationBlock>(
         &self,
         i: usize,
         (t, p): (&LayerTensors<'_>, &LayerPlan),
         portable: bool,
         input: &[Block],
-        out: &mut [Block],
+        out: &mut [B],
     ) -> Result<(), ForwardError> {
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         if !portable {
             let s = self.tile_tensors(i)?;
-            return Ok(simd::fully_connected_relu_i8(
+            return Ok(simd::fully_connected_relu(
                 &s,
                 input,
                 p.out_zero_point,
@@ -607,7 +621,7 @@ impl Model {
             )?);
         }
         let _ = (i, portable);
-        Ok(kernel::fully_connected_relu_i8(
+        Ok(kernel::fully_connected_relu(
             t,
             input,
             p.out_zero_point,
@@ -634,9 +648,45 @@ impl Model {
         Ok(kernel::fully_connected_i32(t, input, out)?)
     }
 
+    /// Head `h` (0: the value, `1 + d`: branch `d`) on the trunk's `features`: its hidden
+    /// layer into the scratch buffer of the file's head width, then its output layer into
+    /// `out` (`i32` on the Q scale).
+    fn head(
+        &self,
+        h: usize,
+        features: &[Block],
+        (hidden, hidden16): (&mut [Block], &mut [Block16]),
+        portable: bool,
+        out: &mut [i32],
+    ) -> Result<(), ForwardError> {
+        let i = self.topology.trunk().len() + 2 * h;
+        let (t, p) = self.tensors(i)?;
+        let (t_out, _) = self.tensors(i + 1)?;
+        let n = blocks_for(p.rows);
+        match self.head_activations {
+            ActivationWidth::I8 => {
+                let hb = hidden.get_mut(..n).ok_or(ForwardError::Corrupt)?;
+                self.hidden(i, (&t, p), portable, features, hb)?;
+                self.output(i + 1, &t_out, portable, hb, out)
+            }
+            ActivationWidth::I16 => {
+                let hb = hidden16.get_mut(..n).ok_or(ForwardError::Corrupt)?;
+                self.hidden(i, (&t, p), portable, features, hb)?;
+                // The i16 x i8 output layers are 2 % of the multiply-adds of the reference
+                // network: every build runs them on the portable kernel.
+                Ok(kernel::fully_connected_i32_from_i16(&t_out, hb, out)?)
+            }
+        }
+    }
+
     /// The network on the quantized input in `scratch.a`.
     fn run(&self, scratch: &mut Scratch, portable: bool) -> Result<Decision, ForwardError> {
-        let Scratch { a, b, hidden } = scratch;
+        let Scratch {
+            a,
+            b,
+            hidden,
+            hidden16,
+        } = scratch;
         let mut cur: &mut [Block; MAX_WIDTH / LANES] = a;
         let mut next: &mut [Block; MAX_WIDTH / LANES] = b;
         let mut width = self.topology.inputs();
@@ -658,14 +708,14 @@ impl Model {
         d.branches = self.topology.branches();
 
         // Value stream.
-        let (t, p) = self.tensors(trunk)?;
-        let h = hidden
-            .get_mut(..blocks_for(p.rows))
-            .ok_or(ForwardError::Corrupt)?;
-        self.hidden(trunk, (&t, p), portable, features, h)?;
-        let (t, _) = self.tensors(trunk + 1)?;
         let mut v = [0i32; 1];
-        self.output(trunk + 1, &t, portable, h, &mut v)?;
+        self.head(
+            0,
+            features,
+            (&mut hidden[..], &mut hidden16[..]),
+            portable,
+            &mut v,
+        )?;
         let [v] = v;
         d.value = v;
         let value = i64::from(d.value);
@@ -678,14 +728,14 @@ impl Model {
                 .zip(self.topology.sub_actions())
                 .enumerate()
         {
-            let (t, p) = self.tensors(trunk + 2 + 2 * k)?;
-            let h = hidden
-                .get_mut(..blocks_for(p.rows))
-                .ok_or(ForwardError::Corrupt)?;
-            self.hidden(trunk + 2 + 2 * k, (&t, p), portable, features, h)?;
-            let (t, _) = self.tensors(trunk + 3 + 2 * k)?;
             let adv = q.get_mut(..n).ok_or(ForwardError::Corrupt)?;
-            self.output(trunk + 3 + 2 * k, &t, portable, h, adv)?;
+            self.head(
+                1 + k,
+                features,
+                (&mut hidden[..], &mut hidden16[..]),
+                portable,
+                adv,
+            )?;
             // argmax of A_d = argmax of the exact Q_d; lowest index on ties.
             let mut best = 0usize;
             let mut best_a = i32::MIN;
@@ -735,7 +785,7 @@ mod tests {
             MODEL_BYTES >= pools && MODEL_BYTES < pools + 2048,
             "{MODEL_BYTES}"
         );
-        assert_eq!(SCRATCH_BYTES, 2 * MAX_WIDTH + MAX_HIDDEN);
+        assert_eq!(SCRATCH_BYTES, 2 * MAX_WIDTH + 3 * MAX_HIDDEN);
         // The VNNI build's tiles, requantization blocks and offsets (docs/firmware.md).
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         assert_eq!(TILED_BYTES, 647_648);

@@ -13,7 +13,9 @@
 //!    branch's hidden layer); the largest `|V|` and `|A_d(a)|` of the heads.
 //! 2. **Plan** ([`Calibration::plan`]). The input gets asymmetric int8 parameters over the
 //!    range of all features ([`QuantParams::from_min_max`]). A ReLU layer gets `[0, max]`
-//!    (zero point -128). The heads share one `q_scale = max |V|, |A_d| / 2^20`
+//!    (zero point -128), except the heads' hidden layers of a 16x8 plan
+//!    ([`ActivationWidth::I16`]), which get `i16` codes `[0, 32767]` over `[0, max]`
+//!    ([`QuantParams::from_max_i16`], zero point 0). The heads share one `q_scale = max |V|, |A_d| / 2^20`
 //!    ([`Q_RESOLUTION_BITS`]): 20 bits of resolution and `2^11` of headroom before the `i32`
 //!    heads saturate. Each layer's input scale is the output scale of the layer it reads.
 //! 3. **Quantize** every layer in file order ([`quantize_layer`]): symmetric per-channel
@@ -28,7 +30,7 @@
 
 use crate::format::{LayerKind, Topology};
 use crate::model::{MAX_LAYERS, MAX_TRUNK_LAYERS};
-use crate::quant::{self, QuantError, QuantParams};
+use crate::quant::{self, ActivationWidth, QuantError, QuantParams};
 
 /// The heads' `q_scale` is their calibrated `max |V|, |A_d(a)|` over `2^Q_RESOLUTION_BITS`.
 pub const Q_RESOLUTION_BITS: u32 = 20;
@@ -125,11 +127,12 @@ impl Calibration {
         self.states
     }
 
-    /// The quantization parameters of every tensor of `topology` (the recipe's step 2).
+    /// The quantization parameters of every tensor of `topology` (the recipe's step 2), with
+    /// the heads' hidden activations of width `heads`.
     ///
     /// Errors: a non-finite range ([`QuantError::NotFinite`]); heads that never produced a
     /// non-zero value ([`QuantError::NotPositive`]: there is no scale for all-zero heads).
-    pub fn plan(&self, topology: &Topology) -> Result<Plan, QuantError> {
+    pub fn plan(&self, topology: &Topology, heads: ActivationWidth) -> Result<Plan, QuantError> {
         let input = QuantParams::from_min_max(self.input_min, self.input_max)?;
         let mut head_max = 0f32;
         for (shape, &m) in topology.shapes().zip(self.layer_max.iter()) {
@@ -151,6 +154,7 @@ impl Calibration {
         let mut plan = Plan {
             input,
             q,
+            head_activations: heads,
             layers: [LayerQuant::EMPTY; MAX_LAYERS],
             count: 0,
         };
@@ -179,6 +183,9 @@ impl Calibration {
                 head_hidden_scale
             };
             let output = match shape.kind {
+                LayerKind::Hidden if i >= trunk && heads == ActivationWidth::I16 => {
+                    QuantParams::from_max_i16(m)?
+                }
                 LayerKind::Hidden => QuantParams::from_min_max(0.0, m)?,
                 LayerKind::Output => q,
             };
@@ -214,11 +221,13 @@ pub struct LayerQuant {
     pub rows: usize,
     /// Inputs.
     pub cols: usize,
-    /// `true` for a hidden (ReLU, int8 output) layer, `false` for a head's output layer.
+    /// `true` for a hidden (ReLU, `i8` or `i16` output) layer, `false` for a head's output
+    /// layer.
     pub hidden: bool,
-    /// Scale of the layer's int8 input (the network input's, or the ReLU layer it reads).
+    /// Scale of the layer's input (the network input's, or the ReLU layer it reads).
     pub input_scale: f32,
-    /// Its output: a ReLU layer's int8 parameters, or `{ q_scale, 0 }` for a head.
+    /// Its output: a ReLU layer's `i8` (or 16x8 heads' `i16`) parameters, or
+    /// `{ q_scale, 0 }` for a head.
     pub output: QuantParams,
 }
 
@@ -240,6 +249,7 @@ impl LayerQuant {
 pub struct Plan {
     input: QuantParams,
     q: QuantParams,
+    head_activations: ActivationWidth,
     layers: [LayerQuant; MAX_LAYERS],
     count: usize,
 }
@@ -253,6 +263,11 @@ impl Plan {
     /// The heads' shared output parameters `{ q_scale, 0 }`.
     pub fn q(&self) -> QuantParams {
         self.q
+    }
+
+    /// The width of the heads' hidden activations.
+    pub fn head_activations(&self) -> ActivationWidth {
+        self.head_activations
     }
 
     /// Every layer, in file order.
@@ -340,7 +355,7 @@ mod tests {
         c.observe_layer(5, &[1.0]); // branch 1 hidden: 1/255
         c.observe_layer(6, &[0.5]);
         c.observe_layer(99, &[1e9]); // ignored
-        let p = c.plan(&t).unwrap();
+        let p = c.plan(&t, ActivationWidth::I8).unwrap();
         assert_eq!(p.input().zero_point, -128);
         assert_eq!(p.input().scale, 1.0 / 255.0);
         assert_eq!(p.q().scale, 8.0 / 1_048_576.0);
@@ -373,19 +388,43 @@ mod tests {
             assert_eq!(l[k].output, p.q());
         }
         assert_eq!(l[3].output.zero_point, -128);
+        assert_eq!(p.head_activations(), ActivationWidth::I8);
+
+        // 16x8 heads: the heads' hidden layers get i16 codes over [0, max], zero point 0,
+        // and their output layers read that scale; the trunk keeps its int8 parameters.
+        let p16 = c.plan(&t, ActivationWidth::I16).unwrap();
+        let h = p16.layers();
+        assert_eq!(p16.head_activations(), ActivationWidth::I16);
+        assert_eq!(h[0].output, l[0].output);
+        assert_eq!(
+            h[1].output,
+            QuantParams {
+                scale: 5.1 / 32767.0,
+                zero_point: 0
+            }
+        );
+        assert_eq!(h[3].output.scale, 0.255 / 32767.0);
+        assert_eq!(h[5].output.scale, 1.0 / 32767.0);
+        assert_eq!(h[2].input_scale, h[1].output.scale);
+        assert_eq!(h[6].input_scale, h[5].output.scale);
+        assert_eq!(h[1].input_scale, trunk_scale);
+        assert_eq!(p16.q(), p.q());
     }
 
     #[test]
     fn plan_refuses_silent_heads() {
         let t = Topology::new(2, &[], 1, 1, &[2]).unwrap();
         let c = Calibration::new();
-        assert_eq!(c.plan(&t), Err(QuantError::NotPositive));
+        assert_eq!(
+            c.plan(&t, ActivationWidth::I8),
+            Err(QuantError::NotPositive)
+        );
         let mut c = Calibration::new();
         c.set_layer_max(1, f32::INFINITY);
-        assert_eq!(c.plan(&t), Err(QuantError::NotFinite));
+        assert_eq!(c.plan(&t, ActivationWidth::I8), Err(QuantError::NotFinite));
         c.set_layer_max(1, 1.0);
         c.set_input_range(f32::NAN, 1.0);
-        assert_eq!(c.plan(&t), Err(QuantError::NotFinite));
+        assert_eq!(c.plan(&t, ActivationWidth::I8), Err(QuantError::NotFinite));
     }
 
     #[test]

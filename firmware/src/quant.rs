@@ -12,6 +12,7 @@
 //! | weights of output channel `c` | `i8` in `[-127, 127]` | `s_w[c] = max_j abs(W[c][j]) / 127` (per channel, symmetric) | 0 |
 //! | bias of channel `c` | `i32` | `s_in * s_w[c]` | 0 |
 //! | activations (network input, ReLU outputs) | `i8` | calibrated, [`QuantParams::from_min_max`] | calibrated; `-128` for ReLU outputs |
+//! | the heads' ReLU outputs in a file with [`ActivationWidth::I16`] heads | `i16` in `[0, 32767]` | calibrated `max / 32767`, [`QuantParams::from_max_i16`] | 0 (symmetric) |
 //! | head outputs (V and every A_d) | `i32` | the shared `q_scale` | 0 |
 //!
 //! A fully connected layer accumulates `acc[c] = bias[c] + sum_j W[c][j] * (x[j] - z_in)` in
@@ -227,7 +228,56 @@ pub fn is_valid_scale(s: f32) -> bool {
     s.is_finite() && s >= f32::MIN_POSITIVE
 }
 
-/// The scale and zero point of an `i8` activation tensor: `real = scale * (q - zero_point)`.
+/// The integer type of an activation tensor: `i8` (asymmetric, any zero point) or `i16`
+/// (symmetric, zero point 0: TensorFlow Lite Micro's "16x8" activations, where the weights
+/// stay `i8`).
+///
+/// A weight file says which one its heads' hidden layers use (format version 2); the trunk
+/// and the network input are always `i8`. On the wire it is one byte, the number of bits.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum ActivationWidth {
+    /// `i8` activations: 256 codes over the calibrated range.
+    #[default]
+    I8,
+    /// `i16` activations: 32 768 codes over `[0, max]` of a ReLU output, 128 times finer
+    /// than `i8`; the layers reading them multiply `i16 x i8` into `i32`.
+    I16,
+}
+
+impl ActivationWidth {
+    /// Bits of one activation: 8 or 16 (the byte written in the file).
+    pub const fn bits(self) -> u8 {
+        match self {
+            ActivationWidth::I8 => 8,
+            ActivationWidth::I16 => 16,
+        }
+    }
+
+    /// The width of `bits` (8 or 16), `None` for any other value.
+    pub const fn from_bits(bits: u8) -> Option<Self> {
+        match bits {
+            8 => Some(ActivationWidth::I8),
+            16 => Some(ActivationWidth::I16),
+            _ => None,
+        }
+    }
+
+    /// Largest code of a ReLU output of this width: 127 or 32 767.
+    pub const fn max_code(self) -> i32 {
+        match self {
+            ActivationWidth::I8 => i8::MAX as i32,
+            ActivationWidth::I16 => i16::MAX as i32,
+        }
+    }
+}
+
+impl core::fmt::Display for ActivationWidth {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "int{}", self.bits())
+    }
+}
+
+/// The scale and zero point of an activation tensor: `real = scale * (q - zero_point)`.
 ///
 /// On the wire it is an `f32` (4 bytes, little-endian) then an `i8` (1 byte).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -263,6 +313,20 @@ impl QuantParams {
         Ok(QuantParams {
             scale,
             zero_point: zp,
+        })
+    }
+
+    /// Symmetric `i16` parameters of a ReLU output calibrated to `[0, max]`:
+    /// `scale = max / 32767`, zero point 0 ([`ActivationWidth::I16`]). A degenerate range
+    /// (all zeros) gets `scale = 1`.
+    pub fn from_max_i16(max: f32) -> Result<Self, QuantError> {
+        if !max.is_finite() {
+            return Err(QuantError::NotFinite);
+        }
+        let scale = max.max(0.0) / 32767.0;
+        Ok(QuantParams {
+            scale: if is_valid_scale(scale) { scale } else { 1.0 },
+            zero_point: 0,
         })
     }
 
@@ -627,6 +691,33 @@ mod tests {
         };
         assert_eq!(p.dequantize(7), 2.0);
         assert_eq!(p.quantize(-0.25), 2); // -0.5 -> -1, + 3
+    }
+
+    #[test]
+    fn int16_parameters_by_hand() {
+        // [0, 32767 / 64]: scale exactly 1/64, zero point 0.
+        let p = QuantParams::from_max_i16(32767.0 / 64.0).unwrap();
+        assert_eq!(
+            p,
+            QuantParams {
+                scale: 0.015625,
+                zero_point: 0
+            }
+        );
+        // A negative maximum (no positive ReLU output) is the degenerate range.
+        assert_eq!(QuantParams::from_max_i16(-1.0).map(|p| p.scale), Ok(1.0));
+        assert_eq!(QuantParams::from_max_i16(0.0).map(|p| p.scale), Ok(1.0));
+        assert_eq!(
+            QuantParams::from_max_i16(f32::INFINITY),
+            Err(QuantError::NotFinite)
+        );
+        for w in [ActivationWidth::I8, ActivationWidth::I16] {
+            assert_eq!(ActivationWidth::from_bits(w.bits()), Some(w));
+        }
+        assert_eq!(ActivationWidth::from_bits(12), None);
+        assert_eq!(ActivationWidth::I16.max_code(), 32767);
+        assert_eq!(ActivationWidth::I8.max_code(), 127);
+        assert_eq!(ActivationWidth::default(), ActivationWidth::I8);
     }
 
     #[test]

@@ -61,7 +61,7 @@ use core::arch::x86_64::{
     _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
 };
 
-use crate::kernel::{Block, ShapeError, LANES};
+use crate::kernel::{store_relu, ActivationBlock, Block, ShapeError, LANES};
 use crate::model::{MAX_CHANNELS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 
@@ -416,25 +416,30 @@ fn requantize(sum: __m256i, p: &BlockParams) -> __m256i {
     )
 }
 
-/// [`crate::kernel::fully_connected_relu_i8`] on the tiled layout, bit for bit.
+/// [`crate::kernel::fully_connected_relu`] on the tiled layout, bit for bit: `i8` or `i16`
+/// output blocks.
+pub fn fully_connected_relu<B: ActivationBlock>(
+    layer: &TileLayer<'_>,
+    input: &[Block],
+    out_zero_point: i8,
+    out: &mut [B],
+) -> Result<(), ShapeError> {
+    let mut raw = [0i32; MAX_WIDTH];
+    let expected = crate::kernel::blocks_for(layer.rows);
+    let q = layer.requantized(input, out.len(), expected, &mut raw)?;
+    let q = q.get(..layer.rows).ok_or(ShapeError)?;
+    store_relu(q.iter().copied(), i32::from(out_zero_point), out);
+    Ok(())
+}
+
+/// [`fully_connected_relu`] into `i8` blocks.
 pub fn fully_connected_relu_i8(
     layer: &TileLayer<'_>,
     input: &[Block],
     out_zero_point: i8,
     out: &mut [Block],
 ) -> Result<(), ShapeError> {
-    let mut raw = [0i32; MAX_WIDTH];
-    let expected = crate::kernel::blocks_for(layer.rows);
-    let q = layer.requantized(input, out.len(), expected, &mut raw)?;
-    let zp = i32::from(out_zero_point);
-    let q = q.get(..layer.rows).ok_or(ShapeError)?;
-    for (ob, qs) in out.iter_mut().zip(q.chunks(LANES)) {
-        for (o, &q) in ob.0.iter_mut().zip(qs) {
-            // clamp(q.saturating_add(zp), zp, 127) without the overflow: in [zp, 127].
-            *o = (zp + q.clamp(0, 127 - zp)) as i8;
-        }
-    }
-    Ok(())
+    fully_connected_relu(layer, input, out_zero_point, out)
 }
 
 /// [`crate::kernel::fully_connected_i32`] on the tiled layout, bit for bit.

@@ -4,11 +4,11 @@
 mod common;
 
 use common::{load, payload, random_int8_net, seal, tiny, Lcg, Net};
-use robocluster_firmware::format::{self, FormatError, HEADER_LEN, VERSION};
+use robocluster_firmware::format::{self, FormatError, HEADER_LEN, MIN_VERSION, VERSION};
 use robocluster_firmware::model::{
     MAX_BRANCHES, MAX_HIDDEN, MAX_INPUTS, MAX_SUB_ACTIONS, MAX_TRUNK_LAYERS, MAX_WIDTH,
 };
-use robocluster_firmware::quant::QuantParams;
+use robocluster_firmware::quant::{ActivationWidth, QuantParams};
 use robocluster_firmware::{Model, Scratch};
 
 fn load_err(bytes: &[u8]) -> FormatError {
@@ -88,7 +88,7 @@ fn wrong_magic_and_newer_version() {
     // A newer writer, with a correct CRC: the version is checked before anything else.
     assert_eq!(
         load_err(&seal(payload(&file), VERSION + 1)),
-        FormatError::UnsupportedVersion(2)
+        FormatError::UnsupportedVersion(3)
     );
     assert_eq!(
         load_err(&seal(payload(&file), 0)),
@@ -267,6 +267,7 @@ fn payload_framing_errors() {
             out: net.value.1.view(),
         },
         branches: &branches,
+        head_activations: net.head_activations,
     };
     let mut buf = vec![0u8; full.len()];
     for n in 0..full.len() {
@@ -332,4 +333,73 @@ fn corrupted_payloads_with_valid_crc_never_panic() {
         }
     }
     assert!(ok > 0 && err > 0, "ok {ok} err {err}");
+}
+
+/// `tiny()` with 16x8 heads.
+fn tiny_16x8() -> Net {
+    tiny().with_i16_heads()
+}
+
+#[test]
+fn version_1_files_still_load_as_int8_heads() {
+    // A version 1 payload is the version 2 payload of int8 heads without its last byte.
+    let file = tiny().encode();
+    let p = payload(&file);
+    assert_eq!(p.last(), Some(&8));
+    let v1 = seal(&p[..p.len() - 1], MIN_VERSION);
+    assert_eq!(MIN_VERSION, 1);
+    let (a, b) = (load(&v1), load(&file));
+    assert_eq!(a.head_activations(), ActivationWidth::I8);
+    let mut s = Scratch::new();
+    let x = [1.0, -2.0, 3.0];
+    assert_eq!(a.forward(&x, &mut s), b.forward(&x, &mut s));
+    // Version 1 has no width byte: the version 2 payload read as version 1 has a byte left.
+    assert_eq!(load_err(&seal(p, 1)), FormatError::TrailingBytes);
+}
+
+#[test]
+fn head_activations_are_checked() {
+    let file = tiny_16x8().encode();
+    assert_eq!(payload(&file).last(), Some(&16));
+    assert!(load(&file).is_loaded());
+    // A width that is neither 8 nor 16, behind a valid CRC.
+    for bits in [0u8, 4, 12, 32, 255] {
+        let mut p = payload(&file).to_vec();
+        *p.last_mut().unwrap() = bits;
+        assert_eq!(
+            load_err(&seal(&p, VERSION)),
+            FormatError::UnsupportedActivation(bits)
+        );
+    }
+    // i16 activations are symmetric: a head's hidden zero point must be 0.
+    let mut n = tiny_16x8();
+    n.branches[1].0.output.zero_point = -128;
+    assert_eq!(rejected(&n), FormatError::InvalidScale);
+    // The trunk stays int8 with its own zero point: valid.
+    let mut n = tiny_16x8();
+    n.trunk[0].output.zero_point = -100;
+    assert!(format::check(&n.encode()).is_ok());
+    // The i32 accumulator of an i16-input row: |bias| + 32767 * sum |W| <= i32::MAX.
+    // Branch 0's output row 0 is [1, 1]: the bound is i32::MAX - 65 534.
+    let limit = i32::MAX - 2 * 32767;
+    for (bias, ok) in [
+        (limit, true),
+        (limit + 1, false),
+        (-limit, true),
+        (-limit - 1, false),
+    ] {
+        let mut n = tiny_16x8();
+        n.branches[0].1.bias[0] = bias;
+        let r = format::check(&n.encode()).map(|_| ());
+        let want = if ok {
+            Ok(())
+        } else {
+            Err(FormatError::AccumulatorOverflow)
+        };
+        assert_eq!(r, want, "bias {bias}");
+    }
+    // The same bias with int8 heads has no such bound (its accumulator reads i8).
+    let mut n = tiny();
+    n.branches[0].1.bias[0] = limit + 1;
+    assert!(format::check(&n.encode()).is_ok());
 }

@@ -8,9 +8,10 @@
 
 mod common;
 
-use common::{load, random_int8_net, Lcg};
+use common::{load, random_int8_net, random_net, Lcg};
 use robocluster_firmware::format;
 use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES, TILED_BYTES};
+use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::{Decision, Model, Scratch};
 use robocluster_shared::action::SUB_ACTIONS;
 
@@ -84,7 +85,7 @@ fn medium_network_digest_is_target_independent() {
     assert_eq!((fd.0, digest), (FILE_DIGEST, FORWARD_DIGEST));
 }
 
-const FILE_DIGEST: u64 = 0x75c1_41c9_79d2_3b31;
+const FILE_DIGEST: u64 = 0x93b7_2868_8d5f_41e8;
 const FORWARD_DIGEST: u64 = 0x349a_248a_0a6b_8cf7;
 
 #[test]
@@ -93,9 +94,9 @@ fn reference_network_fits_and_is_target_independent() {
     // grid; 64 inputs.
     let net = random_int8_net(0x5eed_0002, 64, &[512, 256], 128, 128, &SUB_ACTIONS);
     let file = net.encode();
-    // 432 768 weights + 1 845 x (4 + 4 + 1) channel bytes + 259 bytes of header, topology,
-    // quantization parameters, length prefixes and CRC.
-    assert_eq!(file.len(), 449_632);
+    // 432 768 weights + 1 845 x (4 + 4 + 1) channel bytes + 260 bytes of header, topology,
+    // quantization parameters, length prefixes, the head width and CRC.
+    assert_eq!(file.len(), 449_633);
     let t = format::check(&file).unwrap();
     assert_eq!(t.weight_count(), 432_768);
     assert!(t.weight_count() <= MAX_WEIGHTS);
@@ -111,3 +112,34 @@ fn reference_network_fits_and_is_target_independent() {
 }
 
 const REFERENCE_DIGEST: u64 = 0xe6d5_aa98_ff8a_b054;
+
+#[test]
+fn network_with_16x8_heads_is_target_independent() {
+    // The medium network's shape with i16 head activations: the i8 x i8 heads' hidden layers
+    // write i16, the output layers multiply i16 x i8. Portable and build kernels agree.
+    let net = random_net(
+        0x5eed_0003,
+        (40, &[96, 64], 32, 32, &SUB_ACTIONS),
+        ActivationWidth::I16,
+    );
+    let model = load(&net.encode());
+    assert_eq!(model.head_activations(), ActivationWidth::I16);
+    let (digest, decisions) = run(&model, 44, 64);
+    for b in 0..7 {
+        let distinct: std::collections::BTreeSet<_> = decisions.iter().map(|d| d[b]).collect();
+        assert!(distinct.len() >= 2, "branch {b} always picks {distinct:?}");
+    }
+    let mut g = Lcg(45);
+    let (mut s, mut t) = (Scratch::new(), Scratch::new());
+    for _ in 0..32 {
+        let xq: Vec<i8> = (0..40).map(|_| g.i8()).collect();
+        assert_eq!(
+            model.forward_quantized(&xq, &mut s),
+            model.forward_quantized_portable(&xq, &mut t)
+        );
+    }
+    println!("16x8 forward {digest:#018x}");
+    assert_eq!(digest, DIGEST_16X8);
+}
+
+const DIGEST_16X8: u64 = 0x9b11_59d3_b185_216c;

@@ -11,6 +11,7 @@
 mod common;
 
 use common::{argmax, load, quantize_fnet, FNet, Lcg};
+use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::Scratch;
 use robocluster_shared::action::SUB_ACTIONS;
 
@@ -21,12 +22,19 @@ fn states(seed: u64, n: usize, inputs: usize) -> Vec<Vec<f32>> {
         .collect()
 }
 
-#[test]
-fn int8_decisions_agree_with_the_float_network() {
+/// Agreement of the export with heads of width `heads` with the float network.
+struct Faithfulness {
+    per_branch: f64,
+    joint: f64,
+    rel_regret: f64,
+}
+
+fn measure(heads: ActivationWidth) -> Faithfulness {
     let inputs = 32;
     let f = FNet::random(0xf10a7, inputs, &[128, 64], 32, &SUB_ACTIONS);
-    let net = quantize_fnet(&f, &states(1, 512, inputs));
+    let net = quantize_fnet(&f, &states(1, 512, inputs), heads);
     let model = load(&net.encode());
+    assert_eq!(model.head_activations(), heads);
     let mut s = Scratch::new();
 
     let eval = states(2, 2000, inputs);
@@ -55,21 +63,51 @@ fn int8_decisions_agree_with_the_float_network() {
         }
         all_agree += usize::from(all);
     }
-    let per_branch = agree as f64 / total as f64;
-    let joint = all_agree as f64 / eval.len() as f64;
-    let rel_regret = regret / spread;
+    let m = Faithfulness {
+        per_branch: agree as f64 / total as f64,
+        joint: all_agree as f64 / eval.len() as f64,
+        rel_regret: regret / spread,
+    };
     println!(
-        "per-branch agreement {}/{} = {:.4}, all branches {:.4}, regret/spread {:.5}, max |dQ| {:.4}, \
-         mean spread {:.4}",
+        "{heads} heads: per-branch agreement {}/{} = {:.4}, all branches {:.4}, regret/spread \
+         {:.5}, max |dQ| {:.4}, mean spread {:.4}",
         agree,
         total,
-        per_branch,
-        joint,
-        rel_regret,
+        m.per_branch,
+        m.joint,
+        m.rel_regret,
         max_q_err,
         spread / total as f64
     );
-    assert!(per_branch >= 0.98, "per-branch agreement {per_branch}");
-    assert!(joint >= 0.90, "joint agreement {joint}");
-    assert!(rel_regret <= 0.001, "relative regret {rel_regret}");
+    m
+}
+
+#[test]
+fn int8_decisions_agree_with_the_float_network() {
+    let m = measure(ActivationWidth::I8);
+    assert!(
+        m.per_branch >= 0.98,
+        "per-branch agreement {}",
+        m.per_branch
+    );
+    assert!(m.joint >= 0.90, "joint agreement {}", m.joint);
+    assert!(m.rel_regret <= 0.001, "relative regret {}", m.rel_regret);
+}
+
+#[test]
+fn int16_heads_agree_more_closely() {
+    let (m8, m16) = (measure(ActivationWidth::I8), measure(ActivationWidth::I16));
+    assert!(
+        m16.per_branch >= 0.99,
+        "per-branch agreement {}",
+        m16.per_branch
+    );
+    assert!(
+        m16.per_branch > m8.per_branch,
+        "{} vs {}",
+        m16.per_branch,
+        m8.per_branch
+    );
+    assert!(m16.joint > m8.joint, "{} vs {}", m16.joint, m8.joint);
+    assert!(m16.rel_regret < m8.rel_regret);
 }

@@ -2,12 +2,14 @@
 //! every int8 activation and int32 Q-value was worked out by hand, including the rounding
 //! cases: ties of the doubling high multiply (toward +inf), ties of the rounding shift (away
 //! from zero), the double rounding of a 0.25 multiplier, the ReLU clamp, the folding of a
-//! non-zero input zero point, and the rounding of the mean of eq. 13.
+//! non-zero input zero point, and the rounding of the mean of eq. 13. The same network with
+//! 16x8 heads (i16 hidden activations, zero point 0) is worked out too.
 
 mod common;
 
 use common::{load, tiny, Layer, HALF, ONE, Q, RELU};
 use robocluster_firmware::format;
+use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::{ForwardError, Scratch, Topology};
 
 #[test]
@@ -65,6 +67,46 @@ fn tiny_network_by_hand() {
     assert_eq!(z.q_values(1), Some(&[10, 11][..]));
     assert_eq!(z.indices(), &[2, 1]);
     assert_eq!(model.forward(&[0.0, 0.0, 0.0], &mut s), Ok(z));
+}
+
+#[test]
+fn tiny_16x8_network_by_hand() {
+    // The value head's first bias raised from 0 to 300, so that its hidden unit leaves the
+    // int8 range: features - z = [11, 2, 4, 0] as above, value hidden 11 + 4 + 300 = 315.
+    let mut net = tiny();
+    net.value.0.bias[0] = 300;
+    // int8 heads: the code clamps at 127, i.e. 255 above the zero point -128:
+    //   V = 3 + 2 * 255 - 7 = 506; Q_0 = 506 + [8, 7, 5] - 7; Q_1 = 506 + [-2, 1] + 1.
+    let d8 = load(&net.encode())
+        .forward(&[1.0, -2.0, 3.0], &mut Scratch::new())
+        .unwrap();
+    assert_eq!(d8.value(), 506);
+    assert_eq!(d8.q_values(0), Some(&[507, 506, 504][..]));
+    assert_eq!(d8.q_values(1), Some(&[505, 508][..]));
+
+    // 16x8 heads: the heads' hidden layers write i16 with zero point 0 (the same scales), and
+    // their output layers read them with no zero point to fold. Every hidden value is the
+    // same integer as above except the one that no longer clamps:
+    //   value hidden [315, 7]; V = 3 + 2 * 315 - 7 = 626.
+    //   branch 0 hidden [3, 5]: A_0 = [8, 7, 5], mean 7, Q_0 = 626 + A_0 - 7 = [627, 626, 624].
+    //   branch 1 hidden [5, 0]: A_1 = [-2, 1], mean -1, Q_1 = 626 + A_1 + 1 = [625, 628].
+    let mut net = net.with_i16_heads();
+    let model = load(&net.encode());
+    assert_eq!(model.head_activations(), ActivationWidth::I16);
+    let mut s = Scratch::new();
+    let d = model.forward(&[1.0, -2.0, 3.0], &mut s).unwrap();
+    assert_eq!(d.value(), 626);
+    assert_eq!(d.q_values(0), Some(&[627, 626, 624][..]));
+    assert_eq!(d.q_values(1), Some(&[625, 628][..]));
+    assert_eq!(d.indices(), &[0, 1]);
+    assert_eq!(model.forward_quantized_portable(&[3, -3, 7], &mut s), Ok(d));
+    // A hidden value past 32767 clamps there: 33 000 + 15 = 33 015 -> 32 767;
+    // V = 3 + 2 * 32 767 - 7 = 65 530.
+    net.value.0.bias[0] = 33_000;
+    let d = load(&net.encode())
+        .forward(&[1.0, -2.0, 3.0], &mut s)
+        .unwrap();
+    assert_eq!(d.value(), 65_530);
 }
 
 #[test]

@@ -5,8 +5,9 @@
 
 mod common;
 
-use common::{load, random_int8_net, Lcg};
+use common::{load, random_int8_net, random_net, Lcg};
 use robocluster_firmware::model::VNNI_KERNEL;
+use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::Scratch;
 use robocluster_shared::action::SUB_ACTIONS;
 
@@ -29,6 +30,10 @@ fn the_reference_network_gives_the_portable_bits() {
     for seed in 0..3 {
         let net = random_int8_net(seed, 43, &[512, 256], 128, 128, &SUB_ACTIONS);
         same_decisions(&net.encode(), 43, 300, &mut g);
+        // With 16x8 heads: the VNNI heads' hidden layers write i16.
+        let shape = (43, &[512, 256][..], 128, 128, &SUB_ACTIONS[..]);
+        let net = random_net(seed, shape, ActivationWidth::I16);
+        same_decisions(&net.encode(), 43, 300, &mut g);
     }
 }
 
@@ -41,7 +46,12 @@ fn random_shapes_give_the_portable_bits() {
         let trunk: Vec<usize> = (0..depth).map(|_| g.int(1, 200) as usize).collect();
         let (vh, bh) = (g.int(1, 128) as usize, g.int(1, 128) as usize);
         let subs: Vec<usize> = (0..g.int(1, 8)).map(|_| g.int(1, 16) as usize).collect();
-        let net = random_int8_net(100 + seed, inputs, &trunk, vh, bh, &subs);
+        let heads = if seed % 2 == 0 {
+            ActivationWidth::I8
+        } else {
+            ActivationWidth::I16
+        };
+        let net = random_net(100 + seed, (inputs, &trunk, vh, bh, &subs), heads);
         same_decisions(&net.encode(), inputs, 40, &mut g);
     }
 }

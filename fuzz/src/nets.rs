@@ -7,7 +7,7 @@
 //! ([`auction_file`], 43 inputs and the action grid's branches).
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
-use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 
@@ -58,12 +58,13 @@ impl Layer {
         }
     }
 
-    /// Random but well-scaled; about one channel in 16 gets a zero multiplier (allowed by the
-    /// format: the channel then outputs its zero point).
-    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Layer {
+    /// Random but well-scaled (`gain` widens the output's spread: 256 for a layer writing
+    /// i16, 1/256 for one reading them); about one channel in 16 gets a zero multiplier
+    /// (allowed by the format: the channel then outputs its zero point).
+    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
         let weights = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
         let bias = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
-        let target = 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
+        let target = gain * 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
         let mut multiplier = Vec::with_capacity(rows);
         let mut shift = Vec::with_capacity(rows);
         for _ in 0..rows {
@@ -101,9 +102,11 @@ pub struct Shape<'a> {
     pub branch_hidden: usize,
     /// Sub-actions of each branch.
     pub sub_actions: &'a [usize],
+    /// Width of the heads' hidden activations (16x8 heads: zero points 0).
+    pub heads: ActivationWidth,
 }
 
-/// The weight file of a random int8 network of `shape`, from `seed`.
+/// The weight file of a random network of `shape`, from `seed`.
 pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
     let mut g = Lcg(seed);
     let q = QuantParams {
@@ -127,22 +130,35 @@ pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
     let mut trunk = Vec::new();
     for &w in shape.trunk {
         let out = act(&mut g);
-        trunk.push(Layer::random(&mut g, w, cols, out));
+        trunk.push(Layer::random(&mut g, w, cols, out, 1.0));
         cols = w;
     }
-    let vh = act(&mut g);
+    let wide = shape.heads == ActivationWidth::I16;
+    let (up, down) = if wide { (256.0, 1.0 / 256.0) } else { (1.0, 1.0) };
+    let head_act = |g: &mut Lcg| {
+        let p = act(g);
+        if wide {
+            QuantParams {
+                scale: p.scale / 128.0,
+                zero_point: 0,
+            }
+        } else {
+            p
+        }
+    };
+    let vh = head_act(&mut g);
     let value = (
-        Layer::random(&mut g, shape.value_hidden, cols, vh),
-        Layer::random(&mut g, 1, shape.value_hidden, q),
+        Layer::random(&mut g, shape.value_hidden, cols, vh, up),
+        Layer::random(&mut g, 1, shape.value_hidden, q, down),
     );
     let branches: Vec<(Layer, Layer)> = shape
         .sub_actions
         .iter()
         .map(|&n| {
-            let bh = act(&mut g);
+            let bh = head_act(&mut g);
             (
-                Layer::random(&mut g, shape.branch_hidden, cols, bh),
-                Layer::random(&mut g, n, shape.branch_hidden, q),
+                Layer::random(&mut g, shape.branch_hidden, cols, bh, up),
+                Layer::random(&mut g, n, shape.branch_hidden, q, down),
             )
         })
         .collect();
@@ -169,6 +185,7 @@ pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
             out: value.1.view(),
         },
         branches: &branch_refs,
+        head_activations: shape.heads,
     };
     let n = format::encoded_len(&net).expect("a small network encodes");
     let mut out = vec![0u8; n];
@@ -189,6 +206,7 @@ pub fn base_file() -> Vec<u8> {
             value_hidden: 3,
             branch_hidden: 2,
             sub_actions: &[3, 2],
+            heads: ActivationWidth::I16,
         },
     )
 }
@@ -205,6 +223,7 @@ pub fn auction_file() -> Vec<u8> {
             value_hidden: 8,
             branch_hidden: 8,
             sub_actions: &SUB_ACTIONS,
+            heads: ActivationWidth::I16,
         },
     )
 }
@@ -223,6 +242,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 2,
                 branch_hidden: 2,
                 sub_actions: &[3, 2],
+                heads: ActivationWidth::I8,
             },
         ),
         (
@@ -234,6 +254,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 3,
                 branch_hidden: 2,
                 sub_actions: &[4],
+                heads: ActivationWidth::I16,
             },
         ),
         (
@@ -245,6 +266,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 5,
                 branch_hidden: 6,
                 sub_actions: &[2, 16, 1],
+                heads: ActivationWidth::I8,
             },
         ),
         (
@@ -256,6 +278,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 4,
                 branch_hidden: 3,
                 sub_actions: &[1, 2, 3, 4, 5, 6, 7, 16],
+                heads: ActivationWidth::I16,
             },
         ),
         (
@@ -267,6 +290,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 1,
                 branch_hidden: 1,
                 sub_actions: &[1],
+                heads: ActivationWidth::I8,
             },
         ),
         (
@@ -278,6 +302,7 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
                 value_hidden: 8,
                 branch_hidden: 8,
                 sub_actions: &SUB_ACTIONS,
+                heads: ActivationWidth::I16,
             },
         ),
     ];

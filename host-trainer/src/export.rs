@@ -2,8 +2,9 @@
 //! simulator.
 //!
 //! Post-training quantization, TensorFlow Lite Micro style: int8 symmetric weights per output
-//! channel, int32 biases, int8 activations with a scale and a zero point, integer
-//! requantization by a Q31 multiplier and a shift. The recipe itself (from calibrated ranges
+//! channel, int32 biases, int8 activations with a scale and a zero point (int16 symmetric in
+//! the heads' hidden layers by default: TFLM's 16x8 scheme where the int8 activations were
+//! measured to be the floor), integer requantization by a Q31 multiplier and a shift. The recipe itself (from calibrated ranges
 //! to quantized tensors) is defined once, in the firmware crate
 //! ([`robocluster_firmware::ptq`] over [`robocluster_firmware::quant`]); this module feeds it
 //! with real data and owns the buffers:
@@ -36,7 +37,7 @@ use burn::tensor::Device;
 use rayon::prelude::*;
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
 use robocluster_firmware::ptq::{self, Calibration, LayerBuffers};
-use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_firmware::statefile;
 use robocluster_firmware::{AuctionError, Auctioneer, Model, Scratch, Topology};
 use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
@@ -424,10 +425,11 @@ impl FloatNet {
 // Quantization
 // ---------------------------------------------------------------------------------------------
 
-/// The exporter's choices. The firmware never sees them: every scheme writes a file of the
-/// same int8 format, with the per-channel weight scales and per-tensor activation scales of
-/// [`robocluster_firmware::ptq`]. They change how well the int8 network follows the float
-/// one (docs/firmware.md gives the measured effect of each).
+/// The exporter's choices. The firmware sees only the width of the heads' activations (a
+/// field of the file); every scheme writes the same format, with the per-channel weight
+/// scales and per-tensor activation scales of [`robocluster_firmware::ptq`]. They change how
+/// well the quantized network follows the float one (docs/firmware.md gives the measured
+/// effect of each).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Scheme {
     /// Cross-layer equalization strength of the trunk layers in `[0, 1]`
@@ -452,6 +454,9 @@ pub struct Scheme {
     /// States (evenly spaced among the calibration states) for the statistics of GPTQ and
     /// of the bias correction.
     pub stats_states: usize,
+    /// Width of the heads' hidden activations: `I16` (16x8 heads) or `I8`.
+    #[serde(default)]
+    pub head_activations: ActivationWidth,
 }
 
 impl Scheme {
@@ -465,20 +470,33 @@ impl Scheme {
         damp: 0.01,
         bias_correction: false,
         stats_states: 4096,
+        head_activations: ActivationWidth::I8,
+    };
+
+    /// The best all-int8 scheme (the default of format version 1): GPTQ, bias correction,
+    /// equalization 0.5 in the trunk and 0.75 in the heads, centred advantages.
+    pub const INT8: Scheme = Scheme {
+        equalize: 0.5,
+        equalize_heads: 0.75,
+        center_advantages: true,
+        gptq: true,
+        act_order: true,
+        damp: 0.01,
+        bias_correction: true,
+        stats_states: 4096,
+        head_activations: ActivationWidth::I8,
     };
 }
 
 impl Default for Scheme {
+    /// [`Scheme::INT8`] with 16x8 heads and no equalization of the heads' hidden layers:
+    /// their `i16` activations resolve every channel, and equalizing would only make the
+    /// output layers' int8 weights coarser (docs/firmware.md).
     fn default() -> Self {
         Scheme {
-            equalize: 0.5,
-            equalize_heads: 0.75,
-            center_advantages: true,
-            gptq: true,
-            act_order: true,
-            damp: 0.01,
-            bias_correction: true,
-            stats_states: 4096,
+            equalize_heads: 0.0,
+            head_activations: ActivationWidth::I16,
+            ..Scheme::INT8
         }
     }
 }
@@ -531,6 +549,8 @@ pub struct QuantNet {
     pub input: QuantParams,
     /// Every layer, in file order.
     pub layers: Vec<QuantLayer>,
+    /// Width of the heads' hidden activations.
+    pub head_activations: ActivationWidth,
 }
 
 impl QuantNet {
@@ -563,6 +583,7 @@ impl QuantNet {
             trunk: views.get(..trunk).unwrap_or(&[]),
             value: *value,
             branches,
+            head_activations: self.head_activations,
         };
         let fe = |e: format::FormatError| anyhow::anyhow!("weight file: {e}");
         let n = format::encoded_len(&net).map_err(fe)?;
@@ -855,7 +876,7 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
     let needs_stats = scheme.gptq || scheme.bias_correction;
     let stats = needs_stats.then(|| input_stats(&f, &sample, scheme.gptq));
     let plan = cal
-        .plan(&topology)
+        .plan(&topology, scheme.head_activations)
         .map_err(|e| anyhow::anyhow!("calibration: {e:?}"))?;
     anyhow::ensure!(
         plan.layers().len() == f.layers.len(),
@@ -933,6 +954,7 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
         config: f.config.clone(),
         input: plan.input(),
         layers,
+        head_activations: plan.head_activations(),
     })
 }
 
@@ -1203,7 +1225,7 @@ impl ExportReport {
         format!(
             "exported {} -> {}: {} bytes (float {} bytes, {:.1}x smaller), {} weights\n  \
              calibration: {} missions (seed {}), {} states; input scale {:e} zero point {}, \
-             Q scale {:e}\n  agreement with the float network: {:.2} % of branch decisions \
+             Q scale {:e}, {} head activations\n  agreement with the float network: {:.2} % of branch decisions \
              ({} / {}), all seven branches on {:.2} % of states, relative regret {:.2e}\n",
             self.model_dir.display(),
             self.out.display(),
@@ -1217,6 +1239,7 @@ impl ExportReport {
             self.input_scale,
             self.input_zero_point,
             self.q_scale,
+            self.scheme.head_activations,
             100.0 * a.branch_agreement,
             a.branch_agree,
             a.branch_decisions,

@@ -13,6 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
+use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::{Auctioneer, Scratch};
 use robocluster_shared::mission::{Mission, Mode};
 use robocluster_shared::observation::{encode, STATE_LEN};
@@ -168,7 +169,7 @@ fn int8_agrees_with_the_float_bdq_on_99_percent_of_real_branch_decisions() {
 }
 
 /// Writes the firmware's fixture: a tiny BDQ trained by the trainer, exported by the real
-/// exporter, and 48 states of real missions (`firmware/tests/data/`). The firmware's
+/// exporter (`tiny16.rcq8`), and 48 states of real missions (`firmware/tests/data/`). The firmware's
 /// `tests/auctioneer.rs` asserts digests of both: regenerate them after running this.
 #[test]
 #[ignore = "writes firmware/tests/data; run by hand"]
@@ -178,7 +179,9 @@ fn regenerate_firmware_fixture() {
     let model = dir.path().join("run");
     train_small(&model, &[32], 16, 3, 2022);
     let settings = Settings::paper(TaskSet::Set1);
-    let r = export::export_weights(&model, &data.join("tiny.rcq8"), 8, 2022, &settings).unwrap();
+    // `tiny.rcq8` was written by this test with format version 1 (int8 heads) and is kept as
+    // the firmware's compatibility fixture; the current exporter writes `tiny16.rcq8`.
+    let r = export::export_weights(&model, &data.join("tiny16.rcq8"), 8, 2022, &settings).unwrap();
     println!("{}", r.text());
     let net = export::load_model(&model).unwrap();
     let states = export::calibration_states(&net, &settings, 1, 99).unwrap();
@@ -252,7 +255,7 @@ fn scheme_ablation() {
         export::calibration_states(&net, &settings, 200, export::DEFAULT_CALIBRATION_SEED).unwrap();
     let held = export::calibration_states(&net, &settings, 200, HELD_OUT_SEED).unwrap();
     let plain = export::Scheme::PLAIN;
-    let best = export::Scheme::default();
+    let int8 = export::Scheme::INT8;
     let gptq = export::Scheme {
         gptq: true,
         act_order: true,
@@ -264,14 +267,23 @@ fn scheme_ablation() {
     };
     let equalized = export::Scheme {
         center_advantages: false,
-        ..best
+        ..int8
+    };
+    let wide = export::Scheme {
+        head_activations: ActivationWidth::I16,
+        ..int8
     };
     for (name, scheme) in [
         ("plain (round to nearest, max ranges)", plain),
         ("+ GPTQ rounding", gptq),
         ("+ bias correction", corrected),
         ("+ cross-layer equalization", equalized),
-        ("+ centred advantages (default)", best),
+        ("+ centred advantages (the best int8)", int8),
+        ("+ 16x8 heads", wide),
+        (
+            "+ no equalization of the heads (default)",
+            export::Scheme::default(),
+        ),
     ] {
         let q = export::quantize_net(&net, &states, &scheme)
             .unwrap()

@@ -47,7 +47,7 @@ use std::fmt::Write as _;
 use std::process::ExitCode;
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
-use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_firmware::statefile::{self, BinaryStates, StateFileError, TextStates};
 use robocluster_firmware::{Auctioneer, Decision, Model, Scratch};
 use robocluster_shared::auction::TaskStatus;
@@ -309,6 +309,7 @@ fn demo(weights: &str, states: &str) -> Result<(), String> {
             out: value[1].view(),
         },
         branches: &head_refs,
+        head_activations: ActivationWidth::I8,
     };
     let mut out = vec![0u8; format::encoded_len(&net).map_err(|e| e.to_string())?];
     let n = format::encode(&net, &mut out).map_err(|e| e.to_string())?;

@@ -6,7 +6,7 @@
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
 use robocluster_firmware::ptq;
-use robocluster_firmware::quant::{self, QuantParams};
+use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_firmware::{Model, Topology};
 
 /// A quantized layer in owned buffers.
@@ -67,6 +67,7 @@ pub struct Net {
     pub trunk: Vec<Layer>,
     pub value: (Layer, Layer),
     pub branches: Vec<(Layer, Layer)>,
+    pub head_activations: ActivationWidth,
 }
 
 impl Net {
@@ -96,11 +97,23 @@ impl Net {
                 out: self.value.1.view(),
             },
             branches: &branches,
+            head_activations: self.head_activations,
         };
         let n = format::encoded_len(&net).unwrap();
         let mut out = vec![0u8; n];
         assert_eq!(format::encode(&net, &mut out), Ok(n));
         out
+    }
+
+    /// The same tensors declared as 16x8 heads: i16 hidden activations, whose zero points
+    /// are 0 (the scales unchanged).
+    pub fn with_i16_heads(mut self) -> Net {
+        self.head_activations = ActivationWidth::I16;
+        self.value.0.output.zero_point = 0;
+        for (h, _) in self.branches.iter_mut() {
+            h.output.zero_point = 0;
+        }
+        self
     }
 
     /// Every layer, in file order.
@@ -165,13 +178,14 @@ impl Lcg {
     }
 }
 
-/// A random (but well-scaled) int8 layer.
-fn random_layer(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Layer {
+/// A random (but well-scaled) int8 layer; `gain` scales the requantized output's spread
+/// (256 for a layer writing i16 activations, 1/256 for one reading them).
+fn random_layer(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
     let weights: Vec<i8> = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
     let bias: Vec<i32> = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
     // A product of two uniform int8 values has a standard deviation near 74 * 74; aim the
     // requantized output at a spread of some tens of units.
-    let target = 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
+    let target = gain * 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
     let mut multiplier = Vec::with_capacity(rows);
     let mut shift = Vec::with_capacity(rows);
     for _ in 0..rows {
@@ -200,7 +214,47 @@ pub fn random_int8_net(
     branch_hidden: usize,
     sub_actions: &[usize],
 ) -> Net {
+    random_net(
+        seed,
+        (inputs, trunk, value_hidden, branch_hidden, sub_actions),
+        ActivationWidth::I8,
+    )
+}
+
+/// A random network with heads of the given activation width (`I16`: the 16x8 heads, whose
+/// hidden layers write i16 activations with zero point 0 and spread ~256 times wider).
+pub fn random_net(
+    seed: u64,
+    (inputs, trunk, value_hidden, branch_hidden, sub_actions): (
+        usize,
+        &[usize],
+        usize,
+        usize,
+        &[usize],
+    ),
+    heads: ActivationWidth,
+) -> Net {
     let mut g = Lcg(seed);
+    let wide = heads == ActivationWidth::I16;
+    let (up, down) = if wide {
+        (256.0, 1.0 / 256.0)
+    } else {
+        (1.0, 1.0)
+    };
+    let head_act = |g: &mut Lcg| {
+        let p = QuantParams {
+            scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
+            zero_point: g.int(-128, -100) as i8,
+        };
+        if wide {
+            QuantParams {
+                scale: p.scale / 128.0,
+                zero_point: 0,
+            }
+        } else {
+            p
+        }
+    };
     let q_scale = 0.001953125; // 2^-9
     let act = |g: &mut Lcg| QuantParams {
         scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
@@ -214,25 +268,25 @@ pub fn random_int8_net(
     let mut layers = Vec::new();
     for &w in trunk {
         let out = act(&mut g);
-        layers.push(random_layer(&mut g, w, cols, out));
+        layers.push(random_layer(&mut g, w, cols, out, 1.0));
         cols = w;
     }
     let out = QuantParams {
         scale: q_scale,
         zero_point: 0,
     };
-    let vh = act(&mut g);
+    let vh = head_act(&mut g);
     let value = (
-        random_layer(&mut g, value_hidden, cols, vh),
-        random_layer(&mut g, 1, value_hidden, out),
+        random_layer(&mut g, value_hidden, cols, vh, up),
+        random_layer(&mut g, 1, value_hidden, out, down),
     );
     let branches = sub_actions
         .iter()
         .map(|&n| {
-            let bh = act(&mut g);
+            let bh = head_act(&mut g);
             (
-                random_layer(&mut g, branch_hidden, cols, bh),
-                random_layer(&mut g, n, branch_hidden, out),
+                random_layer(&mut g, branch_hidden, cols, bh, up),
+                random_layer(&mut g, n, branch_hidden, out, down),
             )
         })
         .collect();
@@ -246,6 +300,7 @@ pub fn random_int8_net(
         trunk: layers,
         value,
         branches,
+        head_activations: heads,
     }
 }
 
@@ -416,8 +471,9 @@ fn quantize_layer(l: &FLayer, lq: &ptq::LayerQuant) -> Layer {
 }
 
 /// Post-training quantization of a float BDQ calibrated on `states`, with the library's
-/// recipe (`robocluster_firmware::ptq`, which the host exporter uses too).
-pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>]) -> Net {
+/// recipe (`robocluster_firmware::ptq`, which the host exporter uses too), with heads of
+/// activation width `heads`.
+pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>], heads: ActivationWidth) -> Net {
     let mut cal = ptq::Calibration::new();
     for s in states {
         cal.observe_input(s);
@@ -446,7 +502,7 @@ pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>]) -> Net {
         &sub_actions,
     )
     .unwrap();
-    let plan = cal.plan(&topology).unwrap();
+    let plan = cal.plan(&topology, heads).unwrap();
     let mut lq = plan.layers().iter();
     let mut next = |l: &FLayer| quantize_layer(l, lq.next().unwrap());
     let trunk = f.trunk.iter().map(&mut next).collect();
@@ -462,6 +518,7 @@ pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>]) -> Net {
         trunk,
         value,
         branches,
+        head_activations: heads,
     }
 }
 
@@ -515,5 +572,6 @@ pub fn tiny() -> Net {
                 Layer::new(2, 2, &[1, 0, 2, 5], &[-9, -8], HALF, Q),
             ),
         ],
+        head_activations: ActivationWidth::I8,
     }
 }
