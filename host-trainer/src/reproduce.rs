@@ -559,7 +559,15 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
                 .join(format!("bdq-set{set}-seed{k}.rcq8"));
             let name = format!("export-bdq-set{set}-seed{k}");
             overall.set_message(name.clone());
-            let key = serde_json::json!({"train": tkey, "calibration_missions": plan.calibration_missions, "version": plan.version});
+            // The file depends on the trained model, the calibration, the format and the
+            // exporter's scheme: a change of any of them redoes the export (and its evaluation).
+            let key = serde_json::json!({
+                "train": tkey,
+                "calibration_missions": plan.calibration_missions,
+                "version": plan.version,
+                "format": robocluster_firmware::format::VERSION,
+                "scheme": crate::export::Scheme::default(),
+            });
             let report = phases.run(&name, &key, || {
                 let r = crate::export::export_weights(
                     &dir,
@@ -1082,7 +1090,7 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
             "### The int8 firmware auctioneer
 "
         )?;
-        writeln!(r, "Each BDQ exported by `export-weights` (int8 weights per output channel, int32 biases, fixed-point requantization; calibrated on its own missions, seed {:#x}), then run by the `no_std` firmware crate (host build) on the evaluation seeds: row \"BDQ int8 (firmware)\" in Fig. 10.\n", crate::export::DEFAULT_CALIBRATION_SEED)?;
+        writeln!(r, "Each BDQ exported by `export-weights` (int8 weights per output channel, int32 biases, int16 activations in the heads, fixed-point requantization; calibrated on its own missions, seed {:#x}), then run by the `no_std` firmware crate (host build) on the evaluation seeds: row \"BDQ int8 (firmware)\" in Fig. 10.\n", crate::export::DEFAULT_CALIBRATION_SEED)?;
         writeln!(r, "| set | training seed | file (bytes) | float (bytes) | calibration states | branch agreement (%) | all 7 branches (%) | failure float (%) | failure int8 (%) |")?;
         writeln!(r, "|---|---|---|---|---|---|---|---|---|")?;
         let failure = |method: &str, set: u8, k: usize| {
