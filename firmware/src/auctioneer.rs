@@ -17,7 +17,7 @@
 //!
 //! The [`Model`] (half a megabyte) is not part of the auctioneer: it lives in a `static` or a
 //! `Box`, and the auctioneer borrows it. The auctioneer itself holds the activation
-//! [`Scratch`] and the state vector, about 1.3 KiB, so it can live on the stack.
+//! [`Scratch`] and the state vector, about 1.6 KiB, so it can live on the stack.
 //!
 //! ```no_run
 //! use robocluster_firmware::{Auctioneer, Model};

@@ -25,7 +25,7 @@
 //! 550 800 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`, so it goes to
 //! `.bss`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
 //! heads of 128, branches 9-9-7-7-7-7-6) uses 432 768 bytes of the weight pool and 1 845
-//! channels; [`Scratch`] is 1 152 bytes and a [`Decision`] 656.
+//! channels; [`Scratch`] is 1 408 bytes and a [`Decision`] 656.
 //!
 //! An x86-64 build with AVX-VNNI enabled ([`VNNI_KERNEL`]) also keeps the weights in the
 //! tiled layout of its kernel (`crate::simd`): [`TILED_BYTES`] = 647 648 more bytes in the
@@ -36,7 +36,10 @@
 //! Integer only after the input quantization: every layer is `i8 x i8` products summed in
 //! `i32` with an `i32` bias (the input zero point folded into it at load time), requantized
 //! per output channel by a Q31 multiplier and shift ([`crate::quant`]). Hidden layers clamp
-//! to `[z_out, 127]`, which is the ReLU. The value head and every branch end on `i32` values
+//! to `[z_out, 127]`, which is the ReLU. In a file with 16x8 heads
+//! ([`ActivationWidth::I16`]), the heads' hidden layers clamp to `[0, 32767]` into `i16`
+//! buffers instead, and the heads' output layers multiply those `i16` by their `i8` weights
+//! into `i32` ([`kernel::fully_connected_i32_from_i16`]). The value head and every branch end on `i32` values
 //! on the one Q scale of the file, so eq. 13 of the paper is integer arithmetic:
 //!
 //! `Q_d(a) = V + A_d(a) - round(sum_a' A_d(a') / n_d)` (the mean rounded half away from
@@ -672,7 +675,7 @@ impl Model {
             ActivationWidth::I16 => {
                 let hb = hidden16.get_mut(..n).ok_or(ForwardError::Corrupt)?;
                 self.hidden(i, (&t, p), portable, features, hb)?;
-                // The i16 x i8 output layers are 2 % of the multiply-adds of the reference
+                // The i16 x i8 output layers are 1.6 % of the multiply-adds of the reference
                 // network: every build runs them on the portable kernel.
                 Ok(kernel::fully_connected_i32_from_i16(&t_out, hb, out)?)
             }
