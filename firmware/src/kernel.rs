@@ -58,17 +58,25 @@ impl Block16 {
     pub const ZERO: Block16 = Block16([0; LANES]);
 }
 
-/// A block of activations a ReLU layer writes: [`Block`] (`i8`) or [`Block16`] (`i16`).
+/// A block of activations: [`Block`] (`i8`) or [`Block16`] (`i16`), as a ReLU layer writes
+/// them and an output layer reads them.
 pub trait ActivationBlock: Copy {
     /// The largest code: 127 or 32 767.
     const MAX: i32;
     /// Stores lane `l` (`< 16`; others are ignored) from a value already clamped to
     /// `[i8::MIN, MAX]` or `[0, MAX]`, which always fits the lane type.
     fn set(&mut self, l: usize, v: i32);
+    /// `sum_j x[j] * w[j]` of these activations and a row of `i8` weights over their common
+    /// number of blocks, exact (wrapping) in `i32`.
+    fn dot(x: &[Self], w: &[Block]) -> i32;
 }
 
 impl ActivationBlock for Block {
     const MAX: i32 = i8::MAX as i32;
+    #[inline]
+    fn dot(x: &[Self], w: &[Block]) -> i32 {
+        dot_blocks(w, x)
+    }
     #[inline]
     fn set(&mut self, l: usize, v: i32) {
         if let Some(x) = self.0.get_mut(l) {
@@ -80,6 +88,10 @@ impl ActivationBlock for Block {
 
 impl ActivationBlock for Block16 {
     const MAX: i32 = i16::MAX as i32;
+    #[inline]
+    fn dot(x: &[Self], w: &[Block]) -> i32 {
+        dot_blocks_i16(x, w)
+    }
     #[inline]
     fn set(&mut self, l: usize, v: i32) {
         if let Some(x) = self.0.get_mut(l) {
@@ -237,41 +249,18 @@ pub(crate) fn store_relu<B: ActivationBlock>(
     }
 }
 
-/// [`fully_connected_relu`] into `i8` blocks.
-pub fn fully_connected_relu_i8(
-    layer: &LayerTensors<'_>,
-    input: &[Block],
-    out_zero_point: i8,
-    out: &mut [Block],
-) -> Result<(), ShapeError> {
-    fully_connected_relu(layer, input, out_zero_point, out)
-}
-
 /// An output layer: `out[c] = requant(bias[c] + W[c] . x)` as `i32` on the shared Q scale
-/// (zero point 0, no clamp).
-pub fn fully_connected_i32(
+/// (zero point 0, no clamp), reading `i8` activations ([`Block`]) or the `i16` activations
+/// of a 16x8 head ([`Block16`]: `i16 x i8` products into `i32`; their zero point is 0, so
+/// the bias is the file's).
+pub fn fully_connected_i32<B: ActivationBlock>(
     layer: &LayerTensors<'_>,
-    input: &[Block],
+    input: &[B],
     out: &mut [i32],
 ) -> Result<(), ShapeError> {
     layer.check(input.len(), out.len(), layer.bias.len())?;
     for ((row, b, m, s), o) in layer.channels().zip(out.iter_mut()) {
-        let acc = b.wrapping_add(dot_blocks(row, input));
-        *o = multiply_by_quantized_multiplier(acc, m, s);
-    }
-    Ok(())
-}
-
-/// An output layer of a 16x8 head: [`fully_connected_i32`] on `i16` activations
-/// (`i16 x i8` products into `i32`; the input's zero point is 0, so the bias is the file's).
-pub fn fully_connected_i32_from_i16(
-    layer: &LayerTensors<'_>,
-    input: &[Block16],
-    out: &mut [i32],
-) -> Result<(), ShapeError> {
-    layer.check(input.len(), out.len(), layer.bias.len())?;
-    for ((row, b, m, s), o) in layer.channels().zip(out.iter_mut()) {
-        let acc = b.wrapping_add(dot_blocks_i16(input, row));
+        let acc = b.wrapping_add(B::dot(input, row));
         *o = multiply_by_quantized_multiplier(acc, m, s);
     }
     Ok(())
@@ -374,7 +363,7 @@ mod tests {
         assert_eq!(o32, [21, -11]);
         // With z_out = -5: 21 - 5 = 16; -11 - 5 = -16 clamped to -5 (ReLU).
         let mut o8 = [Block([7; LANES])];
-        fully_connected_relu_i8(&layer, &x, -5, &mut o8).unwrap();
+        fully_connected_relu(&layer, &x, -5, &mut o8).unwrap();
         assert_eq!(o8[0].0[..3], [16, -5, 7]);
         // The same layer into i16 (zero point 0): 21 and -11 -> 0; a large sum saturates
         // at 32767, not at 127.
@@ -398,26 +387,32 @@ mod tests {
         // 10 + 1000 - 4 + 900 = 1906 -> 953; -10 - 1896 = -1906 -> -476.5 -> -477.
         let mut x16 = [Block16([-9; LANES])];
         x16[0].0[..3].copy_from_slice(&[1000, -2, 300]);
-        fully_connected_i32_from_i16(&layer, &x16, &mut o32).unwrap();
+        fully_connected_i32(&layer, &x16, &mut o32).unwrap();
         assert_eq!(o32, [953, -477]);
         assert_eq!(
             dot_blocks_i16(&[Block16([i16::MAX; LANES])], &[Block([-127; LANES])]),
             16 * 32767 * -127
         );
         assert_eq!(
-            fully_connected_i32_from_i16(&layer, &[], &mut o32),
+            fully_connected_i32(&layer, &[Block16::ZERO; 0], &mut o32),
             Err(ShapeError)
         );
         // Shapes are checked.
-        assert_eq!(fully_connected_i32(&layer, &[], &mut o32), Err(ShapeError));
         assert_eq!(
-            fully_connected_relu_i8(&layer, &x, 0, &mut []),
+            fully_connected_i32(&layer, &[Block::ZERO; 0], &mut o32),
+            Err(ShapeError)
+        );
+        assert_eq!(
+            fully_connected_relu(&layer, &x, 0, &mut [Block::ZERO; 0]),
             Err(ShapeError)
         );
         let bad = LayerTensors {
             row_blocks: 0,
             ..layer
         };
-        assert_eq!(fully_connected_i32(&bad, &[], &mut o32), Err(ShapeError));
+        assert_eq!(
+            fully_connected_i32(&bad, &[Block::ZERO; 0], &mut o32),
+            Err(ShapeError)
+        );
     }
 }

@@ -39,7 +39,7 @@
 //! to `[z_out, 127]`, which is the ReLU. In a file with 16x8 heads
 //! ([`ActivationWidth::I16`]), the heads' hidden layers clamp to `[0, 32767]` into `i16`
 //! buffers instead, and the heads' output layers multiply those `i16` by their `i8` weights
-//! into `i32` ([`kernel::fully_connected_i32_from_i16`]). The value head and every branch end on `i32` values
+//! into `i32` ([`kernel::fully_connected_i32`] on [`Block16`]s). The value head and every branch end on `i32` values
 //! on the one Q scale of the file, so eq. 13 of the paper is integer arithmetic:
 //!
 //! `Q_d(a) = V + A_d(a) - round(sum_a' A_d(a') / n_d)` (the mean rounded half away from
@@ -677,7 +677,7 @@ impl Model {
                 self.hidden(i, (&t, p), portable, features, hb)?;
                 // The i16 x i8 output layers are 1.6 % of the multiply-adds of the reference
                 // network: every build runs them on the portable kernel.
-                Ok(kernel::fully_connected_i32_from_i16(&t_out, hb, out)?)
+                Ok(kernel::fully_connected_i32(&t_out, hb, out)?)
             }
         }
     }

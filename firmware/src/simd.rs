@@ -432,16 +432,6 @@ pub fn fully_connected_relu<B: ActivationBlock>(
     Ok(())
 }
 
-/// [`fully_connected_relu`] into `i8` blocks.
-pub fn fully_connected_relu_i8(
-    layer: &TileLayer<'_>,
-    input: &[Block],
-    out_zero_point: i8,
-    out: &mut [Block],
-) -> Result<(), ShapeError> {
-    fully_connected_relu(layer, input, out_zero_point, out)
-}
-
 /// [`crate::kernel::fully_connected_i32`] on the tiled layout, bit for bit.
 pub fn fully_connected_i32(
     layer: &TileLayer<'_>,
@@ -572,8 +562,8 @@ mod tests {
             let zp = g.i8();
             let mut a = vec![Block([3; LANES]); blocks_for(rows)];
             let mut b = a.clone();
-            crate::kernel::fully_connected_relu_i8(&safe, &x, zp, &mut a).unwrap();
-            fully_connected_relu_i8(&fast, &x, zp, &mut b).unwrap();
+            crate::kernel::fully_connected_relu(&safe, &x, zp, &mut a).unwrap();
+            fully_connected_relu(&fast, &x, zp, &mut b).unwrap();
             assert_eq!(a, b, "relu, {rows} x {cols}");
             let mut a = vec![0i32; rows];
             let mut b = vec![1i32; rows];
