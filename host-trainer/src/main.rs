@@ -72,6 +72,18 @@ struct ExportArgs {
     /// Missions whose states calibrate the activation ranges.
     #[arg(long, default_value_t = robocluster_trainer::export::DEFAULT_CALIBRATION_MISSIONS as u64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     calibration_missions: u64,
+    /// Width of the heads' hidden activations in the file.
+    #[arg(long, value_enum, default_value_t = Heads::Int16)]
+    heads: Heads,
+}
+
+/// The heads' activations `export-weights` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Heads {
+    /// int16 activations in the heads, int8 weights (TFLM's 16x8): the default scheme.
+    Int16,
+    /// int8 everywhere: the best all-int8 scheme (less faithful, docs/firmware.md).
+    Int8,
 }
 
 /// The learners `train` trains.
@@ -487,12 +499,17 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
 fn export_cmd(args: &ExportArgs) -> Result<()> {
     use robocluster_trainer::export;
     let settings = export::training_settings(&args.model)?;
-    let report = export::export_weights(
+    let scheme = match args.heads {
+        Heads::Int16 => export::Scheme::default(),
+        Heads::Int8 => export::Scheme::INT8,
+    };
+    let report = export::export_weights_with(
         &args.model,
         &args.out,
         args.calibration_missions as usize,
         export::DEFAULT_CALIBRATION_SEED,
         &settings,
+        &scheme,
     )?;
     say(&report.text())
 }
