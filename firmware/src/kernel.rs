@@ -63,9 +63,11 @@ impl Block16 {
 pub trait ActivationBlock: Copy {
     /// The largest code: 127 or 32 767.
     const MAX: i32;
-    /// Stores lane `l` (`< 16`; others are ignored) from a value already clamped to
-    /// `[i8::MIN, MAX]` or `[0, MAX]`, which always fits the lane type.
-    fn set(&mut self, l: usize, v: i32);
+    /// Stores the first `q.len()` lanes (at most 16) as ReLU activations with zero point
+    /// `zp`: `zp + clamp(q, 0, MAX - zp)`, the same as `clamp(q.saturating_add(zp), zp, MAX)`
+    /// without the overflow, in `[zp, MAX]`, which always fits the lane type. The other lanes
+    /// are left as they were.
+    fn store_relu(&mut self, q: &[i32], zp: i32);
     /// `sum_j x[j] * w[j]` of these activations and a row of `i8` weights over their common
     /// number of blocks, exact (wrapping) in `i32`.
     fn dot(x: &[Self], w: &[Block]) -> i32;
@@ -78,10 +80,10 @@ impl ActivationBlock for Block {
         dot_blocks(w, x)
     }
     #[inline]
-    fn set(&mut self, l: usize, v: i32) {
-        if let Some(x) = self.0.get_mut(l) {
-            // The callers clamp into [-128, 127].
-            *x = v as i8;
+    fn store_relu(&mut self, q: &[i32], zp: i32) {
+        for (o, &v) in self.0.iter_mut().zip(q) {
+            // zp >= -128, so the value is in [-128, 127].
+            *o = (zp + v.clamp(0, Self::MAX - zp)) as i8;
         }
     }
 }
@@ -93,10 +95,10 @@ impl ActivationBlock for Block16 {
         dot_blocks_i16(x, w)
     }
     #[inline]
-    fn set(&mut self, l: usize, v: i32) {
-        if let Some(x) = self.0.get_mut(l) {
-            // The callers clamp into [-128, 32767].
-            *x = v as i16;
+    fn store_relu(&mut self, q: &[i32], zp: i32) {
+        for (o, &v) in self.0.iter_mut().zip(q) {
+            // zp >= -128, so the value is in [-128, 32767].
+            *o = (zp + v.clamp(0, Self::MAX - zp)) as i16;
         }
     }
 }
@@ -225,28 +227,19 @@ pub fn fully_connected_relu<B: ActivationBlock>(
 ) -> Result<(), ShapeError> {
     layer.check(input.len(), out.len(), blocks_for(layer.bias.len()))?;
     let zp = i32::from(out_zero_point);
-    let rows = layer.channels().map(|(row, b, m, s)| {
-        let acc = b.wrapping_add(dot_blocks(row, input));
-        multiply_by_quantized_multiplier(acc, m, s)
-    });
-    store_relu(rows, zp, out);
-    Ok(())
-}
-
-/// Writes requantized values as ReLU activations: `zp + clamp(q, 0, MAX - zp)`, the same as
-/// `clamp(q.saturating_add(zp), zp, MAX)` without the overflow, in `[zp, MAX]`.
-pub(crate) fn store_relu<B: ActivationBlock>(
-    q: impl IntoIterator<Item = i32>,
-    zp: i32,
-    out: &mut [B],
-) {
-    let mut q = q.into_iter();
-    for b in out.iter_mut() {
-        for l in 0..LANES {
-            let Some(v) = q.next() else { return };
-            b.set(l, zp + v.clamp(0, B::MAX - zp));
+    let mut rows = layer.channels();
+    for o in out.iter_mut() {
+        // Sixteen channels at a time, then one store of the block.
+        let mut q = [0i32; LANES];
+        let mut n = 0;
+        for (slot, (row, b, m, s)) in q.iter_mut().zip(&mut rows) {
+            let acc = b.wrapping_add(dot_blocks(row, input));
+            *slot = multiply_by_quantized_multiplier(acc, m, s);
+            n += 1;
         }
+        o.store_relu(q.get(..n).unwrap_or(&[]), zp);
     }
+    Ok(())
 }
 
 /// An output layer: `out[c] = requant(bias[c] + W[c] . x)` as `i32` on the shared Q scale

@@ -61,7 +61,7 @@ use core::arch::x86_64::{
     _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
 };
 
-use crate::kernel::{store_relu, ActivationBlock, Block, ShapeError, LANES};
+use crate::kernel::{ActivationBlock, Block, ShapeError, LANES};
 use crate::model::{MAX_CHANNELS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
 use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 
@@ -428,7 +428,10 @@ pub fn fully_connected_relu<B: ActivationBlock>(
     let expected = crate::kernel::blocks_for(layer.rows);
     let q = layer.requantized(input, out.len(), expected, &mut raw)?;
     let q = q.get(..layer.rows).ok_or(ShapeError)?;
-    store_relu(q.iter().copied(), i32::from(out_zero_point), out);
+    let zp = i32::from(out_zero_point);
+    for (o, qs) in out.iter_mut().zip(q.chunks(LANES)) {
+        o.store_relu(qs, zp);
+    }
     Ok(())
 }
 

@@ -136,8 +136,9 @@ const STATES_DIGEST: u64 = 0x6172_6894_05c3_5761;
 fn the_16x8_export_gives_the_same_bits_everywhere() {
     assert_eq!(u16::from_le_bytes([TINY16[4], TINY16[5]]), format::VERSION);
     assert_eq!(format::check(TINY16), format::check(TINY));
-    let mut m = Box::new(Model::new());
-    m.load_into(TINY16).unwrap();
+    // Loaded in a function of its own: two `Model`s built in one frame would put both on the
+    // stack of a debug build (1.2 MB each with the VNNI kernel's tiles).
+    let m = common::load(TINY16);
     assert_eq!(m.head_activations(), ActivationWidth::I16);
     let (old, mut s) = (tiny(), Scratch::new());
     let mut dg = Digest::new();
