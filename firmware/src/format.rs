@@ -673,6 +673,8 @@ pub(crate) struct LayerPlan {
     pub in_zero_point: i8,
     /// Zero point of the output (0 for output layers).
     pub out_zero_point: i8,
+    /// Width of the layer's input: `I16` for the output layer of a 16x8 head.
+    pub input: ActivationWidth,
 }
 
 impl LayerPlan {
@@ -696,6 +698,7 @@ impl LayerPlan {
         channels_at: 0,
         in_zero_point: 0,
         out_zero_point: 0,
+        input: ActivationWidth::I8,
     };
 }
 
@@ -868,6 +871,11 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
             channels_at,
             in_zero_point: in_zp,
             out_zero_point: out_zp,
+            input: if widths.input_i16 {
+                ActivationWidth::I16
+            } else {
+                ActivationWidth::I8
+            },
         };
         weights_at += shape.rows * row_blocks;
         channels_at += shape.rows;

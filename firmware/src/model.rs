@@ -322,8 +322,14 @@ impl Tiled {
             .params
             .get_mut(at.1..end.1)
             .ok_or(FormatError::TooLarge)?;
-        simd::fill_params(params, folded, multiplier, shift, weights, p.cols)
-            .map_err(|_| FormatError::TooLarge)?;
+        simd::fill_params(
+            params,
+            (folded, multiplier, shift),
+            weights,
+            p.cols,
+            p.input,
+        )
+        .map_err(|_| FormatError::TooLarge)?;
         *self.at.get_mut(index).ok_or(FormatError::TooLarge)? = at;
         Ok(end)
     }
@@ -675,8 +681,11 @@ impl Model {
             ActivationWidth::I16 => {
                 let hb = hidden16.get_mut(..n).ok_or(ForwardError::Corrupt)?;
                 self.hidden(i, (&t, p), portable, features, hb)?;
-                // The i16 x i8 output layers are 1.6 % of the multiply-adds of the reference
-                // network: every build runs them on the portable kernel.
+                #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
+                if !portable {
+                    let s = self.tile_tensors(i + 1)?;
+                    return Ok(simd::fully_connected_i32_from_i16(&s, hb, out)?);
+                }
                 Ok(kernel::fully_connected_i32(&t_out, hb, out)?)
             }
         }

@@ -56,14 +56,14 @@ use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_and_si256, _mm256_blend_epi32,
     _mm256_blendv_epi8, _mm256_cmpeq_epi32, _mm256_cmpgt_epi32, _mm256_dpbusd_avx_epi32,
     _mm256_load_si256, _mm256_mul_epi32, _mm256_set1_epi32, _mm256_set1_epi64x,
-    _mm256_setzero_si256, _mm256_slli_epi64, _mm256_sllv_epi32, _mm256_srai_epi32,
-    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi32, _mm_load_si128,
-    _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
+    _mm256_setzero_si256, _mm256_slli_epi32, _mm256_slli_epi64, _mm256_sllv_epi32,
+    _mm256_srai_epi32, _mm256_srav_epi32, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi32,
+    _mm_load_si128, _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
 };
 
-use crate::kernel::{ActivationBlock, Block, ShapeError, LANES};
-use crate::model::{MAX_CHANNELS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
-use crate::quant::{MAX_SHIFT, MIN_SHIFT};
+use crate::kernel::{ActivationBlock, Block, Block16, ShapeError, LANES};
+use crate::model::{MAX_CHANNELS, MAX_HIDDEN, MAX_LAYERS, MAX_SUB_ACTIONS, MAX_WEIGHTS, MAX_WIDTH};
+use crate::quant::{ActivationWidth, MAX_SHIFT, MIN_SHIFT};
 
 /// Output channels of a tile: the 8 `i32` lanes of a `ymm` register.
 pub const OUT_BLOCK: usize = 8;
@@ -82,6 +82,12 @@ pub const MAX_TILES: usize = (MAX_WEIGHTS + (OUT_BLOCK - 1) * MAX_LAYERS * MAX_W
 pub const MAX_OUT_BLOCKS: usize = MAX_CHANNELS / OUT_BLOCK + MAX_LAYERS;
 
 const _: () = assert!(MAX_WIDTH.is_multiple_of(QUAD * OUT_BLOCK) && LANES.is_multiple_of(QUAD));
+// The layers reading i16 (the heads' output layers) have fewer out-blocks than a group, so
+// their tiles are one out-block after another.
+const _: () = assert!(MAX_SUB_ACTIONS.div_ceil(OUT_BLOCK) < GROUP);
+
+/// Input quads of the widest `i16` input (a head's hidden layer).
+const MAX_QUADS16: usize = MAX_HIDDEN / QUAD;
 
 /// 8 output channels x 4 inputs of `i8` weights, aligned to 32 bytes: one `ymm` register.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -169,25 +175,35 @@ pub fn fill_tiles(
     Ok(())
 }
 
-/// The bias of the tiled kernel from the portable one's: `folded - 128 * sum_j W[c][j]`,
-/// wrapping (exact modulo 2^32, which is all the kernels' wrapping sums need).
-pub fn tile_bias(folded: i32, row: &[u8]) -> i32 {
+/// The offset the tiled kernel adds to a layer's inputs, so that `VPDPBUSD` multiplies
+/// unsigned bytes: 128 for `i8` inputs (`u = x + 128`), 32 768 for the `i16` inputs of a 16x8
+/// head's output layer (`x + 32768 = 256 (hi + 128) + lo`, below).
+pub const fn input_offset(input: ActivationWidth) -> i32 {
+    match input {
+        ActivationWidth::I8 => 128,
+        ActivationWidth::I16 => 32_768,
+    }
+}
+
+/// The bias of the tiled kernel from the portable one's: `folded - offset * sum_j W[c][j]`
+/// ([`input_offset`] of the layer's input), wrapping (exact modulo 2^32, which is all the
+/// kernels' wrapping sums need).
+pub fn tile_bias(folded: i32, row: &[u8], input: ActivationWidth) -> i32 {
     let sum = row.iter().fold(0i32, |s, &w| {
         s.wrapping_add(i32::from(i8::from_le_bytes([w])))
     });
-    folded.wrapping_sub(sum.wrapping_mul(128))
+    folded.wrapping_sub(sum.wrapping_mul(input_offset(input)))
 }
 
 /// Fills the requantization blocks of one layer (`params`: exactly `out_blocks(rows)`)
 /// from the portable kernel's per-channel folded bias, multiplier and shift, and the
-/// row-major weights (`cols` per row) for the bias offset.
+/// row-major weights (`cols` per row) for the bias offset of inputs of width `input`.
 pub fn fill_params(
     params: &mut [BlockParams],
-    folded: &[i32],
-    multiplier: &[i32],
-    shift: &[i8],
+    (folded, multiplier, shift): (&[i32], &[i32], &[i8]),
     weights: &[u8],
     cols: usize,
+    input: ActivationWidth,
 ) -> Result<(), ShapeError> {
     let rows = folded.len();
     if cols == 0
@@ -212,7 +228,7 @@ pub fn fill_params(
         let lanes = [&mut p.bias, &mut p.multiplier, &mut p.left, &mut p.right];
         for (lane, v) in lanes
             .into_iter()
-            .zip([tile_bias(b, row), m, s.max(0), (-s).max(0)])
+            .zip([tile_bias(b, row, input), m, s.max(0), (-s).max(0)])
         {
             *lane.get_mut(c).ok_or(ShapeError)? = v;
         }
@@ -449,6 +465,118 @@ pub fn fully_connected_i32(
     Ok(())
 }
 
+/// [`crate::kernel::fully_connected_i32`] on `i16` activations (a 16x8 head's output layer)
+/// on the tiled layout, bit for bit, with the `i8` tiles and `VPDPBUSD`: every input is split
+/// as `x + 32768 = 256 (hi + 128) + lo`, `lo = x & 0xff` and `hi = x >> 8`, both bytes then
+/// unsigned, so `W x = 256 W (hi + 128) + W lo - 32768 sum W`, the last term in the bias
+/// ([`fill_params`] with [`ActivationWidth::I16`]). The layer must have fewer than 64
+/// channels (the heads' output layers have at most 16).
+pub fn fully_connected_i32_from_i16(
+    layer: &TileLayer<'_>,
+    input: &[Block16],
+    out: &mut [i32],
+) -> Result<(), ShapeError> {
+    let nq = layer.quads;
+    let blocks = out_blocks(layer.rows);
+    if nq == 0
+        || nq > MAX_QUADS16
+        || nq.div_ceil(LANES / QUAD) != input.len()
+        || blocks >= GROUP
+        || blocks.checked_mul(nq) != Some(layer.tiles.len())
+        || layer.params.len() != blocks
+        || out.len() != layer.rows
+    {
+        return Err(ShapeError);
+    }
+    let (mut lo, mut hi) = ([0i32; MAX_QUADS16], [0i32; MAX_QUADS16]);
+    let lanes = input.iter().flat_map(|b| b.0.iter());
+    for ((l, h), quad) in lo.iter_mut().zip(hi.iter_mut()).zip(LaneQuads(lanes)) {
+        let [a, b, c, d] = quad.map(|x| x.to_le_bytes());
+        *l = i32::from_le_bytes([a[0], b[0], c[0], d[0]]);
+        *h = i32::from_le_bytes([a[1], b[1], c[1], d[1]]) ^ 0x8080_8080_u32 as i32;
+    }
+    let mut raw = [0i32; GROUP * OUT_BLOCK];
+    let (lo, hi) = (
+        lo.get(..nq).ok_or(ShapeError)?,
+        hi.get(..nq).ok_or(ShapeError)?,
+    );
+    let channels = raw.get_mut(..blocks * OUT_BLOCK).ok_or(ShapeError)?;
+    for ((t, p), o) in layer
+        .tiles
+        .chunks_exact(nq)
+        .zip(layer.params.chunks_exact(1))
+        .zip(channels.chunks_exact_mut(OUT_BLOCK))
+    {
+        // SAFETY: this module is compiled only with `target_feature = "avxvnni"` enabled for
+        // the whole build (which implies AVX2); `single16` is memory safe for any lengths.
+        unsafe { single16(t, p, (lo, hi), o) };
+    }
+    for (o, &q) in out.iter_mut().zip(channels.iter()) {
+        *o = q;
+    }
+    Ok(())
+}
+
+/// Groups of four `i16` lanes (the last group zero padded).
+struct LaneQuads<'a, I: Iterator<Item = &'a i16>>(I);
+
+impl<'a, I: Iterator<Item = &'a i16>> Iterator for LaneQuads<'a, I> {
+    type Item = [i16; 4];
+    fn next(&mut self) -> Option<[i16; 4]> {
+        let first = *self.0.next()?;
+        let mut q = [first, 0, 0, 0];
+        for x in q.iter_mut().skip(1) {
+            *x = self.0.next().copied().unwrap_or(0);
+        }
+        Some(q)
+    }
+}
+
+/// One out-block of an `i16`-input layer: the low-byte and the offset high-byte quads,
+/// each over 2 accumulators, then `lo + 256 hi`, requantized.
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline]
+fn single16(tiles: &[Tile], params: &[BlockParams], (lo, hi): (&[i32], &[i32]), out: &mut [i32]) {
+    // Low bytes of even and odd quads, high bytes of even and odd quads: four independent
+    // chains against the instruction's latency.
+    let mut acc = [_mm256_setzero_si256(); 4];
+    let pairs = tiles
+        .chunks_exact(2)
+        .zip(lo.chunks_exact(2))
+        .zip(hi.chunks_exact(2));
+    for ((t, l), h) in pairs {
+        if let ([t0, t1], [l0, l1], [h0, h1], [a0, a1, a2, a3]) = (t, l, h, &mut acc) {
+            // SAFETY: `t0`, `t1` are references to `Tile`s: 32 readable bytes aligned to 32.
+            let (w0, w1) = unsafe {
+                (
+                    _mm256_load_si256((&raw const t0.0).cast::<__m256i>()),
+                    _mm256_load_si256((&raw const t1.0).cast::<__m256i>()),
+                )
+            };
+            *a0 = _mm256_dpbusd_avx_epi32(*a0, _mm256_set1_epi32(*l0), w0);
+            *a1 = _mm256_dpbusd_avx_epi32(*a1, _mm256_set1_epi32(*l1), w1);
+            *a2 = _mm256_dpbusd_avx_epi32(*a2, _mm256_set1_epi32(*h0), w0);
+            *a3 = _mm256_dpbusd_avx_epi32(*a3, _mm256_set1_epi32(*h1), w1);
+        }
+    }
+    let odd = tiles.len() / 2 * 2;
+    if let (Some(t), Some(&l), Some(&h), [a0, _, a2, _]) =
+        (tiles.get(odd), lo.get(odd), hi.get(odd), &mut acc)
+    {
+        // SAFETY: as above.
+        let w = unsafe { _mm256_load_si256((&raw const t.0).cast::<__m256i>()) };
+        *a0 = _mm256_dpbusd_avx_epi32(*a0, _mm256_set1_epi32(l), w);
+        *a2 = _mm256_dpbusd_avx_epi32(*a2, _mm256_set1_epi32(h), w);
+    }
+    let [a0, a1, a2, a3] = acc;
+    let (low, high) = (_mm256_add_epi32(a0, a1), _mm256_add_epi32(a2, a3));
+    let sum = _mm256_add_epi32(low, _mm256_slli_epi32::<8>(high));
+    for (p, o) in params.iter().zip(out.chunks_exact_mut(OUT_BLOCK)) {
+        // SAFETY: `o` is a chunk of exactly 8 `i32`: 32 writable bytes (unaligned store).
+        unsafe { _mm256_storeu_si256(o.as_mut_ptr().cast::<__m256i>(), requantize(sum, p)) };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     extern crate std;
@@ -487,24 +615,23 @@ mod tests {
         }
     }
 
-    /// A tiled layer: tiles and requantization blocks.
+    /// A tiled layer: tiles and requantization blocks for inputs of width `input`.
     fn tiled(
         w: &[u8],
-        rows: usize,
-        cols: usize,
-        folded: &[i32],
-        multiplier: &[i32],
-        shift: &[i8],
+        (rows, cols): (usize, usize),
+        channels: (&[i32], &[i32], &[i8]),
+        input: ActivationWidth,
     ) -> (Vec<Tile>, Vec<BlockParams>) {
         let mut tiles = vec![Tile::ZERO; tile_count(rows, cols).unwrap()];
         fill_tiles(&mut tiles, rows, cols, w).unwrap();
         let mut params = vec![BlockParams::ZERO; out_blocks(rows)];
-        fill_params(&mut params, folded, multiplier, shift, w, cols).unwrap();
+        fill_params(&mut params, channels, w, cols, input).unwrap();
         (tiles, params)
     }
 
     /// A random layer in both layouts, checked against each other on random inputs.
-    fn check_layer(g: &mut Draws, rows: usize, cols: usize) {
+    fn check_layer(g: &mut Draws, rows: usize, cols: usize) -> usize {
+        let mut checked_i16 = 0;
         // Extremes included: every weight value, -128 among them.
         let w: Vec<u8> = (0..rows * cols)
             .map(|_| match g.below(8) {
@@ -542,7 +669,8 @@ mod tests {
                 _ => -(g.below(16) as i8),
             })
             .collect();
-        let (tiles, params) = tiled(&w, rows, cols, &bias, &multiplier, &shift);
+        let channels = (&bias[..], &multiplier[..], &shift[..]);
+        let (tiles, params) = tiled(&w, (rows, cols), channels, ActivationWidth::I8);
         let safe = LayerTensors {
             weights: &blocks,
             bias: &bias,
@@ -574,11 +702,39 @@ mod tests {
             fully_connected_i32(&fast, &x, &mut b).unwrap();
             assert_eq!(a, b, "i32, {rows} x {cols}");
         }
+        // The same weights as the output layer of a 16x8 head, on any i16 input.
+        if out_blocks(rows) < GROUP && cols <= MAX_HIDDEN {
+            let (tiles, params) = tiled(&w, (rows, cols), channels, ActivationWidth::I16);
+            let fast = TileLayer {
+                tiles: &tiles,
+                params: &params,
+                ..fast
+            };
+            for _ in 0..4 {
+                let mut x = vec![Block16::ZERO; rb];
+                for v in x.iter_mut().flat_map(|b| b.0.iter_mut()) {
+                    *v = match g.below(6) {
+                        0 => i16::MIN,
+                        1 => i16::MAX,
+                        2 => g.below(32_768) as i16,
+                        _ => (g.next() >> 16) as u16 as i16,
+                    };
+                }
+                let mut a = vec![0i32; rows];
+                let mut b = vec![1i32; rows];
+                crate::kernel::fully_connected_i32(&safe, &x, &mut a).unwrap();
+                fully_connected_i32_from_i16(&fast, &x, &mut b).unwrap();
+                assert_eq!(a, b, "i16 input, {rows} x {cols}");
+            }
+            checked_i16 += 1;
+        }
+        checked_i16
     }
 
     #[test]
     fn tiled_layers_equal_the_portable_kernel_bit_for_bit() {
         let mut g = Draws::new(2026);
+        let mut i16_layers = 0;
         for (rows, cols) in [
             (1, 1),
             (1, 3),
@@ -594,13 +750,20 @@ mod tests {
             (9, 128),
             (16, 128),
         ] {
-            check_layer(&mut g, rows, cols);
+            i16_layers += check_layer(&mut g, rows, cols);
         }
         for _ in 0..200 {
             let rows = 1 + g.below(MAX_WIDTH);
             let cols = 1 + g.below(MAX_WIDTH);
-            check_layer(&mut g, rows, cols);
+            i16_layers += check_layer(&mut g, rows, cols);
         }
+        // The heads' output layers' shapes, for the i16 kernel.
+        for _ in 0..40 {
+            let rows = 1 + g.below(MAX_SUB_ACTIONS);
+            let cols = 1 + g.below(MAX_HIDDEN);
+            i16_layers += check_layer(&mut g, rows, cols);
+        }
+        assert!(i16_layers >= 50, "{i16_layers}");
     }
 
     #[test]
@@ -636,7 +799,8 @@ mod tests {
         // -128 weights against u = 255 (x = 127) on the widest row: no saturation.
         let (rows, cols) = (8, MAX_WIDTH);
         let w = vec![0x80u8; rows * cols];
-        let (tiles, params) = tiled(&w, rows, cols, &[0; 8], &[1 << 30; 8], &[1; 8]);
+        let channels = (&[0; 8][..], &[1 << 30; 8][..], &[1; 8][..]);
+        let (tiles, params) = tiled(&w, (rows, cols), channels, ActivationWidth::I8);
         let layer = TileLayer {
             tiles: &tiles,
             params: &params,
@@ -675,6 +839,34 @@ mod tests {
         assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
         let bad = TileLayer { quads: 0, ..layer };
         assert_eq!(fully_connected_i32(&bad, &x, &mut o), Err(ShapeError));
+        let x16 = [Block16::ZERO];
+        assert_eq!(fully_connected_i32_from_i16(&layer, &x16, &mut o), Ok(()));
+        assert_eq!(
+            fully_connected_i32_from_i16(&layer, &[], &mut o),
+            Err(ShapeError)
+        );
+        assert_eq!(
+            fully_connected_i32_from_i16(&layer, &x16, &mut o[..2]),
+            Err(ShapeError)
+        );
+        assert_eq!(
+            fully_connected_i32_from_i16(&bad, &x16, &mut o),
+            Err(ShapeError)
+        );
+        // 64 channels or more (a group) is not a head's output layer.
+        let many = [Tile::ZERO; GROUP * 2];
+        let p8 = [BlockParams::ZERO; GROUP];
+        let wide = TileLayer {
+            tiles: &many,
+            params: &p8,
+            rows: GROUP * OUT_BLOCK,
+            quads: 2,
+        };
+        let mut o64 = [0i32; GROUP * OUT_BLOCK];
+        assert_eq!(
+            fully_connected_i32_from_i16(&wide, &x16, &mut o64),
+            Err(ShapeError)
+        );
         let bad = TileLayer {
             params: &[],
             ..layer
@@ -685,7 +877,7 @@ mod tests {
             Err(ShapeError)
         );
         assert_eq!(
-            fill_params(&mut [], &[0], &[0], &[0], &[0], 1),
+            fill_params(&mut [], (&[0], &[0], &[0]), &[0], 1, ActivationWidth::I8),
             Err(ShapeError)
         );
     }

@@ -6,7 +6,9 @@
 //!   (`robocluster_firmware::Model::forward`, host build: input quantization, every layer,
 //!   eq. 13, the argmax of every branch) of the network exported from the float one below by
 //!   the exporter (`robocluster_trainer::export::quantize`), calibrated on the auction states
-//!   of 8 real missions of task set 1;
+//!   of 8 real missions of task set 1 (the default scheme: 16x8 heads);
+//! - `inference/int8_firmware_forward_int8_heads`: the same with the heads' activations int8
+//!   too (`Scheme::INT8`), the cost of the 16x8 heads in the same run;
 //! - `inference/f32_burn_q_values`: the same float network in burn (flex CPU backend),
 //!   `BranchingQNet::q_values` on one state (state in, Q-values out);
 //! - `inference/f32_burn_greedy`: `BranchingQNet::greedy`, the same plus the argmax;
@@ -34,7 +36,7 @@ use robocluster_shared::mission::{run_mission, Policy};
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
-use robocluster_trainer::export::{calibration_states, quantize};
+use robocluster_trainer::export::{calibration_states, quantize, quantize_net, Scheme};
 use robocluster_trainer::rl::net::BranchingNetConfig;
 
 /// The Market policy that keeps a copy of every book it sees.
@@ -56,6 +58,11 @@ fn inference<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M)
     let file = quantize(&net, &states).expect("export");
     let mut model = Box::new(Model::new());
     model.load_into(&file).expect("weight file");
+    let file8 = quantize_net(&net, &states, &Scheme::INT8)
+        .and_then(|q| q.encode())
+        .expect("int8 export");
+    let mut model8 = Box::new(Model::new());
+    model8.load_into(&file8).expect("int8 weight file");
     let topo = *model.topology();
     let mut scratch = Scratch::new();
     println!(
@@ -97,6 +104,17 @@ fn inference<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M)
             k = (k + 1) % states.len();
             black_box(
                 model
+                    .forward(black_box(&states[k]), &mut scratch)
+                    .expect("forward"),
+            )
+            .value()
+        })
+    });
+    g.bench_function("int8_firmware_forward_int8_heads", |b| {
+        b.iter(|| {
+            k = (k + 1) % states.len();
+            black_box(
+                model8
                     .forward(black_box(&states[k]), &mut scratch)
                     .expect("forward"),
             )
