@@ -138,13 +138,15 @@ fn run(weights: &str, states: &str) -> Result<(), String> {
     let t = *model.topology();
     let states = read_states(states, t.inputs())?;
     println!(
-        "# inputs {} trunk {:?} value_hidden {} branch_hidden {} sub_actions {:?} q_scale {:?}",
+        "# inputs {} trunk {:?} value_hidden {} branch_hidden {} sub_actions {:?} q_scale {:?} \
+         heads {}",
         t.inputs(),
         t.trunk(),
         t.value_hidden(),
         t.branch_hidden(),
         t.sub_actions(),
-        model.q_scale()
+        model.q_scale(),
+        model.head_activations()
     );
     let mut scratch = Scratch::new();
     let mut digest = Fnv(0xcbf2_9ce4_8422_2325);
