@@ -21,11 +21,11 @@
 
 mod common;
 
-use common::{random_int8_net, seal, Lcg};
+use common::{random_int8_net, seal, Digest, Lcg};
 use robocluster_firmware::auctioneer::AuctionError;
 use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::statefile::TextStates;
-use robocluster_firmware::{format, Auctioneer, Decision, Model, Scratch};
+use robocluster_firmware::{format, Auctioneer, Model, Scratch};
 use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::auction::{Book, BookError};
 use robocluster_shared::mission::{Mission, Mode};
@@ -35,31 +35,6 @@ use robocluster_shared::settings::{Settings, TaskSet};
 const TINY: &[u8] = include_bytes!("data/tiny.rcq8");
 const TINY16: &[u8] = include_bytes!("data/tiny16.rcq8");
 const STATES: &str = include_str!("data/tiny_states.txt");
-
-/// FNV-1a, 64 bits.
-struct Digest(u64);
-
-impl Digest {
-    fn new() -> Self {
-        Digest(0xcbf2_9ce4_8422_2325)
-    }
-    fn bytes(&mut self, b: &[u8]) {
-        for &x in b {
-            self.0 = (self.0 ^ u64::from(x)).wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-    fn decision(&mut self, d: &Decision) {
-        self.bytes(&d.value().to_le_bytes());
-        for k in 0..d.branches() {
-            for &q in d.q_values(k).unwrap() {
-                self.bytes(&q.to_le_bytes());
-            }
-        }
-        for &i in d.indices() {
-            self.bytes(&(i as u32).to_le_bytes());
-        }
-    }
-}
 
 fn tiny() -> Box<Model> {
     let mut m = Box::new(Model::new());

@@ -8,41 +8,12 @@
 
 mod common;
 
-use common::{load, random_int8_net, random_net, Lcg};
+use common::{load, random_int8_net, random_net, Digest, Lcg};
 use robocluster_firmware::format;
 use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES, TILED_BYTES};
 use robocluster_firmware::quant::ActivationWidth;
-use robocluster_firmware::{Decision, Model, Scratch};
+use robocluster_firmware::{Model, Scratch};
 use robocluster_shared::action::SUB_ACTIONS;
-
-/// FNV-1a, 64 bits.
-struct Digest(u64);
-
-impl Digest {
-    fn new() -> Self {
-        Digest(0xcbf2_9ce4_8422_2325)
-    }
-    fn bytes(&mut self, b: &[u8]) {
-        for &x in b {
-            self.0 = (self.0 ^ u64::from(x)).wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-    fn decision(&mut self, d: &Decision) {
-        self.bytes(&d.value().to_le_bytes());
-        self.bytes(&d.value_f32().to_bits().to_le_bytes());
-        for k in 0..d.branches() {
-            for &q in d.q_values(k).unwrap() {
-                self.bytes(&q.to_le_bytes());
-            }
-            for f in d.q_values_f32(k) {
-                self.bytes(&f.to_bits().to_le_bytes());
-            }
-        }
-        for &i in d.indices() {
-            self.bytes(&(i as u32).to_le_bytes());
-        }
-    }
-}
 
 /// Runs `states` float states and as many raw int8 inputs through `model`.
 fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
@@ -56,11 +27,11 @@ fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
         let spread = if k % 4 == 3 { 4.0 } else { 1.5 };
         let x: Vec<f32> = (0..n).map(|_| g.unit() * spread).collect();
         let d = model.forward(&x, &mut s).unwrap();
-        dg.decision(&d);
+        dg.decision_and_reals(&d);
         decisions.push(d.action_indices().unwrap());
         let xq: Vec<i8> = (0..n).map(|_| g.i8()).collect();
         let d = model.forward_quantized(&xq, &mut s).unwrap();
-        dg.decision(&d);
+        dg.decision_and_reals(&d);
     }
     (dg.0, decisions)
 }

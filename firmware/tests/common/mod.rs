@@ -7,7 +7,7 @@
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
 use robocluster_firmware::ptq;
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
-use robocluster_firmware::{Model, Topology};
+use robocluster_firmware::{Decision, Model, Topology};
 
 /// A quantized layer in owned buffers.
 #[derive(Clone, Debug)]
@@ -573,5 +573,52 @@ pub fn tiny() -> Net {
             ),
         ],
         head_activations: ActivationWidth::I8,
+    }
+}
+
+// ------------------------------------------------------------------------------------------
+// Digests of decisions (the cross-target tests' literals)
+// ------------------------------------------------------------------------------------------
+
+/// FNV-1a, 64 bits.
+pub struct Digest(pub u64);
+
+impl Digest {
+    pub fn new() -> Self {
+        Digest(0xcbf2_9ce4_8422_2325)
+    }
+    pub fn bytes(&mut self, b: &[u8]) {
+        for &x in b {
+            self.0 = (self.0 ^ u64::from(x)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    /// The integers of a decision: V, every Q-value, the argmax of every branch.
+    pub fn decision(&mut self, d: &Decision) {
+        self.bytes(&d.value().to_le_bytes());
+        for k in 0..d.branches() {
+            for &q in d.q_values(k).unwrap() {
+                self.bytes(&q.to_le_bytes());
+            }
+        }
+        self.indices(d);
+    }
+    /// [`Digest::decision`] with the dequantized values beside the integers.
+    pub fn decision_and_reals(&mut self, d: &Decision) {
+        self.bytes(&d.value().to_le_bytes());
+        self.bytes(&d.value_f32().to_bits().to_le_bytes());
+        for k in 0..d.branches() {
+            for &q in d.q_values(k).unwrap() {
+                self.bytes(&q.to_le_bytes());
+            }
+            for f in d.q_values_f32(k) {
+                self.bytes(&f.to_bits().to_le_bytes());
+            }
+        }
+        self.indices(d);
+    }
+    fn indices(&mut self, d: &Decision) {
+        for &i in d.indices() {
+            self.bytes(&(i as u32).to_le_bytes());
+        }
     }
 }
