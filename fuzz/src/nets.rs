@@ -134,7 +134,11 @@ pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
         cols = w;
     }
     let wide = shape.heads == ActivationWidth::I16;
-    let (up, down) = if wide { (256.0, 1.0 / 256.0) } else { (1.0, 1.0) };
+    let (up, down) = if wide {
+        (256.0, 1.0 / 256.0)
+    } else {
+        (1.0, 1.0)
+    };
     let head_act = |g: &mut Lcg| {
         let p = act(g);
         if wide {
@@ -306,10 +310,33 @@ pub fn seed_files() -> Vec<(&'static str, Vec<u8>)> {
             },
         ),
     ];
-    shapes
+    let mut files: Vec<(&'static str, Vec<u8>)> = shapes
         .iter()
         .map(|&(name, seed, shape)| (name, random_file(seed, shape)))
-        .collect()
+        .collect();
+    // A version 1 file (int8 heads, no width byte), which the firmware still reads.
+    if let Some(v1) = files.first().and_then(|(_, f)| as_version_1(f)) {
+        files.push(("tiny_3in_trunk4_v1.rcq8", v1));
+    }
+    files
+}
+
+/// A version 2 file of int8 heads as the version 1 file of the same network: the payload
+/// without its last byte (the width, 8), resealed with version 1. `None` for 16x8 heads.
+pub fn as_version_1(file: &[u8]) -> Option<Vec<u8>> {
+    let payload = file.get(format::HEADER_LEN..file.len().checked_sub(format::CRC_LEN)?)?;
+    let (&width, body) = payload.split_last()?;
+    if width != 8 {
+        return None;
+    }
+    let mut f = Vec::with_capacity(file.len() - 1);
+    f.extend_from_slice(&format::MAGIC);
+    f.extend_from_slice(&1u16.to_le_bytes());
+    f.extend_from_slice(&u32::try_from(body.len()).ok()?.to_le_bytes());
+    f.extend_from_slice(body);
+    let crc = format::crc32(&f);
+    f.extend_from_slice(&crc.to_le_bytes());
+    Some(f)
 }
 
 #[cfg(test)]
@@ -322,6 +349,10 @@ mod tests {
             assert!(format::check(&bytes).is_ok(), "{name}");
             assert!(bytes.len() < 8 * 1024, "{name}: {} bytes", bytes.len());
         }
+        let files = seed_files();
+        let (v2, v1) = (&files[0].1, &files.last().unwrap().1);
+        assert_eq!(format::check(v2), format::check(v1));
+        assert_eq!(u16::from_le_bytes([v1[4], v1[5]]), 1);
         let t = format::check(&auction_file()).unwrap();
         assert!(t.fits_action_grid() && t.inputs() == STATE_LEN);
         assert!(format::check(&base_file()).is_ok());

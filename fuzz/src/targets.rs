@@ -3,7 +3,7 @@
 
 use std::sync::{Mutex, OnceLock};
 
-use robocluster_firmware::format::{self, CRC_LEN, HEADER_LEN, MAGIC, VERSION};
+use robocluster_firmware::format::{self, CRC_LEN, HEADER_LEN, MAGIC, MIN_VERSION, VERSION};
 use robocluster_firmware::Topology;
 use robocluster_firmware::{AuctionError, Auctioneer, Decision, ForwardError, Model, Scratch};
 use robocluster_shared::action::DIMS;
@@ -30,16 +30,23 @@ fn base_file() -> &'static [u8] {
     BASE.get_or_init(nets::base_file)
 }
 
-/// `data` as a file with a valid container: magic and version forced, `payload_len` set to
-/// what lies between the header and the last four bytes, the CRC recomputed. libFuzzer's
-/// mutations of a seed almost always break the CRC; through this the postcard decoder and
-/// the validator behind it see the mutated payloads. `None` if `data` is shorter than a
-/// header and a CRC.
+/// `data` as a file with a valid container: magic forced, the version kept if the firmware
+/// reads it (1 or 2: both payload layouts get explored) and forced to [`VERSION`] otherwise,
+/// `payload_len` set to what lies between the header and the last four bytes, the CRC
+/// recomputed. libFuzzer's mutations of a seed almost always break the CRC; through this the
+/// postcard decoder and the validator behind it see the mutated payloads. `None` if `data` is
+/// shorter than a header and a CRC.
 pub fn reseal(data: &[u8]) -> Option<Vec<u8>> {
     let payload = data.get(HEADER_LEN..data.len().checked_sub(CRC_LEN)?)?;
+    let version = match data.get(4..6) {
+        Some(&[a, b]) if (MIN_VERSION..=VERSION).contains(&u16::from_le_bytes([a, b])) => {
+            u16::from_le_bytes([a, b])
+        }
+        _ => VERSION,
+    };
     let mut f = Vec::with_capacity(data.len());
     f.extend_from_slice(&MAGIC);
-    f.extend_from_slice(&VERSION.to_le_bytes());
+    f.extend_from_slice(&version.to_le_bytes());
     f.extend_from_slice(&u32::try_from(payload.len()).ok()?.to_le_bytes());
     f.extend_from_slice(payload);
     let crc = format::crc32(&f);
