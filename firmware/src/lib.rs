@@ -2,15 +2,17 @@
 //!
 //! The learned auctioneer of robocluster as `no_std`, allocation-free firmware for a Jetson TX2
 //! class aarch64 CPU: the branching dueling Q-network (BDQ, eq. 13 of Gautier et al.) trained
-//! on the host, quantized to int8 and run on fixed buffers.
+//! on the host, quantized (int8 weights; int8 activations in the trunk, int16 in the heads:
+//! TensorFlow Lite Micro's 16x8 where int8 was measured to be too coarse) and run on fixed
+//! buffers.
 //!
 //! The layers, bottom up:
 //!
 //! | module | what |
 //! |---|---|
-//! | [`quant`] | the int8 scheme: per-channel symmetric weights, int32 bias, asymmetric activations, Q31 requantization (shared with the host exporter) |
-//! | [`kernel`] | the int8 dot product (auto-vectorized) and the two fully connected layer kinds |
-//! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD`, bit-exact; the crate's only `unsafe` |
+//! | [`quant`] | the scheme: per-channel symmetric int8 weights, int32 bias, asymmetric int8 activations, symmetric int16 head activations ([`quant::ActivationWidth`]), Q31 requantization (shared with the host exporter) |
+//! | [`kernel`] | the `i8 x i8` and `i16 x i8` dot products (auto-vectorized) and the fully connected layer kinds |
+//! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD` (the `i16` inputs split into two bytes), bit-exact; the crate's only `unsafe` |
 //! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
 //! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
