@@ -715,6 +715,51 @@ pub fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
+/// The evaluations of the report, by (index in `METHOD_ORDER`, task set).
+type Table<'a> = BTreeMap<(usize, u8), Vec<&'a Evaluated>>;
+
+/// A per-method figure of the report: a Markdown table with a row per method (in
+/// `METHOD_ORDER`, skipping methods without any evaluation) whose cells `cell` writes, one
+/// per set, each returning its bar; and the bar chart of those bars. `header` gives a set's
+/// header cells, `rule` their separator cells.
+fn method_figure(
+    r: &mut String,
+    (table, sets): (&Table<'_>, &[u8]),
+    (title, y_label): (&str, &str),
+    (header, rule): (fn(u8) -> String, &str),
+    mut cell: impl FnMut(&mut String, Option<&Vec<&Evaluated>>) -> Result<Option<Bar>>,
+) -> Result<BarChart> {
+    write!(r, "| method |")?;
+    for &s in sets {
+        r.push_str(&header(s));
+    }
+    writeln!(r)?;
+    writeln!(r, "|---|{}", rule.repeat(sets.len()))?;
+    let mut chart = BarChart {
+        title: title.into(),
+        y_label: y_label.into(),
+        groups: sets.iter().map(|s| format!("set {s}")).collect(),
+        series: vec![],
+        bars: vec![],
+    };
+    for (i, m) in METHOD_ORDER.iter().enumerate() {
+        let cells: Vec<Option<&Vec<&Evaluated>>> =
+            sets.iter().map(|&s| table.get(&(i, s))).collect();
+        if cells.iter().all(Option::is_none) {
+            continue;
+        }
+        write!(r, "| {} |", label(m))?;
+        let mut bars = vec![];
+        for c in cells {
+            bars.push(cell(r, c)?);
+        }
+        writeln!(r)?;
+        chart.series.push(label(m).into());
+        chart.bars.push(bars);
+    }
+    Ok(chart)
+}
+
 fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
     let table = main_table(rep);
     let sets: Vec<u8> = rep.plan.sets.clone();
@@ -740,32 +785,16 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
         r,
         "## Fig. 10: failure rate (%) per method and set, 95 % Wilson interval\n"
     )?;
-    write!(r, "| method |")?;
-    for s in &sets {
-        write!(r, " set {s} |")?;
-    }
-    writeln!(r)?;
-    writeln!(r, "|---|{}", "---|".repeat(sets.len()))?;
-    let mut fig10 = BarChart {
-        title: "Fig. 10: failure rate".into(),
-        y_label: "failure rate (%)".into(),
-        groups: sets.iter().map(|s| format!("set {s}")).collect(),
-        series: vec![],
-        bars: vec![],
-    };
-    for (i, m) in METHOD_ORDER.iter().enumerate() {
-        let cells: Vec<Option<&Vec<&Evaluated>>> =
-            sets.iter().map(|&s| table.get(&(i, s))).collect();
-        if cells.iter().all(Option::is_none) {
-            continue;
-        }
-        write!(r, "| {} |", label(m))?;
-        let mut bars = vec![];
-        for c in &cells {
-            match c {
+    let fig10 = method_figure(
+        &mut r,
+        (&table, &sets),
+        ("Fig. 10: failure rate", "failure rate (%)"),
+        (|s| format!(" set {s} |"), "---|"),
+        |r, c| {
+            Ok(match c {
                 None => {
                     write!(r, " — |")?;
-                    bars.push(None);
+                    None
                 }
                 Some(es) if es.len() == 1 => {
                     let s = &es[0].summary;
@@ -776,13 +805,13 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
                         pct(s.failure_rate_ci95[0]),
                         pct(s.failure_rate_ci95[1])
                     )?;
-                    bars.push(Some(Bar {
+                    Some(Bar {
                         value: 100.0 * s.failure_rate,
                         whisker: Some((
                             100.0 * s.failure_rate_ci95[0],
                             100.0 * s.failure_rate_ci95[1],
                         )),
-                    }));
+                    })
                 }
                 Some(es) => {
                     let rates: Vec<f64> = es.iter().map(|e| e.summary.failure_rate).collect();
@@ -796,17 +825,14 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
                         pct(sd),
                         rates.iter().map(|x| pct(*x)).collect::<Vec<_>>().join(", ")
                     )?;
-                    bars.push(Some(Bar {
+                    Some(Bar {
                         value: 100.0 * mean,
                         whisker: Some((100.0 * lo, 100.0 * hi)),
-                    }));
+                    })
                 }
-            }
-        }
-        writeln!(r)?;
-        fig10.series.push(label(m).into());
-        fig10.bars.push(bars);
-    }
+            })
+        },
+    )?;
     writeln!(r, "\nThe paper: {}.\n", paper::FAILURE_TEXT)?;
     writeln!(
         r,
@@ -825,28 +851,12 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
                         r: &mut String|
      -> Result<()> {
         writeln!(r, "## {title}\n")?;
-        write!(r, "| method |")?;
-        for s in &sets {
-            write!(r, " set {s} (min / mean / max) |")?;
-        }
-        writeln!(r)?;
-        writeln!(r, "|---|{}", "---|".repeat(sets.len()))?;
-        let mut chart = BarChart {
-            title: fig.to_string(),
-            y_label: unit.into(),
-            groups: sets.iter().map(|s| format!("set {s}")).collect(),
-            series: vec![],
-            bars: vec![],
-        };
-        for (i, m) in METHOD_ORDER.iter().enumerate() {
-            let cells: Vec<Option<&Vec<&Evaluated>>> =
-                sets.iter().map(|&s| table.get(&(i, s))).collect();
-            if cells.iter().all(Option::is_none) {
-                continue;
-            }
-            write!(r, "| {} |", label(m))?;
-            let mut bars = vec![];
-            for c in &cells {
+        let chart = method_figure(
+            r,
+            (&table, &sets),
+            (fig, unit),
+            (|s| format!(" set {s} (min / mean / max) |"), "---|"),
+            |r, c| {
                 let ok: Vec<&&Evaluated> = c
                     .map(|es| {
                         es.iter()
@@ -856,23 +866,19 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
                     .unwrap_or_default();
                 if ok.is_empty() {
                     write!(r, " — |")?;
-                    bars.push(None);
-                    continue;
+                    return Ok(None);
                 }
                 let v: Vec<(f64, f64, f64)> = ok.iter().map(|e| pick(&e.summary)).collect();
                 let lo = v.iter().map(|x| x.0).fold(f64::INFINITY, f64::min);
                 let mean = v.iter().map(|x| x.1).sum::<f64>() / v.len() as f64;
                 let hi = v.iter().map(|x| x.2).fold(f64::NEG_INFINITY, f64::max);
                 write!(r, " {lo:.1} / {mean:.1} / {hi:.1} |")?;
-                bars.push(Some(Bar {
+                Ok(Some(Bar {
                     value: mean,
                     whisker: Some((lo, hi)),
-                }));
-            }
-            writeln!(r)?;
-            chart.series.push(label(m).into());
-            chart.bars.push(bars);
-        }
+                }))
+            },
+        )?;
         writeln!(r, "\n![{fig}]({stem}.png)\n")?;
         bar_chart(&out.join(stem), &chart)?;
         Ok(())
@@ -902,50 +908,25 @@ fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
 
     // Fig. 12: loads.
     writeln!(r, "## Fig. 12: mean CPU and memory load of the fleet (%)\n")?;
-    write!(r, "| method |")?;
-    for s in &sets {
-        write!(r, " set {s} CPU | set {s} memory |")?;
-    }
-    writeln!(r)?;
-    writeln!(r, "|---|{}", "---|---|".repeat(sets.len()))?;
-    let mut fig12 = BarChart {
-        title: "Fig. 12: mean CPU load".into(),
-        y_label: "CPU load (%)".into(),
-        groups: sets.iter().map(|s| format!("set {s}")).collect(),
-        series: vec![],
-        bars: vec![],
-    };
-    for (i, m) in METHOD_ORDER.iter().enumerate() {
-        let cells: Vec<Option<&Vec<&Evaluated>>> =
-            sets.iter().map(|&s| table.get(&(i, s))).collect();
-        if cells.iter().all(Option::is_none) {
-            continue;
-        }
-        write!(r, "| {} |", label(m))?;
-        let mut bars = vec![];
-        for c in &cells {
-            match c {
-                None => {
-                    write!(r, " — | — |")?;
-                    bars.push(None);
-                }
-                Some(es) => {
-                    let cpu =
-                        es.iter().map(|e| e.summary.mean_cpu_load).sum::<f64>() / es.len() as f64;
-                    let mem = es.iter().map(|e| e.summary.mean_memory_load).sum::<f64>()
-                        / es.len() as f64;
-                    write!(r, " {} | {} |", pct(cpu), pct(mem))?;
-                    bars.push(Some(Bar {
-                        value: 100.0 * cpu,
-                        whisker: None,
-                    }));
-                }
-            }
-        }
-        writeln!(r)?;
-        fig12.series.push(label(m).into());
-        fig12.bars.push(bars);
-    }
+    let fig12 = method_figure(
+        &mut r,
+        (&table, &sets),
+        ("Fig. 12: mean CPU load", "CPU load (%)"),
+        (|s| format!(" set {s} CPU | set {s} memory |"), "---|---|"),
+        |r, c| {
+            let Some(es) = c else {
+                write!(r, " — | — |")?;
+                return Ok(None);
+            };
+            let cpu = es.iter().map(|e| e.summary.mean_cpu_load).sum::<f64>() / es.len() as f64;
+            let mem = es.iter().map(|e| e.summary.mean_memory_load).sum::<f64>() / es.len() as f64;
+            write!(r, " {} | {} |", pct(cpu), pct(mem))?;
+            Ok(Some(Bar {
+                value: 100.0 * cpu,
+                whisker: None,
+            }))
+        },
+    )?;
     writeln!(r, "\n![Fig. 12](fig12_load.png)\n")?;
     bar_chart(&out.join("fig12_load"), &fig12)?;
 
