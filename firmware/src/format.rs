@@ -750,10 +750,10 @@ fn i16_accumulator_fits(bias: i32, row: &[u8]) -> bool {
 /// Where a layer sits in a head, and the width of its input and output activations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Widths {
-    /// The layer reads `i16` activations.
-    input_i16: bool,
-    /// The layer writes `i16` activations.
-    output_i16: bool,
+    /// What the layer reads: `I16` for the output layer of a 16x8 head.
+    input: ActivationWidth,
+    /// What a hidden layer writes: `I16` for the hidden layer of a 16x8 head.
+    output: ActivationWidth,
 }
 
 fn check_layer(
@@ -777,7 +777,9 @@ fn check_layer(
     }
     let scale_ok = is_valid_scale(l.output.scale);
     let ok = match shape.kind {
-        LayerKind::Hidden if widths.output_i16 => scale_ok && l.output.zero_point == 0,
+        LayerKind::Hidden if widths.output == ActivationWidth::I16 => {
+            scale_ok && l.output.zero_point == 0
+        }
         LayerKind::Hidden => scale_ok,
         LayerKind::Output => {
             scale_ok && l.output.zero_point == 0 && l.output.scale.to_bits() == q_scale.to_bits()
@@ -795,7 +797,7 @@ fn check_layer(
     }
     for ((b, _, _), row) in wire_channels(l).zip(l.weights.chunks_exact(shape.cols.max(1))) {
         fold_bias(b, in_zero_point, row).ok_or(FormatError::BiasOverflow)?;
-        if widths.input_i16 && !i16_accumulator_fits(b, row) {
+        if widths.input == ActivationWidth::I16 && !i16_accumulator_fits(b, row) {
             return Err(FormatError::AccumulatorOverflow);
         }
     }
@@ -830,7 +832,7 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
         return Err(FormatError::InvalidScale);
     }
     let q_scale = w.value.out.output.scale;
-    let heads_i16 = w.head_activations == ActivationWidth::I16;
+    let heads = w.head_activations;
     let mut plan = Plan {
         topology,
         input: w.input,
@@ -853,9 +855,14 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
         // A head's hidden layer reads the trunk's output; every other layer the one before.
         let head_hidden = i >= trunk_layers && (i - trunk_layers) % 2 == 0;
         let in_zp = if head_hidden { features_zp } else { prev_zp };
+        let head_out = i >= trunk_layers && !head_hidden;
         let widths = Widths {
-            input_i16: heads_i16 && i >= trunk_layers && !head_hidden,
-            output_i16: heads_i16 && head_hidden,
+            input: if head_out { heads } else { ActivationWidth::I8 },
+            output: if head_hidden {
+                heads
+            } else {
+                ActivationWidth::I8
+            },
         };
         check_layer(shape, l, in_zp, q_scale, widths)?;
         let out_zp = match shape.kind {
@@ -871,11 +878,7 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
             channels_at,
             in_zero_point: in_zp,
             out_zero_point: out_zp,
-            input: if widths.input_i16 {
-                ActivationWidth::I16
-            } else {
-                ActivationWidth::I8
-            },
+            input: widths.input,
         };
         weights_at += shape.rows * row_blocks;
         channels_at += shape.rows;
