@@ -32,7 +32,7 @@
 //!
 //! Shapes are checked once per layer and reported as [`ShapeError`]; nothing here panics.
 
-use crate::quant::multiply_by_quantized_multiplier;
+use crate::quant::{multiply_by_quantized_multiplier, ActivationWidth};
 
 /// Lanes of a [`Block`]: 16 `i8` = one 128-bit NEON / SSE register.
 pub const LANES: usize = 16;
@@ -74,7 +74,7 @@ pub trait ActivationBlock: Copy {
 }
 
 impl ActivationBlock for Block {
-    const MAX: i32 = i8::MAX as i32;
+    const MAX: i32 = ActivationWidth::I8.max_code();
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks(w, x)
@@ -89,7 +89,7 @@ impl ActivationBlock for Block {
 }
 
 impl ActivationBlock for Block16 {
-    const MAX: i32 = i16::MAX as i32;
+    const MAX: i32 = ActivationWidth::I16.max_code();
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks_i16(x, w)

@@ -489,11 +489,14 @@ pub fn fully_connected_i32_from_i16(
         return Err(ShapeError);
     }
     let (mut lo, mut hi) = ([0i32; MAX_QUADS16], [0i32; MAX_QUADS16]);
-    let lanes = input.iter().flat_map(|b| b.0.iter());
-    for ((l, h), quad) in lo.iter_mut().zip(hi.iter_mut()).zip(LaneQuads(lanes)) {
-        let [a, b, c, d] = quad.map(|x| x.to_le_bytes());
-        *l = i32::from_le_bytes([a[0], b[0], c[0], d[0]]);
-        *h = i32::from_le_bytes([a[1], b[1], c[1], d[1]]) ^ 0x8080_8080_u32 as i32;
+    // A block's 16 lanes are 4 whole quads.
+    let quads = input.iter().flat_map(|b| b.0.chunks_exact(QUAD));
+    for ((l, h), quad) in lo.iter_mut().zip(hi.iter_mut()).zip(quads) {
+        if let [a, b, c, d] = quad {
+            let [a, b, c, d] = [a, b, c, d].map(|x| x.to_le_bytes());
+            *l = i32::from_le_bytes([a[0], b[0], c[0], d[0]]);
+            *h = i32::from_le_bytes([a[1], b[1], c[1], d[1]]) ^ 0x8080_8080_u32 as i32;
+        }
     }
     let mut raw = [0i32; GROUP * OUT_BLOCK];
     let (lo, hi) = (
@@ -515,21 +518,6 @@ pub fn fully_connected_i32_from_i16(
         *o = q;
     }
     Ok(())
-}
-
-/// Groups of four `i16` lanes (the last group zero padded).
-struct LaneQuads<'a, I: Iterator<Item = &'a i16>>(I);
-
-impl<'a, I: Iterator<Item = &'a i16>> Iterator for LaneQuads<'a, I> {
-    type Item = [i16; 4];
-    fn next(&mut self) -> Option<[i16; 4]> {
-        let first = *self.0.next()?;
-        let mut q = [first, 0, 0, 0];
-        for x in q.iter_mut().skip(1) {
-            *x = self.0.next().copied().unwrap_or(0);
-        }
-        Some(q)
-    }
 }
 
 /// One out-block of an `i16`-input layer: the low-byte and the offset high-byte quads,
