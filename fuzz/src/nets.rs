@@ -329,11 +329,17 @@ pub fn as_version_1(file: &[u8]) -> Option<Vec<u8>> {
     if width != 8 {
         return None;
     }
-    let mut f = Vec::with_capacity(file.len() - 1);
+    seal(body, 1)
+}
+
+/// `payload` in a weight file's container: the magic, `version`, the payload's length, the
+/// payload and the CRC-32 of all of it. `None` if the payload is longer than `u32::MAX`.
+pub fn seal(payload: &[u8], version: u16) -> Option<Vec<u8>> {
+    let mut f = Vec::with_capacity(format::HEADER_LEN + payload.len() + format::CRC_LEN);
     f.extend_from_slice(&format::MAGIC);
-    f.extend_from_slice(&1u16.to_le_bytes());
-    f.extend_from_slice(&u32::try_from(body.len()).ok()?.to_le_bytes());
-    f.extend_from_slice(body);
+    f.extend_from_slice(&version.to_le_bytes());
+    f.extend_from_slice(&u32::try_from(payload.len()).ok()?.to_le_bytes());
+    f.extend_from_slice(payload);
     let crc = format::crc32(&f);
     f.extend_from_slice(&crc.to_le_bytes());
     Some(f)

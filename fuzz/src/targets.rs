@@ -3,7 +3,7 @@
 
 use std::sync::{Mutex, OnceLock};
 
-use robocluster_firmware::format::{self, CRC_LEN, HEADER_LEN, MAGIC, MIN_VERSION, VERSION};
+use robocluster_firmware::format::{self, CRC_LEN, HEADER_LEN, MIN_VERSION, VERSION};
 use robocluster_firmware::Topology;
 use robocluster_firmware::{AuctionError, Auctioneer, Decision, ForwardError, Model, Scratch};
 use robocluster_shared::action::DIMS;
@@ -44,14 +44,7 @@ pub fn reseal(data: &[u8]) -> Option<Vec<u8>> {
         }
         _ => VERSION,
     };
-    let mut f = Vec::with_capacity(data.len());
-    f.extend_from_slice(&MAGIC);
-    f.extend_from_slice(&version.to_le_bytes());
-    f.extend_from_slice(&u32::try_from(payload.len()).ok()?.to_le_bytes());
-    f.extend_from_slice(payload);
-    let crc = format::crc32(&f);
-    f.extend_from_slice(&crc.to_le_bytes());
-    Some(f)
+    nets::seal(payload, version)
 }
 
 /// FNV-1a 64 of `data`: the seed of the states derived from an input.
