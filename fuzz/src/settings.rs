@@ -15,14 +15,19 @@
 //! hazard_min, hazard_max, density_min, density_max        values on 1
 //! speed_exploration_kmh, speed_rescue_kmh, speed_cruise_kmh values on 25 (above 20 is invalid)
 //! max_iterations  u16 v: 0xFFFF = a raw u32 follows, else v
-//! flags           u8: bit 0 workers_follow_path, bit 1 relative_thresholds
+//! flags           u8: bit 0 workers_follow_path, bit 1 relative_thresholds,
+//!                 bit 2 p_none_as_weight, bit 3 effect_reading printed (else scaled),
+//!                 bit 4 area_slowdown divide (else exponent), bit 5 area_view exact
+//!                 (else last_heard); local_cpu and local_cpu_path keep the paper's values
 //! ```
 //!
 //! Values are [`Reader::value`]: mostly in `[0, scale]`, sometimes NaN, infinite, negative
 //! or huge. What follows the settings is the mission's driver (see
 //! [`crate::targets::mission_settings`]).
 
-use robocluster_shared::settings::{Settings, TaskSet, MAX_USVS, MAX_WORKERS};
+use robocluster_shared::settings::{
+    AreaSlowdown, AreaView, EffectReading, Settings, TaskSet, MAX_USVS, MAX_WORKERS,
+};
 
 use crate::bytes::{Reader, Writer};
 
@@ -104,6 +109,23 @@ pub fn read_settings(r: &mut Reader<'_>) -> Settings {
         max_iterations,
         workers_follow_path: flags & 1 != 0,
         relative_thresholds: flags & 2 != 0,
+        p_none_as_weight: flags & 4 != 0,
+        effect_reading: if flags & 8 != 0 {
+            EffectReading::Printed
+        } else {
+            EffectReading::Scaled
+        },
+        area_slowdown: if flags & 16 != 0 {
+            AreaSlowdown::Divide
+        } else {
+            AreaSlowdown::Exponent
+        },
+        area_view: if flags & 32 != 0 {
+            AreaView::Exact
+        } else {
+            AreaView::LastHeard
+        },
+        ..Settings::paper(task_set)
     }
 }
 
@@ -154,7 +176,14 @@ pub fn write_settings(w: &mut Writer, s: &Settings) {
         w.u16(0xFFFF);
         w.u32(s.max_iterations);
     }
-    w.u8(u8::from(s.workers_follow_path) | (u8::from(s.relative_thresholds) << 1));
+    w.u8(
+        u8::from(s.workers_follow_path)
+            | (u8::from(s.relative_thresholds) << 1)
+            | (u8::from(s.p_none_as_weight) << 2)
+            | (u8::from(s.effect_reading == EffectReading::Printed) << 3)
+            | (u8::from(s.area_slowdown == AreaSlowdown::Divide) << 4)
+            | (u8::from(s.area_view == AreaView::Exact) << 5),
+    );
 }
 
 #[cfg(test)]

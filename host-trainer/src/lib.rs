@@ -18,4 +18,5 @@ pub mod reproduce;
 pub mod rl;
 pub mod settings_io;
 pub mod static_search;
+pub mod switch_search;
 pub mod train;

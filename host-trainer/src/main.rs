@@ -32,6 +32,10 @@ enum Command {
     Train(TrainArgs),
     /// Find the best single fixed action by coordinate descent on training seeds.
     TuneStatic(TuneStaticArgs),
+    /// The value of state dependence: the best static action against the best policy that
+    /// switches between two actions on one state feature, same budget, training seeds;
+    /// both then evaluated on evaluation seeds with 95 % intervals.
+    StateValue(StateValueArgs),
     /// Quantize a trained BDQ to int8 (calibrated on real missions) and write the firmware's
     /// weight file (postcard, CRC-32).
     ExportWeights(ExportArgs),
@@ -220,9 +224,39 @@ struct TuneStaticArgs {
     /// Coordinate-descent passes at most.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=100))]
     passes: u64,
+    /// Random restarts of the descent after the start from Market's action.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1000))]
+    restarts: u64,
+    /// Trials at most (0: no limit); the budget in missions is this times --missions.
+    #[arg(long, default_value_t = 0)]
+    max_trials: u64,
     /// Write every trial and the best action as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+impl TuneStaticArgs {
+    fn budget(&self) -> static_search::Budget {
+        static_search::Budget {
+            missions: self.missions as usize,
+            passes: self.passes as usize,
+            restarts: self.restarts as usize,
+            max_trials: match self.max_trials {
+                0 => usize::MAX,
+                n => n as usize,
+            },
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+struct StateValueArgs {
+    /// The budget of each search (missions per trial, passes, restarts, trials).
+    #[command(flatten)]
+    search: TuneStaticArgs,
+    /// Evaluation missions of each best policy (seeds `seed + i`, not the search's).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    eval_missions: u64,
 }
 
 #[derive(Args, Debug)]
@@ -516,39 +550,64 @@ fn export_cmd(args: &ExportArgs) -> Result<()> {
 
 fn tune_static(args: &TuneStaticArgs) -> Result<()> {
     let settings = args.mission.settings()?;
-    if let Some(out) = &args.out {
-        anyhow::ensure!(
-            out.extension().is_some_and(|e| e == "json"),
-            "--out {}: the file name must end in .json",
-            out.display()
-        );
-    }
+    check_json_out(args.out.as_deref())?;
     let pb = eval::progress_bar(0, "tune static");
-    let r = static_search::search(
-        &settings,
-        args.missions as usize,
-        args.seed,
-        args.passes as usize,
-        |t| {
-            pb.inc(1);
-            pb.set_message(format!("{:?}: {:.1} %", t.levels, 100.0 * t.failure_rate));
-        },
-    )?;
+    let budget = args.budget();
+    let r = static_search::search_with_budget(&settings, args.seed, &budget, |t| {
+        pb.inc(1);
+        pb.set_message(format!("{:?}: {:.1} %", t.levels, 100.0 * t.failure_rate));
+    })?;
     pb.finish_and_clear();
     if let Some(out) = &args.out {
         robocluster_trainer::fsutil::write_atomic(out, &serde_json::to_vec_pretty(&r)?)?;
     }
     let b = &r.best;
     say(&format!(
-        "best static action on set {} ({} missions per trial, {} trials, {} passes): {}\n  failure rate {:.1} %, mean iterations {:.1} (search seeds; evaluate it with --method static --action ...)\n",
+        "best static action on set {} ({} missions per trial, {} trials = {} missions, {} passes, {} restarts): {}\n  failure rate {:.1} %, mean iterations {:.1} (search seeds; evaluate it with --method static --action ...)\n",
         settings.task_set.number(),
         args.missions,
         r.trials.len(),
+        r.trials.len() * budget.missions,
         r.passes,
+        budget.restarts,
         b.levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(","),
         100.0 * b.failure_rate,
         b.mean_iterations
     ))
+}
+
+fn check_json_out(out: Option<&std::path::Path>) -> Result<()> {
+    if let Some(out) = out {
+        anyhow::ensure!(
+            out.extension().is_some_and(|e| e == "json"),
+            "--out {}: the file name must end in .json",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+fn state_value_cmd(args: &StateValueArgs) -> Result<()> {
+    use robocluster_trainer::switch_search;
+    let a = &args.search;
+    let settings = a.mission.settings()?;
+    check_json_out(a.out.as_deref())?;
+    let pb = eval::progress_bar(0, "state value");
+    let r = switch_search::state_value(
+        &settings,
+        &a.budget(),
+        a.seed,
+        args.eval_missions as usize,
+        |which, f| {
+            pb.inc(1);
+            pb.set_message(format!("{which}: {:.1} %", 100.0 * f));
+        },
+    )?;
+    pb.finish_and_clear();
+    if let Some(out) = &a.out {
+        robocluster_trainer::fsutil::write_atomic(out, &serde_json::to_vec_pretty(&r)?)?;
+    }
+    say(&switch_search::render(&r))
 }
 
 fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
@@ -591,6 +650,7 @@ fn run() -> Result<()> {
         Command::Evaluate(a) => evaluate(&a),
         Command::Train(a) => train_cmd(&a),
         Command::TuneStatic(a) => tune_static(&a),
+        Command::StateValue(a) => state_value_cmd(&a),
         Command::ExportWeights(a) => export_cmd(&a),
         Command::Config(a) => {
             anyhow::ensure!(

@@ -3,10 +3,12 @@
 //! seeds is honest. It answers whether learning beats the best static rule (the paper only
 //! argues it does).
 //!
-//! Coordinate descent: start from Market's action (keep all, no threshold); for each of the
-//! 7 dimensions in turn, try every level with the others fixed and keep the best; repeat
-//! passes until a pass changes nothing (or `max_passes`). "Best" is the lowest failure rate
-//! over the search missions, ties broken by fewer mean iterations, then by the lower level.
+//! Coordinate descent ([`coordinate_descent`]): start from Market's action (keep all, no
+//! threshold); for each of the 7 dimensions in turn, try every level with the others fixed
+//! and keep the best; repeat passes until a pass changes nothing (or `max_passes`); then, with
+//! a [`Budget`], restart from random actions, within a cap on trials. "Best" is the lowest
+//! failure rate over the search missions, ties broken by fewer mean iterations, then by the
+//! incumbent.
 
 use anyhow::Result;
 use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
@@ -54,56 +56,169 @@ fn score(settings: &Settings, action: Action, missions: usize, seed: u64) -> Res
     })
 }
 
-fn better(a: &Trial, b: &Trial) -> bool {
-    (a.failure_rate, a.mean_iterations) < (b.failure_rate, b.mean_iterations)
+/// How much a search may spend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Budget {
+    /// Missions per trial.
+    pub missions: usize,
+    /// Coordinate-descent passes at most, per start.
+    pub passes: usize,
+    /// Random restarts after the first start (0: the first start only).
+    pub restarts: usize,
+    /// Trials at most over the whole search (`usize::MAX`: no limit).
+    pub max_trials: usize,
+}
+
+impl Budget {
+    /// The budget in missions: trials at most times missions per trial (`None` when the trial
+    /// count is unlimited).
+    pub fn missions_at_most(&self) -> Option<usize> {
+        (self.max_trials != usize::MAX).then(|| self.max_trials * self.missions)
+    }
+}
+
+/// What a coordinate descent found over a grid of discrete dimensions.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Descent {
+    /// The best point and its score (failure rate, mean iterations).
+    pub best: (Vec<u8>, (f64, f64)),
+    /// Every distinct point scored, in order.
+    pub scored: Vec<(Vec<u8>, (f64, f64))>,
+    /// Passes run over all starts.
+    pub passes: usize,
+}
+
+/// Coordinate descent with restarts over a grid with `sizes[d]` levels in dimension `d`:
+/// from `start`, then from `budget.restarts` random points (drawn from `restart_seed`), try
+/// every level of each dimension in turn with the others fixed and keep the best; a start
+/// ends after a pass that changes nothing or `budget.passes` passes. A point is scored once
+/// (cached), and the search stops at `budget.max_trials` scored points. Lower scores are
+/// better, ties keep the incumbent.
+pub fn coordinate_descent(
+    sizes: &[usize],
+    start: &[u8],
+    budget: &Budget,
+    restart_seed: u64,
+    mut score: impl FnMut(&[u8]) -> Result<(f64, f64)>,
+) -> Result<Descent> {
+    let mut cache: std::collections::HashMap<Vec<u8>, (f64, f64)> = Default::default();
+    let mut scored = Vec::new();
+    let mut eval =
+        |p: &[u8], scored: &mut Vec<(Vec<u8>, (f64, f64))>| -> Result<Option<(f64, f64)>> {
+            if let Some(&v) = cache.get(p) {
+                return Ok(Some(v));
+            }
+            if scored.len() >= budget.max_trials {
+                return Ok(None);
+            }
+            let v = score(p)?;
+            cache.insert(p.to_vec(), v);
+            scored.push((p.to_vec(), v));
+            Ok(Some(v))
+        };
+    let mut rng = robocluster_shared::rng::Rng::new(restart_seed);
+    let mut best: Option<(Vec<u8>, (f64, f64))> = None;
+    let mut passes = 0;
+    for r in 0..=budget.restarts {
+        let mut point: Vec<u8> = if r == 0 {
+            start.to_vec()
+        } else {
+            sizes.iter().map(|&n| rng.below(n as u64) as u8).collect()
+        };
+        let Some(mut current) = eval(&point, &mut scored)? else {
+            break;
+        };
+        'passes: for _ in 0..budget.passes {
+            passes += 1;
+            let mut changed = false;
+            for (d, &n) in sizes.iter().enumerate() {
+                let mut best_here = (point.clone(), current);
+                for level in 0..n as u8 {
+                    let mut p = point.clone();
+                    p[d] = level;
+                    let Some(v) = eval(&p, &mut scored)? else {
+                        break 'passes;
+                    };
+                    if v < best_here.1 {
+                        best_here = (p, v);
+                    }
+                }
+                if best_here.0 != point {
+                    (point, current) = best_here;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        if best.as_ref().is_none_or(|b| current < b.1) {
+            best = Some((point, current));
+        }
+    }
+    let best = best.ok_or_else(|| anyhow::anyhow!("the search budget allows no trial"))?;
+    Ok(Descent {
+        best,
+        scored,
+        passes,
+    })
 }
 
 /// Search the best static action with `missions` missions per trial, on seeds derived from
-/// `seed` and [`SEARCH_SEED_TAG`]. `on_trial` is called after each trial (progress).
+/// `seed` and [`SEARCH_SEED_TAG`], by coordinate descent from Market's action (no restart,
+/// at most `max_passes` passes). `on_trial` is called after each trial (progress).
 pub fn search(
     settings: &Settings,
     missions: usize,
     seed: u64,
     max_passes: usize,
+    on_trial: impl FnMut(&Trial),
+) -> Result<SearchResult> {
+    let budget = Budget {
+        missions,
+        passes: max_passes,
+        restarts: 0,
+        max_trials: usize::MAX,
+    };
+    search_with_budget(settings, seed, &budget, on_trial)
+}
+
+/// [`search`] under `budget`: coordinate descent from Market's action, then from
+/// `budget.restarts` random actions, at most `budget.max_trials` trials.
+pub fn search_with_budget(
+    settings: &Settings,
+    seed: u64,
+    budget: &Budget,
     mut on_trial: impl FnMut(&Trial),
 ) -> Result<SearchResult> {
     let search_seed = derive_seed(seed, SEARCH_SEED_TAG);
-    let mut current = score(settings, Action::KEEP_ALL, missions, search_seed)?;
-    let mut trials = vec![current.clone()];
-    on_trial(&current);
-    let mut passes = 0;
-    while passes < max_passes {
-        passes += 1;
-        let mut changed = false;
-        for d in 0..DIMS {
-            let mut best = current.clone();
-            for level in 0..SUB_ACTIONS[d] as u8 {
-                if level == current.levels[d] {
-                    continue;
-                }
-                let mut levels = current.levels;
-                levels[d] = level;
-                let action = Action::new(levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let t = score(settings, action, missions, search_seed)?;
-                on_trial(&t);
-                if better(&t, &best) {
-                    best = t.clone();
-                }
-                trials.push(t);
-            }
-            if best.levels != current.levels {
-                current = best;
-                changed = true;
-            }
-        }
-        if !changed {
-            break;
-        }
-    }
+    let d = coordinate_descent(
+        &SUB_ACTIONS,
+        &Action::KEEP_ALL.levels(),
+        budget,
+        derive_seed(search_seed, 1),
+        |p| {
+            let action = Action::from_indices(&p.iter().map(|&l| l as usize).collect::<Vec<_>>())
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let t = score(settings, action, budget.missions, search_seed)?;
+            on_trial(&t);
+            Ok((t.failure_rate, t.mean_iterations))
+        },
+    )?;
+    let trial = |(p, (f, m)): &(Vec<u8>, (f64, f64))| -> Result<Trial> {
+        Ok(Trial {
+            levels: p
+                .as_slice()
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("internal: a point of {} levels", p.len()))?,
+            failure_rate: *f,
+            mean_iterations: *m,
+        })
+    };
     Ok(SearchResult {
-        best: current,
-        trials,
-        passes,
+        best: trial(&d.best)?,
+        trials: d.scored.iter().map(trial).collect::<Result<_>>()?,
+        passes: d.passes,
     })
 }
 
@@ -127,6 +242,10 @@ pub fn parse_action(text: &str) -> Result<Action> {
 mod tests {
     use super::*;
     use robocluster_shared::settings::TaskSet;
+
+    fn better(a: &Trial, b: &Trial) -> bool {
+        (a.failure_rate, a.mean_iterations) < (b.failure_rate, b.mean_iterations)
+    }
 
     #[test]
     fn parse_actions() {

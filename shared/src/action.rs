@@ -7,7 +7,7 @@
 //!
 //! | dim | meaning | levels | level `k` means |
 //! |---|---|---|---|
-//! | 0 | battery threshold, listing of moving jobs (exploration, rescue) | 9 | bids need `battery >= k/10` of capacity |
+//! | 0 | battery threshold, listing of moving jobs (exploration, rescue) | 9 | servers and bids need `battery >= k/10` of capacity (IV-B's "minimum energy level"; with `relative_thresholds`, of the fleet's mean battery: `Book::threshold`) |
 //! | 1 | battery threshold, listing of static jobs (search, path planning, merging) | 9 | idem |
 //! | 2 | exploration tasks kept | 7 | keep at most `k`; the top level keeps all |
 //! | 3 | search tasks kept | 7 | idem |
@@ -112,7 +112,9 @@ impl Action {
         self.levels
     }
 
-    /// Minimum battery fraction (of capacity) a bid needs to enter `listing`.
+    /// The level of the threshold of `listing` as a fraction, `k / 10`: of the capacity by
+    /// default (IV-B), of the fleet's mean battery with `relative_thresholds`
+    /// ([`crate::auction::Book::threshold`] applies it).
     pub fn battery_threshold(&self, listing: Listing) -> f64 {
         self.levels[listing as usize] as f64 * THRESHOLD_STEP
     }

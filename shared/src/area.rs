@@ -5,7 +5,8 @@
 pub const REACHED_EPS: f64 = 1e-9;
 
 /// The state of the area (Table I). Every value lies in `[0, 1]`; `S <= E` and `R <= S`.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The default is a fresh area with no hazard and no density.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Area {
     /// Hazard `H` (fixed for the mission): slows exploration and rescue.

@@ -23,7 +23,7 @@ use crate::auction::{
 use crate::energy::{energy_wh, power_mw};
 use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
 use crate::rng::Rng;
-use crate::settings::{Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
+use crate::settings::{AreaView, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
 
 /// Compile-time capacity: tasks running at once. A running task holds at least one server
@@ -165,6 +165,8 @@ struct UsvState {
     jobs: u32,
     /// Speed of the specific path it follows, if any.
     path_speed: Option<f64>,
+    /// The area as this USV last heard it (`AreaView::LastHeard`).
+    view: Area,
     /// It failed and left the fleet (fault injection).
     failed: bool,
 }
@@ -252,6 +254,8 @@ pub struct Mission {
     book_open: bool,
     moving_jobs_this_cycle: usize,
     server_milli: (u32, u32),
+    /// Local CPU load in thousandths: off a specific path, on one (III-A).
+    local_milli: (u32, u32),
     /// Fleet index of each USV of the book (the live USVs, in fleet order).
     fleet_of_book: Vec<u8, MAX_USVS>,
     fault: FaultState,
@@ -302,6 +306,7 @@ impl Mission {
         for _ in 0..settings.usvs {
             let _ = usvs.push(UsvState {
                 battery_wh: settings.battery_wh,
+                view: area,
                 ..UsvState::default()
             });
         }
@@ -321,6 +326,7 @@ impl Mission {
             book_open: false,
             moving_jobs_this_cycle: 0,
             server_milli: (milli(settings.server_cpu), milli(settings.server_mem)),
+            local_milli: (milli(settings.local_cpu), milli(settings.local_cpu_path)),
             fleet_of_book: Vec::new(),
             fault: FaultState {
                 faults: *faults,
@@ -462,12 +468,38 @@ impl Mission {
         faults.message_loss > 0.0 && rng.chance(faults.message_loss)
     }
 
-    fn status(&self, u: &UsvState) -> UsvStatus {
+    /// What the auctioneer sees of `u`; `on_path` may anticipate a path it is about to take.
+    /// Its CPU use counts its local load (III-A), so its bids offer only what is left.
+    fn status(&self, u: &UsvState, on_path: bool) -> UsvStatus {
         UsvStatus {
             battery: crate::area::clamp01(u.battery_wh / self.settings.battery_wh),
-            cpu_used: (u.cpu_milli as f64 / 1000.0).min(1.0),
+            cpu_used: (self.cpu_total_milli(u, on_path) as f64 / 1000.0).min(1.0),
             mem_used: (u.mem_milli as f64 / 1000.0).min(1.0),
-            on_path: u.path_speed.is_some(),
+            on_path,
+        }
+    }
+
+    /// The local CPU load of a USV (III-A: navigation, obstacle avoidance), in thousandths:
+    /// `local_cpu_path` on a specific path, else `local_cpu`.
+    fn local_load_milli(&self, on_path: bool) -> u32 {
+        if on_path {
+            self.local_milli.1
+        } else {
+            self.local_milli.0
+        }
+    }
+
+    /// Local plus distributed CPU load of `u`, in thousandths (may exceed 1000 when a path
+    /// taken after the auction raised the local load; eq. 12's rho is capped at 100 %).
+    fn cpu_total_milli(&self, u: &UsvState, on_path: bool) -> u32 {
+        u.cpu_milli + self.local_load_milli(on_path)
+    }
+
+    /// The area `u` draws its tasks from (III-B-2, [`AreaView`]).
+    fn view_of(&self, u: &UsvState) -> Area {
+        match (self.settings.area_view, self.mode) {
+            (AreaView::LastHeard, Mode::Distributed) => u.view,
+            _ => self.area,
         }
     }
 
@@ -531,14 +563,20 @@ impl Mission {
             let Some(u) = self.usvs.get(i as usize).copied() else {
                 continue;
             };
-            if u.failed || u.cpu_milli + scpu > 1000 || u.mem_milli + smem > 1000 {
+            let on_path = u.path_speed.is_some();
+            if u.failed
+                || self.cpu_total_milli(&u, on_path) + scpu > 1000
+                || u.mem_milli + smem > 1000
+            {
                 continue;
             }
+            let view = self.view_of(&u);
             let Some(kind) = choose_task(
                 &mut self.rng,
-                &self.area,
-                u.path_speed.is_some(),
+                &view,
+                on_path,
                 self.settings.p_none,
+                self.settings.p_none_as_weight,
             ) else {
                 continue;
             };
@@ -582,8 +620,8 @@ impl Mission {
             if u.failed {
                 continue;
             }
-            let mut status = self.status(u);
-            status.on_path |= tentative_path.get(i).copied().unwrap_or(false);
+            let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
+            let status = self.status(u, on_path);
             let _ = book.usvs.push(status);
             let b = book_index.get(i).copied().unwrap_or(u8::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
@@ -624,18 +662,24 @@ impl Mission {
         let (scpu, smem) = self.server_milli;
         let (mut staffed, mut cancelled, mut disq) = (0, 0, 0);
         let tasks = self.book.tasks.clone();
+        // The area sent with the results to the USVs given a job (AreaView::LastHeard).
+        let heard = self.book.area;
         for (req, out) in tasks.iter().zip(alloc.tasks.iter()) {
             let server = self.fleet_index(req.server);
             if out.status == TaskStatus::Staffed && !self.active.is_full() {
                 staffed += 1;
                 let needs = self.needs_milli(req.kind);
                 let mut workers: Vec<u8, MAX_WORKERS> = Vec::new();
+                if let Some(u) = self.usvs.get_mut(server as usize) {
+                    u.view = heard;
+                }
                 for &b in &out.workers {
                     let w = self.fleet_index(b);
                     if let Some(u) = self.usvs.get_mut(w as usize) {
                         u.cpu_milli += needs.0;
                         u.mem_milli += needs.1;
                         u.jobs += 1;
+                        u.view = heard;
                         let _ = workers.push(w);
                     }
                 }
@@ -713,16 +757,20 @@ impl Mission {
             let Some(u) = self.usvs.get(i as usize).copied() else {
                 continue;
             };
+            let on_path = u.path_speed.is_some();
+            let view = self.view_of(&u);
             let Some(kind) = choose_task(
                 &mut self.rng,
-                &self.area,
-                u.path_speed.is_some(),
+                &view,
+                on_path,
                 self.settings.p_none,
+                self.settings.p_none_as_weight,
             ) else {
                 continue;
             };
             let needs = self.needs_milli(kind);
-            let fit_cpu = (1000 - u.cpu_milli.min(1000)) / needs.0.max(1);
+            let local = self.local_load_milli(on_path || kind.moves());
+            let fit_cpu = (1000 - (u.cpu_milli + local).min(1000)) / needs.0.max(1);
             let fit_mem = (1000 - u.mem_milli.min(1000)) / needs.1.max(1);
             let w = fit_cpu.min(fit_mem).min(self.settings.max_workers as u32);
             if w == 0 || self.active.is_full() {
@@ -851,7 +899,8 @@ impl Mission {
                 let _ = power.push(0.0);
                 continue;
             }
-            let rho = (u.cpu_milli.min(1000) as f64) / 10.0; // percent
+            // Eq. 12's rho: local plus distributed load, in percent (III-A).
+            let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
             let omega = if self.mode == Mode::Local {
                 0.0
             } else {
@@ -1083,8 +1132,8 @@ mod tests {
         );
     }
 
-    const DIGEST_SET1_SEED7: u64 = 3_746_346_068_156_784_731;
-    const ITERS_SET1_SEED7: u32 = 103;
+    const DIGEST_SET1_SEED7: u64 = 2_975_044_465_807_782_952;
+    const ITERS_SET1_SEED7: u32 = 151;
     const OUTCOME_SET1_SEED7: Option<Outcome> = Some(Outcome::BatteryEmpty);
 
     #[test]
@@ -1100,8 +1149,71 @@ mod tests {
         );
     }
 
-    const DIGEST_LOCAL: u64 = 13_024_014_045_285_322_455;
-    const ITERS_LOCAL: u32 = 354;
+    const DIGEST_LOCAL: u64 = 6_275_781_239_472_173_454;
+    const ITERS_LOCAL: u32 = 372;
+
+    /// III-A: the local load enters eq. 12's rho and the capacity a USV offers. With
+    /// `p_none = 1` nobody starts a task: every USV carries its local load only (5 % CPU off
+    /// a path), offers 95 % of its CPU, and draws C_T(5, 0, 5 km/h) = 0.68 * 25 + 42.62 * 5 +
+    /// 3485.93 + 22.918 e^5.635 = 10134.42 mW for 3 minutes: 0.506721 Wh.
+    #[test]
+    fn local_load_enters_rho_and_the_offered_capacity() {
+        let s = Settings {
+            p_none: 1.0,
+            ..Settings::paper(TaskSet::Set1)
+        };
+        let mut m = Mission::new(&s, 1, Mode::Distributed).unwrap();
+        let book = m.open_auction().clone();
+        assert!(book.tasks.is_empty());
+        for u in &book.usvs {
+            assert_eq!(u.cpu_used, 0.05);
+        }
+        assert!(book
+            .bids
+            .iter()
+            .filter(|b| b.rank == 0)
+            .all(|b| b.cpu == 0.95));
+        m.close_auction(&Action::KEEP_ALL);
+        let drop = s.battery_wh - m.batteries_wh().next().unwrap();
+        let want = 10_134.420_266_919_755 / 1000.0 * 3.0 / 60.0 * 2.0; // two iterations
+        assert!((drop - want).abs() < 1e-9, "{drop} {want}");
+    }
+
+    /// III-B-2 and III-A-2: a USV draws its tasks from the area as it last heard it, which it
+    /// hears only when an auction gives it a job (server of a staffed task, or worker).
+    #[test]
+    fn a_usv_knows_the_area_it_last_heard() {
+        let s = Settings::paper(TaskSet::Set1);
+        let mut m = Mission::new(&s, 4, Mode::Distributed).unwrap();
+        let mut stale = 0;
+        for _ in 0..30 {
+            let book = m.open_auction().clone();
+            let before: Vec<Area, MAX_USVS> = m.usvs.iter().map(|u| u.view).collect();
+            let alloc = run_auction(&book, &Action::KEEP_ALL);
+            m.close_auction(&Action::KEEP_ALL);
+            let mut given = [false; MAX_USVS];
+            for (t, o) in book.tasks.iter().zip(alloc.tasks.iter()) {
+                if o.status == TaskStatus::Staffed {
+                    given[t.server as usize] = true;
+                    for &w in &o.workers {
+                        given[w as usize] = true;
+                    }
+                }
+            }
+            for (i, u) in m.usvs.iter().enumerate() {
+                if given[i] {
+                    assert_eq!(u.view, book.area);
+                } else {
+                    assert_eq!(u.view, before[i]);
+                    stale += usize::from(u.view != book.area);
+                }
+            }
+            if m.is_done() {
+                break;
+            }
+        }
+        assert!(stale > 0, "some USV should have missed an auction's news");
+    }
 
     #[test]
     fn different_seeds_differ() {

@@ -22,6 +22,48 @@ pub enum TaskSet {
     Set3 = 3,
 }
 
+/// Point 2 of issue 14: how Table III's printed effect `Min((X + mu1 w P) / K, cap)` is read
+/// (docs/model.md, "Table III's effect formulas").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum EffectReading {
+    /// The print, literally: `X_new = (X + mu1 w P) / K`, `K = H, D` or `H + D` (`K = 0` is
+    /// read as no division). With `K < 1` it compounds: a few tasks complete a mission.
+    Printed,
+    /// VI-D's reading: `X_new = X + effect_scale * mu1 * w * P * slow(K)`, `slow` chosen by
+    /// [`AreaSlowdown`]; 40 ideal tasks per mission type.
+    Scaled,
+}
+
+/// Point 3 of issue 14: how the area's hazard and density slow the scaled gain.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum AreaSlowdown {
+    /// The gain is divided by `1 + K`: the ideal count is `40 (1 + K)`, not VI-D's 40.
+    Divide,
+    /// The shortfall from the ideal task is raised to the power `1 + K`:
+    /// gain = `g* (w P / (w_max 2))^(1 + K)`. The ideal task (five workers, no penalty) gains
+    /// `g* = 1/40` in any area (VI-D's 40), and hazard and density make every
+    /// imperfect task worse.
+    Exponent,
+}
+
+/// Point 8 of issue 14: which area a USV draws its tasks from (III-B-2, "its local
+/// understanding of mission progress").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum AreaView {
+    /// Every USV reads the exact area at every auction.
+    Exact,
+    /// A USV knows the area as it last heard it: the auction's area, sent with the results to
+    /// the USVs the auction gives a job (server of a staffed task or worker) (III-A-2:
+    /// communication only at auctions and task distribution).
+    LastHeard,
+}
+
 /// A job's needs, as fractions of one USV's distributed computing resources.
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -108,6 +150,8 @@ pub enum Problem {
     Negative,
     /// Must lie in `[0, 1]`.
     NotAFraction,
+    /// A USV's local load leaves no room for a server job.
+    NoRoomForServer,
     /// Above the compile-time capacity or the allowed range.
     TooLarge,
     /// A range whose low end is above its high end.
@@ -135,6 +179,7 @@ impl core::fmt::Display for SettingsError {
             Problem::NotPositive => "must be a finite number greater than 0",
             Problem::Negative => "must be a finite number >= 0",
             Problem::NotAFraction => "must lie in [0, 1]",
+            Problem::NoRoomForServer => "leaves no room for a server job (local + server CPU > 1)",
             Problem::TooLarge => "is above the allowed maximum",
             Problem::EmptyRange => "is an empty range (low > high)",
             Problem::UnknownTaskSet => "must be 1, 2 or 3",
@@ -177,8 +222,23 @@ pub struct Settings {
     pub server_cpu: f64,
     /// Table VIII note: a server job's memory share (0.10).
     pub server_mem: f64,
-    /// III-B-2: weight of starting no task (0.1).
+    /// III-B-2: probability of not starting a task (0.1).
     pub p_none: f64,
+    /// Issue 14 point 1: `true` restores the old reading, `p_none` as a weight beside
+    /// Table III's (the real no-task probability is then `p_none / (p_none + sum weights)`);
+    /// `false` (default) is III-B-2's probability.
+    pub p_none_as_weight: bool,
+    /// Issue 14 point 2: how Table III's printed effect is read.
+    pub effect_reading: EffectReading,
+    /// Issue 14 point 3: how hazard and density slow the scaled gain.
+    pub area_slowdown: AreaSlowdown,
+    /// Issue 14 point 6 (III-A): CPU share of a USV's local tasks (navigation, obstacle
+    /// avoidance) when it follows no specific path. It enters eq. 12's rho and is not offered.
+    pub local_cpu: f64,
+    /// Issue 14 point 6: the local CPU share on a specific path (navigation along it).
+    pub local_cpu_path: f64,
+    /// Issue 14 point 8: which area a USV draws its tasks from.
+    pub area_view: AreaView,
     /// Choice: fewest workers a task needs to run; fewer and it is cancelled (IV-A).
     pub min_workers: usize,
     /// Choice: `j_i` of eq. 8, path-planning need added per new job that moves.
@@ -205,11 +265,15 @@ pub struct Settings {
     pub speed_cruise_kmh: f64,
     /// Choice: a mission not complete after this many iterations fails (cause: timeout).
     pub max_iterations: u32,
-    /// Choice: whether the worker jobs of a moving task (exploration, rescue) follow its
-    /// specific path too (Table IV's flag read for workers), or only its server job does.
+    /// Issue 14 point 7 (Table IV: "specific path" is a characteristic of server and worker
+    /// jobs): whether the worker jobs of a moving task (exploration, rescue) follow its
+    /// specific path too (`true`, the paper's flag), or only its server job does (`false`,
+    /// default: with moving workers every Market mission fails at every calibration measured,
+    /// docs/model.md, section 4).
     pub workers_follow_path: bool,
-    /// Choice: the action's battery thresholds are fractions of the fleet's mean battery at
-    /// the auction (`true`), or of the capacity (`false`).
+    /// Issue 14 point 4 (IV-B: "which minimum energy level a USV must have"): the action's
+    /// battery thresholds are fractions of the capacity (`false`, default), or of the fleet's
+    /// mean battery at the auction (`true`, the old model).
     pub relative_thresholds: bool,
 }
 
@@ -237,6 +301,12 @@ impl Settings {
             server_cpu: 0.10,
             server_mem: 0.10,
             p_none: 0.1,
+            p_none_as_weight: false,
+            effect_reading: EffectReading::Scaled,
+            area_slowdown: AreaSlowdown::Exponent,
+            local_cpu: 0.05,
+            local_cpu_path: 0.10,
+            area_view: AreaView::LastHeard,
             min_workers: 3,
             path_need_per_job: 0.05,
             merge_need_per_task: 0.05,
@@ -250,7 +320,7 @@ impl Settings {
             speed_cruise_kmh: 5.0,
             max_iterations: 1000,
             workers_follow_path: false,
-            relative_thresholds: true,
+            relative_thresholds: false,
         }
     }
 
@@ -312,7 +382,17 @@ impl Settings {
         non_negative("lambda_m", self.lambda_m)?;
         fraction("server_cpu", self.server_cpu)?;
         fraction("server_mem", self.server_mem)?;
-        non_negative("p_none", self.p_none)?;
+        fraction("p_none", self.p_none)?;
+        fraction("local_cpu", self.local_cpu)?;
+        fraction("local_cpu_path", self.local_cpu_path)?;
+        for (field, local) in [
+            ("local_cpu", self.local_cpu),
+            ("local_cpu_path", self.local_cpu_path),
+        ] {
+            if local + self.server_cpu > 1.0 {
+                return err(field, Problem::NoRoomForServer);
+            }
+        }
         non_negative("path_need_per_job", self.path_need_per_job)?;
         non_negative("merge_need_per_task", self.merge_need_per_task)?;
         positive("effect_scale", self.effect_scale)?;
