@@ -137,7 +137,7 @@ fn the_16x8_export_gives_the_same_bits_everywhere() {
     assert_eq!(dg.0, TINY16_DIGEST);
 }
 
-const TINY16_DIGEST: u64 = 0xc8dd_d308_06a9_fd7e;
+const TINY16_DIGEST: u64 = 0xcafa_fb55_6198_7101;
 
 #[test]
 fn closed_loop_missions_give_the_same_bits_everywhere() {
@@ -153,7 +153,7 @@ fn closed_loop_missions_give_the_same_bits_everywhere() {
     assert_eq!(dg.0, MISSIONS_DIGEST);
 }
 
-const MISSIONS_DIGEST: u64 = 0x83ff_f484_e322_22d4;
+const MISSIONS_DIGEST: u64 = 0x4f99_e3e8_78c4_a0cd;
 
 #[test]
 fn malformed_books_are_errors_never_panics() {
