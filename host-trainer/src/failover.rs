@@ -311,7 +311,9 @@ mod tests {
     #[test]
     fn a_mission_completes_with_the_backup_deciding() {
         let s = Settings::paper(TaskSet::Set1);
-        let action = Action::new([8, 6, 6, 4, 6, 4, 3]).unwrap();
+        // The best static action of set 1 on the defaults of issue 14 (absolute thresholds;
+        // docs/results.md, "State dependence").
+        let action = Action::new([2, 0, 1, 2, 2, 1, 2]).unwrap();
         let mut f = Failover::new(Box::new(Market { action }), Arc::new(restore_market));
         let faults = Faults {
             auctioneer: Some(FailureTime::At(30)),
