@@ -18,36 +18,56 @@ use robocluster_shared::faults::{
     FailureTime, Faults, DEFAULT_FAILURE_WINDOW, DEFAULT_REPLICATE_EVERY,
 };
 
+/// A `--faults` specification that cannot be parsed; the message names the key and what it
+/// allows.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct FaultSpecError(String);
+
+impl From<String> for FaultSpecError {
+    fn from(message: String) -> Self {
+        FaultSpecError(message)
+    }
+}
+
+impl From<&str> for FaultSpecError {
+    fn from(message: &str) -> Self {
+        FaultSpecError(message.to_string())
+    }
+}
+
 /// The keys `--faults` accepts, as printed in errors.
 pub const ALLOWED: &str =
     "auctioneer[=ITERATION], window=N, every=K, corrupt=P, comms=P, or none alone";
 
-fn probability(key: &str, v: &str) -> Result<f64, String> {
+fn probability(key: &str, v: &str) -> Result<f64, FaultSpecError> {
     match v.parse::<f64>() {
         Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
-        Ok(p) => Err(format!(
+        Ok(p) => Err(FaultSpecError(format!(
             "fault `{key}` must be a probability in [0, 1], got {p}"
-        )),
-        Err(_) => Err(format!(
+        ))),
+        Err(_) => Err(FaultSpecError(format!(
             "fault `{key}` must be a probability in [0, 1], got `{v}`"
-        )),
+        ))),
     }
 }
 
-fn count(key: &str, v: &str, what: &str) -> Result<u32, String> {
+fn count(key: &str, v: &str, what: &str) -> Result<u32, FaultSpecError> {
     match v.parse::<u64>() {
         Ok(n) if (1..=1_000_000).contains(&n) => Ok(n as u32),
-        _ => Err(format!(
+        _ => Err(FaultSpecError(format!(
             "fault `{key}` must be a number of {what} in 1..=1000000, got `{v}`"
-        )),
+        ))),
     }
 }
 
 /// Parse a `--faults` specification.
-pub fn parse(spec: &str) -> Result<Faults, String> {
+pub fn parse(spec: &str) -> Result<Faults, FaultSpecError> {
     let spec = spec.trim();
     if spec.is_empty() {
-        return Err(format!("empty fault specification (allowed: {ALLOWED})"));
+        return Err(FaultSpecError(format!(
+            "empty fault specification (allowed: {ALLOWED})"
+        )));
     }
     let mut f = Faults::NONE;
     let mut seen: Vec<&str> = Vec::new();
@@ -61,14 +81,16 @@ pub fn parse(spec: &str) -> Result<Faults, String> {
             None => (item, None),
         };
         if key.is_empty() {
-            return Err(format!("empty fault in `{spec}` (allowed: {ALLOWED})"));
+            return Err(FaultSpecError(format!(
+                "empty fault in `{spec}` (allowed: {ALLOWED})"
+            )));
         }
         if seen.contains(&key) {
-            return Err(format!("fault `{key}` is given twice"));
+            return Err(FaultSpecError(format!("fault `{key}` is given twice")));
         }
         seen.push(key);
-        let need = |form: &str| -> Result<&str, String> {
-            value.ok_or_else(|| format!("fault `{key}` needs a value: {form}"))
+        let need = |form: &str| -> Result<&str, FaultSpecError> {
+            value.ok_or_else(|| format!("fault `{key}` needs a value: {form}").into())
         };
         match key {
             "none" => {
@@ -88,7 +110,9 @@ pub fn parse(spec: &str) -> Result<Faults, String> {
             "corrupt" => corrupt = Some(probability(key, need("corrupt=P")?)?),
             "comms" => f.message_loss = probability(key, need("comms=P")?)?,
             _ => {
-                return Err(format!("unknown fault `{key}` (allowed: {ALLOWED})"));
+                return Err(FaultSpecError(format!(
+                    "unknown fault `{key}` (allowed: {ALLOWED})"
+                )));
             }
         }
     }
@@ -99,9 +123,9 @@ pub fn parse(spec: &str) -> Result<Faults, String> {
             ("corrupt", corrupt.is_some()),
         ] {
             if given {
-                return Err(format!(
+                return Err(FaultSpecError(format!(
                     "fault `{key}` concerns the backup auctioneer: add `auctioneer`"
-                ));
+                )));
             }
         }
     }
@@ -175,7 +199,7 @@ mod tests {
 
     #[test]
     fn bad_specs_name_the_key_and_the_range() {
-        let e = |s: &str| parse(s).unwrap_err();
+        let e = |s: &str| parse(s).unwrap_err().to_string();
         assert_eq!(
             e("comms=1.5"),
             "fault `comms` must be a probability in [0, 1], got 1.5"

@@ -11,6 +11,7 @@ pub mod export;
 pub mod failover;
 pub mod fault_spec;
 pub mod fsutil;
+pub mod method;
 pub mod mission_env;
 pub mod plots;
 pub mod policies;

@@ -2,16 +2,11 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use burn::tensor::Device;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
-use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::settings::{Settings, TaskSet};
-use robocluster_trainer::eval::{self, Runner};
-use robocluster_trainer::failover::{restore_market, Failover, Restore};
-use robocluster_trainer::policies::{BdqPolicy, MaPolicy};
-use robocluster_trainer::rl::multi::MultiPolicy;
-use robocluster_trainer::rl::net::BranchingQNet;
+use robocluster_trainer::eval;
+use robocluster_trainer::method::{Method, Source};
 use robocluster_trainer::train::{self, LearnerKind, TrainPlan};
 use robocluster_trainer::{fault_spec, settings_io, static_search};
 
@@ -42,25 +37,6 @@ enum Command {
     Reproduce(ReproduceArgs),
 }
 
-/// The methods `evaluate` runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-enum Method {
-    /// The static double auction: keep every task, no battery threshold.
-    Market,
-    /// No distribution: each USV runs its own tasks alone.
-    Local,
-    /// A trained branching dueling Q-network (`--model DIR` from `train`).
-    Bdq,
-    /// One fixed action at every auction (`--action L0,...,L6`).
-    Static,
-    /// A trained MA-S (`--model DIR` from `train --method ma-s`).
-    MaS,
-    /// A trained MA-T (`--model DIR` from `train --method ma-t`).
-    MaT,
-    /// The int8 firmware auctioneer (host build) from an exported file (`--model FILE`).
-    Firmware,
-}
-
 #[derive(Args, Debug)]
 struct ExportArgs {
     /// The trained BDQ: the output directory of `train --method bdq`.
@@ -86,32 +62,11 @@ enum Heads {
     Int8,
 }
 
-/// The learners `train` trains.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-enum Learner {
-    /// Branching dueling Q-network (IV-B-1).
-    Bdq,
-    /// Seven independent dueling double DQNs, one per dimension (IV-B-2-a).
-    MaS,
-    /// Three sub-agents: mission tasks, regular tasks, energy (IV-B-2-b).
-    MaT,
-}
-
-impl Learner {
-    fn kind(self) -> LearnerKind {
-        match self {
-            Learner::Bdq => LearnerKind::Bdq,
-            Learner::MaS => LearnerKind::MaS,
-            Learner::MaT => LearnerKind::MaT,
-        }
-    }
-}
-
 #[derive(Args, Debug)]
 struct TrainArgs {
     /// Which learner.
     #[arg(long, value_enum, required_unless_present = "resume")]
-    method: Option<Learner>,
+    method: Option<LearnerKind>,
     #[command(flatten)]
     mission: MissionArgs,
     /// Training missions (the paper's protocol: 40).
@@ -273,10 +228,6 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
         !(faults.any() && args.method == Method::Local),
         "--faults does not apply to --method local (no auction, no communication)"
     );
-    anyhow::ensure!(
-        faults.auctioneer.is_none() || !matches!(args.method, Method::MaS | Method::MaT),
-        "--faults auctioneer needs a weight file the backup can restore: available for market, static, bdq and firmware, not ma-s / ma-t"
-    );
     if let Some(out) = &args.out {
         let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
         anyhow::ensure!(
@@ -292,100 +243,16 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             .build_global()
             .context("thread pool")?;
     }
-    type MakePolicy = Box<dyn Fn() -> Box<dyn Policy + Send> + Sync>;
-    type MakeFailover = Box<dyn Fn() -> Failover + Sync>;
-    let mut replicated: Option<MakeFailover> = None;
-    let (name, make): (&str, Option<MakePolicy>) = match args.method {
-        Method::Market => {
-            let restore: Restore = std::sync::Arc::new(restore_market);
-            replicated = Some(Box::new(move || {
-                Failover::new(Box::new(Market::default()), restore.clone())
-            }));
-            (
-                "market",
-                Some(Box::new(|| {
-                    Box::new(Market::default()) as Box<dyn Policy + Send>
-                })),
-            )
-        }
-        Method::Local => ("local", None),
-        Method::Static => {
-            let text = args
-                .action
-                .as_deref()
-                .context("--method static needs --action L0,L1,L2,L3,L4,L5,L6")?;
-            let action = static_search::parse_action(text)?;
-            let restore: Restore = std::sync::Arc::new(restore_market);
-            replicated = Some(Box::new(move || {
-                Failover::new(Box::new(Market { action }), restore.clone())
-            }));
-            (
-                "static",
-                Some(Box::new(move || {
-                    Box::new(Market { action }) as Box<dyn Policy + Send>
-                })),
-            )
-        }
-        Method::Bdq => {
-            let dir = args
-                .model
-                .as_ref()
-                .context("--method bdq needs --model DIR (the output of `robocluster train`)")?;
-            let policy = BdqPolicy::new(load_net(dir)?)?;
-            let restore: Restore = std::sync::Arc::new(BdqPolicy::restore);
-            let primary = policy.clone();
-            replicated = Some(Box::new(move || {
-                Failover::new(Box::new(primary.clone()), restore.clone())
-            }));
-            (
-                "bdq",
-                Some(Box::new(move || {
-                    Box::new(policy.clone()) as Box<dyn Policy + Send>
-                })),
-            )
-        }
-        Method::MaS | Method::MaT => {
-            let name = if args.method == Method::MaS {
-                "ma-s"
-            } else {
-                "ma-t"
-            };
-            let dir = args.model.as_ref().with_context(|| {
-                format!("--method {name} needs --model DIR (the output of `robocluster train --method {name}`)")
-            })?;
-            let policy = MaPolicy::new(load_multi(dir)?)?;
-            (
-                name,
-                Some(Box::new(move || {
-                    Box::new(policy.clone()) as Box<dyn Policy + Send>
-                })),
-            )
-        }
-        Method::Firmware => {
-            let file = args.model.as_ref().context(
-                "--method firmware needs --model FILE (a weight file from `robocluster export-weights`)",
-            )?;
-            let policy = robocluster_trainer::export::FirmwarePolicy::load(file)?;
-            let restore: Restore =
-                std::sync::Arc::new(robocluster_trainer::export::FirmwarePolicy::restore);
-            let primary = policy.clone();
-            replicated = Some(Box::new(move || {
-                Failover::new(Box::new(primary.clone()), restore.clone())
-            }));
-            (
-                "firmware",
-                Some(Box::new(move || {
-                    Box::new(policy.clone()) as Box<dyn Policy + Send>
-                })),
-            )
-        }
+    let action = match (args.method, args.action.as_deref()) {
+        (Method::Static, Some(text)) => Some(static_search::parse_action(text)?),
+        _ => None,
     };
-    let runner = match (&replicated, &make) {
-        // The auctioneer's failure needs the backup's copy: the replicated runner.
-        (Some(r), _) if faults.auctioneer.is_some() => Runner::Replicated(r.as_ref()),
-        (_, Some(f)) => Runner::Policy(f.as_ref()),
-        _ => Runner::Local,
-    };
+    let decider = args.method.build(Source {
+        model: args.model.as_deref(),
+        action,
+    })?;
+    let runner = decider.runner(faults.auctioneer.is_some())?;
+    let name = args.method.name();
     let pb = eval::progress_bar(args.missions, name);
     let t0 = std::time::Instant::now();
     let rows = eval::run_missions_with_faults(
@@ -436,32 +303,6 @@ fn say(text: &str) -> Result<()> {
     }
 }
 
-/// Load the final model of a training directory.
-fn load_net(dir: &std::path::Path) -> Result<BranchingQNet> {
-    let path = train::model_path(dir);
-    anyhow::ensure!(
-        path.exists(),
-        "no model at {} (train one with `robocluster train --out {}`)",
-        path.display(),
-        dir.display()
-    );
-    BranchingQNet::load(&path, &Device::flex())
-        .map_err(|e| anyhow::anyhow!("loading {}: {e}", path.display()))
-}
-
-/// Load the final multi-agent model of a training directory.
-fn load_multi(dir: &std::path::Path) -> Result<MultiPolicy> {
-    let path = train::multi_model_dir(dir);
-    anyhow::ensure!(
-        path.join("multi.json").exists(),
-        "no multi-agent model in {} (train one with `robocluster train --method ma-t --out {}`)",
-        path.display(),
-        dir.display()
-    );
-    MultiPolicy::load(&path, &Device::flex())
-        .map_err(|e| anyhow::anyhow!("loading {}: {e}", path.display()))
-}
-
 fn train_cmd(args: &TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let (plan, rows, out) = match (&args.resume, args.method, &args.out) {
@@ -471,8 +312,7 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         }
         (None, Some(method), Some(out)) => {
             let settings = args.mission.settings()?;
-            let mut plan =
-                TrainPlan::new(method.kind(), settings, args.missions as usize, args.seed);
+            let mut plan = TrainPlan::new(method, settings, args.missions as usize, args.seed);
             plan.checkpoint_every = args.checkpoint_every as usize;
             if let Some(path) = &args.learner {
                 train::apply_learner_file(&mut plan, path)?;

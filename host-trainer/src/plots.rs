@@ -1,5 +1,6 @@
 //! Figures as PNG and SVG (plotters): grouped bars with min-max whiskers (Figs. 9, 10, 12,
-//! 13) and lines (Fig. 11). Text in PNGs needs a TrueType font: the first of
+//! 13) and lines (Fig. 11), the legend in a panel right of the plot; the y axis of a rate
+//! stops at 100 %. Text in PNGs needs a TrueType font: the first of
 //! [`FONT_PATHS`] found is used; without one, only the SVGs are written (their text is
 //! rendered by the viewer) and a warning says so.
 
@@ -57,6 +58,8 @@ pub struct BarChart {
     pub series: Vec<String>,
     /// `bars[series][group]`.
     pub bars: Vec<Vec<Option<Bar>>>,
+    /// The values are rates in percent: the y axis stops at 100.
+    pub rate: bool,
 }
 
 /// A line chart: x values and one line per series, `ys[series][i]`.
@@ -74,6 +77,8 @@ pub struct LineChart {
     pub series: Vec<String>,
     /// `ys[series][i]`, with optional whiskers.
     pub ys: Vec<Vec<Bar>>,
+    /// The values are rates in percent: the y axis stops at 100.
+    pub rate: bool,
 }
 
 const COLORS: [RGBColor; 8] = [
@@ -87,16 +92,61 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-/// The top of the y axis: the tallest bar or whisker times `headroom` (1 if all are zero).
-fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>, headroom: f64) -> f64 {
+/// The top of the y axis: the tallest bar or whisker times `headroom` (1 if all are zero),
+/// at most 100 for rates in percent.
+fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>, headroom: f64, rate: bool) -> f64 {
     let m = bars
         .map(|b| b.whisker.map_or(b.value, |w| w.1.max(b.value)))
         .fold(0.0f64, f64::max);
-    if m > 0.0 {
-        m * headroom
+    let top = if m > 0.0 { m * headroom } else { 1.0 };
+    if rate {
+        top.min(100.0)
     } else {
-        1.0
+        top
     }
+}
+
+/// Width in pixels of the legend's panel, right of the plot.
+const LEGEND_WIDTH: u32 = 190;
+
+/// Splits a figure into the plot and the legend's panel on its right (legends never cover
+/// the data).
+fn split_legend<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+) -> (DrawingArea<DB, Shift>, DrawingArea<DB, Shift>) {
+    let width = root.dim_in_pixel().0;
+    root.split_horizontally(width.saturating_sub(LEGEND_WIDTH))
+}
+
+/// The legend: one row per series, its colour's mark beside its name, in the panel.
+fn draw_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    series: &[String],
+    line: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    for (s, name) in series.iter().enumerate() {
+        let color = COLORS[s % COLORS.len()];
+        let y = 60 + 24 * s as i32;
+        if line {
+            area.draw(&PathElement::new(
+                vec![(8, y), (26, y)],
+                color.stroke_width(2),
+            ))
+        } else {
+            area.draw(&Rectangle::new([(8, y - 6), (22, y + 6)], color.filled()))
+        }
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        area.draw(&Text::new(
+            name.clone(),
+            (32, y - 8),
+            ("sans-serif", 14).into_font(),
+        ))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    }
+    Ok(())
 }
 
 fn draw_bars<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, c: &BarChart) -> Result<()>
@@ -104,11 +154,11 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    // Room above the bars for the legend (up to eight rows at the top).
-    let top = y_max(c.bars.iter().flatten().flatten(), 1.8);
+    let (plot, legend) = split_legend(root);
+    let top = y_max(c.bars.iter().flatten().flatten(), 1.1, c.rate);
     let n_groups = c.groups.len().max(1);
     let n_series = c.series.len().max(1);
-    let mut chart = ChartBuilder::on(root)
+    let mut chart = ChartBuilder::on(&plot)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(36)
@@ -133,7 +183,7 @@ where
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let width = 0.8 / n_series as f64;
-    for (s, name) in c.series.iter().enumerate() {
+    for s in 0..c.series.len() {
         let color = COLORS[s % COLORS.len()];
         let mut rects = Vec::new();
         let mut whiskers = Vec::new();
@@ -160,21 +210,12 @@ where
         }
         chart
             .draw_series(rects)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?
-            .label(name)
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled()));
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         chart
             .draw_series(whiskers)
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperMiddle)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    draw_legend(&legend, &c.series, false)?;
     root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     Ok(())
 }
@@ -184,13 +225,14 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let top = y_max(c.ys.iter().flatten(), 1.1);
+    let (plot, legend) = split_legend(root);
+    let top = y_max(c.ys.iter().flatten(), 1.1, c.rate);
     let (x0, x1) = match (c.xs.first(), c.xs.last()) {
         (Some(&a), Some(&b)) if b > a => (a, b),
         (Some(&a), _) => (a - 1.0, a + 1.0),
         _ => (0.0, 1.0),
     };
-    let mut chart = ChartBuilder::on(root)
+    let mut chart = ChartBuilder::on(&plot)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
@@ -204,7 +246,7 @@ where
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    for (s, name) in c.series.iter().enumerate() {
+    for s in 0..c.series.len() {
         let color = COLORS[s % COLORS.len()];
         let pts: Vec<(f64, f64)> =
             c.xs.iter()
@@ -213,11 +255,7 @@ where
                 .collect();
         chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?
-            .label(name)
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 14, y)], color.stroke_width(2))
-            });
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         chart
             .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -233,13 +271,7 @@ where
             .draw_series(whiskers)
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    draw_legend(&legend, &c.series, true)?;
     root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     Ok(())
 }
@@ -309,6 +341,7 @@ mod tests {
             groups: vec!["set 1".into(), "set 2".into()],
             series: vec!["Market".into(), "BDQ".into()],
             bars: vec![vec![b(60.0), b(100.0)], vec![b(20.0), None]],
+            rate: true,
         };
         let files = bar_chart(&dir.path().join("fig10"), &chart).unwrap();
         assert!(files.iter().any(|f| f.extension().unwrap() == "svg"));
@@ -334,6 +367,7 @@ mod tests {
                     whisker: None,
                 },
             ]],
+            rate: true,
         };
         line_chart(&dir.path().join("fig11"), &lines).unwrap();
         assert!(dir.path().join("fig11.svg").exists());

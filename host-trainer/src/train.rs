@@ -32,10 +32,11 @@ use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
 use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats, EpsilonSchedule};
+use crate::rl::learner::{self, Learner};
 use crate::rl::multi::{MultiAgent, MultiConfig};
 
 /// The three learners.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum LearnerKind {
     /// Branching dueling Q-network (IV-B-1).
@@ -151,85 +152,37 @@ pub fn multi_model_dir(dir: &Path) -> PathBuf {
     dir.join("model")
 }
 
-/// A learner of any kind, behind one interface for the training loop.
-enum AnyLearner {
-    Bdq(Box<Bdq>),
-    Multi(Box<MultiAgent>),
+/// A fresh learner for `plan`.
+fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
+    Ok(match plan.method {
+        LearnerKind::Bdq => Box::new(Bdq::for_env(plan.bdq.clone(), env)?),
+        LearnerKind::MaS | LearnerKind::MaT => {
+            Box::new(MultiAgent::for_env(plan.multi.clone(), env)?)
+        }
+    })
 }
 
-impl AnyLearner {
-    fn train_one(&mut self, env: &mut MissionEnv) -> Option<EpisodeStats> {
-        let mut stats = None;
-        match self {
-            AnyLearner::Bdq(l) => l.train(env, 1, |s| stats = Some(s.clone())),
-            AnyLearner::Multi(l) => l.train(env, 1, |s| stats = Some(s.clone())),
-        };
-        stats
-    }
-
-    fn save(&self, dir: &Path, name: &str) -> Result<()> {
-        match self {
-            AnyLearner::Bdq(l) => l.save(&dir.join(format!("{name}.bpk"))),
-            AnyLearner::Multi(l) => l.save(&dir.join(name)),
+/// Read the resumable checkpoint in `dir`, which must be of `plan`'s learner and settings.
+fn load_learner(plan: &TrainPlan, dir: &Path) -> Result<Box<dyn Learner>> {
+    let device = burn::tensor::Device::flex();
+    let same = "its learner settings are not those of train.json";
+    Ok(match plan.method {
+        LearnerKind::Bdq => {
+            let l = Bdq::load_resumable(&dir.join("learner.bpk"), &device)?;
+            anyhow::ensure!(l.config() == &plan.bdq, same);
+            Box::new(l)
         }
-        .map_err(|e| anyhow::anyhow!("saving {name}: {e}"))
-    }
-
-    /// A fresh learner for `plan`.
-    fn new(plan: &TrainPlan, env: &MissionEnv) -> Result<Self> {
-        Ok(match plan.method {
-            LearnerKind::Bdq => AnyLearner::Bdq(Box::new(
-                Bdq::for_env(plan.bdq.clone(), env).map_err(|e| anyhow::anyhow!("{e}"))?,
-            )),
-            LearnerKind::MaS | LearnerKind::MaT => AnyLearner::Multi(Box::new(
-                MultiAgent::for_env(plan.multi.clone(), env).map_err(|e| anyhow::anyhow!("{e}"))?,
-            )),
-        })
-    }
-
-    /// Write a resumable checkpoint into the directory `dir`.
-    fn save_resumable(&self, dir: &Path) -> Result<()> {
-        match self {
-            AnyLearner::Bdq(l) => l.save_resumable(&dir.join("learner.bpk")),
-            AnyLearner::Multi(l) => l.save_resumable(&dir.join("learner")),
+        LearnerKind::MaS | LearnerKind::MaT => {
+            let l = MultiAgent::load_resumable(&dir.join("learner"), &device)?;
+            anyhow::ensure!(l.config() == &plan.multi, same);
+            Box::new(l)
         }
-        .map_err(|e| anyhow::anyhow!("saving a checkpoint in {}: {e}", dir.display()))
-    }
+    })
+}
 
-    /// Read the resumable checkpoint in `dir`, which must be of `plan`'s learner and
-    /// settings.
-    fn load_resumable(plan: &TrainPlan, dir: &Path) -> Result<Self> {
-        let device = burn::tensor::Device::flex();
-        let learner = match plan.method {
-            LearnerKind::Bdq => {
-                let l = Bdq::load_resumable(&dir.join("learner.bpk"), &device)
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                anyhow::ensure!(
-                    l.config() == &plan.bdq,
-                    "its learner settings are not those of train.json"
-                );
-                AnyLearner::Bdq(Box::new(l))
-            }
-            LearnerKind::MaS | LearnerKind::MaT => {
-                let l = MultiAgent::load_resumable(&dir.join("learner"), &device)
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                anyhow::ensure!(
-                    l.config() == &plan.multi,
-                    "its learner settings are not those of train.json"
-                );
-                AnyLearner::Multi(Box::new(l))
-            }
-        };
-        Ok(learner)
-    }
-
-    /// Training missions done so far.
-    fn episodes(&self) -> u64 {
-        match self {
-            AnyLearner::Bdq(l) => l.episodes(),
-            AnyLearner::Multi(l) => l.episodes(),
-        }
-    }
+/// One training mission of `learner` on `env`.
+fn train_one(learner: &mut dyn Learner, env: &mut MissionEnv) -> Option<EpisodeStats> {
+    learner::train(learner, env, 1, |_| ()).pop()
 }
 
 /// Where a training directory's resumable checkpoints are.
@@ -274,7 +227,7 @@ fn sync_dir(dir: &Path) -> Result<()> {
 
 /// Write a resumable checkpoint of `learner` after `rows.len()` missions (see the module
 /// documentation), then drop all but the newest [`CHECKPOINTS_KEPT`].
-fn save_checkpoint(dir: &Path, learner: &AnyLearner, rows: &[LogRow]) -> Result<()> {
+fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result<()> {
     let root = checkpoints_dir(dir);
     let name = format!("{:06}", rows.len());
     let tmp = root.join(format!(".{name}.tmp"));
@@ -283,13 +236,16 @@ fn save_checkpoint(dir: &Path, learner: &AnyLearner, rows: &[LogRow]) -> Result<
             .with_context(|| format!("cannot remove {}", tmp.display()))?;
     }
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    learner.save_resumable(&tmp)?;
+    learner
+        .save_state(&tmp)
+        .with_context(|| format!("saving a checkpoint in {}", tmp.display()))?;
     let progress = Progress {
         format: PROGRESS_FORMAT.into(),
         rows: rows.to_vec(),
     };
     write_atomic(&tmp.join("progress.json"), &serde_json::to_vec(&progress)?)?;
-    if let AnyLearner::Multi(_) = learner {
+    // A multi-agent learner's state is a directory of its own.
+    if tmp.join("learner").is_dir() {
         sync_dir(&tmp.join("learner"))?;
     }
     sync_dir(&tmp)?;
@@ -311,16 +267,16 @@ fn save_checkpoint(dir: &Path, learner: &AnyLearner, rows: &[LogRow]) -> Result<
 
 /// The newest checkpoint of `dir` that loads for `plan`, with its log rows; damaged ones are
 /// reported (log warning) and skipped.
-fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(AnyLearner, Vec<LogRow>)> {
+fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(Box<dyn Learner>, Vec<LogRow>)> {
     for (done, path) in list_checkpoints(&checkpoints_dir(dir)) {
-        let loaded = (|| -> Result<(AnyLearner, Vec<LogRow>)> {
+        let loaded = (|| -> Result<(Box<dyn Learner>, Vec<LogRow>)> {
             let bytes = std::fs::read(path.join("progress.json"))?;
             let progress: Progress = serde_json::from_slice(&bytes)?;
             anyhow::ensure!(
                 progress.format == PROGRESS_FORMAT,
                 "unknown progress format"
             );
-            let learner = AnyLearner::load_resumable(plan, &path)?;
+            let learner = load_learner(plan, &path)?;
             anyhow::ensure!(
                 progress.rows.len() == done && learner.episodes() == done as u64,
                 "its log and learner disagree on the missions done"
@@ -375,7 +331,7 @@ fn check_plan(plan: &TrainPlan) -> Result<()> {
 pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
     check_plan(plan)?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
-    let learner = AnyLearner::new(plan, &env)?;
+    let learner = new_learner(plan, &env)?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let root = checkpoints_dir(dir);
     if root.exists() {
@@ -406,7 +362,7 @@ pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>
         Some(found) => found,
         None => {
             log::warn!("no usable checkpoint in {}: starting over", dir.display());
-            (AnyLearner::new(&plan, &env)?, Vec::new())
+            (new_learner(&plan, &env)?, Vec::new())
         }
     };
     anyhow::ensure!(
@@ -425,7 +381,7 @@ fn run(
     plan: &TrainPlan,
     dir: &Path,
     mut env: MissionEnv,
-    mut learner: AnyLearner,
+    mut learner: Box<dyn Learner>,
     mut rows: Vec<LogRow>,
     show_progress: bool,
 ) -> Result<Vec<LogRow>> {
@@ -440,7 +396,7 @@ fn run(
     let log_path = dir.join("train_log.csv");
     write_log(&log_path, &rows)?;
     for k in rows.len()..plan.missions {
-        let Some(s) = learner.train_one(&mut env) else {
+        let Some(s) = train_one(learner.as_mut(), &mut env) else {
             continue;
         };
         let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
@@ -463,10 +419,12 @@ fn run(
         rows.push(row);
         write_log(&log_path, &rows)?;
         if (k + 1) % plan.checkpoint_every == 0 {
-            save_checkpoint(dir, &learner, &rows)?;
+            save_checkpoint(dir, learner.as_ref(), &rows)?;
         }
     }
-    learner.save(dir, "model")?;
+    learner
+        .save_model(dir, "model")
+        .context("saving the model")?;
     pb.finish_and_clear();
     Ok(rows)
 }

@@ -26,6 +26,45 @@ pub const DIMS: usize = 7;
 /// Sub-actions per dimension, in dimension order.
 pub const SUB_ACTIONS: [usize; DIMS] = [9, 9, 7, 7, 7, 7, 6];
 
+/// The dimensions by name: each constant is the index of its dimension in an action's levels
+/// (the table of the module documentation).
+pub mod dim {
+    /// Battery threshold of the listing of moving jobs.
+    pub const MOVING_THRESHOLD: usize = 0;
+    /// Battery threshold of the listing of static jobs.
+    pub const STATIC_THRESHOLD: usize = 1;
+    /// Exploration tasks kept.
+    pub const EXPLORATION: usize = 2;
+    /// Search tasks kept.
+    pub const SEARCH: usize = 3;
+    /// Rescue tasks kept.
+    pub const RESCUE: usize = 4;
+    /// Path-planning tasks kept.
+    pub const PATH_PLANNING: usize = 5;
+    /// Merging tasks kept.
+    pub const MERGING: usize = 6;
+}
+
+/// Names of the dimensions, in dimension order (file names, logs).
+pub const DIM_NAMES: [&str; DIMS] = [
+    "moving_threshold",
+    "static_threshold",
+    "exploration",
+    "search",
+    "rescue",
+    "path_planning",
+    "merging",
+];
+
+/// MA-T's group of mission-task counts (IV-B-2-b, Fig. 8): exploration, search, rescue.
+pub const MISSION_TASK_DIMS: [usize; 3] = [dim::EXPLORATION, dim::SEARCH, dim::RESCUE];
+
+/// MA-T's group of regular-task counts: path planning, merging.
+pub const REGULAR_TASK_DIMS: [usize; 2] = [dim::PATH_PLANNING, dim::MERGING];
+
+/// MA-T's group of the two battery thresholds: moving, static.
+pub const ENERGY_DIMS: [usize; 2] = [dim::MOVING_THRESHOLD, dim::STATIC_THRESHOLD];
+
 /// Number of joint actions: the product of [`SUB_ACTIONS`] (1 166 886).
 pub const JOINT_ACTIONS: usize = {
     let mut p = 1;

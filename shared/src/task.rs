@@ -17,8 +17,11 @@ pub enum TaskType {
 }
 
 impl TaskType {
+    /// The number of task types (Table VIII).
+    pub const COUNT: usize = 5;
+
     /// All five types, in index order.
-    pub const ALL: [TaskType; 5] = [
+    pub const ALL: [TaskType; Self::COUNT] = [
         TaskType::Exploration,
         TaskType::Search,
         TaskType::Rescue,

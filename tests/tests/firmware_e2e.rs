@@ -18,7 +18,9 @@ use robocluster_firmware::{Auctioneer, Scratch};
 use robocluster_shared::mission::{Mission, Mode};
 use robocluster_shared::observation::{encode, STATE_LEN};
 use robocluster_shared::settings::{Settings, TaskSet};
-use robocluster_trainer::export::{self, FirmwarePolicy};
+use robocluster_trainer::eval::closed_loop::compare_closed_loop;
+use robocluster_trainer::export;
+use robocluster_trainer::policies::FirmwarePolicy;
 use robocluster_trainer::train::{train_bdq, TrainPlan};
 
 /// Seed of the held-out missions (never a calibration seed).
@@ -54,7 +56,7 @@ fn a_tiny_trained_bdq_exports_and_the_firmware_decides_as_the_exporter() {
 
     // The file on disk, loaded by the firmware, decides the exporter's states exactly as
     // the exporter's own int8 reference did (same digest of every decision).
-    let net = export::load_model(&model).unwrap();
+    let net = robocluster_trainer::policies::BdqPolicy::load_net(&model).unwrap();
     let states = export::calibration_states(&net, &settings, 4, 11).unwrap();
     assert_eq!(states.len(), r.calibration_states);
     let policy = FirmwarePolicy::load(&file).unwrap();
@@ -109,7 +111,7 @@ fn closed_loop_float_and_int8_on_the_same_missions() {
     let settings = Settings::paper(TaskSet::Set1);
     let file = dir.path().join("w.rcq8");
     export::export_weights(&model, &file, 20, 1, &settings).unwrap();
-    let c = export::compare_closed_loop(&model, &file, &settings, 8, 0).unwrap();
+    let c = compare_closed_loop(&model, &file, &settings, 8, 0).unwrap();
     println!("{}({:.1} s)", c.text(), t0.elapsed().as_secs_f64());
     assert_eq!(c.firmware_errors, 0);
     assert_eq!(c.float_rows.len(), 8);
@@ -141,7 +143,7 @@ fn int8_agrees_with_the_float_bdq_on_99_percent_of_real_branch_decisions() {
         &settings,
     )
     .unwrap();
-    let net = export::load_model(&model).unwrap();
+    let net = robocluster_trainer::policies::BdqPolicy::load_net(&model).unwrap();
     let held_out = export::calibration_states(&net, &settings, 200, HELD_OUT_SEED).unwrap();
     let policy = FirmwarePolicy::load(&file).unwrap();
     let a = export::agreement(&net, policy.model(), &held_out);
@@ -183,7 +185,7 @@ fn regenerate_firmware_fixture() {
     // the firmware's compatibility fixture; the current exporter writes `tiny16.rcq8`.
     let r = export::export_weights(&model, &data.join("tiny16.rcq8"), 8, 2022, &settings).unwrap();
     println!("{}", r.text());
-    let net = export::load_model(&model).unwrap();
+    let net = robocluster_trainer::policies::BdqPolicy::load_net(&model).unwrap();
     let states = export::calibration_states(&net, &settings, 1, 99).unwrap();
     let states: Vec<export::State> = states
         .iter()
@@ -224,7 +226,7 @@ fn export_figures() {
     .unwrap();
     println!("{}({:.1} s)", r.text(), t.elapsed().as_secs_f64());
     println!("per branch {:?}", r.agreement.per_branch);
-    let net = export::load_model(&dir).unwrap();
+    let net = robocluster_trainer::policies::BdqPolicy::load_net(&dir).unwrap();
     let held = export::calibration_states(&net, &settings, missions, HELD_OUT_SEED).unwrap();
     let policy = FirmwarePolicy::load(&out).unwrap();
     let a = export::agreement(&net, policy.model(), &held);
@@ -235,7 +237,7 @@ fn export_figures() {
     let closed = env("ROBOCLUSTER_CLOSED_LOOP_MISSIONS", 0);
     if closed > 0 {
         let t = std::time::Instant::now();
-        let c = export::compare_closed_loop(&dir, &out, &settings, closed, 0).unwrap();
+        let c = compare_closed_loop(&dir, &out, &settings, closed, 0).unwrap();
         println!("{}({:.1} s)", c.text(), t.elapsed().as_secs_f64());
     }
     let _ = std::fs::remove_file(out);
@@ -250,7 +252,7 @@ fn scheme_ablation() {
         return;
     };
     let settings = export::training_settings(&dir).unwrap();
-    let net = export::load_model(&dir).unwrap();
+    let net = robocluster_trainer::policies::BdqPolicy::load_net(&dir).unwrap();
     let states =
         export::calibration_states(&net, &settings, 200, export::DEFAULT_CALIBRATION_SEED).unwrap();
     let held = export::calibration_states(&net, &settings, 200, HELD_OUT_SEED).unwrap();

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use robocluster_trainer::eval::MissionRow;
+use robocluster_trainer::method::Method;
 use robocluster_trainer::reproduce::{pct, reproduce, ReproducePlan};
 
 fn failure_rate_from_csv(path: &Path) -> (usize, usize) {
@@ -59,22 +60,12 @@ fn quick_reproduction_on_tiny_sizes() {
     // Every trained BDQ was exported and its file loads in the firmware.
     assert_eq!(rep.exports.len(), plan.sets.len() * plan.train_seeds);
     for x in &rep.exports {
-        robocluster_trainer::export::FirmwarePolicy::load(&out.join(&x.file)).unwrap();
+        robocluster_trainer::policies::FirmwarePolicy::load(&out.join(&x.file)).unwrap();
         assert!(report.contains(&format!("{:.2}", 100.0 * x.branch_agreement)));
     }
 
     // Every evaluation: its CSV holds the rows, and the report shows the CSV's failure rate.
-    let methods = [
-        "local",
-        "local-10x",
-        "market",
-        "static",
-        "bdq",
-        "ma-t",
-        "ma-s",
-        "firmware",
-    ];
-    for m in methods {
+    for m in Method::ALL {
         assert!(
             rep.evaluations.iter().any(|e| e.method == m),
             "no evaluation of {m}"

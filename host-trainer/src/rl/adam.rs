@@ -29,6 +29,7 @@
 //! The squared norm is summed in eight fixed lanes (vectorizable, and the same order on every
 //! platform).
 
+use super::StateMismatch;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
@@ -99,7 +100,7 @@ pub struct AdamState {
 impl AdamState {
     /// Check that a state read from a file fits `module`: either empty (no step taken yet),
     /// or one entry per parameter tensor, in visiting order, of the tensor's length.
-    pub fn check<M: Module>(&self, module: &M) -> Result<(), String> {
+    pub fn check<M: Module>(&self, module: &M) -> Result<(), StateMismatch> {
         if self.tensors.is_empty() {
             return Ok(());
         }
@@ -107,14 +108,16 @@ impl AdamState {
         module.visit(&mut lengths);
         let ours: Vec<usize> = self.tensors.iter().map(|t| t.m.len()).collect();
         if ours != lengths.0 {
-            return Err(format!(
+            return Err(StateMismatch(format!(
                 "Adam state for {} parameter tensors does not fit this network's {}",
                 ours.len(),
                 lengths.0.len()
-            ));
+            )));
         }
         if self.tensors.iter().any(|t| t.v.len() != t.m.len()) {
-            return Err("Adam state: first and second moments differ in length".into());
+            return Err(StateMismatch(
+                "Adam state: first and second moments differ in length".into(),
+            ));
         }
         Ok(())
     }

@@ -74,6 +74,7 @@ use super::adam::{Adam, AdamConfig, AdamState};
 use serde::{Deserialize, Serialize};
 
 use super::env::Env;
+use super::learner::Learner;
 use super::net::{self, BranchingNetConfig, BranchingQNet, NetError};
 pub use super::net::{dueling_aggregate, scale_gradient};
 use super::replay::{Batch, ReplayMemory};
@@ -687,52 +688,9 @@ impl Bdq {
         &mut self,
         env: &mut E,
         episodes: usize,
-        mut on_episode: impl FnMut(&EpisodeStats),
+        on_episode: impl FnMut(&EpisodeStats),
     ) -> Vec<EpisodeStats> {
-        assert_eq!(env.state_len(), self.net_config.inputs, "state length");
-        assert_eq!(
-            env.sub_actions(),
-            &self.net_config.sub_actions[..],
-            "sub-actions"
-        );
-        let episode_seeds = derive_seed(self.config.seed, 3);
-        let mut state = Vec::with_capacity(self.net_config.inputs);
-        let mut next = Vec::with_capacity(self.net_config.inputs);
-        let mut action = vec![0; self.net_config.branches()];
-        let mut all = Vec::with_capacity(episodes);
-        for _ in 0..episodes {
-            env.reset(derive_seed(episode_seeds, self.episodes), &mut state);
-            let (mut steps, mut ret, mut loss_sum, mut updates) = (0usize, 0.0f32, 0.0f64, 0usize);
-            loop {
-                self.act(&state, &mut action);
-                let step = env.step(&action, &mut next);
-                if let Some(l) = self.observe(&state, &action, step.reward, &next, step.done) {
-                    loss_sum += l as f64;
-                    updates += 1;
-                }
-                ret += step.reward;
-                steps += 1;
-                let cut =
-                    self.config.max_episode_steps > 0 && steps >= self.config.max_episode_steps;
-                if step.done || cut {
-                    break;
-                }
-                std::mem::swap(&mut state, &mut next);
-            }
-            let stats = EpisodeStats {
-                episode: self.episodes,
-                steps,
-                total_steps: self.steps,
-                episode_return: ret,
-                epsilon: self.epsilon(),
-                mean_loss: (updates > 0).then(|| (loss_sum / updates as f64) as f32),
-                updates,
-            };
-            self.episodes += 1;
-            on_episode(&stats);
-            all.push(stats);
-        }
-        all
+        super::learner::train(self, env, episodes, on_episode)
     }
 
     /// Save a checkpoint: the online network with burn's recorder (burnpack, f32) at `path`,
@@ -817,6 +775,7 @@ impl Bdq {
         bdq.target = net::load_record(bdq.target.clone(), &target_path(path))?;
         let file = resume_path(path);
         let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
+        let mismatch = |why: super::StateMismatch| bad(why.0);
         let bytes = std::fs::read(&file).map_err(|source| NetError::Io {
             path: file.display().to_string(),
             source,
@@ -842,13 +801,70 @@ impl Bdq {
                 bdq.net_config.inputs,
                 &bdq.net_config.sub_actions,
             )
-            .map_err(bad)?;
-        state.adam.check(&bdq.online).map_err(bad)?;
+            .map_err(mismatch)?;
+        state.adam.check(&bdq.online).map_err(mismatch)?;
         bdq.optim.set_state(state.adam);
         bdq.memory = state.memory;
         bdq.explore_rng = state.explore_rng;
         bdq.replay_rng = state.replay_rng;
         Ok(bdq)
+    }
+}
+
+impl Learner for Bdq {
+    fn state_len(&self) -> usize {
+        self.net_config.inputs
+    }
+
+    fn sub_actions(&self) -> &[usize] {
+        &self.net_config.sub_actions
+    }
+
+    fn act(&mut self, state: &[f32], action: &mut [usize]) {
+        Bdq::act(self, state, action)
+    }
+
+    fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[usize],
+        reward: f32,
+        next_state: &[f32],
+        done: bool,
+    ) -> Option<f32> {
+        Bdq::observe(self, state, action, reward, next_state, done)
+    }
+
+    fn epsilon(&self) -> f32 {
+        Bdq::epsilon(self)
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn finish_episode(&mut self) {
+        self.episodes += 1;
+    }
+
+    fn episode_seed_root(&self) -> u64 {
+        derive_seed(self.config.seed, 3)
+    }
+
+    fn max_episode_steps(&self) -> usize {
+        self.config.max_episode_steps
+    }
+
+    fn save_model(&self, dir: &Path, name: &str) -> Result<(), NetError> {
+        self.save(&dir.join(format!("{name}.bpk")))
+    }
+
+    fn save_state(&self, dir: &Path) -> Result<(), NetError> {
+        self.save_resumable(&dir.join("learner.bpk"))
     }
 }
 

@@ -4,6 +4,7 @@
 //! | module | paper | what |
 //! |---|---|---|
 //! | [`env`](mod@env) | — | the [`Env`](env::Env) trait the learners train on |
+//! | [`learner`] | — | the [`Learner`](learner::Learner) trait and its one episode loop (BDQ, MA-S, MA-T) |
 //! | [`net`] | IV-B-1, Fig. 6, eq. 13 | the branching dueling Q-network (BDQ: N branches; dueling DQN: 1) |
 //! | [`replay`] | Table VII | ring replay memory (256) with uniform sampling into preallocated batches |
 //! | [`adam`] | Table VII | Adam with per-tensor norm clipping, on host buffers, state serializable |
@@ -14,7 +15,14 @@
 pub mod adam;
 pub mod bdq;
 pub mod env;
+pub mod learner;
 pub mod multi;
 pub mod net;
 pub mod replay;
 pub mod synthetic;
+
+/// A saved learner state (replay memory, optimizer moments) that does not fit the learner
+/// reading it; the message says how.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct StateMismatch(pub String);

@@ -115,35 +115,26 @@
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use robocluster_shared::action::SUB_ACTIONS;
+pub use robocluster_shared::action::DIM_NAMES;
+use robocluster_shared::action::{ENERGY_DIMS, MISSION_TASK_DIMS, REGULAR_TASK_DIMS, SUB_ACTIONS};
 use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats};
 use super::env::Env;
+use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError};
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
 
-/// Names of the seven dimensions of the mission's action, in dimension order (used for the
-/// MA-S groups of a 7-dimension environment).
-pub const DIM_NAMES: [&str; 7] = [
-    "moving_threshold",
-    "static_threshold",
-    "exploration",
-    "search",
-    "rescue",
-    "path_planning",
-    "merging",
-];
-
-/// MA-T's groups (Fig. 8), in order: mission tasks, regular tasks, energy.
+/// MA-T's groups (Fig. 8), in order: mission tasks, regular tasks, energy (their dimensions
+/// are stated with the action, in [`robocluster_shared::action`]).
 pub const MA_T_GROUPS: [(&str, &[usize]); 3] = [
-    ("mission", &[2, 3, 4]),
-    ("regular", &[5, 6]),
-    ("energy", &[0, 1]),
+    ("mission", &MISSION_TASK_DIMS),
+    ("regular", &REGULAR_TASK_DIMS),
+    ("energy", &ENERGY_DIMS),
 ];
 
 /// The mission budget of the paper's settings: 6 fully staffed tasks per auction (see the
@@ -171,7 +162,7 @@ pub fn mission_budget(settings: &Settings) -> usize {
 /// The mission rule: levels `(e, s, r)` of dims 2, 3, 4, each in `0..7` (6 = keep all), are
 /// allowed iff at most one of them is 6 and the others sum to at most `budget`.
 pub fn mission_allowed(levels: [usize; 3], budget: usize) -> bool {
-    let tops = [SUB_ACTIONS[2] - 1, SUB_ACTIONS[3] - 1, SUB_ACTIONS[4] - 1];
+    let tops = MISSION_TASK_DIMS.map(|d| SUB_ACTIONS[d] - 1);
     let unbounded = levels.iter().zip(&tops).filter(|(l, t)| l == t).count();
     let finite: usize = levels
         .iter()
@@ -191,7 +182,7 @@ pub fn energy_allowed(moving: usize, static_: usize) -> bool {
 /// The mission group's mask (343 flags, mixed radix over dims 2, 3, 4, exploration slowest):
 /// [`mission_allowed`] with `budget`.
 pub fn mission_mask(budget: usize) -> Vec<bool> {
-    let (ne, ns, nr) = (SUB_ACTIONS[2], SUB_ACTIONS[3], SUB_ACTIONS[4]);
+    let [ne, ns, nr] = MISSION_TASK_DIMS.map(|d| SUB_ACTIONS[d]);
     let mut mask = Vec::with_capacity(ne * ns * nr);
     for e in 0..ne {
         for s in 0..ns {
@@ -206,7 +197,7 @@ pub fn mission_mask(budget: usize) -> Vec<bool> {
 /// The energy group's mask (81 flags, mixed radix over dims 0, 1, moving slowest):
 /// [`energy_allowed`].
 pub fn energy_mask() -> Vec<bool> {
-    let (nm, ns) = (SUB_ACTIONS[0], SUB_ACTIONS[1]);
+    let [nm, ns] = ENERGY_DIMS.map(|d| SUB_ACTIONS[d]);
     (0..nm * ns)
         .map(|j| energy_allowed(j / ns, j % ns))
         .collect()
@@ -777,51 +768,9 @@ impl MultiAgent {
         &mut self,
         env: &mut E,
         episodes: usize,
-        mut on_episode: impl FnMut(&EpisodeStats),
+        on_episode: impl FnMut(&EpisodeStats),
     ) -> Vec<EpisodeStats> {
-        assert_eq!(env.state_len(), self.state_len, "state length");
-        assert_eq!(
-            env.sub_actions(),
-            self.grouping.sub_actions(),
-            "sub-actions"
-        );
-        let episode_seeds = derive_seed(self.config.agent.seed, 3);
-        let max_steps = self.config.agent.max_episode_steps;
-        let mut state = Vec::with_capacity(self.state_len);
-        let mut next = Vec::with_capacity(self.state_len);
-        let mut action = vec![0; self.grouping.sub_actions().len()];
-        let mut all = Vec::with_capacity(episodes);
-        for _ in 0..episodes {
-            env.reset(derive_seed(episode_seeds, self.episodes), &mut state);
-            let (mut steps, mut ret, mut loss_sum, mut updates) = (0usize, 0.0f32, 0.0f64, 0usize);
-            loop {
-                self.act(&state, &mut action);
-                let step = env.step(&action, &mut next);
-                if let Some(l) = self.observe(&state, &action, step.reward, &next, step.done) {
-                    loss_sum += l as f64;
-                    updates += 1;
-                }
-                ret += step.reward;
-                steps += 1;
-                if step.done || (max_steps > 0 && steps >= max_steps) {
-                    break;
-                }
-                std::mem::swap(&mut state, &mut next);
-            }
-            let stats = EpisodeStats {
-                episode: self.episodes,
-                steps,
-                total_steps: self.steps(),
-                episode_return: ret,
-                epsilon: self.epsilon(),
-                mean_loss: (updates > 0).then(|| (loss_sum / updates as f64) as f32),
-                updates,
-            };
-            self.episodes += 1;
-            on_episode(&stats);
-            all.push(stats);
-        }
-        all
+        super::learner::train(self, env, episodes, on_episode)
     }
 
     /// A frozen greedy policy: a copy of every sub-agent's online network (no autodiff).
@@ -1018,6 +967,63 @@ pub fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>, NetError> {
     }
     files.push(dir.join(MULTI_META));
     Ok(files)
+}
+
+impl Learner for MultiAgent {
+    fn state_len(&self) -> usize {
+        self.state_len
+    }
+
+    fn sub_actions(&self) -> &[usize] {
+        self.grouping.sub_actions()
+    }
+
+    fn act(&mut self, state: &[f32], action: &mut [usize]) {
+        MultiAgent::act(self, state, action)
+    }
+
+    fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[usize],
+        reward: f32,
+        next_state: &[f32],
+        done: bool,
+    ) -> Option<f32> {
+        MultiAgent::observe(self, state, action, reward, next_state, done)
+    }
+
+    fn epsilon(&self) -> f32 {
+        MultiAgent::epsilon(self)
+    }
+
+    fn steps(&self) -> u64 {
+        MultiAgent::steps(self)
+    }
+
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn finish_episode(&mut self) {
+        self.episodes += 1;
+    }
+
+    fn episode_seed_root(&self) -> u64 {
+        derive_seed(self.config.agent.seed, 3)
+    }
+
+    fn max_episode_steps(&self) -> usize {
+        self.config.agent.max_episode_steps
+    }
+
+    fn save_model(&self, dir: &Path, name: &str) -> Result<(), NetError> {
+        self.save(&dir.join(name))
+    }
+
+    fn save_state(&self, dir: &Path) -> Result<(), NetError> {
+        self.save_resumable(&dir.join("learner"))
+    }
 }
 
 #[cfg(test)]

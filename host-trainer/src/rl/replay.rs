@@ -6,6 +6,7 @@
 //! seeded [`Rng`] and copies it into a preallocated [`Batch`], so a learning step allocates
 //! nothing on the host side.
 
+use super::StateMismatch;
 use robocluster_shared::rng::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -52,13 +53,13 @@ impl ReplayMemory {
         capacity: usize,
         state_len: usize,
         sub_actions: &[usize],
-    ) -> Result<(), String> {
+    ) -> Result<(), StateMismatch> {
         let dims = sub_actions.len();
         if (self.capacity, self.state_len, self.dims) != (capacity, state_len, dims) {
-            return Err(format!(
+            return Err(StateMismatch(format!(
                 "replay memory of {} transitions x {} state values x {} dimensions, expected {capacity} x {state_len} x {dims}",
                 self.capacity, self.state_len, self.dims
-            ));
+            )));
         }
         let sizes_ok = self.states.len() == capacity * state_len
             && self.next_states.len() == capacity * state_len
@@ -66,17 +67,23 @@ impl ReplayMemory {
             && self.rewards.len() == capacity
             && self.dones.len() == capacity;
         if !sizes_ok || self.len > capacity || self.next >= capacity {
-            return Err("replay memory: inconsistent lengths or counters".into());
+            return Err(StateMismatch(
+                "replay memory: inconsistent lengths or counters".into(),
+            ));
         }
         if self.len < capacity && self.next != self.len {
-            return Err("replay memory: a partly filled ring must be filled in order".into());
+            return Err(StateMismatch(
+                "replay memory: a partly filled ring must be filled in order".into(),
+            ));
         }
         let in_range = self
             .actions
             .chunks_exact(dims.max(1))
             .all(|a| a.iter().zip(sub_actions).all(|(&x, &n)| (x as usize) < n));
         if !in_range {
-            return Err("replay memory: a stored sub-action is out of its branch's range".into());
+            return Err(StateMismatch(
+                "replay memory: a stored sub-action is out of its branch's range".into(),
+            ));
         }
         Ok(())
     }
@@ -266,19 +273,22 @@ mod tests {
         assert!(m
             .validate(8, 2, &[3, 2])
             .unwrap_err()
+            .0
             .contains("expected 8"));
-        assert!(m.validate(4, 2, &[2, 2]).unwrap_err().contains("out of"));
+        assert!(m.validate(4, 2, &[2, 2]).unwrap_err().0.contains("out of"));
         let mut bad = m.clone();
         bad.rewards.pop();
         assert!(bad
             .validate(4, 2, &[3, 2])
             .unwrap_err()
+            .0
             .contains("inconsistent"));
         let mut bad = m;
         bad.next = 3;
         assert!(bad
             .validate(4, 2, &[3, 2])
             .unwrap_err()
+            .0
             .contains("in order"));
     }
 }

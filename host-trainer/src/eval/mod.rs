@@ -4,6 +4,9 @@
 //!
 //! Mission `i` of a run seeded `S` is seeded `derive_seed(S, i)`, and each mission is computed
 //! on its own, so the results are identical whatever the number of threads.
+//! [`closed_loop`] compares the float BDQ and its int8 export on the same missions.
+
+pub mod closed_loop;
 
 use std::io::Write;
 use std::path::Path;
@@ -444,51 +447,7 @@ pub fn run_missions_with_faults(
         .validate(settings)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     if faults.any() {
-        let row = |i: usize,
-                   s: u64,
-                   m: Result<Metrics, robocluster_shared::mission::MissionError>|
-         -> Result<MissionRow> {
-            let m = m.map_err(|e| anyhow::anyhow!("{e}"))?;
-            if let Some(pb) = pb {
-                pb.inc(1);
-            }
-            Ok(MissionRow::with_faults(i, s, &m))
-        };
-        return match runner {
-            Runner::Local => anyhow::bail!(
-                "--faults does not apply to the Local method (no auction, no communication)"
-            ),
-            Runner::Policy(make) => {
-                anyhow::ensure!(
-                    faults.auctioneer.is_none(),
-                    "this method has no weight file to replicate: the auctioneer's failure is available for market, static, bdq and firmware"
-                );
-                (0..missions)
-                    .into_par_iter()
-                    .map_init(make, |p, i| {
-                        let s = derive_seed(seed, i as u64);
-                        row(
-                            i,
-                            s,
-                            run_mission_with_faults(
-                                settings,
-                                s,
-                                faults,
-                                &mut NoBackup::new(p.as_mut()),
-                            ),
-                        )
-                    })
-                    .collect()
-            }
-            Runner::Replicated(make) => (0..missions)
-                .into_par_iter()
-                .map(|i| {
-                    let s = derive_seed(seed, i as u64);
-                    let mut f = make();
-                    row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
-                })
-                .collect(),
-        };
+        return run_faulty_missions(settings, runner, faults, missions, seed, pb);
     }
     let one = |policy: Option<&mut Box<dyn Policy + Send>>, i: usize| -> Result<MissionRow> {
         let s = derive_seed(seed, i as u64);
@@ -521,6 +480,58 @@ pub fn run_missions_with_faults(
             .collect(),
     };
     rows
+}
+
+/// [`run_missions_with_faults`] when some fault is injected (`faults.any()`).
+fn run_faulty_missions(
+    settings: &Settings,
+    runner: &Runner<'_>,
+    faults: &Faults,
+    missions: usize,
+    seed: u64,
+    pb: Option<&ProgressBar>,
+) -> Result<Vec<MissionRow>> {
+    let row = |i: usize,
+               s: u64,
+               m: Result<Metrics, robocluster_shared::mission::MissionError>|
+     -> Result<MissionRow> {
+        let m = m.map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Some(pb) = pb {
+            pb.inc(1);
+        }
+        Ok(MissionRow::with_faults(i, s, &m))
+    };
+    match runner {
+        Runner::Local => anyhow::bail!(
+            "--faults does not apply to the Local method (no auction, no communication)"
+        ),
+        Runner::Policy(make) => {
+            anyhow::ensure!(
+                faults.auctioneer.is_none(),
+                "this method has no weight file to replicate: the auctioneer's failure is available for market, static, bdq and firmware"
+            );
+            (0..missions)
+                .into_par_iter()
+                .map_init(make, |p, i| {
+                    let s = derive_seed(seed, i as u64);
+                    let mut backup = NoBackup::new(p.as_mut());
+                    row(
+                        i,
+                        s,
+                        run_mission_with_faults(settings, s, faults, &mut backup),
+                    )
+                })
+                .collect()
+        }
+        Runner::Replicated(make) => (0..missions)
+            .into_par_iter()
+            .map(|i| {
+                let s = derive_seed(seed, i as u64);
+                let mut f = make();
+                row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
+            })
+            .collect(),
+    }
 }
 
 /// A [`Failover`] used as a plain policy (no fault: the auctioneer decides every auction).

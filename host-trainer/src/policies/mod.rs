@@ -1,10 +1,18 @@
 //! Learned policies as [`Policy`]s of the shared simulator: the book is encoded with the
-//! shared observation function and the network decides greedily (no learning).
+//! shared observation function and the network decides greedily (no learning); and the
+//! firmware's int8 auctioneer ([`FirmwarePolicy`]).
 
+mod firmware;
+
+pub use firmware::FirmwarePolicy;
+
+use std::path::Path;
 use std::sync::{Arc, OnceLock};
 
+use anyhow::Context;
+
 use burn::tensor::Device;
-use robocluster_shared::action::{Action, DIMS};
+use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 use robocluster_shared::auction::Book;
 use robocluster_shared::mission::Policy;
 use robocluster_shared::observation::{encode, STATE_LEN};
@@ -12,6 +20,7 @@ use robocluster_shared::observation::{encode, STATE_LEN};
 use crate::failover::{ReplicaPolicy, WeightFile};
 use crate::rl::multi::MultiPolicy;
 use crate::rl::net::{BranchingNetConfig, BranchingQNet, LayerWeights};
+use crate::train::{model_path, multi_model_dir};
 
 /// A frozen BDQ deciding every auction greedily (argmax per branch).
 #[derive(Clone)]
@@ -55,6 +64,41 @@ impl BdqPolicy {
             action: vec![0; DIMS],
             file: Arc::new(OnceLock::new()),
         })
+    }
+
+    /// Loads the final BDQ of a training directory (`DIR/model.bpk` and its `.json`), with a
+    /// clear error when there is none, and checks that it is an auctioneer's network.
+    pub fn load_net(model_dir: &Path) -> anyhow::Result<BranchingQNet> {
+        anyhow::ensure!(
+            model_dir.is_dir(),
+            "{} is not a training directory (train one with `robocluster train --method bdq --out {}`)",
+            model_dir.display(),
+            model_dir.display()
+        );
+        let path = model_path(model_dir);
+        anyhow::ensure!(
+            path.is_file(),
+            "no BDQ model at {} (train one with `robocluster train --method bdq --out {}`)",
+            path.display(),
+            model_dir.display()
+        );
+        let net = BranchingQNet::load(&path, &Device::flex())
+            .with_context(|| format!("loading {}", path.display()))?;
+        let c = net.config();
+        anyhow::ensure!(
+            c.inputs == STATE_LEN && c.sub_actions == SUB_ACTIONS,
+            "{}: the network takes {} inputs with branches {:?}; the auctioneer needs {STATE_LEN} \
+             inputs and the action grid {SUB_ACTIONS:?}",
+            path.display(),
+            c.inputs,
+            c.sub_actions
+        );
+        Ok(net)
+    }
+
+    /// The greedy policy of the final BDQ of a training directory ([`Self::load_net`]).
+    pub fn load(model_dir: &Path) -> anyhow::Result<Self> {
+        Self::new(Self::load_net(model_dir)?)
     }
 
     /// The network.
@@ -142,6 +186,23 @@ impl MaPolicy {
             state: vec![0.0; STATE_LEN],
             action: vec![0; DIMS],
         })
+    }
+}
+
+impl MaPolicy {
+    /// The greedy policy of the final multi-agent model (MA-S or MA-T) of a training
+    /// directory.
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let path = multi_model_dir(dir);
+        anyhow::ensure!(
+            path.join("multi.json").exists(),
+            "no multi-agent model in {} (train one with `robocluster train --method ma-t --out {}`)",
+            path.display(),
+            dir.display()
+        );
+        let policy = MultiPolicy::load(&path, &Device::flex())
+            .with_context(|| format!("loading {}", path.display()))?;
+        Self::new(policy)
     }
 }
 

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Behaviour check of refactors: `reproduce --quick` must write the same summary.json, byte for
+# byte, except for its wall times (`seconds`, `phase_seconds` and the values of
+# `train_seconds`, which the machine's load decides). The SHA-256 of that normalised file is
+# committed in scripts/quick_digest.sha256.
+#
+#   scripts/check_quick_digest.sh            # build, run reproduce --quick, compare
+#   scripts/check_quick_digest.sh --retake   # same run, then record its digest (after a change
+#                                            # of the model's behaviour that is meant)
+#   scripts/check_quick_digest.sh --dir D    # compare an existing run's D/summary.json
+#
+# Environment: CARGO_TARGET_DIR (default target/), QUICK_OUT (default a fresh temp dir).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+digest_file=scripts/quick_digest.sha256
+retake=0
+dir=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --retake) retake=1 ;;
+    --dir) shift; dir=${1:?--dir needs a directory} ;;
+    *) echo "usage: $0 [--retake] [--dir DIR]" >&2; exit 2 ;;
+  esac
+  shift
+done
+
+if [ -z "$dir" ]; then
+  cargo build --release -q -p robocluster-trainer --bin robocluster
+  bin="${CARGO_TARGET_DIR:-target}/release/robocluster"
+  dir=${QUICK_OUT:-$(mktemp -d /tmp/quick-digest.XXXXXX)}
+  "$bin" reproduce --quick --out "$dir" >/dev/null
+fi
+summary="$dir/summary.json"
+[ -f "$summary" ] || { echo "no $summary" >&2; exit 1; }
+
+# The normalised summary: wall times zeroed, every other byte as written.
+digest=$(jq --indent 2 '.seconds = 0 | .phase_seconds = 0 | .train_seconds |= map_values(0)' \
+  "$summary" | sha256sum | cut -d' ' -f1)
+
+if [ "$retake" -eq 1 ]; then
+  printf '%s  reproduce --quick --seed 0, summary.json without wall times\n' "$digest" >"$digest_file"
+  echo "recorded $digest in $digest_file"
+  exit 0
+fi
+expected=$(cut -d' ' -f1 "$digest_file")
+if [ "$digest" = "$expected" ]; then
+  echo "same summary.json: $digest ($summary)"
+else
+  echo "DIFFERENT summary.json: $digest, expected $expected ($summary)" >&2
+  exit 1
+fi
