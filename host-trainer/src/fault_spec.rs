@@ -61,6 +61,22 @@ fn count(key: &str, v: &str, what: &str) -> Result<u32, FaultSpecError> {
     }
 }
 
+/// The backup's keys (`window`, `every`, `corrupt`, each given or not) need `auctioneer`.
+fn backup_keys_need_a_failure(
+    window: bool,
+    every: bool,
+    corrupt: bool,
+) -> Result<(), FaultSpecError> {
+    for (key, given) in [("window", window), ("every", every), ("corrupt", corrupt)] {
+        if given {
+            return Err(FaultSpecError(format!(
+                "fault `{key}` concerns the backup auctioneer: add `auctioneer`"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Parse a `--faults` specification.
 pub fn parse(spec: &str) -> Result<Faults, FaultSpecError> {
     let spec = spec.trim();
@@ -117,17 +133,7 @@ pub fn parse(spec: &str) -> Result<Faults, FaultSpecError> {
         }
     }
     if !failure {
-        for (key, given) in [
-            ("window", window.is_some()),
-            ("every", every.is_some()),
-            ("corrupt", corrupt.is_some()),
-        ] {
-            if given {
-                return Err(FaultSpecError(format!(
-                    "fault `{key}` concerns the backup auctioneer: add `auctioneer`"
-                )));
-            }
-        }
+        backup_keys_need_a_failure(window.is_some(), every.is_some(), corrupt.is_some())?;
     }
     if at.is_some() && window.is_some() {
         return Err("fault `window` is for a random failure: not with `auctioneer=N`".into());
