@@ -65,4 +65,28 @@ run "cargo test --target aarch64-unknown-linux-gnu under qemu-user (shared, firm
 # --- 6. Fuzzing, bounded: every target for a short time from its seeds and regressions ---
 run "fuzz, ${FUZZ_SECONDS:-15} s per target (scripts/fuzz.sh)" scripts/fuzz.sh "${FUZZ_SECONDS:-15}"
 
+# --- 7. The Gymnasium environment (host-trainer/gym, issue 20): wheel, venv, Python tests -----
+# Self-contained: a venv in the target directory with maturin, gymnasium, numpy and pytest from
+# PyPI; the wheel built with the workspace's dev profile in the same target directory (the
+# cheaper of the two ways measured, docs/PERFORMANCE.md "The Gymnasium environment"); then
+# host-trainer/gym/tests (check_env, the CLI's own rows from Python bit for bit, determinism,
+# the vector env against N single envs, bad inputs).
+gym_step() {
+  local target=${CARGO_TARGET_DIR:-target} venv
+  venv="$target/gym-venv"
+  [ -x "$venv/bin/python" ] || python3 -m venv "$venv" || return 1
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check \
+    "maturin>=1.9,<2" "gymnasium>=1.0,<2" "numpy>=1.21" pytest || return 1
+  # The CLI whose rows the env must reproduce: step 3 built it (host-trainer's integration tests).
+  [ -x "$target/debug/robocluster" ] || { echo "no $target/debug/robocluster (step 3 builds it)"; return 1; }
+  rm -rf "$target/gym-wheels"
+  "$venv/bin/maturin" build -q --profile dev -m host-trainer/gym/Cargo.toml \
+    -i "$venv/bin/python" -o "$target/gym-wheels" || return 1
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps \
+    "$target"/gym-wheels/robocluster-*.whl || return 1
+  ROBOCLUSTER_BIN="$target/debug/robocluster" "$venv/bin/python" -m pytest -q -p no:cacheprovider \
+    host-trainer/gym/tests
+}
+run "gym: wheel, venv, check_env, the CLI's rows from Python (host-trainer/gym)" gym_step
+
 printf '\n\033[32mall checks passed\033[0m\n'

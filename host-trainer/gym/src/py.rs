@@ -166,7 +166,7 @@ fn int_array(obj: &Bound<'_, PyAny>, ndim: usize, what: &str) -> PyResult<(Vec<i
     if kind != b'i' && kind != b'u' {
         return Err(PyTypeError::new_err(format!(
             "{what} must hold integers, got dtype {}",
-            untyped.dtype().str()?
+            untyped.dtype()
         )));
     }
     let shape = untyped.shape().to_vec();
