@@ -42,7 +42,7 @@ def test_check_env_passes():
         warnings.simplefilter("error")
         check_env(MissionEnv(), skip_render_check=True)
         check_env(MissionEnv(set=3, battery_wh=300.0, seed=5), skip_render_check=True)
-        check_env(gym.make("robocluster/Mission-v0", set=2).unwrap_wrapped, skip_render_check=True)
+        check_env(gym.make("robocluster/Mission-v0", set=2).unwrapped, skip_render_check=True)
 
 
 def test_spaces_are_the_issues():

@@ -28,7 +28,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import _core
-from ._core import MARKET_ACTION, STATE_LEN, SUB_ACTIONS, derive_seed, summarize, wilson95, write_results
+from ._core import STATE_LEN, SUB_ACTIONS, derive_seed, summarize, wilson95, write_results
 
 __all__ = [
     "MissionEnv",
@@ -45,6 +45,8 @@ __all__ = [
     "MARKET_ACTION",
 ]
 __version__ = _core.__version__
+#: The Market auction's action (keep every task, no threshold), as levels.
+MARKET_ACTION = list(_core.MARKET_ACTION)
 
 _SEED_LIMIT = 2**64
 
