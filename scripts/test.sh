@@ -77,6 +77,8 @@ gym_step() {
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv" || return 1
   "$venv/bin/python" -m pip install -q --disable-pip-version-check \
     "maturin>=1.9,<2" "gymnasium>=1.0,<2" "numpy>=1.21" pytest || return 1
+  # The bindings (feature python) are cfg'd out of step 2's workspace clippy: lint them here.
+  cargo clippy -q -p robocluster-gym --features python --all-targets -- -D warnings || return 1
   # The CLI whose rows the env must reproduce: step 3 built it (host-trainer's integration tests).
   [ -x "$target/debug/robocluster" ] || { echo "no $target/debug/robocluster (step 3 builds it)"; return 1; }
   rm -rf "$target/gym-wheels"
