@@ -245,7 +245,18 @@ mod tests {
                 None => assert_eq!(m, Method::Local10x),
             }
         }
-        assert_eq!(Method::value_variants().len(), 8);
+        // Every method is on the command line but Local10x (`--method local --battery`).
+        let on_cli: Vec<String> = Method::value_variants()
+            .iter()
+            .filter_map(|m| m.to_possible_value())
+            .map(|v| v.get_name().to_owned())
+            .collect();
+        let expected: Vec<String> = Method::ALL
+            .iter()
+            .filter(|m| **m != Method::Local10x)
+            .map(|m| m.name().to_owned())
+            .collect();
+        assert_eq!(on_cli, expected);
     }
 
     #[test]
