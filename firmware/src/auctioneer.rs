@@ -63,16 +63,7 @@ pub enum AuctionError {
 impl fmt::Display for AuctionError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            AuctionError::Book(e) => {
-                let what = match e {
-                    BookError::NoUsv => "no USV",
-                    BookError::OutOfRange => "a value is not finite or out of range",
-                    BookError::BadIndex => "an index points outside the book",
-                    BookError::TooManyOffers => "a task has too many offers",
-                    BookError::BadMinWorkers => "min_workers is above MAX_WORKERS",
-                };
-                write!(f, "malformed book: {what}")
-            }
+            AuctionError::Book(e) => write!(f, "malformed book: {e}"),
             AuctionError::NotLoaded => f.write_str("no network loaded"),
             AuctionError::WrongTopology => write!(
                 f,
@@ -80,17 +71,24 @@ impl fmt::Display for AuctionError {
                  branches are not the action grid"
             ),
             AuctionError::Forward(e) => write!(f, "forward pass: {e}"),
-            AuctionError::Action(e) => write!(
-                f,
-                "decision outside the action grid (dimension {}, level {})",
-                e.dim, e.level
-            ),
+            AuctionError::Action(e) => write!(f, "decision outside the action grid: {e}"),
             AuctionError::Observation => f.write_str("state vector could not be built"),
         }
     }
 }
 
-impl core::error::Error for AuctionError {}
+impl core::error::Error for AuctionError {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            AuctionError::Book(e) => Some(e),
+            AuctionError::Forward(e) => Some(e),
+            AuctionError::Action(e) => Some(e),
+            AuctionError::NotLoaded | AuctionError::WrongTopology | AuctionError::Observation => {
+                None
+            }
+        }
+    }
+}
 
 impl From<BookError> for AuctionError {
     fn from(e: BookError) -> Self {

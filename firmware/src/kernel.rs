@@ -198,20 +198,19 @@ impl<'a> LayerTensors<'a> {
         }
         Ok(())
     }
-
-    /// The rows with their requantization parameters, in channel order.
-    fn channels(&self) -> impl Iterator<Item = (&'a [Block], i32, i32, i32)> + 'a {
-        self.weights
-            .chunks_exact(self.row_blocks.max(1))
-            .zip(self.bias)
-            .zip(self.multiplier.iter().zip(self.shift))
-            .map(|((row, &b), (&m, &s))| (row, b, m, i32::from(s)))
-    }
 }
 
 /// The slices given to a kernel do not have the shapes it was told.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ShapeError;
+
+impl core::fmt::Display for ShapeError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("the kernel's slices do not have the layer's shapes")
+    }
+}
+
+impl core::error::Error for ShapeError {}
 
 /// A hidden layer: `out[c] = clamp(z_out + requant(bias[c] + W[c] . x), z_out, MAX)`, with
 /// `MAX` 127 for `i8` output ([`Block`]) and 32 767 for `i16` ([`Block16`], zero point 0).
@@ -225,21 +224,87 @@ pub fn fully_connected_relu<B: ActivationBlock>(
     out_zero_point: i8,
     out: &mut [B],
 ) -> Result<(), ShapeError> {
+    fully_connected_relu_with(layer, input, out_zero_point, out, |g, q| {
+        portable_group(g, input, q)
+    })
+}
+
+/// [`fully_connected_relu`] with each group of (at most) 16 rows computed by
+/// `group(g, out)`: the requantized `bias[c] + W[c] . x` of the group's rows (the portable
+/// kernel's [`portable_group`], or the aarch64 NEON kernel's).
+pub(crate) fn fully_connected_relu_with<B: ActivationBlock>(
+    layer: &LayerTensors<'_>,
+    input: &[Block],
+    out_zero_point: i8,
+    out: &mut [B],
+    group: impl FnMut(&Group<'_>, &mut [i32]),
+) -> Result<(), ShapeError> {
     layer.check(input.len(), out.len(), blocks_for(layer.bias.len()))?;
     let zp = i32::from(out_zero_point);
-    let mut rows = layer.channels();
-    for o in out.iter_mut() {
-        // Sixteen channels at a time, then one store of the block.
-        let mut q = [0i32; LANES];
-        let mut n = 0;
-        for (slot, (row, b, m, s)) in q.iter_mut().zip(&mut rows) {
-            let acc = b.wrapping_add(dot_blocks(row, input));
-            *slot = multiply_by_quantized_multiplier(acc, m, s);
-            n += 1;
+    // Sixteen channels at a time, then one store of the block.
+    let mut outs = out.iter_mut();
+    groups(layer, group, |q| {
+        if let Some(o) = outs.next() {
+            o.store_relu(q, zp);
         }
-        o.store_relu(q.get(..n).unwrap_or(&[]), zp);
-    }
+    });
     Ok(())
+}
+
+/// Up to 16 consecutive rows of a layer with their requantization parameters.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Group<'a> {
+    /// The rows, `row_blocks` blocks each.
+    pub rows: &'a [Block],
+    /// Blocks per row.
+    pub row_blocks: usize,
+    /// Bias of each row.
+    pub bias: &'a [i32],
+    /// Q31 multiplier of each row.
+    pub multiplier: &'a [i32],
+    /// Shift of each row.
+    pub shift: &'a [i8],
+}
+
+/// The rows of `layer` sixteen at a time (the last group may be shorter): `group` writes
+/// the requantized sums of a group's rows, which are then handed to `emit`.
+fn groups(
+    layer: &LayerTensors<'_>,
+    mut group: impl FnMut(&Group<'_>, &mut [i32]),
+    mut emit: impl FnMut(&[i32]),
+) {
+    let rb = layer.row_blocks.max(1);
+    for (((rows, bias), multiplier), shift) in layer
+        .weights
+        .chunks(LANES * rb)
+        .zip(layer.bias.chunks(LANES))
+        .zip(layer.multiplier.chunks(LANES))
+        .zip(layer.shift.chunks(LANES))
+    {
+        let g = Group {
+            rows,
+            row_blocks: rb,
+            bias,
+            multiplier,
+            shift,
+        };
+        let mut sums = [0i32; LANES];
+        let q = sums.get_mut(..bias.len()).unwrap_or(&mut []);
+        group(&g, q);
+        emit(q);
+    }
+}
+
+/// The portable kernel's group: `out[k] = requant(bias[k] + row_k . input)`.
+pub(crate) fn portable_group<B: ActivationBlock>(g: &Group<'_>, input: &[B], out: &mut [i32]) {
+    for (((v, row), &b), (&m, &s)) in out
+        .iter_mut()
+        .zip(g.rows.chunks_exact(g.row_blocks.max(1)))
+        .zip(g.bias)
+        .zip(g.multiplier.iter().zip(g.shift))
+    {
+        *v = multiply_by_quantized_multiplier(b.wrapping_add(B::dot(input, row)), m, i32::from(s));
+    }
 }
 
 /// An output layer: `out[c] = requant(bias[c] + W[c] . x)` as `i32` on the shared Q scale
@@ -251,11 +316,26 @@ pub fn fully_connected_i32<B: ActivationBlock>(
     input: &[B],
     out: &mut [i32],
 ) -> Result<(), ShapeError> {
-    layer.check(input.len(), out.len(), layer.bias.len())?;
-    for ((row, b, m, s), o) in layer.channels().zip(out.iter_mut()) {
-        let acc = b.wrapping_add(B::dot(input, row));
-        *o = multiply_by_quantized_multiplier(acc, m, s);
-    }
+    fully_connected_i32_with(layer, input.len(), out, |g, q| portable_group(g, input, q))
+}
+
+/// [`fully_connected_i32`] on `input_blocks` blocks of input with each group of (at most)
+/// 16 rows computed by `group(g, out)` (as in [`fully_connected_relu_with`]).
+pub(crate) fn fully_connected_i32_with(
+    layer: &LayerTensors<'_>,
+    input_blocks: usize,
+    out: &mut [i32],
+    group: impl FnMut(&Group<'_>, &mut [i32]),
+) -> Result<(), ShapeError> {
+    layer.check(input_blocks, out.len(), layer.bias.len())?;
+    let mut outs = out.chunks_mut(LANES);
+    groups(layer, group, |q| {
+        if let Some(o) = outs.next() {
+            for (o, &v) in o.iter_mut().zip(q) {
+                *o = v;
+            }
+        }
+    });
     Ok(())
 }
 

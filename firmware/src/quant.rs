@@ -58,6 +58,19 @@ pub enum QuantError {
     LengthMismatch,
 }
 
+impl core::fmt::Display for QuantError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            QuantError::NotFinite => "a value is NaN or infinite",
+            QuantError::NotPositive => "a scale or multiplier is not positive",
+            QuantError::OutOfRange => "a value does not fit its integer type",
+            QuantError::LengthMismatch => "slice lengths do not match the shape",
+        })
+    }
+}
+
+impl core::error::Error for QuantError {}
+
 /// Splits a positive real factor into a Q31 multiplier and a shift:
 /// `real ~= m * 2^shift / 2^31` with `m` in `[2^30, 2^31)`.
 ///

@@ -68,6 +68,8 @@ impl fmt::Display for FrameError {
     }
 }
 
+impl core::error::Error for FrameError {}
+
 /// Bytes of the frame carrying `payload_len` bytes (`None` if it overflows).
 pub fn frame_len(payload_len: usize) -> Option<usize> {
     payload_len.checked_add(HEADER_LEN + CRC_LEN)

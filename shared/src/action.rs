@@ -60,6 +60,18 @@ pub struct ActionOutOfRange {
     pub level: u8,
 }
 
+impl core::fmt::Display for ActionOutOfRange {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "level {} is outside the range of action dimension {}",
+            self.level, self.dim
+        )
+    }
+}
+
+impl core::error::Error for ActionOutOfRange {}
+
 /// One point of the action grid: a level per dimension, each `< SUB_ACTIONS[d]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]

@@ -152,6 +152,20 @@ pub enum BookError {
     BadMinWorkers,
 }
 
+impl core::fmt::Display for BookError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            BookError::NoUsv => "no USV",
+            BookError::OutOfRange => "a value is not finite or out of range",
+            BookError::BadIndex => "an index points outside the book",
+            BookError::TooManyOffers => "a task has too many offers",
+            BookError::BadMinWorkers => "min_workers is above MAX_WORKERS",
+        })
+    }
+}
+
+impl core::error::Error for BookError {}
+
 fn fraction_ok(x: f64) -> bool {
     (0.0..=1.0).contains(&x)
 }

@@ -85,6 +85,8 @@ impl core::fmt::Display for FaultError {
     }
 }
 
+impl core::error::Error for FaultError {}
+
 fn probability_ok(p: f64) -> bool {
     (0.0..=1.0).contains(&p)
 }

@@ -215,6 +215,15 @@ impl core::fmt::Display for MissionError {
     }
 }
 
+impl core::error::Error for MissionError {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            MissionError::Settings(e) => Some(e),
+            MissionError::Faults(e) => Some(e),
+        }
+    }
+}
+
 impl From<SettingsError> for MissionError {
     fn from(e: SettingsError) -> Self {
         MissionError::Settings(e)

@@ -145,6 +145,8 @@ impl core::fmt::Display for SettingsError {
     }
 }
 
+impl core::error::Error for SettingsError {}
+
 /// Every parameter of a mission. [`Settings::paper`] gives the paper's values (Table VI) and
 /// this project's documented choices where the paper is silent.
 #[derive(Clone, Copy, Debug, PartialEq)]
