@@ -18,6 +18,7 @@
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
 //! | [`ptq`] | post-training quantization, the exporter's recipe: calibration ranges to quantized layers (used by the host trainer) |
 //! | [`replica`] | the backup auctioneer's transfer frame: a weight file with a sequence number and CRC-32, and the backup's rule for keeping a copy (III-A-2) |
+//! | [`report`] | the printed report of the harness and the bare-metal image: decision lines, FNV-1a digest |
 //! | [`statefile`] | files of state vectors (text or `.f32`), written by the host and read by the harness |
 //!
 //! A typical use (a host test with a `Box`; firmware keeps the model in a `static`):
@@ -50,9 +51,13 @@ pub mod auctioneer;
 pub mod format;
 pub mod kernel;
 pub mod model;
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+#[allow(unsafe_code)]
+pub mod neon;
 pub mod ptq;
 pub mod quant;
 pub mod replica;
+pub mod report;
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 #[allow(unsafe_code)]
 #[clippy::msrv = "1.89"] // the AVX-VNNI intrinsics; only this build needs them

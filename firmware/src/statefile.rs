@@ -80,6 +80,12 @@ pub struct State {
     len: usize,
 }
 
+impl AsRef<[f32]> for State {
+    fn as_ref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
 impl State {
     /// The values.
     pub fn as_slice(&self) -> &[f32] {

@@ -101,8 +101,8 @@ fn states_of_a_real_mission_give_the_same_bits_everywhere() {
         n += 1;
     }
     assert_eq!(n, 48);
-    println!("states {:#018x}", dg.0);
-    assert_eq!(dg.0, STATES_DIGEST);
+    println!("states {:#018x}", dg.value());
+    assert_eq!(dg.value(), STATES_DIGEST);
 }
 
 const STATES_DIGEST: u64 = 0x6172_6894_05c3_5761;
@@ -131,10 +131,10 @@ fn the_16x8_export_gives_the_same_bits_everywhere() {
     let auctions = mission_books(&mut a, 1, &mut dg).len();
     println!(
         "16x8 states and mission {:#018x} ({same} of 48 as the int8 export)",
-        dg.0
+        dg.value()
     );
     assert!(auctions > 10);
-    assert_eq!(dg.0, TINY16_DIGEST);
+    assert_eq!(dg.value(), TINY16_DIGEST);
 }
 
 const TINY16_DIGEST: u64 = 0xc8dd_d308_06a9_fd7e;
@@ -149,8 +149,8 @@ fn closed_loop_missions_give_the_same_bits_everywhere() {
         auctions += mission_books(&mut a, seed, &mut dg).len();
     }
     assert!(auctions > 30);
-    println!("missions {:#018x} ({auctions} auctions)", dg.0);
-    assert_eq!(dg.0, MISSIONS_DIGEST);
+    println!("missions {:#018x} ({auctions} auctions)", dg.value());
+    assert_eq!(dg.value(), MISSIONS_DIGEST);
 }
 
 const MISSIONS_DIGEST: u64 = 0x83ff_f484_e322_22d4;

@@ -33,7 +33,7 @@ fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
         let d = model.forward_quantized(&xq, &mut s).unwrap();
         dg.decision_and_reals(&d);
     }
-    (dg.0, decisions)
+    (dg.value(), decisions)
 }
 
 #[test]
@@ -52,8 +52,8 @@ fn medium_network_digest_is_target_independent() {
         let distinct: std::collections::BTreeSet<_> = decisions.iter().map(|d| d[b]).collect();
         assert!(distinct.len() >= 2, "branch {b} always picks {distinct:?}");
     }
-    println!("file {:#018x} forward {:#018x}", fd.0, digest);
-    assert_eq!((fd.0, digest), (FILE_DIGEST, FORWARD_DIGEST));
+    println!("file {:#018x} forward {:#018x}", fd.value(), digest);
+    assert_eq!((fd.value(), digest), (FILE_DIGEST, FORWARD_DIGEST));
 }
 
 const FILE_DIGEST: u64 = 0x93b7_2868_8d5f_41e8;

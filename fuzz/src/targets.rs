@@ -49,9 +49,9 @@ pub fn reseal(data: &[u8]) -> Option<Vec<u8>> {
 
 /// FNV-1a 64 of `data`: the seed of the states derived from an input.
 fn fnv(data: &[u8]) -> u64 {
-    data.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-    })
+    let mut h = robocluster_firmware::report::Fnv::new();
+    h.eat(data);
+    h.value()
 }
 
 /// The invariants of a decision of a network of topology `t`.

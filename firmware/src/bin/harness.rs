@@ -43,14 +43,13 @@
 //! same line for every auction, followed by `| staffed <k>/<tasks>`, then the outcome and a
 //! digest that also covers the allocations and the mission's trace.
 
-use std::fmt::Write as _;
 use std::process::ExitCode;
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
+use robocluster_firmware::report;
 use robocluster_firmware::statefile::{self, BinaryStates, StateFileError, TextStates};
-use robocluster_firmware::{Auctioneer, Decision, Model, Scratch};
-use robocluster_shared::auction::TaskStatus;
+use robocluster_firmware::{Auctioneer, Model};
 use robocluster_shared::mission::{Mission, Mode};
 use robocluster_shared::settings::{Settings, TaskSet};
 
@@ -90,74 +89,27 @@ fn read_states(path: &str, inputs: usize) -> Result<Vec<Vec<f32>>, String> {
         .collect()
 }
 
-struct Fnv(u64);
-
-impl Fnv {
-    fn eat(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.0 = (self.0 ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-}
-
-fn line(i: usize, d: &Decision, digest: &mut Fnv) -> String {
-    let mut s = format!("{i} action");
-    for &a in d.indices() {
-        let _ = write!(s, " {a}");
-        digest.eat(&(a as u32).to_le_bytes());
-    }
-    let _ = write!(s, " | v {} | q", d.value());
-    digest.eat(&d.value().to_le_bytes());
-    for b in 0..d.branches() {
-        if b > 0 {
-            s.push_str(" ;");
-        }
-        for &q in d.q_values(b).unwrap_or(&[]) {
-            let _ = write!(s, " {q}");
-            digest.eat(&q.to_le_bytes());
-        }
-    }
-    let _ = write!(s, " | vf {:?} | qf", d.value_f32());
-    for b in 0..d.branches() {
-        if b > 0 {
-            s.push_str(" ;");
-        }
-        for q in d.q_values_f32(b) {
-            let _ = write!(s, " {q:?}");
-        }
-    }
-    s
-}
-
-fn run(weights: &str, states: &str) -> Result<(), String> {
+fn load(weights: &str) -> Result<Box<Model>, String> {
     let bytes = std::fs::read(weights).map_err(|e| format!("{weights}: {e}"))?;
     let mut model = Box::new(Model::new());
     model
         .load_into(&bytes)
         .map_err(|e| format!("{weights}: {e}"))?;
-    let t = *model.topology();
-    let states = read_states(states, t.inputs())?;
-    println!(
-        "# inputs {} trunk {:?} value_hidden {} branch_hidden {} sub_actions {:?} q_scale {:?} \
-         heads {}",
-        t.inputs(),
-        t.trunk(),
-        t.value_hidden(),
-        t.branch_hidden(),
-        t.sub_actions(),
-        model.q_scale(),
-        model.head_activations()
+    Ok(model)
+}
+
+fn run(weights: &str, states: &str) -> Result<(), String> {
+    let model = load(weights)?;
+    let states = read_states(states, model.topology().inputs())?;
+    let mut out = String::new();
+    let result = report::write_states(
+        &mut out,
+        &model,
+        states.iter().map(Ok::<_, StateFileError>),
+        |x, scratch| model.forward(x, scratch),
     );
-    let mut scratch = Scratch::new();
-    let mut digest = Fnv(0xcbf2_9ce4_8422_2325);
-    for (i, x) in states.iter().enumerate() {
-        let d = model
-            .forward(x, &mut scratch)
-            .map_err(|e| format!("state {i}: {e}"))?;
-        println!("{}", line(i, &d, &mut digest));
-    }
-    println!("digest {:#018x}", digest.0);
-    Ok(())
+    print!("{out}");
+    result.map(|_| ()).map_err(|e| e.to_string())
 }
 
 /// A whole mission of task set 1 (paper settings) seeded `seed`, every auction decided by the
@@ -166,44 +118,16 @@ fn mission(weights: &str, seed: &str) -> Result<(), String> {
     let seed: u64 = seed
         .parse()
         .map_err(|_| format!("bad seed {seed:?} (an unsigned integer)"))?;
-    let bytes = std::fs::read(weights).map_err(|e| format!("{weights}: {e}"))?;
-    let mut model = Box::new(Model::new());
-    model
-        .load_into(&bytes)
-        .map_err(|e| format!("{weights}: {e}"))?;
+    let model = load(weights)?;
     let mut auctioneer = Auctioneer::new(&model).map_err(|e| format!("{weights}: {e}"))?;
     let settings = Settings::paper(TaskSet::Set1);
     let mut m = Mission::new(&settings, seed, Mode::Distributed).map_err(|e| e.to_string())?;
-    let mut digest = Fnv(0xcbf2_9ce4_8422_2325);
-    let mut k = 0usize;
-    println!("# mission seed {seed}, task set 1, paper settings");
-    while !m.is_done() {
-        let out = auctioneer
-            .run(m.open_auction())
-            .map_err(|e| format!("auction {k}: {e}"))?;
-        let staffed = out.allocation.count(TaskStatus::Staffed);
-        let tasks = out.allocation.tasks.len();
-        let mut text = line(k, &out.decision, &mut digest);
-        let _ = write!(text, " | staffed {staffed}/{tasks}");
-        digest.eat(&(staffed as u32).to_le_bytes());
-        for t in &out.allocation.tasks {
-            digest.eat(&t.workers);
-        }
-        println!("{text}");
-        m.close_auction(&out.action);
-        k += 1;
-    }
-    let metrics = m.metrics();
-    println!(
-        "# outcome {} after {} iterations, {} auctions, trace {:#018x}",
-        metrics.outcome.map_or("running", |o| o.name()),
-        metrics.iterations,
-        k,
-        metrics.trace_digest
-    );
-    digest.eat(&metrics.trace_digest.to_le_bytes());
-    println!("digest {:#018x}", digest.0);
-    Ok(())
+    let mut out = String::new();
+    let result = report::write_mission(&mut out, &mut m, &mut auctioneer, seed, |a, book| {
+        a.run(book)
+    });
+    print!("{out}");
+    result.map(|_| ()).map_err(|e| e.to_string())
 }
 
 // ---------------------------------------------------------------------------------------------

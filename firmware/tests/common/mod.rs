@@ -580,17 +580,18 @@ pub fn tiny() -> Net {
 // Digests of decisions (the cross-target tests' literals)
 // ------------------------------------------------------------------------------------------
 
-/// FNV-1a, 64 bits.
-pub struct Digest(pub u64);
+/// The firmware's FNV-1a 64 ([`robocluster_firmware::report::Fnv`]) over decisions.
+pub struct Digest(pub robocluster_firmware::report::Fnv);
 
 impl Digest {
     pub fn new() -> Self {
-        Digest(0xcbf2_9ce4_8422_2325)
+        Digest(robocluster_firmware::report::Fnv::new())
+    }
+    pub fn value(&self) -> u64 {
+        self.0.value()
     }
     pub fn bytes(&mut self, b: &[u8]) {
-        for &x in b {
-            self.0 = (self.0 ^ u64::from(x)).wrapping_mul(0x0100_0000_01b3);
-        }
+        self.0.eat(b);
     }
     /// The integers of a decision: V, every Q-value, the argmax of every branch.
     pub fn decision(&mut self, d: &Decision) {
