@@ -57,6 +57,8 @@ use crate::format::{self, FormatError, LayerPlan, Topology};
 use crate::kernel::{
     self, blocks_for, lanes_mut, ActivationBlock, Block, Block16, LayerTensors, LANES,
 };
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+use crate::neon;
 use crate::quant::{ActivationWidth, QuantParams};
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 use crate::simd::{self, BlockParams, Tile, MAX_OUT_BLOCKS, MAX_TILES};
@@ -350,6 +352,9 @@ pub struct Model {
     input: QuantParams,
     q_scale: f32,
     head_activations: ActivationWidth,
+    /// Per layer: `true` if no weight is -128, so the aarch64 NEON kernel is exact on it
+    /// (`crate::neon`).
+    narrow: [bool; MAX_LAYERS],
     loaded: bool,
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     tiled: Tiled,
@@ -389,6 +394,7 @@ impl Model {
             },
             q_scale: 1.0,
             head_activations: ActivationWidth::I8,
+            narrow: [false; MAX_LAYERS],
             loaded: false,
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             tiled: Tiled::new(),
@@ -409,8 +415,10 @@ impl Model {
         self.loaded = false;
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         let mut tile_at = (0usize, 0usize);
-        #[allow(clippy::unused_enumerate_index)] // the index is the VNNI kernel's
-        for (_i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
+        for (i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
+            if let Some(n) = self.narrow.get_mut(i) {
+                *n = !l.weights.contains(&i8::MIN.to_le_bytes()[0]);
+            }
             let dst = p
                 .weight_range()
                 .and_then(|r| self.weights.get_mut(r))
@@ -453,7 +461,7 @@ impl Model {
                         .ok_or(FormatError::TooLarge)?,
                     self.shift.get(c).ok_or(FormatError::TooLarge)?,
                 );
-                tile_at = self.tiled.fill(_i, tile_at, p, l.weights, channels)?;
+                tile_at = self.tiled.fill(i, tile_at, p, l.weights, channels)?;
             }
         }
         self.layers = plan.layers;
@@ -583,6 +591,12 @@ impl Model {
         Ok((t, p))
     }
 
+    /// `true` if layer `i` has no weight of -128 (the NEON kernel is exact on it).
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    fn is_narrow(&self, i: usize) -> bool {
+        self.narrow.get(i).copied().unwrap_or(false)
+    }
+
     /// The VNNI kernel's view of layer `i`.
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     fn tile_tensors(&self, i: usize) -> Result<simd::TileLayer<'_>, ForwardError> {
@@ -629,6 +643,16 @@ impl Model {
                 out,
             )?);
         }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if !portable && self.is_narrow(i) {
+            return Ok(kernel::fully_connected_relu_with(
+                t,
+                input,
+                p.out_zero_point,
+                out,
+                |g, q| neon::group(g, input, q),
+            )?);
+        }
         let _ = (i, portable);
         Ok(kernel::fully_connected_relu(
             t,
@@ -652,6 +676,15 @@ impl Model {
         if !portable {
             let s = self.tile_tensors(i)?;
             return Ok(simd::fully_connected_i32(&s, input, out)?);
+        }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if !portable && self.is_narrow(i) {
+            return Ok(kernel::fully_connected_i32_with(
+                t,
+                input.len(),
+                out,
+                |g, q| neon::group(g, input, q),
+            )?);
         }
         let _ = (i, portable);
         Ok(kernel::fully_connected_i32(t, input, out)?)
