@@ -22,8 +22,8 @@
 //! row padded to whole 16-byte [`Block`]s ([`crate::kernel`]; the per-dimension limits alone
 //! would allow 1.2 M weights, the pool bounds the total), and the per-channel bias,
 //! multiplier and shift in pools of [`MAX_CHANNELS`]. A [`Model`] is [`MODEL_BYTES`] =
-//! 550 800 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`, so it goes to
-//! `.bss`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
+//! 550 816 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`; its scales are
+//! 1.0, so the static goes to `.data`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
 //! heads of 128, branches 9-9-7-7-7-7-6) uses 432 768 bytes of the weight pool and 1 845
 //! channels; [`Scratch`] is 1 408 bytes and a [`Decision`] 656.
 //!
