@@ -62,6 +62,17 @@ run "cargo build --target aarch64-unknown-none (shared, firmware)" \
 run "cargo test --target aarch64-unknown-linux-gnu under qemu-user (shared, firmware)" \
   cargo test -p robocluster-shared -p robocluster-firmware --target aarch64-unknown-linux-gnu
 
+# --- 5b. The bare-metal image on an emulated Cortex-A57 (installs qemu-system-arm if missing) --
+run "bare-metal image under qemu-system-aarch64 (scripts/image.sh)" scripts/image.sh
+
+# --- 5c. Unused dependencies (cargo-machete, installed from crates.io when missing) ---------
+if ! command -v cargo-machete >/dev/null; then
+  step "installing cargo-machete"
+  cargo install --locked cargo-machete || fail "cargo install cargo-machete"
+fi
+run "cargo machete: no crate declares a dependency it does not use (workspace, fuzz, image)" \
+  cargo machete
+
 # --- 6. Fuzzing, bounded: every target for a short time from its seeds and regressions ---
 run "fuzz, ${FUZZ_SECONDS:-15} s per target (scripts/fuzz.sh)" scripts/fuzz.sh "${FUZZ_SECONDS:-15}"
 
