@@ -61,7 +61,7 @@
 //! allocates. [`check`] runs every validation of the loader on a file without a model. The
 //! loader ([`crate::model::Model::load_into`]) checks, in this order: length of the header,
 //! magic, version, length against `payload_len`, CRC, postcard decoding and trailing bytes
-//! in the payload, the topology against the capacities of [`crate::model`], then every
+//! in the payload, the topology against the capacities of [`crate::config`], then every
 //! tensor length, scale, multiplier and shift, and that folding the input zero point into the
 //! bias cannot overflow. Each failure is its own [`FormatError`].
 
@@ -72,11 +72,11 @@ use serde::de::{SeqAccess, Visitor};
 use serde::ser::SerializeSeq;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::kernel::{blocks_for, LANES};
-use crate::model::{
+use crate::config::{
     MAX_BRANCHES, MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_SUB_ACTIONS,
     MAX_TRUNK_LAYERS, MAX_WEIGHTS, MAX_WIDTH,
 };
+use crate::kernel::{blocks_for, LANES};
 use crate::quant::{
     is_valid_scale, ActivationWidth, QuantParams, MAX_SHIFT, MIN_MULTIPLIER, MIN_SHIFT,
 };
@@ -122,7 +122,7 @@ pub enum FormatError {
     TrailingBytes,
     /// The payload is not a valid postcard encoding of the network.
     Decode,
-    /// The network exceeds the firmware's capacities ([`crate::model`]'s `MAX_*`).
+    /// The network exceeds the firmware's capacities ([`crate::config`]'s `MAX_*`).
     TooLarge,
     /// A dimension of the topology is zero (no inputs, a zero-width layer, no branch...).
     InvalidTopology,

@@ -14,7 +14,8 @@
 //! | [`kernel`] | the `i8 x i8` and `i16 x i8` dot products (auto-vectorized) and the fully connected layer kinds |
 //! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD` (the `i16` inputs split into two bytes), bit-exact; the crate's only `unsafe` |
 //! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
-//! | [`model`] | capacities, the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
+//! | [`config`] | the capacities: the largest network a [`Model`] holds |
+//! | [`model`] | the capacities (re-exported), the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
 //! | [`ptq`] | post-training quantization, the exporter's recipe: calibration ranges to quantized layers (used by the host trainer) |
 //! | [`replica`] | the backup auctioneer's transfer frame: a weight file with a sequence number and CRC-32, and the backup's rule for keeping a copy (III-A-2) |
@@ -46,8 +47,20 @@
 #![no_std]
 #![deny(unsafe_code)]
 #![deny(missing_docs)]
+// Nothing outside the tests may panic on an input: each exception below carries a comment
+// proving it cannot fire.
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
 
 pub mod auctioneer;
+pub mod config;
 pub mod format;
 pub mod kernel;
 pub mod model;

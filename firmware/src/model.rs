@@ -63,26 +63,10 @@ use crate::quant::{ActivationWidth, QuantParams};
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 use crate::simd::{self, BlockParams, Tile, MAX_OUT_BLOCKS, MAX_TILES};
 
-/// Largest input (state) vector.
-pub const MAX_INPUTS: usize = 128;
-/// Largest width of a trunk layer.
-pub const MAX_WIDTH: usize = 512;
-/// Most trunk layers.
-pub const MAX_TRUNK_LAYERS: usize = 3;
-/// Largest hidden width of the value head and of a branch.
-pub const MAX_HIDDEN: usize = 128;
-/// Most branches (action dimensions).
-pub const MAX_BRANCHES: usize = 8;
-/// Most sub-actions of a branch.
-pub const MAX_SUB_ACTIONS: usize = 16;
-/// Size of the weight pool: int8 weights of the whole network (512 KiB).
-pub const MAX_WEIGHTS: usize = 512 * 1024;
-/// Output channels of the largest network the per-dimension limits allow: the size of the
-/// bias, multiplier and shift pools.
-pub const MAX_CHANNELS: usize =
-    MAX_TRUNK_LAYERS * MAX_WIDTH + MAX_HIDDEN + 1 + MAX_BRANCHES * (MAX_HIDDEN + MAX_SUB_ACTIONS);
-/// Layers of the largest network: the trunk, then two per head.
-pub const MAX_LAYERS: usize = MAX_TRUNK_LAYERS + 2 + 2 * MAX_BRANCHES;
+pub use crate::config::{
+    MAX_BRANCHES, MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_SUB_ACTIONS,
+    MAX_TRUNK_LAYERS, MAX_WEIGHTS, MAX_WIDTH,
+};
 
 /// Bytes of a [`Model`] (weights, channel pools, layer table).
 pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();

@@ -28,8 +28,8 @@
 //! features should share a range: the auction's observation
 //! (`robocluster_shared::observation`) puts every feature in `[0, 1]`.
 
+use crate::config::{MAX_LAYERS, MAX_TRUNK_LAYERS};
 use crate::format::{LayerKind, Topology};
-use crate::model::{MAX_LAYERS, MAX_TRUNK_LAYERS};
 use crate::quant::{self, ActivationWidth, QuantError, QuantParams};
 
 /// The heads' `q_scale` is their calibrated `max |V|, |A_d(a)|` over `2^Q_RESOLUTION_BITS`.

@@ -82,9 +82,11 @@ pub fn encode(seq: u32, payload: &[u8], out: &mut [u8]) -> Result<usize, FrameEr
     let out = out.get_mut(..total).ok_or(FrameError::BufferTooSmall)?;
     let (covered, tail) = out.split_at_mut(HEADER_LEN + payload.len());
     let (head, body) = covered.split_at_mut(HEADER_LEN);
-    head[..4].copy_from_slice(&MAGIC);
-    head[4..8].copy_from_slice(&seq.to_le_bytes());
-    head[8..12].copy_from_slice(&len.to_le_bytes());
+    let (seq, len) = (seq.to_le_bytes(), len.to_le_bytes());
+    let fields = MAGIC.iter().chain(&seq).chain(&len);
+    for (d, &b) in head.iter_mut().zip(fields) {
+        *d = b;
+    }
     body.copy_from_slice(payload);
     tail.copy_from_slice(&crc32(covered).to_le_bytes());
     Ok(total)

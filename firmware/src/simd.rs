@@ -61,8 +61,10 @@ use core::arch::x86_64::{
     _mm_load_si128, _mm_set1_epi8, _mm_storeu_si128, _mm_xor_si128,
 };
 
+use crate::config::{
+    MAX_CHANNELS, MAX_HIDDEN, MAX_LAYERS, MAX_SUB_ACTIONS, MAX_WEIGHTS, MAX_WIDTH,
+};
 use crate::kernel::{ActivationBlock, Block, Block16, ShapeError, LANES};
-use crate::model::{MAX_CHANNELS, MAX_HIDDEN, MAX_LAYERS, MAX_SUB_ACTIONS, MAX_WEIGHTS, MAX_WIDTH};
 use crate::quant::{ActivationWidth, MAX_SHIFT, MIN_SHIFT};
 
 /// Output channels of a tile: the 8 `i32` lanes of a `ymm` register.

@@ -13,7 +13,7 @@
 
 use core::fmt;
 
-use crate::model::MAX_INPUTS;
+use crate::config::MAX_INPUTS;
 
 /// `true` if a file of this name holds binary states (it ends in `.f32`).
 pub fn is_binary_name(name: &str) -> bool {
