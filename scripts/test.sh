@@ -68,7 +68,8 @@ run "bare-metal image under qemu-system-aarch64 (scripts/image.sh)" scripts/imag
 # --- 5c. Unused dependencies (cargo-machete, installed from crates.io when missing) ---------
 if ! command -v cargo-machete >/dev/null; then
   step "installing cargo-machete"
-  cargo install --locked cargo-machete || fail "cargo install cargo-machete"
+  # 0.9: 0.10 needs a newer rustc than the toolchain here (Path::is_empty)
+  cargo install --locked cargo-machete --version "^0.9" || fail "cargo install cargo-machete"
 fi
 run "cargo machete: no crate declares a dependency it does not use (workspace, fuzz, image)" \
   cargo machete
