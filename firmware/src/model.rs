@@ -74,9 +74,17 @@ pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
 /// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 pub const TILED_BYTES: usize = core::mem::size_of::<Tiled>();
+/// Bytes the build kernel's load-time layout adds to a [`Model`] (included in
+/// [`MODEL_BYTES`]): on aarch64, the NEON kernel's aligned requantization parameters (16
+/// bytes per channel, each layer from a new quad of channels).
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+pub const TILED_BYTES: usize = core::mem::size_of::<neon::Params>();
 /// Bytes the VNNI kernel's tiled weights add to a [`Model`] (included in [`MODEL_BYTES`]):
 /// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
-#[cfg(not(all(target_arch = "x86_64", target_feature = "avxvnni")))]
+#[cfg(not(any(
+    all(target_arch = "x86_64", target_feature = "avxvnni"),
+    all(target_arch = "aarch64", target_feature = "neon")
+)))]
 pub const TILED_BYTES: usize = 0;
 /// `true` if this build's forward pass runs the x86-64 VNNI kernel (`crate::simd`, when
 /// AVX-VNNI is enabled at compile time), `false` for the portable kernel.
@@ -342,6 +350,9 @@ pub struct Model {
     loaded: bool,
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     tiled: Tiled,
+    /// The NEON kernel's requantization parameters, laid out at load time.
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    quads: neon::Params,
 }
 
 impl Default for Model {
@@ -382,6 +393,8 @@ impl Model {
             loaded: false,
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             tiled: Tiled::new(),
+            #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+            quads: neon::Params::new(),
         }
     }
 
@@ -399,6 +412,8 @@ impl Model {
         self.loaded = false;
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         let mut tile_at = (0usize, 0usize);
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        let mut quad_at = 0usize;
         for (i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
             if let Some(n) = self.narrow.get_mut(i) {
                 *n = !l.weights.contains(&i8::MIN.to_le_bytes()[0]);
@@ -446,6 +461,21 @@ impl Model {
                     self.shift.get(c).ok_or(FormatError::TooLarge)?,
                 );
                 tile_at = self.tiled.fill(i, tile_at, p, l.weights, channels)?;
+            }
+            #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+            {
+                let c = p.channel_range().ok_or(FormatError::TooLarge)?;
+                let channels = (
+                    self.bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
+                    self.multiplier
+                        .get(c.clone())
+                        .ok_or(FormatError::TooLarge)?,
+                    self.shift.get(c).ok_or(FormatError::TooLarge)?,
+                );
+                quad_at = self
+                    .quads
+                    .fill(i, quad_at, channels)
+                    .ok_or(FormatError::TooLarge)?;
             }
         }
         self.layers = plan.layers;
@@ -581,6 +611,16 @@ impl Model {
         self.narrow.get(i).copied().unwrap_or(false)
     }
 
+    /// Layer `i`'s NEON parameters, one chunk of 4 quads per group of 16 rows.
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    fn neon_quads(
+        &self,
+        i: usize,
+    ) -> Result<core::slice::Chunks<'_, neon::QuadParams>, ForwardError> {
+        let q = self.quads.layer(i).ok_or(ForwardError::Corrupt)?;
+        Ok(q.chunks(LANES / 4))
+    }
+
     /// The VNNI kernel's view of layer `i`.
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     fn tile_tensors(&self, i: usize) -> Result<simd::TileLayer<'_>, ForwardError> {
@@ -629,12 +669,13 @@ impl Model {
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         if !portable && self.is_narrow(i) {
+            let mut quads = self.neon_quads(i)?;
             return Ok(kernel::fully_connected_relu_with(
                 t,
                 input,
                 p.out_zero_point,
                 out,
-                |g, q| neon::group(g, input, q),
+                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
             )?);
         }
         let _ = (i, portable);
@@ -663,11 +704,12 @@ impl Model {
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         if !portable && self.is_narrow(i) {
+            let mut quads = self.neon_quads(i)?;
             return Ok(kernel::fully_connected_i32_with(
                 t,
                 input.len(),
                 out,
-                |g, q| neon::group(g, input, q),
+                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
             )?);
         }
         let _ = (i, portable);
