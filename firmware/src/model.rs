@@ -860,6 +860,9 @@ mod tests {
         // The VNNI build's tiles, requantization blocks and offsets (docs/firmware.md).
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         assert_eq!(TILED_BYTES, 647_648);
+        // The NEON build's requantization quads: (2 817 / 4 + 21) x 64, and the offsets.
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        assert_eq!(TILED_BYTES, 46_800);
         assert!(core::mem::size_of::<Decision>() <= 768);
     }
 

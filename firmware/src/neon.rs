@@ -13,13 +13,20 @@
 //! lanes wrap like the portable kernel's, so the two give the same integer modulo 2^32, bit
 //! for bit.
 //!
-//! Four rows share each load of the activations, with four accumulators; their sums come
-//! out of three `ADDP`, and the four are requantized together ([`requantize4`]: `SQSHL`,
-//! `SQRDMULH`, `SRSHL`, bit-exact with the scalar Q31 requantization). The ReLU store and
-//! every shape check are the portable kernel's (`kernel::fully_connected_relu_with`).
+//! Eight rows share each load of the activations, with eight accumulators (then one quad
+//! of four rows, then single rows, for what is left of a group); the sums of four rows come
+//! out of three `ADDP` and are requantized together ([`requantize4`]: `SQSHL`, `SQRDMULH`,
+//! `SRSHL`, bit-exact with the scalar Q31 requantization) with the parameters that
+//! `Model::load_into` laid out as aligned [`QuadParams`] (the shifts already clamped and
+//! split). The ReLU store and every shape check are the portable kernel's
+//! (`kernel::fully_connected_relu_with`).
 //!
-//! **Why `unsafe`.** The loads read a `Block` as an `int8x16_t` through a pointer cast, and the NEON functions are
-//! `#[target_feature(enable = "neon")]`, which a caller without that attribute may only call
+//! **Why `unsafe`.** The loads read a `Block` as an `int8x16_t` through a pointer cast, an
+//! `[i32; 4]` is moved to and from an `int32x4_t` by `transmute` (the intrinsics
+//! `vld1q_s32`/`vst1q_s32` are unaligned accesses, which `+strict-align` splits into bytes),
+//! a quad of outputs is stored through a pointer whose alignment is checked first, and the
+//! NEON functions are `#[target_feature(enable = "neon")]`, which a caller without that
+//! attribute may only call
 //! in an `unsafe` block even though every aarch64 target Rust supports has NEON
 //! (`cfg(target_feature = "neon")` guards the module). The need was measured on the
 //! bare-metal image: `docs/firmware.md`, "The NEON kernel".
