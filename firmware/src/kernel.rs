@@ -81,9 +81,16 @@ impl ActivationBlock for Block {
     }
     #[inline]
     fn store_relu(&mut self, q: &[i32], zp: i32) {
+        // zp >= -128, so the value is in [-128, 127].
+        let relu = |v: i32| (zp + v.clamp(0, Self::MAX - zp)) as i8;
+        if let Some(full) = q.first_chunk::<LANES>() {
+            // A whole block at once: one aligned store (lane by lane, LLVM stores bytes
+            // under `+strict-align`).
+            self.0 = full.map(relu);
+            return;
+        }
         for (o, &v) in self.0.iter_mut().zip(q) {
-            // zp >= -128, so the value is in [-128, 127].
-            *o = (zp + v.clamp(0, Self::MAX - zp)) as i8;
+            *o = relu(v);
         }
     }
 }
@@ -96,9 +103,15 @@ impl ActivationBlock for Block16 {
     }
     #[inline]
     fn store_relu(&mut self, q: &[i32], zp: i32) {
+        // zp >= -128, so the value is in [-128, 32767].
+        let relu = |v: i32| (zp + v.clamp(0, Self::MAX - zp)) as i16;
+        if let Some(full) = q.first_chunk::<LANES>() {
+            // A whole block at once (as for `Block`).
+            self.0 = full.map(relu);
+            return;
+        }
         for (o, &v) in self.0.iter_mut().zip(q) {
-            // zp >= -128, so the value is in [-128, 32767].
-            *o = (zp + v.clamp(0, Self::MAX - zp)) as i16;
+            *o = relu(v);
         }
     }
 }
