@@ -22,8 +22,8 @@
 //! row padded to whole 16-byte [`Block`]s ([`crate::kernel`]; the per-dimension limits alone
 //! would allow 1.2 M weights, the pool bounds the total), and the per-channel bias,
 //! multiplier and shift in pools of [`MAX_CHANNELS`]. A [`Model`] is [`MODEL_BYTES`] =
-//! 550 800 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`, so it goes to
-//! `.bss`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
+//! 550 816 bytes (538 KiB): keep it in a `static` (`Model::new` is `const`; its scales are
+//! 1.0, so the static goes to `.data`) or a `Box`, never on the stack. The reference network (inputs 64, trunk 512-256,
 //! heads of 128, branches 9-9-7-7-7-7-6) uses 432 768 bytes of the weight pool and 1 845
 //! channels; [`Scratch`] is 1 408 bytes and a [`Decision`] 656.
 //!
@@ -57,30 +57,16 @@ use crate::format::{self, FormatError, LayerPlan, Topology};
 use crate::kernel::{
     self, blocks_for, lanes_mut, ActivationBlock, Block, Block16, LayerTensors, LANES,
 };
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+use crate::neon;
 use crate::quant::{ActivationWidth, QuantParams};
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 use crate::simd::{self, BlockParams, Tile, MAX_OUT_BLOCKS, MAX_TILES};
 
-/// Largest input (state) vector.
-pub const MAX_INPUTS: usize = 128;
-/// Largest width of a trunk layer.
-pub const MAX_WIDTH: usize = 512;
-/// Most trunk layers.
-pub const MAX_TRUNK_LAYERS: usize = 3;
-/// Largest hidden width of the value head and of a branch.
-pub const MAX_HIDDEN: usize = 128;
-/// Most branches (action dimensions).
-pub const MAX_BRANCHES: usize = 8;
-/// Most sub-actions of a branch.
-pub const MAX_SUB_ACTIONS: usize = 16;
-/// Size of the weight pool: int8 weights of the whole network (512 KiB).
-pub const MAX_WEIGHTS: usize = 512 * 1024;
-/// Output channels of the largest network the per-dimension limits allow: the size of the
-/// bias, multiplier and shift pools.
-pub const MAX_CHANNELS: usize =
-    MAX_TRUNK_LAYERS * MAX_WIDTH + MAX_HIDDEN + 1 + MAX_BRANCHES * (MAX_HIDDEN + MAX_SUB_ACTIONS);
-/// Layers of the largest network: the trunk, then two per head.
-pub const MAX_LAYERS: usize = MAX_TRUNK_LAYERS + 2 + 2 * MAX_BRANCHES;
+pub use crate::config::{
+    MAX_BRANCHES, MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_SUB_ACTIONS,
+    MAX_TRUNK_LAYERS, MAX_WEIGHTS, MAX_WIDTH,
+};
 
 /// Bytes of a [`Model`] (weights, channel pools, layer table).
 pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
@@ -88,9 +74,17 @@ pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
 /// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 pub const TILED_BYTES: usize = core::mem::size_of::<Tiled>();
+/// Bytes the build kernel's load-time layout adds to a [`Model`] (included in
+/// [`MODEL_BYTES`]): on aarch64, the NEON kernel's aligned requantization parameters (16
+/// bytes per channel, each layer from a new quad of channels).
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+pub const TILED_BYTES: usize = core::mem::size_of::<neon::Params>();
 /// Bytes the VNNI kernel's tiled weights add to a [`Model`] (included in [`MODEL_BYTES`]):
 /// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
-#[cfg(not(all(target_arch = "x86_64", target_feature = "avxvnni")))]
+#[cfg(not(any(
+    all(target_arch = "x86_64", target_feature = "avxvnni"),
+    all(target_arch = "aarch64", target_feature = "neon")
+)))]
 pub const TILED_BYTES: usize = 0;
 /// `true` if this build's forward pass runs the x86-64 VNNI kernel (`crate::simd`, when
 /// AVX-VNNI is enabled at compile time), `false` for the portable kernel.
@@ -350,9 +344,15 @@ pub struct Model {
     input: QuantParams,
     q_scale: f32,
     head_activations: ActivationWidth,
+    /// Per layer: `true` if no weight is -128, so the aarch64 NEON kernel is exact on it
+    /// (`crate::neon`).
+    narrow: [bool; MAX_LAYERS],
     loaded: bool,
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     tiled: Tiled,
+    /// The NEON kernel's requantization parameters, laid out at load time.
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    quads: neon::Params,
 }
 
 impl Default for Model {
@@ -389,9 +389,12 @@ impl Model {
             },
             q_scale: 1.0,
             head_activations: ActivationWidth::I8,
+            narrow: [false; MAX_LAYERS],
             loaded: false,
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             tiled: Tiled::new(),
+            #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+            quads: neon::Params::new(),
         }
     }
 
@@ -409,8 +412,12 @@ impl Model {
         self.loaded = false;
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         let mut tile_at = (0usize, 0usize);
-        #[allow(clippy::unused_enumerate_index)] // the index is the VNNI kernel's
-        for (_i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        let mut quad_at = 0usize;
+        for (i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
+            if let Some(n) = self.narrow.get_mut(i) {
+                *n = !l.weights.contains(&i8::MIN.to_le_bytes()[0]);
+            }
             let dst = p
                 .weight_range()
                 .and_then(|r| self.weights.get_mut(r))
@@ -453,7 +460,22 @@ impl Model {
                         .ok_or(FormatError::TooLarge)?,
                     self.shift.get(c).ok_or(FormatError::TooLarge)?,
                 );
-                tile_at = self.tiled.fill(_i, tile_at, p, l.weights, channels)?;
+                tile_at = self.tiled.fill(i, tile_at, p, l.weights, channels)?;
+            }
+            #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+            {
+                let c = p.channel_range().ok_or(FormatError::TooLarge)?;
+                let channels = (
+                    self.bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
+                    self.multiplier
+                        .get(c.clone())
+                        .ok_or(FormatError::TooLarge)?,
+                    self.shift.get(c).ok_or(FormatError::TooLarge)?,
+                );
+                quad_at = self
+                    .quads
+                    .fill(i, quad_at, channels)
+                    .ok_or(FormatError::TooLarge)?;
             }
         }
         self.layers = plan.layers;
@@ -583,6 +605,22 @@ impl Model {
         Ok((t, p))
     }
 
+    /// `true` if layer `i` has no weight of -128 (the NEON kernel is exact on it).
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    fn is_narrow(&self, i: usize) -> bool {
+        self.narrow.get(i).copied().unwrap_or(false)
+    }
+
+    /// Layer `i`'s NEON parameters, one chunk of 4 quads per group of 16 rows.
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    fn neon_quads(
+        &self,
+        i: usize,
+    ) -> Result<core::slice::Chunks<'_, neon::QuadParams>, ForwardError> {
+        let q = self.quads.layer(i).ok_or(ForwardError::Corrupt)?;
+        Ok(q.chunks(LANES / 4))
+    }
+
     /// The VNNI kernel's view of layer `i`.
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     fn tile_tensors(&self, i: usize) -> Result<simd::TileLayer<'_>, ForwardError> {
@@ -629,6 +667,17 @@ impl Model {
                 out,
             )?);
         }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if !portable && self.is_narrow(i) {
+            let mut quads = self.neon_quads(i)?;
+            return Ok(kernel::fully_connected_relu_with(
+                t,
+                input,
+                p.out_zero_point,
+                out,
+                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
+            )?);
+        }
         let _ = (i, portable);
         Ok(kernel::fully_connected_relu(
             t,
@@ -652,6 +701,16 @@ impl Model {
         if !portable {
             let s = self.tile_tensors(i)?;
             return Ok(simd::fully_connected_i32(&s, input, out)?);
+        }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if !portable && self.is_narrow(i) {
+            let mut quads = self.neon_quads(i)?;
+            return Ok(kernel::fully_connected_i32_with(
+                t,
+                input.len(),
+                out,
+                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
+            )?);
         }
         let _ = (i, portable);
         Ok(kernel::fully_connected_i32(t, input, out)?)
@@ -801,6 +860,9 @@ mod tests {
         // The VNNI build's tiles, requantization blocks and offsets (docs/firmware.md).
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         assert_eq!(TILED_BYTES, 647_648);
+        // The NEON build's requantization quads: (2 817 / 4 + 21) x 64, and the offsets.
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        assert_eq!(TILED_BYTES, 46_800);
         assert!(core::mem::size_of::<Decision>() <= 768);
     }
 

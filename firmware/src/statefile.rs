@@ -13,7 +13,7 @@
 
 use core::fmt;
 
-use crate::model::MAX_INPUTS;
+use crate::config::MAX_INPUTS;
 
 /// `true` if a file of this name holds binary states (it ends in `.f32`).
 pub fn is_binary_name(name: &str) -> bool {
@@ -78,6 +78,12 @@ impl core::error::Error for StateFileError {}
 pub struct State {
     values: [f32; MAX_INPUTS],
     len: usize,
+}
+
+impl AsRef<[f32]> for State {
+    fn as_ref(&self) -> &[f32] {
+        self.as_slice()
+    }
 }
 
 impl State {
