@@ -96,8 +96,10 @@ impl TrainPlan {
     /// the multi-agent learners) and the exploration schedule of [`TrainPlan::bdq`].
     pub fn new(method: LearnerKind, settings: Settings, missions: usize, seed: u64) -> Self {
         let decay = (missions as u64 * AUCTIONS_PER_MISSION * 4 / 5).max(1);
+        let iterations_per_step = u64::from(settings.auction_every);
         let mut bdq = BdqConfig {
             seed,
+            iterations_per_step,
             ..BdqConfig::default()
         };
         bdq.epsilon.decay_steps = decay;
@@ -106,6 +108,7 @@ impl TrainPlan {
             _ => MultiConfig::ma_t(),
         };
         multi.agent.seed = seed;
+        multi.agent.iterations_per_step = iterations_per_step;
         multi.agent.epsilon.decay_steps = decay;
         TrainPlan {
             method,
@@ -460,6 +463,7 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
     if let Some(mut b) = file.bdq {
         b.seed = plan.seed;
+        b.iterations_per_step = plan.bdq.iterations_per_step;
         if !bdq_eps {
             b.epsilon = EpsilonSchedule { ..plan.bdq.epsilon };
         }
@@ -471,6 +475,7 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
         .is_some_and(|t| t.contains_key("kind"));
     if let Some(mut m) = file.multi {
         m.agent.seed = plan.seed;
+        m.agent.iterations_per_step = plan.multi.agent.iterations_per_step;
         if !multi_kind {
             m.kind = plan.multi.kind.clone();
         }

@@ -31,7 +31,8 @@
 //!       reference's `clip_by_norm` per variable), Adam with learning rate `1e-3`
 //!       ([`super::adam`]: one in-place pass per tensor, subnormal moments flushed to zero).
 //! 4. **Target update**: every 40 iterations the target network becomes a copy of the online
-//!    network.
+//!    network ([`target_update_due`]: iterations of the environment, `iterations_per_step` per
+//!    learner step, so every 20 auctions on the mission).
 //!
 //! Table VII fixes the learning rate (1e-3), gamma (0.95 for BDQ; 0.90 for the multi-agent
 //! learners, a setting here), the target period (40), the memory (256) and the batch (32). The
@@ -136,8 +137,16 @@ pub struct BdqConfig {
     pub adam_epsilon: f32,
     /// Discount factor (Table VII: 0.95 for BDQ, 0.90 for the multi-agent learners).
     pub gamma: f32,
-    /// Target network copied every this many iterations (Table VII: 40).
+    /// Target network copied every this many iterations (Table VII: 40), counted in the
+    /// environment's iterations: a learner step covers [`iterations_per_step`] of them.
+    ///
+    /// [`iterations_per_step`]: BdqConfig::iterations_per_step
     pub target_update_every: u64,
+    /// Environment iterations one learner step covers (default 1). On the mission it is
+    /// Table VI's auction period, `Settings::auction_every` (2): one step per auction, so
+    /// Table VII's 40 iterations are 20 learner steps (issue 14, point 5). Set by the training
+    /// plan from the settings, like the seed; runs stored before it existed read 1.
+    pub iterations_per_step: u64,
     /// Replay memory capacity (Table VII: 256).
     pub memory_capacity: usize,
     /// Minibatch size (Table VII: 32).
@@ -166,6 +175,15 @@ pub struct BdqConfig {
     pub branch_hidden: usize,
 }
 
+/// Whether the target network is copied after learner step `step` (1-based): when the
+/// iterations covered so far, `step * iterations_per_step`, cross a multiple of
+/// `target_update_every` (Table VII: every 40 iterations).
+pub fn target_update_due(config: &BdqConfig, step: u64) -> bool {
+    let per_step = config.iterations_per_step.max(1);
+    let period = config.target_update_every.max(1);
+    step > 0 && (step * per_step) / period > ((step - 1) * per_step) / period
+}
+
 impl Default for BdqConfig {
     fn default() -> Self {
         BdqConfig {
@@ -174,6 +192,7 @@ impl Default for BdqConfig {
             adam_epsilon: 1e-8,
             gamma: 0.95,
             target_update_every: 40,
+            iterations_per_step: 1,
             memory_capacity: 256,
             batch_size: 32,
             learning_starts: 32,
@@ -607,7 +626,7 @@ impl Bdq {
         let ready = self.memory.len() >= self.config.learning_starts.max(self.config.batch_size);
         let loss =
             (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
-        if self.steps % self.config.target_update_every.max(1) == 0 {
+        if target_update_due(&self.config, self.steps) {
             self.target = self.online.valid();
         }
         loss
@@ -1072,6 +1091,24 @@ mod tests {
                 assert_eq!(now, target_q, "unchanged at {i}");
             }
         }
+    }
+
+    /// Table VII's 40 iterations, on an environment with two iterations per step (the
+    /// mission's auction period): a copy every 20 steps; with 3 per step, at steps 14, 27, 40
+    /// (iterations 42, 81, 120 cross 40, 80, 120).
+    #[test]
+    fn target_update_counts_iterations_not_steps() {
+        let due = |per_step, steps: u64| -> Vec<u64> {
+            let c = BdqConfig {
+                iterations_per_step: per_step,
+                ..BdqConfig::default()
+            };
+            (1..=steps).filter(|&s| target_update_due(&c, s)).collect()
+        };
+        assert_eq!(due(1, 100), vec![40, 80]);
+        assert_eq!(due(2, 60), vec![20, 40, 60]);
+        assert_eq!(due(3, 40), vec![14, 27, 40]);
+        assert_eq!(due(0, 40), vec![40], "0 reads as 1");
     }
 
     #[test]
