@@ -133,15 +133,20 @@ impl Phases {
             result: &result,
             seconds,
         };
-        write_atomic(&self.path(&name), &serde_json::to_vec_pretty(&record)?)?;
+        let bytes = serde_json::to_vec_pretty(&record)?;
+        write_atomic(&self.path(&name), &bytes)?;
         self.count(|t| {
             t.run += 1;
             t.seconds += seconds;
         });
-        Ok(Done {
-            value: result,
-            fresh: true,
-        })
+        // The value handed on is the record as read back, as a later invocation would read
+        // it: serde_json's default float parser can land one ulp away from the printed
+        // digits, so without this a resumed run's report would differ in the last digit
+        // from an uninterrupted one.
+        let value = serde_json::from_slice::<PhaseRecord<T>>(&bytes)
+            .with_context(|| format!("phase {name}: its record does not read back"))?
+            .result;
+        Ok(Done { value, fresh: true })
     }
 }
 
@@ -171,5 +176,20 @@ mod tests {
         assert_eq!(redone.value, 13);
         let t = phases.tally();
         assert_eq!((t.reused, t.run), (1, 3));
+    }
+
+    /// A fresh phase hands on the same bits a resumed run reads from its record (the Wilson
+    /// bound of 100 failures in 100 missions prints as ...143 and parses as ...144).
+    #[test]
+    fn fresh_and_reused_values_are_the_same_bits() {
+        let dir = tempfile::tempdir().unwrap();
+        let phases = Phases::new(dir.path());
+        let x = crate::eval::wilson95(100, 100)[0];
+        let phase = || Phase::new("f".into(), &0u8, move || Ok(vec![x, 0.1 + 0.2])).unwrap();
+        let fresh = phases.run(phase()).unwrap();
+        let reused = phases.run(phase()).unwrap();
+        assert!(fresh.fresh && !reused.fresh);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&fresh.value), bits(&reused.value));
     }
 }
