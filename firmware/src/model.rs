@@ -373,6 +373,33 @@ impl fmt::Debug for Model {
     }
 }
 
+/// One layer's output-channel requantization parameters: bias, multiplier, shift.
+#[cfg(any(
+    all(target_arch = "x86_64", target_feature = "avxvnni"),
+    all(target_arch = "aarch64", target_feature = "neon")
+))]
+type ChannelParams<'a> = (&'a [i32], &'a [i32], &'a [i8]);
+
+/// The requantization parameters of layer `p`'s output channels (bias, multiplier, shift), as
+/// the SIMD kernels' load-time layouts take them.
+#[cfg(any(
+    all(target_arch = "x86_64", target_feature = "avxvnni"),
+    all(target_arch = "aarch64", target_feature = "neon")
+))]
+fn layer_channels<'a>(
+    bias: &'a [i32],
+    multiplier: &'a [i32],
+    shift: &'a [i8],
+    p: &format::LayerPlan,
+) -> Result<ChannelParams<'a>, FormatError> {
+    let c = p.channel_range().ok_or(FormatError::TooLarge)?;
+    Ok((
+        bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
+        multiplier.get(c.clone()).ok_or(FormatError::TooLarge)?,
+        shift.get(c).ok_or(FormatError::TooLarge)?,
+    ))
+}
+
 impl Model {
     /// An empty model (nothing loaded); `const`, so it can initialise a `static`.
     pub const fn new() -> Self {
@@ -452,26 +479,12 @@ impl Model {
             }
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             {
-                let c = p.channel_range().ok_or(FormatError::TooLarge)?;
-                let channels = (
-                    self.bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
-                    self.multiplier
-                        .get(c.clone())
-                        .ok_or(FormatError::TooLarge)?,
-                    self.shift.get(c).ok_or(FormatError::TooLarge)?,
-                );
+                let channels = layer_channels(&self.bias, &self.multiplier, &self.shift, p)?;
                 tile_at = self.tiled.fill(i, tile_at, p, l.weights, channels)?;
             }
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
             {
-                let c = p.channel_range().ok_or(FormatError::TooLarge)?;
-                let channels = (
-                    self.bias.get(c.clone()).ok_or(FormatError::TooLarge)?,
-                    self.multiplier
-                        .get(c.clone())
-                        .ok_or(FormatError::TooLarge)?,
-                    self.shift.get(c).ok_or(FormatError::TooLarge)?,
-                );
+                let channels = layer_channels(&self.bias, &self.multiplier, &self.shift, p)?;
                 quad_at = self
                     .quads
                     .fill(i, quad_at, channels)
