@@ -137,7 +137,7 @@ fn the_16x8_export_gives_the_same_bits_everywhere() {
     assert_eq!(dg.value(), TINY16_DIGEST);
 }
 
-const TINY16_DIGEST: u64 = 0xcafa_fb55_6198_7101;
+const TINY16_DIGEST: u64 = 0xe6ea_5615_9811_7fff;
 
 #[test]
 fn closed_loop_missions_give_the_same_bits_everywhere() {
@@ -153,7 +153,7 @@ fn closed_loop_missions_give_the_same_bits_everywhere() {
     assert_eq!(dg.value(), MISSIONS_DIGEST);
 }
 
-const MISSIONS_DIGEST: u64 = 0x4f99_e3e8_78c4_a0cd;
+const MISSIONS_DIGEST: u64 = 0xe6d1_f271_375e_38a3;
 
 #[test]
 fn malformed_books_are_errors_never_panics() {

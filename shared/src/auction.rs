@@ -353,6 +353,23 @@ impl Allocation {
     }
 }
 
+/// Resolution of the auction's sort keys: prices and bid values are compared in millionths.
+pub const SORT_RESOLUTION: f64 = 1e6;
+
+/// The key an offer's price or a bid's value sorts by: the value in millionths, rounded.
+///
+/// Prices and values are sums of Table VIII's shares (tenths and hundredths), and binary64
+/// sums of equal amounts are not always equal: `0.2 + 0.4` is `0.6000000000000001` while
+/// `0.35 + 0.25` is `0.6`. Sorted on the raw sums, set 2's exploration and search jobs
+/// (0.2 + 0.4, 0.4 + 0.2) would outrank its path-planning and merging jobs (0.35 + 0.25,
+/// 0.25 + 0.35) at every auction, and set 3's the reverse, though every worker job of
+/// Table VIII costs 0.6: a rounding error would decide which tasks the market serves.
+/// Rounded to millionths, equal prices tie and book order decides (docs/model.md, point 9).
+/// NaN and out-of-range values map to the ends of `i64` (a saturating cast), never panic.
+pub fn sort_key(x: f64) -> i64 {
+    libm::round(x * SORT_RESOLUTION) as i64
+}
+
 /// Run the auction on `book` under `action`: filter, sort, match, cancel (module docs).
 ///
 /// Never panics; indices that do not point into the book are skipped (a validated book has
@@ -382,7 +399,8 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
         });
     }
 
-    // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank).
+    // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank),
+    //    prices and values compared in millionths ([`sort_key`]).
     let mut offers: Vec<(u8, f64, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
         let live = alloc
@@ -393,13 +411,23 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             let _ = offers.push((o.task, o.price, i as u16));
         }
     }
-    offers.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)).then(a.2.cmp(&b.2)));
+    offers.sort_unstable_by(|a, b| {
+        sort_key(b.1)
+            .cmp(&sort_key(a.1))
+            .then(a.0.cmp(&b.0))
+            .then(a.2.cmp(&b.2))
+    });
     // (value, usv, rank, index in book.bids)
     let mut bids: Vec<(f64, u8, u8, usize), MAX_BIDS> = Vec::new();
     for (i, b) in book.bids.iter().enumerate() {
         let _ = bids.push((b.value(), b.usv, b.rank, i));
     }
-    bids.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    bids.sort_unstable_by(|a, b| {
+        sort_key(b.0)
+            .cmp(&sort_key(a.0))
+            .then(a.1.cmp(&b.1))
+            .then(a.2.cmp(&b.2))
+    });
 
     // 3. Match.
     // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
@@ -553,6 +581,60 @@ mod tests {
         let alloc = run_auction(&book, &Action::KEEP_ALL);
         assert_eq!(alloc.tasks[0].status, TaskStatus::Cancelled);
         assert!(alloc.tasks[0].workers.is_empty());
+    }
+
+    /// Table VIII's worker jobs all cost 0.6, but `0.35 + 0.25` and `0.2 + 0.4` differ in
+    /// binary64. Book: a path-planning task (0.35 / 0.25, book index 0) then an exploration
+    /// task (0.2 / 0.4, index 1), each wanting one worker; one bidder with room for one job.
+    /// Equal prices tie and book order decides: the path-planning task is staffed. (Sorted on
+    /// the raw sums the exploration task, priced 0.6000000000000001, would take the room.)
+    #[test]
+    fn equal_prices_tie_whatever_their_rounding() {
+        assert_ne!(0.35_f64 + 0.25, 0.2_f64 + 0.4);
+        assert_eq!(sort_key(0.35 + 0.25), sort_key(0.2 + 0.4));
+        assert_eq!(sort_key(0.6), 600_000);
+        assert_eq!(sort_key(f64::NAN), 0);
+        assert_eq!(sort_key(f64::INFINITY), i64::MAX);
+
+        let mut b = Book::new(Area::new(0.0, 0.0), 0, 100, 1);
+        // USV 2 is the only bidder: 0.5 CPU and 0.5 memory free, room for one job of either.
+        for _ in 0..2 {
+            b.usvs.push(usv(1.0, 1.0)).unwrap();
+        }
+        b.usvs.push(usv(1.0, 0.5)).unwrap();
+        let bid = Bid {
+            usv: 2,
+            rank: 0,
+            cpu: 0.5,
+            mem: 0.5,
+            battery: 1.0,
+        };
+        b.bids.push(bid).unwrap();
+        let jobs = [
+            (TaskType::PathPlanning, 0, 0.35, 0.25),
+            (TaskType::Exploration, 1, 0.2, 0.4),
+        ];
+        for (k, &(kind, server, cpu, mem)) in jobs.iter().enumerate() {
+            let needs = Needs { cpu, mem };
+            b.tasks
+                .push(TaskRequest {
+                    kind,
+                    server,
+                    needs,
+                })
+                .unwrap();
+            b.offers
+                .push(Offer {
+                    task: k as u8,
+                    price: cpu + mem,
+                })
+                .unwrap();
+        }
+        b.validate().unwrap();
+        let alloc = run_auction(&b, &Action::KEEP_ALL);
+        assert_eq!(alloc.tasks[0].status, TaskStatus::Staffed);
+        assert_eq!(&alloc.tasks[0].workers[..], &[2]);
+        assert_eq!(alloc.tasks[1].status, TaskStatus::Cancelled);
     }
 
     #[test]

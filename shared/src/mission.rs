@@ -1141,9 +1141,9 @@ mod tests {
         );
     }
 
-    const DIGEST_SET1_SEED7: u64 = 2_975_044_465_807_782_952;
-    const ITERS_SET1_SEED7: u32 = 151;
-    const OUTCOME_SET1_SEED7: Option<Outcome> = Some(Outcome::BatteryEmpty);
+    const DIGEST_SET1_SEED7: u64 = 6_642_209_105_425_477_795;
+    const ITERS_SET1_SEED7: u32 = 152;
+    const OUTCOME_SET1_SEED7: Option<Outcome> = Some(Outcome::Success);
 
     #[test]
     fn local_trace_digest_is_fixed() {
