@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # Behaviour check of refactors: `reproduce --quick` must write the same summary.json, byte for
-# byte, except for its wall times (`seconds`, `phase_seconds` and the values of
-# `train_seconds`, which the machine's load decides). The SHA-256 of that normalised file is
-# committed in scripts/quick_digest.sha256.
+# byte (it holds no wall time: those are in timing.json). Its SHA-256 is committed in
+# scripts/quick_digest.sha256.
 #
 #   scripts/check_quick_digest.sh            # build, run reproduce --quick, compare
 #   scripts/check_quick_digest.sh --retake   # same run, then record its digest (after a change
@@ -33,9 +32,7 @@ fi
 summary="$dir/summary.json"
 [ -f "$summary" ] || { echo "no $summary" >&2; exit 1; }
 
-# The normalised summary: wall times zeroed, every other byte as written.
-digest=$(jq --indent 2 '.seconds = 0 | .phase_seconds = 0 | .train_seconds |= map_values(0)' \
-  "$summary" | sha256sum | cut -d' ' -f1)
+digest=$(sha256sum "$summary" | cut -d' ' -f1)
 
 if [ "$retake" -eq 1 ]; then
   printf '%s  reproduce --quick --seed 0, summary.json without wall times\n' "$digest" >"$digest_file"

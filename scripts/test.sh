@@ -103,4 +103,18 @@ gym_step() {
 }
 run "gym: wheel, venv, check_env, the CLI's rows from Python (host-trainer/gym)" gym_step
 
+# --- 8. `reproduce` as Slurm job arrays (issue 16): a single-node Slurm on this host ----------
+# Debian's slurm-wlm and munge, installed when missing; scripts/slurm/ci.sh starts munged,
+# slurmctld and slurmd in a temporary directory, runs `reproduce --quick` once in one process
+# and once as arrays of 2 workers per stage (one task cancelled mid-run, the chain
+# resubmitted), compares REPORT.md and summary.json byte for byte, and stops the daemons.
+if ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; then
+  export DEBIAN_FRONTEND=noninteractive
+  sudo_if_needed apt-get update -qq || fail "apt-get update"
+  sudo_if_needed apt-get install -y -qq slurm-wlm munge >/dev/null \
+    || fail "apt-get install slurm-wlm munge"
+fi
+run "reproduce --quick as Slurm job arrays = one process, byte for byte (scripts/slurm/ci.sh)" \
+  scripts/slurm/ci.sh "${CARGO_TARGET_DIR:-target}/debug/robocluster"
+
 printf '\n\033[32mall checks passed\033[0m\n'

@@ -240,6 +240,27 @@ struct ReproduceArgs {
     /// A learner settings file applied to every training (see `train --learner`).
     #[arg(long)]
     learner: Option<PathBuf>,
+    /// Print the run's phases (name, stage, kind, the phases each needs, its key) as JSON
+    /// lines, and run nothing.
+    #[arg(long)]
+    plan: bool,
+    /// Compute only the phases that fall to worker K of N (`K/N`, 0 <= K < N), stage by
+    /// stage, waiting for the other workers' records between stages. Without `--stage` it
+    /// runs every stage; the report is then rendered by a plain `reproduce` on the directory,
+    /// which computes nothing that is done. See docs/scale.md.
+    #[arg(long, value_parser = parse_worker)]
+    worker: Option<robocluster_trainer::reproduce::Worker>,
+    /// Only this stage (1: baselines, searches, trainings; 2: evaluations and exports; 3:
+    /// firmware evaluations): one Slurm job array per stage.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=3))]
+    stage: Option<u8>,
+    /// How long a worker waits for a phase another worker computes, seconds.
+    #[arg(long, default_value_t = 86_400, value_parser = clap::value_parser!(u64).range(1..))]
+    wait: u64,
+}
+
+fn parse_worker(s: &str) -> Result<robocluster_trainer::reproduce::Worker, String> {
+    robocluster_trainer::reproduce::Worker::parse(s)
 }
 
 #[derive(Args, Debug)]
@@ -474,12 +495,41 @@ fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
         anyhow::ensure!(f.exists(), "--learner {}: no such file", f.display());
         plan.learner_file = Some(f.clone());
     }
-    let rep = reproduce::reproduce(&plan, &args.out, true)?;
+    if args.plan {
+        let mut text = String::new();
+        for line in reproduce::plan_lines(&plan, &args.out)? {
+            text.push_str(&serde_json::to_string(&line)?);
+            text.push('\n');
+        }
+        return say(&text);
+    }
+    let inv = reproduce::Invocation {
+        worker: args.worker.unwrap_or(reproduce::Worker::ALL),
+        stage: args.stage,
+        wait: std::time::Duration::from_secs(args.wait),
+        show: true,
+    };
+    let done = reproduce::run(&plan, &args.out, inv)?;
+    let t = &done.timing;
+    let what = match &done.reproduction {
+        Some(_) => format!("report: {}", args.out.join("REPORT.md").display()),
+        None => format!(
+            "worker {}/{}{}: phases recorded in {}",
+            inv.worker.index,
+            inv.worker.count,
+            inv.stage
+                .map(|s| format!(", stage {s}"))
+                .unwrap_or_default(),
+            args.out.join("phases").display()
+        ),
+    };
     say(&format!(
-        "reproduction done in {:.0} s ({} phases reused): {}\n",
-        rep.seconds,
-        rep.phases_skipped,
-        args.out.join("REPORT.md").display()
+        "reproduce: {:.0} s, {} phases run, {} reused (their recorded times: {:.0} s, trainings {:.0} s); {what}\n",
+        t.seconds,
+        t.phases_run,
+        t.phases_reused,
+        t.total_phase_seconds(),
+        t.training_seconds()
     ))
 }
 

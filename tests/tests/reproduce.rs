@@ -2,10 +2,13 @@
 //! paths, the report and every figure exist, and the numbers in the report are those of the
 //! per-mission CSVs.
 use std::path::Path;
+use std::time::Duration;
 
 use robocluster_trainer::eval::MissionRow;
 use robocluster_trainer::method::Method;
-use robocluster_trainer::reproduce::{pct, reproduce, ReproducePlan};
+use robocluster_trainer::reproduce::{
+    pct, phase_list, reproduce, run, Invocation, ReproducePlan, Timing, Worker,
+};
 
 fn failure_rate_from_csv(path: &Path) -> (usize, usize) {
     let mut rd = csv::Reader::from_path(path).unwrap();
@@ -95,23 +98,67 @@ fn quick_reproduction_on_tiny_sizes() {
         .count();
     assert_eq!(combined, all_rows);
 
-    // Resumable: a second run reuses every phase and gives the same numbers.
-    let again = reproduce(&plan, &out, false).unwrap();
-    assert!(again.phases_skipped > 0);
+    // Resumable: a second run reuses every phase and renders the same bytes.
+    let report_bytes = std::fs::read(out.join("REPORT.md")).unwrap();
+    let summary_bytes = std::fs::read(out.join("summary.json")).unwrap();
+    let again = run(&plan, &out, Invocation::single(false)).unwrap();
+    assert_eq!(again.timing.phases_run, 0);
+    assert_eq!(again.timing.phases_reused, phase_list(&plan).len());
+    let again_rep = again.reproduction.unwrap();
     let rates = |r: &robocluster_trainer::reproduce::Reproduction| -> Vec<f64> {
         r.evaluations
             .iter()
             .map(|e| e.summary.failure_rate)
             .collect()
     };
-    assert_eq!(rates(&rep), rates(&again));
-    // The reused phases bring their recorded times: the report of the re-run shows the
-    // first run's phase time, not only its own few milliseconds.
-    assert!(rep.phase_seconds > 0.0);
-    assert_eq!(again.phase_seconds, rep.phase_seconds);
-    let report = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
-    assert!(report.contains(&format!(
-        "the phases' recorded times sum to {:.0} s",
-        rep.phase_seconds
-    )));
+    assert_eq!(rates(&rep), rates(&again_rep));
+    assert_eq!(std::fs::read(out.join("REPORT.md")).unwrap(), report_bytes);
+    assert_eq!(
+        std::fs::read(out.join("summary.json")).unwrap(),
+        summary_bytes
+    );
+    // The reused phases bring their recorded times into timing.json.
+    let timing: Timing =
+        serde_json::from_slice(&std::fs::read(out.join("timing.json")).unwrap()).unwrap();
+    assert_eq!(timing.phase_seconds.len(), phase_list(&plan).len());
+    assert!(timing.total_phase_seconds() > 0.0);
+    assert!(timing.training_seconds() > 0.0);
+
+    // Two workers, each its share stage by stage, at once: every phase computed once, and a
+    // plain `reproduce` on their directory computes nothing and renders the same bytes.
+    let shared = dir.path().join("workers");
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..2)
+            .map(|index| {
+                let (plan, shared) = (&plan, &shared);
+                s.spawn(move || {
+                    let inv = Invocation {
+                        worker: Worker { index, count: 2 },
+                        stage: None,
+                        wait: Duration::from_secs(600),
+                        show: false,
+                    };
+                    run(plan, shared, inv).unwrap()
+                })
+            })
+            .collect();
+        let done: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+        assert!(done.iter().all(|d| d.reproduction.is_none()));
+        let computed: usize = done.iter().map(|d| d.timing.phases_run).sum();
+        assert_eq!(
+            computed,
+            phase_list(&plan).len(),
+            "each phase computed once"
+        );
+    });
+    let rendered = run(&plan, &shared, Invocation::single(false)).unwrap();
+    assert_eq!(rendered.timing.phases_run, 0);
+    assert_eq!(
+        std::fs::read(shared.join("REPORT.md")).unwrap(),
+        report_bytes
+    );
+    assert_eq!(
+        std::fs::read(shared.join("summary.json")).unwrap(),
+        summary_bytes
+    );
 }

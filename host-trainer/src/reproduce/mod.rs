@@ -20,12 +20,13 @@
 
 mod phases;
 mod report;
+mod spec;
 
 pub use report::pct;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget};
@@ -38,7 +39,8 @@ use serde::{Deserialize, Serialize};
 use crate::eval::{progress_bar, run_missions, summarize, Runner, Summary};
 use crate::method::{Decider, Method, Source};
 use crate::train::{self, LearnerKind, TrainPlan};
-use phases::{Done, Phase, Phases};
+use phases::{Phase, Phases};
+pub use spec::{phase_list, PlanLine, Spec, Worker, STAGES};
 
 /// What a reproduction runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -101,15 +103,6 @@ impl ReproducePlan {
             }
         }
         jobs
-    }
-
-    /// The phases the plan runs (the progress bar's length).
-    fn phase_count(&self) -> usize {
-        let bdq = usize::from(self.learners.contains(&LearnerKind::Bdq));
-        let per_set =
-            3 + 2 + self.learners.len() * self.train_seeds * 2 + bdq * 2 * self.train_seeds;
-        let sweep = usize::from(self.sets.contains(&1)) * self.sweep_wh.len() * (1 + bdq);
-        self.sets.len() * per_set + sweep
     }
 
     /// `--quick`: the same code paths on fewer missions.
@@ -206,6 +199,18 @@ struct EvalJob {
     train_seed: Option<usize>,
 }
 
+impl EvalJob {
+    fn new(spec: &Spec, method: Method, set: u8, battery_wh: f64, seed: Option<usize>) -> Self {
+        EvalJob {
+            name: spec.name(),
+            method,
+            set,
+            battery_wh,
+            train_seed: seed,
+        }
+    }
+}
+
 fn evaluate_into(
     out: &Path,
     job: EvalJob,
@@ -276,7 +281,8 @@ impl ExportSummary {
     }
 }
 
-/// The result of a whole run (also written as `summary.json`).
+/// The result of a whole run (also written as `summary.json`): a pure function of the
+/// plan, whoever computed its phases (wall times are in `timing.json`, [`Timing`]).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Reproduction {
     /// The plan.
@@ -287,16 +293,6 @@ pub struct Reproduction {
     pub exports: Vec<ExportSummary>,
     /// The tuned static action per set, as levels.
     pub static_actions: BTreeMap<u8, [u8; 7]>,
-    /// Training time per learner run, seconds (absent for runs skipped on resume).
-    pub train_seconds: BTreeMap<String, f64>,
-    /// Wall time of this invocation, seconds.
-    pub seconds: f64,
-    /// Phases skipped because they were done before.
-    pub phases_skipped: usize,
-    /// The recorded wall time of every phase, those of this invocation and those reused
-    /// (phases that ran in parallel count each; records of older versions count 0).
-    #[serde(default)]
-    pub phase_seconds: f64,
 }
 
 fn model_dir(out: &Path, learner: LearnerKind, set: u8, k: usize) -> PathBuf {
@@ -368,14 +364,32 @@ struct Run<'a> {
     pb: ProgressBar,
 }
 
+/// What one phase gives the report.
+enum Output {
+    /// An evaluation.
+    Eval(Box<Evaluated>),
+    /// A static search's best action.
+    Search([u8; 7]),
+    /// A training (its model is in `models/`).
+    Train,
+    /// An int8 export.
+    Export(ExportSummary),
+}
+
+impl Output {
+    fn eval(e: Evaluated) -> Self {
+        Output::Eval(Box::new(e))
+    }
+}
+
 impl<'a> Run<'a> {
-    fn new(plan: &'a ReproducePlan, out: &'a Path, show: bool) -> Self {
+    fn new(plan: &'a ReproducePlan, out: &'a Path, show: bool, phases: usize) -> Self {
         let mp = MultiProgress::with_draw_target(if show {
             ProgressDrawTarget::stderr()
         } else {
             ProgressDrawTarget::hidden()
         });
-        let overall = mp.add(progress_bar(plan.phase_count() as u64, "reproduce"));
+        let overall = mp.add(progress_bar(phases as u64, "reproduce"));
         let pb = mp.add(progress_bar(0, ""));
         Run {
             plan,
@@ -395,6 +409,103 @@ impl<'a> Run<'a> {
         }
     }
 
+    /// The cache key of `spec`, where it is known before anything runs: every phase but a
+    /// static evaluation, whose key holds the action its search found.
+    fn key(&self, spec: &Spec) -> Result<Option<serde_json::Value>> {
+        let p = self.plan;
+        Ok(Some(match *spec {
+            Spec::Baseline { .. } => serde_json::to_value(self.missions_key(p.eval_missions))?,
+            Spec::Search { .. } => serde_json::to_value(&SearchKey {
+                seed: p.seed,
+                missions: p.static_missions,
+                passes: p.static_passes,
+                version: &p.version,
+            })?,
+            Spec::StaticEval { .. } => return Ok(None),
+            Spec::Train { set, learner, seed } => {
+                serde_json::to_value(&self.train_plan(set, learner, seed)?)?
+            }
+            Spec::LearnedEval { set, learner, seed } => serde_json::to_value(&EvalKey {
+                eval: self.missions_key(p.eval_missions),
+                of: Upstream::Train(&self.train_plan(set, learner, seed)?),
+            })?,
+            Spec::Export { set, seed } => {
+                serde_json::to_value(self.export_key(&self.bdq_plan(set, seed)?))?
+            }
+            Spec::FirmwareEval { set, seed } => serde_json::to_value(&EvalKey {
+                eval: self.missions_key(p.eval_missions),
+                of: Upstream::Export(&self.export_key(&self.bdq_plan(set, seed)?)),
+            })?,
+            Spec::Sweep { method, .. } => match method {
+                Method::Bdq => serde_json::to_value(&EvalKey {
+                    eval: self.missions_key(p.sweep_missions),
+                    of: Upstream::Train(&self.bdq_plan(1, 0)?),
+                })?,
+                _ => serde_json::to_value(self.missions_key(p.sweep_missions))?,
+            },
+        }))
+    }
+
+    /// Computes `spec`, or reuses its record.
+    fn run_spec(&self, spec: &Spec) -> Result<Output> {
+        let key = || -> Result<serde_json::Value> {
+            self.key(spec)?
+                .with_context(|| format!("phase {}: no key", spec.name()))
+        };
+        Ok(match *spec {
+            Spec::Baseline { method, set } => {
+                let job = EvalJob::new(
+                    spec,
+                    method,
+                    set,
+                    method.battery_wh(&paper_settings(set)?),
+                    None,
+                );
+                let missions = self.plan.eval_missions;
+                Output::eval(
+                    self.evaluation(job, &key()?, missions, || method.build(Source::default()))?,
+                )
+            }
+            Spec::Search { set } => Output::Search(self.search(spec, set, &key()?)?),
+            Spec::StaticEval { set } => Output::eval(self.static_evaluation(spec, set)?),
+            Spec::Train { set, learner, seed } => {
+                self.train(spec, &self.train_plan(set, learner, seed)?)?;
+                Output::Train
+            }
+            Spec::LearnedEval { set, learner, seed } => {
+                let dir = model_dir(self.out, learner, set, seed);
+                let method = Method::of_learner(learner);
+                let battery = paper_settings(set)?.battery_wh;
+                let job = EvalJob::new(spec, method, set, battery, Some(seed));
+                let missions = self.plan.eval_missions;
+                Output::eval(self.evaluation(job, &key()?, missions, || learned(learner, &dir))?)
+            }
+            Spec::Export { set, seed } => Output::Export(self.export(spec, set, seed)?),
+            Spec::FirmwareEval { set, seed } => {
+                let file = self.out.join(firmware_file(set, seed));
+                let battery = paper_settings(set)?.battery_wh;
+                let job = EvalJob::new(spec, Method::Firmware, set, battery, Some(seed));
+                let missions = self.plan.eval_missions;
+                Output::eval(self.evaluation(job, &key()?, missions, || {
+                    Method::Firmware.build(Source {
+                        model: Some(&file),
+                        ..Source::default()
+                    })
+                })?)
+            }
+            Spec::Sweep { method, battery_wh } => {
+                let seed = (method == Method::Bdq).then_some(0);
+                let job = EvalJob::new(spec, method, 1, battery_wh, seed);
+                let dir = model_dir(self.out, LearnerKind::Bdq, 1, 0);
+                let missions = self.plan.sweep_missions;
+                Output::eval(self.evaluation(job, &key()?, missions, || match method {
+                    Method::Bdq => learned(LearnerKind::Bdq, &dir),
+                    _ => method.build(Source::default()),
+                })?)
+            }
+        })
+    }
+
     /// The evaluation phase of `job` on `missions` missions, `decider` deciding.
     fn evaluation<K: Serialize>(
         &self,
@@ -410,65 +521,20 @@ impl<'a> Run<'a> {
             let decider = decider()?;
             evaluate_into(out, job, &decider.runner(false)?, missions, seed, pb)
         })?;
-        let e = self.phases.run(phase)?.value;
-        self.overall.inc(1);
-        Ok(e)
+        self.phases.run(phase)
     }
 
-    /// An evaluation on the plan's evaluation missions of what `upstream` computed.
-    fn evaluation_of(
-        &self,
-        job: EvalJob,
-        upstream: Upstream<'_>,
-        decider: impl FnOnce() -> Result<Decider>,
-    ) -> Result<Evaluated> {
-        let missions = self.plan.eval_missions;
-        let key = EvalKey {
-            eval: self.missions_key(missions),
-            of: upstream,
-        };
-        self.evaluation(job, &key, missions, decider)
-    }
-
-    /// Phase 1: Local at the paper's battery and at ten times it, and Market, on `set`.
-    fn baselines(&self, set: u8) -> Result<Vec<Evaluated>> {
-        let settings = paper_settings(set)?;
-        [Method::Local, Method::Local10x, Method::Market]
-            .into_iter()
-            .map(|method| {
-                let job = EvalJob {
-                    name: format!("{method}-set{set}"),
-                    method,
-                    set,
-                    battery_wh: method.battery_wh(&settings),
-                    train_seed: None,
-                };
-                let key = self.missions_key(self.plan.eval_missions);
-                self.evaluation(job, &key, self.plan.eval_missions, || {
-                    method.build(Source::default())
-                })
-            })
-            .collect()
-    }
-
-    /// Phase 2: the best fixed action on `set` by coordinate descent on training seeds, then
-    /// its evaluation on the evaluation seeds.
-    fn tuned_static(&self, set: u8) -> Result<([u8; 7], Evaluated)> {
+    /// The best fixed action on `set` by coordinate descent on training seeds.
+    fn search(&self, spec: &Spec, set: u8, key: &serde_json::Value) -> Result<[u8; 7]> {
         let p = self.plan;
         let settings = paper_settings(set)?;
-        let name = format!("static-search-set{set}");
+        let name = spec.name();
         self.overall.set_message(name.clone());
         self.pb.set_prefix(name.clone());
         self.pb.set_length(0);
         self.pb.set_position(0);
-        let key = SearchKey {
-            seed: p.seed,
-            missions: p.static_missions,
-            passes: p.static_passes,
-            version: &p.version,
-        };
         let pb = &self.pb;
-        let search = Phase::new(name, &key, || {
+        let search = Phase::new(name, key, || {
             crate::static_search::search(
                 &settings,
                 p.static_missions,
@@ -480,23 +546,30 @@ impl<'a> Run<'a> {
                 },
             )
         })?;
-        let levels = self.phases.run(search)?.value.best.levels;
-        self.overall.inc(1);
-        let action = Action::new(levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let job = EvalJob {
-            name: format!("static-set{set}"),
-            method: Method::Static,
-            set,
-            battery_wh: settings.battery_wh,
-            train_seed: None,
+        Ok(self.phases.run(search)?.best.levels)
+    }
+
+    /// The searched action of `set` on the evaluation seeds (the search's record is read
+    /// back: it ran in an earlier stage).
+    fn static_evaluation(&self, spec: &Spec, set: u8) -> Result<Evaluated> {
+        let search = Spec::Search { set };
+        let levels = match self.run_spec(&search)? {
+            Output::Search(levels) => levels,
+            _ => anyhow::bail!("phase {}: not a search", search.name()),
         };
-        let e = self.evaluation_of(job, Upstream::Action(levels), || {
+        let action = Action::new(levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let battery = paper_settings(set)?.battery_wh;
+        let job = EvalJob::new(spec, Method::Static, set, battery, None);
+        let key = EvalKey {
+            eval: self.missions_key(self.plan.eval_missions),
+            of: Upstream::Action(levels),
+        };
+        self.evaluation(job, &key, self.plan.eval_missions, || {
             Method::Static.build(Source {
                 action: Some(action),
                 ..Source::default()
             })
-        })?;
-        Ok((levels, e))
+        })
     }
 
     /// The training plan of seed `k` of `learner` on `set`.
@@ -510,75 +583,48 @@ impl<'a> Run<'a> {
         Ok(tp)
     }
 
-    /// Phase 3: every training, two runs at a time (each learner is single-threaded). The
-    /// time of each training computed now, by name.
-    fn trainings(&self, jobs: &[(u8, LearnerKind, usize)]) -> Result<BTreeMap<String, f64>> {
-        self.overall.set_message("training".to_string());
-        let bar = self.mp.add(progress_bar(jobs.len() as u64, "train"));
-        let trained: Vec<Result<(String, Done<f64>)>> = jobs
-            .par_iter()
-            .map(|&(set, learner, k)| {
-                let name = format!("train-{}-set{set}-seed{k}", learner.name());
-                let tp = self.train_plan(set, learner, k)?;
-                let dir = model_dir(self.out, learner, set, k);
-                let log = dir.join("train_log.csv");
-                let phase = Phase::new(name.clone(), &tp, || {
-                    let t = Instant::now();
-                    train::train(&tp, &dir, false)?;
-                    Ok(t.elapsed().as_secs_f64())
-                })?;
-                let done = self.phases.run(phase.output(log))?;
-                bar.inc(1);
-                if done.fresh {
-                    bar.set_message(format!("{name} in {:.0} s", done.value));
-                }
-                Ok((name, done))
-            })
-            .collect();
-        let mut seconds = BTreeMap::new();
-        for r in trained {
-            let (name, done) = r?;
-            if done.fresh {
-                seconds.insert(name, done.value);
-            }
-            self.overall.inc(1);
-        }
-        bar.finish_and_clear();
-        Ok(seconds)
+    fn bdq_plan(&self, set: u8, k: usize) -> Result<TrainPlan> {
+        self.train_plan(set, LearnerKind::Bdq, k)
     }
 
-    /// Phase 4: the evaluation of seed `k` of `learner` trained on `set`.
-    fn learned_evaluation(&self, set: u8, learner: LearnerKind, k: usize) -> Result<Evaluated> {
-        let tp = self.train_plan(set, learner, k)?;
-        let dir = model_dir(self.out, learner, set, k);
-        let job = EvalJob {
-            name: format!("{}-set{set}-seed{k}", learner.name()),
-            method: Method::of_learner(learner),
-            set,
-            battery_wh: tp.settings.battery_wh,
-            train_seed: Some(k),
+    /// One training (each learner is single-threaded; a stage runs two at a time).
+    fn train(&self, spec: &Spec, tp: &TrainPlan) -> Result<()> {
+        let Spec::Train { set, learner, seed } = *spec else {
+            anyhow::bail!("phase {}: not a training", spec.name());
         };
-        self.evaluation_of(job, Upstream::Train(&tp), || learned(learner, &dir))
+        let dir = model_dir(self.out, learner, set, seed);
+        let log = dir.join("train_log.csv");
+        let phase = Phase::new(spec.name(), tp, || {
+            let t = Instant::now();
+            train::train(tp, &dir, false)?;
+            Ok(t.elapsed().as_secs_f64())
+        })?;
+        self.phases.run(phase.output(log))?;
+        Ok(())
     }
 
-    /// Phase 5: seed `k` of the BDQ of `set` exported to int8 (calibrated on its training
-    /// settings, on seeds of the exporter's own), then evaluated beside its float network.
-    fn firmware(&self, set: u8, k: usize) -> Result<(ExportSummary, Evaluated)> {
-        let p = self.plan;
-        let tp = self.train_plan(set, LearnerKind::Bdq, k)?;
-        let dir = model_dir(self.out, LearnerKind::Bdq, set, k);
-        let rel = format!("firmware/bdq-set{set}-seed{k}.rcq8");
-        let file = self.out.join(&rel);
-        let name = format!("export-bdq-set{set}-seed{k}");
-        self.overall.set_message(name.clone());
-        let key = ExportKey {
-            train: &tp,
-            calibration_missions: p.calibration_missions,
-            version: &p.version,
+    /// The key of an int8 export of `tp`'s model.
+    fn export_key<'k>(&'k self, tp: &'k TrainPlan) -> ExportKey<'k> {
+        ExportKey {
+            train: tp,
+            calibration_missions: self.plan.calibration_missions,
+            version: &self.plan.version,
             format: robocluster_firmware::format::VERSION,
             scheme: crate::export::Scheme::default(),
-        };
-        let export = Phase::new(name, &key, || {
+        }
+    }
+
+    /// Seed `k` of the BDQ of `set` exported to int8 (calibrated on its training settings,
+    /// on seeds of the exporter's own).
+    fn export(&self, spec: &Spec, set: u8, k: usize) -> Result<ExportSummary> {
+        let p = self.plan;
+        let tp = self.bdq_plan(set, k)?;
+        let dir = model_dir(self.out, LearnerKind::Bdq, set, k);
+        let rel = firmware_file(set, k);
+        let file = self.out.join(&rel);
+        let name = spec.name();
+        self.overall.set_message(name.clone());
+        let export = Phase::new(name, &self.export_key(&tp), || {
             let r = crate::export::export_weights(
                 &dir,
                 &file,
@@ -586,111 +632,210 @@ impl<'a> Run<'a> {
                 crate::export::DEFAULT_CALIBRATION_SEED,
                 &tp.settings,
             )?;
-            Ok(ExportSummary::new(set, k, rel, &r))
+            Ok(ExportSummary::new(set, k, rel.clone(), &r))
         })?;
-        let summary = self.phases.run(export)?.value;
-        self.overall.inc(1);
-        let job = EvalJob {
-            name: format!("firmware-set{set}-seed{k}"),
-            method: Method::Firmware,
-            set,
-            battery_wh: tp.settings.battery_wh,
-            train_seed: Some(k),
-        };
-        let e = self.evaluation_of(job, Upstream::Export(&key), || {
-            Method::Firmware.build(Source {
-                model: Some(&file),
-                ..Source::default()
-            })
-        })?;
-        Ok((summary, e))
+        self.phases.run(export.output(self.out.join(&rel)))
     }
 
-    /// Phase 6 (Fig. 11): set 1, Market and BDQ (training seed 0) against the initial
-    /// battery.
-    fn sweep(&self) -> Result<Vec<Evaluated>> {
-        let p = self.plan;
-        let bdq = p.learners.contains(&LearnerKind::Bdq);
-        let tp = self.train_plan(1, LearnerKind::Bdq, 0)?;
-        let dir = model_dir(self.out, LearnerKind::Bdq, 1, 0);
-        let key = self.missions_key(p.sweep_missions);
-        let mut evals = Vec::new();
-        for &wh in &p.sweep_wh {
-            let job = |method: Method, train_seed| EvalJob {
-                name: format!("sweep-{method}-{wh:.0}wh"),
-                method,
-                set: 1,
-                battery_wh: wh,
-                train_seed,
-            };
-            let market = job(Method::Market, None);
-            evals.push(self.evaluation(market, &key, p.sweep_missions, || {
-                Method::Market.build(Source::default())
-            })?);
-            if bdq {
-                let key = EvalKey {
-                    eval: self.missions_key(p.sweep_missions),
-                    of: Upstream::Train(&tp),
-                };
-                evals.push(self.evaluation(
-                    job(Method::Bdq, Some(0)),
-                    &key,
-                    p.sweep_missions,
-                    || learned(LearnerKind::Bdq, &dir),
-                )?);
+    /// Computes this worker's share of `stage`: trainings two at a time, then the rest in
+    /// order. In a run of several workers, first waits for the records of the phases the
+    /// share needs (other workers compute them).
+    fn stage(&self, list: &[Spec], stage: u8, worker: Worker, wait: Duration) -> Result<()> {
+        let share = worker.share(list, stage);
+        if worker.count > 1 {
+            for need in share.iter().flat_map(Spec::needs) {
+                self.phases
+                    .wait_for(&need.name(), Duration::from_secs(1), wait)?;
             }
         }
-        Ok(evals)
+        let (trainings, rest): (Vec<Spec>, Vec<Spec>) =
+            share.into_iter().partition(Spec::is_training);
+        if !trainings.is_empty() {
+            self.overall.set_message("training".to_string());
+            let bar = self.mp.add(progress_bar(trainings.len() as u64, "train"));
+            trainings.par_iter().try_for_each(|spec| -> Result<()> {
+                self.run_spec(spec)?;
+                bar.inc(1);
+                self.overall.inc(1);
+                Ok(())
+            })?;
+            bar.finish_and_clear();
+        }
+        for spec in &rest {
+            self.run_spec(spec)?;
+            self.overall.inc(1);
+        }
+        Ok(())
+    }
+
+    /// Every phase's result, in list order, all of them computed before (in this process or
+    /// by workers).
+    fn collect(&self, list: &[Spec]) -> Result<Reproduction> {
+        let mut rep = Reproduction {
+            plan: self.plan.clone(),
+            evaluations: Vec::new(),
+            exports: Vec::new(),
+            static_actions: BTreeMap::new(),
+        };
+        for spec in list {
+            match self.run_spec(spec)? {
+                Output::Eval(e) => rep.evaluations.push(*e),
+                Output::Search(levels) => {
+                    if let Spec::Search { set } = spec {
+                        rep.static_actions.insert(*set, levels);
+                    }
+                }
+                Output::Train => {}
+                Output::Export(x) => rep.exports.push(x),
+            }
+        }
+        Ok(rep)
     }
 }
 
-/// Run the reproduction into `out`. `show` draws progress bars on stderr.
-pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reproduction> {
-    let t0 = Instant::now();
-    anyhow::ensure!(plan.train_seeds >= 1 && plan.eval_missions >= 1 && plan.train_missions >= 1, "reproduce: the plan needs at least one training seed, training mission and evaluation mission");
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let run = Run::new(plan, out, show);
-    let mut evals = Vec::new();
-    for &set in &plan.sets {
-        evals.extend(run.baselines(set)?);
+/// The int8 weight file of seed `k` of the BDQ of `set`, relative to the output directory.
+fn firmware_file(set: u8, k: usize) -> String {
+    format!("firmware/bdq-set{set}-seed{k}.rcq8")
+}
+
+/// The wall times of one invocation, written to `timing.json` (kept out of REPORT.md and
+/// summary.json, which are a pure function of the results: a run by several workers renders
+/// the same bytes as a single process).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Timing {
+    /// Wall time of this invocation, seconds.
+    pub seconds: f64,
+    /// Phases computed by this invocation.
+    pub phases_run: usize,
+    /// Phases reused from records.
+    pub phases_reused: usize,
+    /// The recorded wall time of every phase this invocation ran or reused, by name
+    /// (phases that ran in parallel count each).
+    pub phase_seconds: BTreeMap<String, f64>,
+}
+
+impl Timing {
+    /// The sum of the phases' recorded times.
+    pub fn total_phase_seconds(&self) -> f64 {
+        self.phase_seconds.values().sum()
     }
-    let mut static_actions = BTreeMap::new();
-    for &set in &plan.sets {
-        let (levels, e) = run.tuned_static(set)?;
-        static_actions.insert(set, levels);
-        evals.push(e);
+
+    /// The sum of the recorded times of the trainings.
+    pub fn training_seconds(&self) -> f64 {
+        self.phase_seconds
+            .iter()
+            .filter(|(k, _)| k.starts_with("train-"))
+            .map(|(_, v)| v)
+            .sum()
     }
-    let jobs = plan.training_jobs();
-    let train_seconds = run.trainings(&jobs)?;
-    for &(set, learner, k) in &jobs {
-        evals.push(run.learned_evaluation(set, learner, k)?);
-    }
-    let mut exports = Vec::new();
-    if plan.learners.contains(&LearnerKind::Bdq) {
-        for &set in &plan.sets {
-            for k in 0..plan.train_seeds {
-                let (x, e) = run.firmware(set, k)?;
-                exports.push(x);
-                evals.push(e);
-            }
+}
+
+/// How one invocation of `reproduce` takes part in a run.
+#[derive(Clone, Copy, Debug)]
+pub struct Invocation {
+    /// Its share of the phases (every phase: [`Worker::ALL`]).
+    pub worker: Worker,
+    /// Only this stage (`None`: every stage in order).
+    pub stage: Option<u8>,
+    /// How long a worker waits for a phase another worker computes.
+    pub wait: Duration,
+    /// Draw progress bars on stderr.
+    pub show: bool,
+}
+
+impl Invocation {
+    /// A single process computing everything.
+    pub fn single(show: bool) -> Self {
+        Invocation {
+            worker: Worker::ALL,
+            stage: None,
+            wait: Duration::from_secs(0),
+            show,
         }
     }
-    if plan.sets.contains(&1) {
-        evals.extend(run.sweep()?);
+}
+
+/// What an invocation did: the reproduction (when it rendered the report) and its timing.
+pub struct Outcome {
+    /// The results, when every phase was done and the report written.
+    pub reproduction: Option<Reproduction>,
+    /// Its wall times.
+    pub timing: Timing,
+}
+
+/// `reproduce --plan`: every phase of `plan`, in order, with its stage, needs and key.
+pub fn plan_lines(plan: &ReproducePlan, out: &Path) -> Result<Vec<PlanLine>> {
+    let run = Run::new(plan, out, false, 0);
+    phase_list(plan)
+        .into_iter()
+        .map(|spec| {
+            Ok(PlanLine {
+                name: spec.name(),
+                stage: spec.stage(),
+                needs: spec.needs().iter().map(Spec::name).collect(),
+                key: run.key(&spec)?,
+                spec,
+            })
+        })
+        .collect()
+}
+
+/// Run the reproduction into `out` in one process. `show` draws progress bars on stderr.
+pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reproduction> {
+    run(plan, out, Invocation::single(show))?
+        .reproduction
+        .context("reproduce: the report was not rendered")
+}
+
+/// Run `inv`'s share of the reproduction into `out`; a single process (or worker 0 of a
+/// run whose every phase is done) then renders the report.
+pub fn run(plan: &ReproducePlan, out: &Path, inv: Invocation) -> Result<Outcome> {
+    let t0 = Instant::now();
+    anyhow::ensure!(plan.train_seeds >= 1 && plan.eval_missions >= 1 && plan.train_missions >= 1, "reproduce: the plan needs at least one training seed, training mission and evaluation mission");
+    if let Some(s) = inv.stage {
+        anyhow::ensure!(
+            (1..=STAGES).contains(&s),
+            "--stage {s}: stages are 1 to {STAGES}"
+        );
     }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let list = phase_list(plan);
+    let stages: Vec<u8> = match inv.stage {
+        Some(s) => vec![s],
+        None => (1..=STAGES).collect(),
+    };
+    let mine: usize = stages
+        .iter()
+        .map(|&s| inv.worker.share(&list, s).len())
+        .sum();
+    let run = Run::new(plan, out, inv.show, mine);
+    for &stage in &stages {
+        run.stage(&list, stage, inv.worker, inv.wait)?;
+    }
+    // The report: by a single process, or by worker 0 once every phase is done.
+    let render = inv.worker.count == 1 && inv.stage.is_none();
+    let reproduction = if render {
+        let rep = run.collect(&list)?;
+        report::write_report(out, &rep)?;
+        Some(rep)
+    } else {
+        None
+    };
     run.pb.finish_and_clear();
     run.overall.finish_and_clear();
     let tally = run.phases.tally();
-    let rep = Reproduction {
-        plan: plan.clone(),
-        evaluations: evals,
-        exports,
-        static_actions,
-        train_seconds,
+    let timing = Timing {
         seconds: t0.elapsed().as_secs_f64(),
-        phases_skipped: tally.reused,
-        phase_seconds: tally.seconds,
+        phases_run: tally.run,
+        phases_reused: tally.reused,
+        phase_seconds: run.phases.seconds(),
     };
-    report::write_report(out, &rep)?;
-    Ok(rep)
+    if render {
+        let bytes = serde_json::to_vec_pretty(&timing)?;
+        crate::fsutil::write_atomic(&out.join("timing.json"), &bytes)?;
+    }
+    Ok(Outcome {
+        reproduction,
+        timing,
+    })
 }

@@ -4,9 +4,10 @@
 //! exist, is not run again: its recorded result is reused. Trainings are phases like the
 //! others; the cache may be used from several threads at once.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use serde::de::DeserializeOwned;
@@ -54,14 +55,6 @@ struct PhaseRecord<T> {
     seconds: f64,
 }
 
-/// A phase's result, computed now or reused.
-pub(super) struct Done<T> {
-    /// The result.
-    pub(super) value: T,
-    /// `true` if it was computed by this invocation.
-    pub(super) fresh: bool,
-}
-
 /// How many phases were reused and run, and their recorded wall time.
 #[derive(Clone, Copy, Debug, Default)]
 pub(super) struct Tally {
@@ -77,6 +70,8 @@ pub(super) struct Tally {
 pub(super) struct Phases {
     dir: PathBuf,
     tally: Mutex<Tally>,
+    /// The recorded wall time of each phase run or reused, by name.
+    seconds: Mutex<BTreeMap<String, f64>>,
 }
 
 impl Phases {
@@ -85,6 +80,7 @@ impl Phases {
         Phases {
             dir: dir.to_path_buf(),
             tally: Mutex::new(Tally::default()),
+            seconds: Mutex::new(BTreeMap::new()),
         }
     }
 
@@ -101,6 +97,51 @@ impl Phases {
         *self.tally.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// The recorded wall time of every phase run or reused so far, by name.
+    pub(super) fn seconds(&self) -> BTreeMap<String, f64> {
+        self.seconds
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// Notes the recorded time of `name`; `false` if it was noted before.
+    fn note_seconds(&self, name: &str, seconds: f64) -> bool {
+        self.seconds
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(name.to_string(), seconds)
+            .is_none()
+    }
+
+    /// Waits until the record of phase `name` exists and parses (another worker computes
+    /// it), polling every `poll`, for at most `timeout`. Whether its key is the one wanted
+    /// is for [`Phases::run`] to check: a record of other settings is recomputed.
+    pub(super) fn wait_for(&self, name: &str, poll: Duration, timeout: Duration) -> Result<()> {
+        let path = self.path(name);
+        let t = Instant::now();
+        let mut said = false;
+        loop {
+            let ok = std::fs::read(&path).ok().is_some_and(|b| {
+                serde_json::from_slice::<PhaseRecord<serde_json::Value>>(&b).is_ok()
+            });
+            if ok {
+                return Ok(());
+            }
+            anyhow::ensure!(
+                t.elapsed() < timeout,
+                "phase {name}: its record {} did not appear within {:.0} s (is the worker that computes it running?)",
+                path.display(),
+                timeout.as_secs_f64()
+            );
+            if !said {
+                log::info!("waiting for phase {name} ({})", path.display());
+                said = true;
+            }
+            std::thread::sleep(poll);
+        }
+    }
+
     /// The recorded result of `phase`, if its record holds its key and its files exist.
     fn recorded<T: DeserializeOwned>(&self, phase: &Phase<'_, T>) -> Option<PhaseRecord<T>> {
         let bytes = std::fs::read(self.path(&phase.name)).ok()?;
@@ -109,20 +150,18 @@ impl Phases {
     }
 
     /// Runs `phase`, or reuses its record.
-    pub(super) fn run<T: Serialize + DeserializeOwned>(
-        &self,
-        phase: Phase<'_, T>,
-    ) -> Result<Done<T>> {
+    pub(super) fn run<T: Serialize + DeserializeOwned>(&self, phase: Phase<'_, T>) -> Result<T> {
         if let Some(rec) = self.recorded(&phase) {
-            self.count(|t| {
-                t.reused += 1;
-                t.seconds += rec.seconds;
-            });
+            // A phase read again in one invocation (an upstream's result, the report's
+            // collection) counts once.
+            if self.note_seconds(&phase.name, rec.seconds) {
+                self.count(|t| {
+                    t.reused += 1;
+                    t.seconds += rec.seconds;
+                });
+            }
             log::info!("phase {}: done before, skipped", phase.name);
-            return Ok(Done {
-                value: rec.result,
-                fresh: false,
-            });
+            return Ok(rec.result);
         }
         let Phase { name, key, run, .. } = phase;
         let t = Instant::now();
@@ -139,6 +178,7 @@ impl Phases {
             t.run += 1;
             t.seconds += seconds;
         });
+        self.note_seconds(&name, seconds);
         // The value handed on is the record as read back, as a later invocation would read
         // it: serde_json's default float parser can land one ulp away from the printed
         // digits, so without this a resumed run's report would differ in the last digit
@@ -146,7 +186,7 @@ impl Phases {
         let value = serde_json::from_slice::<PhaseRecord<T>>(&bytes)
             .with_context(|| format!("phase {name}: its record does not read back"))?
             .result;
-        Ok(Done { value, fresh: true })
+        Ok(value)
     }
 }
 
@@ -165,17 +205,23 @@ mod tests {
                 .output(out.clone())
         };
         std::fs::write(&out, b"x").unwrap();
-        assert!(phases.run(phase(1, 10)).unwrap().fresh);
-        let again = phases.run(phase(1, 11)).unwrap();
-        assert!(!again.fresh);
-        assert_eq!(again.value, 10);
-        assert_eq!(phases.run(phase(2, 12)).unwrap().value, 12);
+        assert_eq!(phases.run(phase(1, 10)).unwrap(), 10);
+        assert_eq!(phases.run(phase(1, 11)).unwrap(), 10, "reused");
+        assert_eq!(phases.run(phase(2, 12)).unwrap(), 12, "another key");
         std::fs::remove_file(&out).unwrap();
-        let redone = phases.run(phase(2, 13)).unwrap();
-        assert!(redone.fresh);
-        assert_eq!(redone.value, 13);
+        assert_eq!(phases.run(phase(2, 13)).unwrap(), 13, "its output is gone");
+        // A phase this invocation computed and read again is not counted as reused; a later
+        // invocation reuses it.
         let t = phases.tally();
-        assert_eq!((t.reused, t.run), (1, 3));
+        assert_eq!((t.reused, t.run), (0, 3));
+        std::fs::write(&out, b"x").unwrap();
+        let later = Phases::new(dir.path());
+        assert_eq!(later.run(phase(2, 15)).unwrap(), 13);
+        assert_eq!(later.run(phase(2, 16)).unwrap(), 13);
+        assert_eq!((later.tally().reused, later.tally().run), (1, 0));
+        // A record that does not parse is recomputed, never trusted.
+        std::fs::write(dir.path().join("phases/p.json"), b"{\"key\": 2, \"resu").unwrap();
+        assert_eq!(phases.run(phase(2, 14)).unwrap(), 14);
     }
 
     /// A fresh phase hands on the same bits a resumed run reads from its record (the Wilson
@@ -187,9 +233,10 @@ mod tests {
         let x = crate::eval::wilson95(100, 100)[0];
         let phase = || Phase::new("f".into(), &0u8, move || Ok(vec![x, 0.1 + 0.2])).unwrap();
         let fresh = phases.run(phase()).unwrap();
-        let reused = phases.run(phase()).unwrap();
-        assert!(fresh.fresh && !reused.fresh);
+        let later = Phases::new(dir.path());
+        let reused = later.run(phase()).unwrap();
+        assert_eq!((phases.tally().run, later.tally().reused), (1, 1));
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&fresh.value), bits(&reused.value));
+        assert_eq!(bits(&fresh), bits(&reused));
     }
 }

@@ -123,7 +123,7 @@ pub(super) fn write_report(out: &Path, rep: &Reproduction) -> Result<()> {
     Ok(())
 }
 
-/// The run: version, seeds, sizes, time.
+/// The run: version, seeds, sizes.
 fn header(r: &mut String, rep: &Reproduction) -> Result<()> {
     let p = &rep.plan;
     writeln!(
@@ -133,11 +133,7 @@ fn header(r: &mut String, rep: &Reproduction) -> Result<()> {
     writeln!(r, "- robocluster {} ; seed {} ; training: {} missions x {} seeds per learner and set ; evaluation: {} missions per method and set ; sweep: {} missions per point", p.version, p.seed, p.train_missions, p.train_seeds, p.eval_missions, p.sweep_missions)?;
     writeln!(r, "- evaluation missions of set s at battery b are seeded `derive_seed(derive_seed({}, s), bits(b))`, mission i with `derive_seed(that, i)`: every method meets the same missions", p.seed)?;
     writeln!(r, "- training seed k of a learner: `derive_seed({}, 1000 + k)`; static search on seeds tagged `SEARCH_SEED_TAG` (never evaluation seeds)", p.seed)?;
-    writeln!(
-        r,
-        "- wall time of this invocation: {:.0} s ({} phases reused from an earlier run); the phases' recorded times sum to {:.0} s (the trainings ran two at a time)",
-        rep.seconds, rep.phases_skipped, rep.phase_seconds
-    )?;
+    writeln!(r, "- wall times: `timing.json` (each phase's recorded time; kept out of this report and `summary.json`, which depend on the results only, so a run shared by several workers renders the same bytes)")?;
     writeln!(r, "- settings: the paper's (Table VI, VIII) and docs/model.md's choices; `robocluster config --default --set N` prints them\n")?;
     writeln!(r, "Learned methods are shown as the mean over training seeds, with the standard deviation across seeds after `±`; each seed's own evaluation is in `summary.json` and `missions/`.\n")?;
     Ok(())
@@ -424,10 +420,6 @@ fn beyond_the_paper(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
     }
     writeln!(r)?;
     firmware_table(r, rep)?;
-    if !rep.train_seconds.is_empty() {
-        let total: f64 = rep.train_seconds.values().sum();
-        writeln!(r, "### Training time\n\n{} training runs took {:.0} s of compute in total (two at a time).\n", rep.train_seconds.len(), total)?;
-    }
     Ok(())
 }
 
