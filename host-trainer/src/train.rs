@@ -58,9 +58,18 @@ impl LearnerKind {
     }
 }
 
-/// Auctions per mission assumed when sizing the exploration schedule (a Market mission of
-/// set 1 holds about 55).
-pub const AUCTIONS_PER_MISSION: u64 = 50;
+/// The share of a plan's training missions over which epsilon decays from 1 to 0.05 (then
+/// stays at 0.05): 4/5, counted in finished missions (see [`exploration_episodes`]).
+pub const EXPLORATION_FRACTION: (u64, u64) = (4, 5);
+
+/// Missions over which a plan of `missions` training missions decays epsilon:
+/// `round(missions x 4/5)`, at least 1. The schedule counts finished missions, not an assumed
+/// number of auctions per mission (issue 22: missions hold about 65 auctions, and an
+/// iteration schedule sized for 50 ended exploration at about 60 % of training).
+pub fn exploration_episodes(missions: usize) -> u64 {
+    let (num, den) = EXPLORATION_FRACTION;
+    ((missions as u64 * num + den / 2) / den).max(1)
+}
 
 /// What a training run does.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -87,7 +96,8 @@ pub struct TrainPlan {
 
 impl TrainPlan {
     /// A BDQ plan with the paper's settings: epsilon decays linearly from 1 to 0.05 over the
-    /// first 80 % of the expected iterations (`missions x AUCTIONS_PER_MISSION`).
+    /// first 80 % of the training missions ([`exploration_episodes`]), stepping down as each
+    /// mission ends.
     pub fn bdq(settings: Settings, missions: usize, seed: u64) -> Self {
         Self::new(LearnerKind::Bdq, settings, missions, seed)
     }
@@ -95,21 +105,21 @@ impl TrainPlan {
     /// A plan for `method` with the paper's settings (Table VII: gamma 0.95 for BDQ, 0.90 for
     /// the multi-agent learners) and the exploration schedule of [`TrainPlan::bdq`].
     pub fn new(method: LearnerKind, settings: Settings, missions: usize, seed: u64) -> Self {
-        let decay = (missions as u64 * AUCTIONS_PER_MISSION * 4 / 5).max(1);
+        let decay = exploration_episodes(missions);
         let iterations_per_step = u64::from(settings.auction_every);
         let mut bdq = BdqConfig {
             seed,
             iterations_per_step,
             ..BdqConfig::default()
         };
-        bdq.epsilon.decay_steps = decay;
+        bdq.epsilon.decay_episodes = decay;
         let mut multi = match method {
             LearnerKind::MaS => MultiConfig::ma_s(),
             _ => MultiConfig::ma_t(),
         };
         multi.agent.seed = seed;
         multi.agent.iterations_per_step = iterations_per_step;
-        multi.agent.epsilon.decay_steps = decay;
+        multi.agent.epsilon.decay_episodes = decay;
         TrainPlan {
             method,
             settings,
@@ -490,4 +500,36 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
         plan.reward = r;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robocluster_shared::settings::TaskSet;
+
+    /// Exploration ends after 80 % of the plan's missions whatever their length: with 65
+    /// auctions per mission (set 1's missions hold about that many) epsilon is still above its
+    /// floor during mission 31 of 40 and reaches it when mission 32 ends. The old schedule,
+    /// sized for 50 auctions per mission (1 600 iterations), had reached the floor by mission
+    /// 25 (1 625 iterations) and fails this test.
+    #[test]
+    fn exploration_decays_over_four_fifths_of_the_missions_actually_run() {
+        for method in [LearnerKind::Bdq, LearnerKind::MaT, LearnerKind::MaS] {
+            let plan = TrainPlan::new(method, Settings::paper(TaskSet::Set1), 40, 3);
+            let eps = match method {
+                LearnerKind::Bdq => plan.bdq.epsilon,
+                _ => plan.multi.agent.epsilon,
+            };
+            let auctions = 65;
+            let at = |missions_done: u64| eps.value(missions_done * auctions, missions_done);
+            assert_eq!(at(0), 1.0);
+            assert!((at(16) - (1.0 - 0.95 * 0.5)).abs() < 1e-6, "{}", at(16));
+            assert!(at(31) > eps.end + 0.02, "mission 31: {}", at(31));
+            assert_eq!(at(32), eps.end);
+            assert_eq!(at(40), eps.end);
+        }
+        assert_eq!(exploration_episodes(40), 32);
+        assert_eq!(exploration_episodes(1), 1);
+        assert_eq!(exploration_episodes(3), 2);
+    }
 }

@@ -10,8 +10,8 @@
 //!    explores with probability `epsilon` (a uniform sub-action of `0..n_d`) and otherwise
 //!    takes `argmax_a Q_d(s, a)` of the online network (one forward pass at batch 1, skipped
 //!    when every branch explores). `epsilon` decays linearly from `epsilon.start` to
-//!    `epsilon.end` over `epsilon.decay_steps` iterations, then stays at `epsilon.end`
-//!    ([`EpsilonSchedule`]).
+//!    `epsilon.end` over `epsilon.decay_episodes` finished episodes (or, if that is 0,
+//!    `epsilon.decay_steps` iterations), then stays at `epsilon.end` ([`EpsilonSchedule`]).
 //! 2. **Store** the transition `(s, a, r, s', done)` in the ring replay memory (256).
 //! 3. **Learn** ([`Bdq::learn_step`]), every `train_every` iterations once the memory holds at
 //!    least `max(learning_starts, batch_size)` transitions:
@@ -80,36 +80,61 @@ use super::net::{self, BranchingNetConfig, BranchingQNet, NetError};
 pub use super::net::{dueling_aggregate, scale_gradient};
 use super::replay::{Batch, ReplayMemory};
 
-/// Linear epsilon decay, in iterations (environment steps).
+/// Linear epsilon decay, in iterations (environment steps) or in finished episodes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpsilonSchedule {
     /// Epsilon at iteration 0.
     pub start: f32,
-    /// Epsilon from iteration `decay_steps` on.
+    /// Epsilon from iteration `decay_steps` (or episode `decay_episodes`) on.
     pub end: f32,
-    /// Length of the linear decay, in iterations (0: `end` from the start).
+    /// Length of the linear decay, in iterations (0: `end` from the start). Used when
+    /// `decay_episodes` is 0.
     pub decay_steps: u64,
+    /// Length of the linear decay in finished episodes (0: decay in iterations, by
+    /// `decay_steps`). Epsilon is constant within an episode and steps down when one ends, so
+    /// the decay ends after exactly this many episodes whatever their lengths (issue 22:
+    /// missions hold about 65 auctions, not an assumed 50). Files written before it existed
+    /// read 0.
+    #[serde(default)]
+    pub decay_episodes: u64,
 }
 
 impl EpsilonSchedule {
-    /// Epsilon after `step` iterations: `start + (end - start) * min(1, step / decay_steps)`.
+    /// Epsilon after `step` iterations: `start + (end - start) * min(1, step / decay_steps)`
+    /// (the iteration schedule, whatever `decay_episodes` says).
     pub fn at(&self, step: u64) -> f32 {
-        if self.decay_steps == 0 || step >= self.decay_steps {
+        self.linear(step, self.decay_steps)
+    }
+
+    /// Epsilon after `step` iterations and `episodes` finished episodes: by episodes,
+    /// `start + (end - start) * min(1, episodes / decay_episodes)`, if `decay_episodes > 0`;
+    /// else by iterations ([`at`](Self::at)).
+    pub fn value(&self, step: u64, episodes: u64) -> f32 {
+        if self.decay_episodes > 0 {
+            self.linear(episodes, self.decay_episodes)
+        } else {
+            self.at(step)
+        }
+    }
+
+    fn linear(&self, done: u64, length: u64) -> f32 {
+        if length == 0 || done >= length {
             return self.end;
         }
-        let f = step as f32 / self.decay_steps as f32;
+        let f = done as f32 / length as f32;
         self.start + (self.end - self.start) * f
     }
 }
 
 impl Default for EpsilonSchedule {
     /// 1.0 to 0.05 over 4000 iterations (about 40 missions of 100 auctions: ours, not the
-    /// paper's).
+    /// paper's). Training plans replace it with a decay in episodes.
     fn default() -> Self {
         EpsilonSchedule {
             start: 1.0,
             end: 0.05,
             decay_steps: 4000,
+            decay_episodes: 0,
         }
     }
 }
@@ -507,7 +532,7 @@ impl Bdq {
 
     /// The current exploration rate.
     pub fn epsilon(&self) -> f32 {
-        self.config.epsilon.at(self.steps)
+        self.config.epsilon.value(self.steps, self.episodes)
     }
 
     /// Restrict every choice to allowed sub-actions (see "Action masks" in the module
@@ -996,6 +1021,7 @@ mod tests {
             start: 1.0,
             end: 0.1,
             decay_steps: 100,
+            decay_episodes: 0,
         };
         assert_eq!(e.at(0), 1.0);
         assert!((e.at(50) - 0.55).abs() < 1e-6);
@@ -1035,6 +1061,7 @@ mod tests {
                 start: 1.0,
                 end: 0.05,
                 decay_steps: 1500,
+                decay_episodes: 0,
             },
             ..BdqConfig::default()
         }

@@ -1007,6 +1007,10 @@ impl Learner for MultiAgent {
 
     fn finish_episode(&mut self) {
         self.episodes += 1;
+        // Each sub-agent counts episodes too: its epsilon may decay per episode.
+        for agent in &mut self.agents {
+            Learner::finish_episode(agent);
+        }
     }
 
     fn episode_seed_root(&self) -> u64 {
@@ -1048,6 +1052,7 @@ mod tests {
                     start: 1.0,
                     end: 0.05,
                     decay_steps,
+                    decay_episodes: 0,
                 },
                 ..multi_agent_defaults()
             },
@@ -1181,6 +1186,7 @@ mod tests {
             start: 1.0,
             end: 1.0,
             decay_steps: 0,
+            decay_episodes: 0,
         };
         let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
         let gr = ma.grouping().clone();
@@ -1210,6 +1216,7 @@ mod tests {
             start: 0.3,
             end: 0.3,
             decay_steps: 0,
+            decay_episodes: 0,
         };
         let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
         let mut next = vec![0.0f32; 5];
