@@ -137,6 +137,9 @@ impl ModuleVisitor for ParamLengths {
 pub struct Adam {
     config: AdamConfig,
     state: AdamState,
+    /// Sum of the squared gradient norms (before clipping) of the current or last step: a
+    /// diagnostic, not part of the state.
+    grad_sq: f64,
 }
 
 impl Adam {
@@ -145,7 +148,14 @@ impl Adam {
         Adam {
             config,
             state: AdamState::default(),
+            grad_sq: 0.0,
         }
+    }
+
+    /// The global L2 norm of the gradients of the last [`step`](Self::step), before clipping
+    /// (`sqrt` of the sum over tensors of their squared norms; 0 before any step).
+    pub fn last_grad_norm(&self) -> f32 {
+        self.grad_sq.sqrt() as f32
     }
 
     /// The state, for a checkpoint.
@@ -167,6 +177,7 @@ impl Adam {
     /// If the parameters are not f32, or a restored state's tensor lengths are not the
     /// module's (a checkpoint of another network, which loading rejects before this).
     pub fn step<M: Module>(&mut self, lr: f64, module: M, grads: &mut GradientsParams) -> M {
+        self.grad_sq = 0.0;
         module.map(&mut StepMapper {
             adam: self,
             grads,
@@ -189,8 +200,10 @@ impl Adam {
         }
         let slot = &mut self.state.tensors[index];
         assert_eq!(slot.m.len(), p.len(), "Adam state of another network");
+        let sq = squared_norm(g);
+        self.grad_sq += sq as f64;
         if c.clip_norm > 0.0 {
-            let coef = clip_coefficient(g, c.clip_norm);
+            let coef = clip_from_squared_norm(sq, c.clip_norm);
             if coef < 1.0 {
                 g.iter_mut().for_each(|x| *x *= coef);
             }
@@ -226,6 +239,16 @@ fn flush(x: f32, threshold: f32) -> f32 {
 
 /// `min(1, c / (||g||_2 + 1e-6))`, the squared norm summed in eight lanes.
 pub fn clip_coefficient(g: &[f32], c: f32) -> f32 {
+    clip_from_squared_norm(squared_norm(g), c)
+}
+
+/// `min(1, c / (sqrt(sq) + 1e-6))`.
+fn clip_from_squared_norm(sq: f32, c: f32) -> f32 {
+    (c / (sq.sqrt() + 1e-6)).min(1.0)
+}
+
+/// `||g||_2^2`, summed in eight fixed lanes.
+fn squared_norm(g: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 8];
     let chunks = g.chunks_exact(8);
     let rest = chunks.remainder();
@@ -237,8 +260,7 @@ pub fn clip_coefficient(g: &[f32], c: f32) -> f32 {
     for (a, &x) in lanes.iter_mut().zip(rest) {
         *a += x * x;
     }
-    let norm = lanes.iter().sum::<f32>().sqrt();
-    (c / (norm + 1e-6)).min(1.0)
+    lanes.iter().sum::<f32>()
 }
 
 /// Visits the parameters of a module, updating each in place from its gradient.

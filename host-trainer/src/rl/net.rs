@@ -169,9 +169,20 @@ impl BranchingNetConfig {
         shapes
     }
 
-    /// Build the network on `device` with parameters drawn from `seed` (see the module doc).
-    /// On an autodiff device the parameters are trainable.
+    /// Build the network on `device` with parameters drawn from `seed` by the default scheme
+    /// ([`InitScheme::Uniform`], see the module doc). On an autodiff device the parameters
+    /// are trainable.
     pub fn init(&self, seed: u64, device: &Device) -> Result<BranchingQNet, NetError> {
+        self.init_with(seed, InitScheme::Uniform, device)
+    }
+
+    /// Build the network on `device` with parameters drawn from `seed` by `scheme`.
+    pub fn init_with(
+        &self,
+        seed: u64,
+        scheme: InitScheme,
+        device: &Device,
+    ) -> Result<BranchingQNet, NetError> {
         self.validate()?;
         let layers: Vec<LayerWeights> = self
             .layer_shapes()
@@ -179,11 +190,14 @@ impl BranchingNetConfig {
             .enumerate()
             .map(|(i, (inputs, outputs))| {
                 let mut rng = Rng::new(derive_seed(seed, i as u64));
-                let k = 1.0 / (inputs as f64).sqrt();
+                let k = scheme.weight_bound(inputs, outputs);
                 let mut draw =
                     |n: usize| -> Vec<f32> { (0..n).map(|_| rng.uniform(-k, k) as f32).collect() };
                 let weight = draw(inputs * outputs);
-                let bias = draw(outputs);
+                let bias = match scheme {
+                    InitScheme::Uniform => draw(outputs),
+                    InitScheme::XavierZeroBias => vec![0.0; outputs],
+                };
                 LayerWeights {
                     inputs,
                     outputs,
@@ -194,6 +208,123 @@ impl BranchingNetConfig {
             .collect();
         BranchingQNet::from_layers(self.clone(), &layers, device)
     }
+}
+
+/// How a network's parameters are drawn.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InitScheme {
+    /// Weights and biases from `U(-k, k)`, `k = 1/sqrt(fan_in)` (burn's and PyTorch's default
+    /// for linear layers): the default.
+    #[default]
+    Uniform,
+    /// Weights from Xavier-uniform (Glorot and Bengio 2010), `U(-k, k)` with
+    /// `k = sqrt(6 / (fan_in + fan_out))`, and zero biases: the BDQ reference's (TensorFlow's
+    /// `glorot_uniform` and zero initializers).
+    XavierZeroBias,
+}
+
+impl InitScheme {
+    /// The bound `k` of the uniform draw of a layer's weights.
+    pub fn weight_bound(self, fan_in: usize, fan_out: usize) -> f64 {
+        match self {
+            InitScheme::Uniform => 1.0 / (fan_in as f64).sqrt(),
+            InitScheme::XavierZeroBias => (6.0 / (fan_in + fan_out) as f64).sqrt(),
+        }
+    }
+}
+
+/// The network's health on a set of states (issue 22): how many ReLU units never activate
+/// and how far apart its Q-values are.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct NetHealth {
+    /// Share of dead units (output `<= 0` on every state) per trunk layer, input side first.
+    pub dead_trunk: Vec<f32>,
+    /// Share of dead units of the value stream's hidden layer.
+    pub dead_value: f32,
+    /// Share of dead units over all branch hidden layers together.
+    pub dead_branch: f32,
+    /// Mean `|Q_d(s, a)|` over the states, branches and sub-actions.
+    pub mean_abs_q: f32,
+    /// Mean over the states and branches (those with two sub-actions or more) of the gap
+    /// between the best and the second-best `Q_d(s, ·)`.
+    pub mean_gap: f32,
+}
+
+impl NetHealth {
+    /// The field-by-field mean of several networks' health (a multi-agent learner's
+    /// sub-agents); trunk layers are averaged index by index. The default if `all` is empty.
+    pub fn mean(all: &[NetHealth]) -> NetHealth {
+        let n = all.len().max(1) as f32;
+        let layers = all.iter().map(|h| h.dead_trunk.len()).min().unwrap_or(0);
+        let avg = |f: &dyn Fn(&NetHealth) -> f32| all.iter().map(f).sum::<f32>() / n;
+        NetHealth {
+            dead_trunk: (0..layers).map(|i| avg(&|h| h.dead_trunk[i])).collect(),
+            dead_value: avg(&|h| h.dead_value),
+            dead_branch: avg(&|h| h.dead_branch),
+            mean_abs_q: avg(&|h| h.mean_abs_q),
+            mean_gap: avg(&|h| h.mean_gap),
+        }
+    }
+}
+
+/// Share of the columns of `acts` (row-major `[rows][width]`) that are `<= 0` in every row.
+pub fn dead_share(acts: &[f32], width: usize) -> f32 {
+    if width == 0 {
+        return 0.0;
+    }
+    let mut alive = vec![false; width];
+    for row in acts.chunks_exact(width) {
+        for (a, &x) in alive.iter_mut().zip(row) {
+            *a |= x > 0.0;
+        }
+    }
+    alive.iter().filter(|a| !**a).count() as f32 / width as f32
+}
+
+/// Mean `|q|` and mean best-minus-second-best gap per branch of rows of Q-values
+/// (row-major `[rows][sum_d n_d]`, branches side by side).
+pub fn q_spread(q: &[f32], sub_actions: &[usize]) -> (f32, f32) {
+    let width: usize = sub_actions.iter().sum();
+    let abs = q.iter().map(|x| x.abs() as f64).sum::<f64>() / q.len().max(1) as f64;
+    let (mut gaps, mut count) = (0.0f64, 0usize);
+    for row in q.chunks_exact(width.max(1)) {
+        let mut offset = 0;
+        for &n in sub_actions {
+            let branch = &row[offset..offset + n];
+            offset += n;
+            if n < 2 {
+                continue;
+            }
+            let (mut best, mut second) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+            for &v in branch {
+                if v > best {
+                    second = best;
+                    best = v;
+                } else if v > second {
+                    second = v;
+                }
+            }
+            gaps += (best - second) as f64;
+            count += 1;
+        }
+    }
+    (abs as f32, (gaps / count.max(1) as f64) as f32)
+}
+
+/// A forward pass with every hidden activation kept (what [`BranchingQNet::heads`] and
+/// [`BranchingQNet::health`] read).
+struct Streams {
+    /// The trunk layers' outputs, after ReLU.
+    trunk: Vec<Tensor<2>>,
+    /// The value stream's hidden layer, after ReLU.
+    value_hidden: Tensor<2>,
+    /// Each branch's hidden layer, after ReLU.
+    branch_hidden: Vec<Tensor<2>>,
+    /// `V(s)`.
+    value: Tensor<2>,
+    /// `A_d(s, ·)` per branch.
+    advantages: Vec<Tensor<2>>,
 }
 
 /// One linear layer as plain `f32` vectors: `y = W x + b` with `weight` row-major
@@ -370,20 +501,82 @@ impl BranchingQNet {
         self.trunk.iter().fold(x, |h, layer| relu(layer.forward(h)))
     }
 
+    /// The forward pass with its hidden activations, the trunk's gradient scaled by
+    /// `trunk_grad_scale`.
+    fn streams(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Streams {
+        let mut trunk = Vec::with_capacity(self.trunk.len());
+        let mut h = x;
+        for layer in &self.trunk {
+            h = relu(layer.forward(h));
+            trunk.push(h.clone());
+        }
+        let h = scale_gradient(h, trunk_grad_scale);
+        let value_hidden = relu(self.value_hidden.forward(h.clone()));
+        let value = self.value_out.forward(value_hidden.clone());
+        let branch_hidden: Vec<Tensor<2>> = self
+            .branch_hidden
+            .iter()
+            .map(|hid| relu(hid.forward(h.clone())))
+            .collect();
+        let advantages = branch_hidden
+            .iter()
+            .zip(&self.branch_out)
+            .map(|(b, out)| out.forward(b.clone()))
+            .collect();
+        Streams {
+            trunk,
+            value_hidden,
+            branch_hidden,
+            value,
+            advantages,
+        }
+    }
+
     /// The streams before aggregation: `V(s)` (`[B, 1]`) and one `A_d(s, ·)` (`[B, n_d]`) per
     /// branch, with the trunk's gradient scaled by `trunk_grad_scale` (1.0: unscaled).
     pub fn heads(&self, x: Tensor<2>, trunk_grad_scale: f32) -> (Tensor<2>, Vec<Tensor<2>>) {
-        let h = scale_gradient(self.trunk(x), trunk_grad_scale);
-        let value = self
-            .value_out
-            .forward(relu(self.value_hidden.forward(h.clone())));
-        let advantages = self
-            .branch_hidden
-            .iter()
-            .zip(&self.branch_out)
-            .map(|(hid, out)| out.forward(relu(hid.forward(h.clone()))))
+        let s = self.streams(x, trunk_grad_scale);
+        (s.value, s.advantages)
+    }
+
+    /// The network's health on `batch` states (`states` row-major `[batch][inputs]`): dead
+    /// units per hidden layer, mean `|Q|`, mean gap between each branch's two best
+    /// sub-actions ([`NetHealth`]).
+    pub fn health(&self, states: &[f32], batch: usize) -> NetHealth {
+        assert_eq!(
+            states.len(),
+            batch * self.config.inputs,
+            "state buffer size"
+        );
+        let x = Tensor::<2>::from_data(
+            TensorData::new(states.to_vec(), [batch, self.config.inputs]),
+            &self.device(),
+        );
+        let s = self.streams(x, 1.0);
+        let dead = |t: Tensor<2>| {
+            let width = t.dims()[1];
+            dead_share(&tensor_to_vec(t.into_data()), width)
+        };
+        let dead_trunk = s.trunk.into_iter().map(dead).collect();
+        let dead_value = dead(s.value_hidden);
+        let dead_branch = match s.branch_hidden.len() {
+            0 => 0.0,
+            _ => dead(Tensor::cat(s.branch_hidden, 1)),
+        };
+        let q: Vec<Tensor<2>> = s
+            .advantages
+            .into_iter()
+            .map(|a| dueling_aggregate(s.value.clone(), a))
             .collect();
-        (value, advantages)
+        let q = tensor_to_vec(Tensor::cat(q, 1).into_data());
+        let (mean_abs_q, mean_gap) = q_spread(&q, &self.config.sub_actions);
+        NetHealth {
+            dead_trunk,
+            dead_value,
+            dead_branch,
+            mean_abs_q,
+            mean_gap,
+        }
     }
 
     /// Per-branch Q-values `Q_d(s, ·)` (`[B, n_d]` each), aggregated by eq. 13, with the
@@ -545,6 +738,55 @@ pub(crate) mod tests {
             l(1, 3, vec![1.0, 2.0, 0.0], vec![0.0, 0.0, 3.0]),
         ];
         (config, layers)
+    }
+
+    /// Health of the tiny network, by hand. On x = [1, 2] alone: h = [3, 0], so trunk unit 1
+    /// is dead (1/2); the value hidden unit relu(3) lives (0); branch 1's hidden unit relu(3)
+    /// lives and branch 2's relu(0) is dead (1/2 of the branch units); Q = [10, 4], [6, 6, 9]:
+    /// mean |Q| = 35/5 = 7, gaps 6 and 3, mean 4.5. With x = [2, 1] added, h = [3, 1.5]: no
+    /// unit is dead; Q adds [13, 7], [9, 10.5, 10.5]: mean |Q| = 85/10 = 8.5, gaps 6, 3, 6, 0,
+    /// mean 3.75.
+    #[test]
+    fn health_of_hand_set_weights() {
+        let (config, layers) = tiny();
+        let net = BranchingQNet::from_layers(config, &layers, &device()).unwrap();
+        let one = net.health(&[1.0, 2.0], 1);
+        assert_eq!(one.dead_trunk, vec![0.5]);
+        assert_eq!(one.dead_value, 0.0);
+        assert_eq!(one.dead_branch, 0.5);
+        assert!((one.mean_abs_q - 7.0).abs() < 1e-5, "{one:?}");
+        assert!((one.mean_gap - 4.5).abs() < 1e-5, "{one:?}");
+        let two = net.health(&[1.0, 2.0, 2.0, 1.0], 2);
+        assert_eq!(two.dead_trunk, vec![0.0]);
+        assert_eq!(two.dead_branch, 0.0);
+        assert!((two.mean_abs_q - 8.5).abs() < 1e-5, "{two:?}");
+        assert!((two.mean_gap - 3.75).abs() < 1e-5, "{two:?}");
+        let avg = NetHealth::mean(&[one, two]);
+        assert_eq!(avg.dead_trunk, vec![0.25]);
+        assert!((avg.mean_gap - 4.125).abs() < 1e-5);
+    }
+
+    /// Xavier-uniform with zero biases: every weight within sqrt(6 / (fan_in + fan_out)),
+    /// the bound nearly reached, every bias 0; the default scheme draws non-zero biases.
+    #[test]
+    fn xavier_init_bounds_and_zero_biases() {
+        let config = BranchingNetConfig::new(40, vec![9, 6]);
+        let net = config
+            .init_with(3, InitScheme::XavierZeroBias, &device())
+            .unwrap();
+        for l in net.layers() {
+            let k = (6.0 / (l.inputs + l.outputs) as f64).sqrt() as f32;
+            let max = l.weight.iter().fold(0.0f32, |m, w| m.max(w.abs()));
+            assert!(
+                max <= k && max > 0.9 * k,
+                "{} -> {}: {max} vs {k}",
+                l.inputs,
+                l.outputs
+            );
+            assert!(l.bias.iter().all(|&b| b == 0.0));
+        }
+        let default = config.init(3, &device()).unwrap();
+        assert!(default.layers()[0].bias.iter().any(|&b| b != 0.0));
     }
 
     /// Eq. 13 on the tiny network, worked by hand for x = [1, 2]:
