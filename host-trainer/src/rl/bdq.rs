@@ -13,8 +13,8 @@
 //!    `epsilon.end` over `epsilon.decay_episodes` finished episodes (or, if that is 0,
 //!    `epsilon.decay_steps` iterations), then stays at `epsilon.end` ([`EpsilonSchedule`]).
 //! 2. **Store** the transition `(s, a, r, s', done)` in the ring replay memory (256).
-//! 3. **Learn** ([`Bdq::learn_step`]), every `train_every` iterations once the memory holds at
-//!    least `max(learning_starts, batch_size)` transitions:
+//! 3. **Learn** ([`Bdq::learn_step`]), every `train_every` iterations once `learning_starts`
+//!    transitions have been observed and the memory holds at least `batch_size`:
 //!    1. draw a batch of 32 uniformly with replacement;
 //!    2. **TD target, eq. 14** ([`mean_td_target`]), double Q with the 'mean' operator:
 //!       `y = r + gamma * (1 - done) * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))` — the
@@ -76,7 +76,7 @@ use serde::{Deserialize, Serialize};
 
 use super::env::Env;
 use super::learner::Learner;
-use super::net::{self, BranchingNetConfig, BranchingQNet, NetError};
+use super::net::{self, BranchingNetConfig, BranchingQNet, InitScheme, NetError, NetHealth};
 pub use super::net::{dueling_aggregate, scale_gradient};
 use super::replay::{Batch, ReplayMemory};
 
@@ -176,8 +176,10 @@ pub struct BdqConfig {
     pub memory_capacity: usize,
     /// Minibatch size (Table VII: 32).
     pub batch_size: usize,
-    /// Learning starts once the memory holds at least this many transitions (and at least a
-    /// batch). Default 32: one batch.
+    /// Learning starts once this many transitions have been observed (and the memory holds
+    /// at least a batch). Default 32: one batch. Counted in transitions observed, not held,
+    /// so it may exceed the memory (the BDQ reference's 1 000, issue 22); up to the memory's
+    /// capacity the two counts are the same.
     pub learning_starts: usize,
     /// One learning step every this many iterations (default 1).
     pub train_every: u64,
@@ -198,6 +200,9 @@ pub struct BdqConfig {
     pub value_hidden: usize,
     /// Branch hidden width (default 128).
     pub branch_hidden: usize,
+    /// How the network's parameters are drawn (default [`InitScheme::Uniform`];
+    /// `"xavier-zero-bias"`: the BDQ reference's Xavier-uniform weights and zero biases).
+    pub init: InitScheme,
 }
 
 /// Whether the target network is copied after learner step `step` (1-based): when the
@@ -230,6 +235,7 @@ impl Default for BdqConfig {
             trunk: vec![512, 256],
             value_hidden: 128,
             branch_hidden: 128,
+            init: InitScheme::Uniform,
         }
     }
 }
@@ -337,28 +343,26 @@ pub fn greedy_from_q_masked(
     }
 }
 
-/// The BDQ loss: `(1/N) sum_d mean_b l(Q_d(s_b, a_{b,d}) - y_b)` with `l` the squared error or
-/// Huber.
-///
-/// `q[d]` is `[B, n_d]`, `actions` is `[B, N]` (sub-action indices), `y` is `[B, 1]`. Returns a
-/// one-element tensor.
-pub fn branch_loss(
-    q: &[Tensor<2>],
-    actions: Tensor<2, Int>,
-    y: Tensor<2>,
-    loss: TdLoss,
-) -> Tensor<1> {
-    let n = q.len();
-    let total = q
-        .iter()
+/// The TD errors of the sub-actions taken, one `[B, 1]` tensor per branch:
+/// `Q_d(s_b, a_{b,d}) - y_b`. `q[d]` is `[B, n_d]`, `actions` is `[B, N]`, `y` is `[B, 1]`.
+pub fn td_errors(q: &[Tensor<2>], actions: Tensor<2, Int>, y: Tensor<2>) -> Vec<Tensor<2>> {
+    q.iter()
         .enumerate()
-        .map(|(d, q_d)| {
-            let taken = q_d.clone().gather(1, actions.clone().narrow(1, d, 1));
-            let e = taken - y.clone();
+        .map(|(d, q_d)| q_d.clone().gather(1, actions.clone().narrow(1, d, 1)) - y.clone())
+        .collect()
+}
+
+/// The BDQ loss of the TD errors `e[d]` (`[B, 1]` per branch, [`td_errors`]):
+/// `(1/N) sum_d mean_b l(e_{b,d})` with `l` the squared error or Huber. A one-element tensor.
+pub fn loss_of_errors(errors: &[Tensor<2>], loss: TdLoss) -> Tensor<1> {
+    let n = errors.len();
+    let total = errors
+        .iter()
+        .map(|e| {
             let per_sample = match loss {
-                TdLoss::Squared => e.square(),
+                TdLoss::Squared => e.clone().square(),
                 TdLoss::Huber(delta) => {
-                    let abs = e.abs();
+                    let abs = e.clone().abs();
                     let quad = abs.clone().clamp_max(delta);
                     quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
                 }
@@ -368,6 +372,53 @@ pub fn branch_loss(
         .reduce(|a, b| a + b)
         .expect("at least one branch");
     total.div_scalar(n as f32)
+}
+
+/// The BDQ loss: `(1/N) sum_d mean_b l(Q_d(s_b, a_{b,d}) - y_b)` with `l` the squared error or
+/// Huber ([`td_errors`] then [`loss_of_errors`]).
+///
+/// `q[d]` is `[B, n_d]`, `actions` is `[B, N]` (sub-action indices), `y` is `[B, 1]`. Returns a
+/// one-element tensor.
+pub fn branch_loss(
+    q: &[Tensor<2>],
+    actions: Tensor<2, Int>,
+    y: Tensor<2>,
+    loss: TdLoss,
+) -> Tensor<1> {
+    loss_of_errors(&td_errors(q, actions, y), loss)
+}
+
+/// What the learning steps since the last [`Learner::take_learn_stats`] did, for the
+/// training log (issue 22).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LearnStats {
+    /// Learning steps counted.
+    pub updates: u64,
+    /// Sum over them of the mean `|TD error|` (over the batch and branches).
+    pub td_abs_sum: f64,
+    /// Sum over them of the global gradient norm before clipping.
+    pub grad_norm_sum: f64,
+}
+
+impl LearnStats {
+    /// Mean `|TD error|` per learning step (`None` without one).
+    pub fn mean_td_error(&self) -> Option<f32> {
+        (self.updates > 0).then(|| (self.td_abs_sum / self.updates as f64) as f32)
+    }
+
+    /// Mean gradient norm per learning step (`None` without one).
+    pub fn mean_grad_norm(&self) -> Option<f32> {
+        (self.updates > 0).then(|| (self.grad_norm_sum / self.updates as f64) as f32)
+    }
+
+    /// The sums of `self` and `other`.
+    pub fn add(self, other: LearnStats) -> LearnStats {
+        LearnStats {
+            updates: self.updates + other.updates,
+            td_abs_sum: self.td_abs_sum + other.td_abs_sum,
+            grad_norm_sum: self.grad_norm_sum + other.grad_norm_sum,
+        }
+    }
 }
 
 /// JSON written next to a checkpoint.
@@ -436,6 +487,8 @@ pub struct Bdq {
     steps: u64,
     episodes: u64,
     updates: u64,
+    /// Diagnostics of the learning steps since the last `take_learn_stats` (not state).
+    stats: LearnStats,
 }
 
 impl std::fmt::Debug for Bdq {
@@ -468,7 +521,7 @@ impl Bdq {
         let net_config = config.net_config(state_len, sub_actions);
         let device = device.clone().autodiff();
         let plain = device.clone().without_autodiff();
-        let online = net_config.init(derive_seed(config.seed, 0), &device)?;
+        let online = net_config.init_with(derive_seed(config.seed, 0), config.init, &device)?;
         let target = online.valid();
         let adam = AdamConfig::new(config.adam_epsilon, config.grad_clip_norm);
         let dims = sub_actions.len();
@@ -492,6 +545,7 @@ impl Bdq {
             steps: 0,
             episodes: 0,
             updates: 0,
+            stats: LearnStats::default(),
         })
     }
 
@@ -648,7 +702,8 @@ impl Bdq {
     ) -> Option<f32> {
         self.memory.push(state, action, reward, next_state, done);
         self.steps += 1;
-        let ready = self.memory.len() >= self.config.learning_starts.max(self.config.batch_size);
+        let ready = self.steps >= self.config.learning_starts as u64
+            && self.memory.len() >= self.config.batch_size;
         let loss =
             (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
         if target_update_due(&self.config, self.steps) {
@@ -709,7 +764,9 @@ impl Bdq {
             TensorData::new(self.batch.actions.clone(), [b, dims]),
             &self.device,
         );
-        let loss = branch_loss(&q, actions, y, self.config.loss);
+        let errors = td_errors(&q, actions, y);
+        let abs_td = Tensor::cat(errors.clone(), 1).detach().abs().mean();
+        let loss = loss_of_errors(&errors, self.config.loss);
 
         // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`).
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.online);
@@ -719,6 +776,11 @@ impl Bdq {
             .step(self.config.learning_rate, online, &mut grads);
         self.acting = None;
         self.updates += 1;
+        self.stats = self.stats.add(LearnStats {
+            updates: 1,
+            td_abs_sum: abs_td.into_scalar::<f32>() as f64,
+            grad_norm_sum: self.optim.last_grad_norm() as f64,
+        });
         loss.into_scalar::<f32>()
     }
 
@@ -910,6 +972,19 @@ impl Learner for Bdq {
     fn save_state(&self, dir: &Path) -> Result<(), NetError> {
         self.save_resumable(&dir.join("learner.bpk"))
     }
+
+    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        Bdq::act_greedy(self, state, action)
+    }
+
+    fn health(&mut self, probe: &[f32]) -> NetHealth {
+        let batch = probe.len() / self.net_config.inputs.max(1);
+        self.policy().health(probe, batch)
+    }
+
+    fn take_learn_stats(&mut self) -> LearnStats {
+        std::mem::take(&mut self.stats)
+    }
 }
 
 #[cfg(test)]
@@ -1049,6 +1124,41 @@ mod tests {
             (partial.gamma, partial.seed, partial.batch_size),
             (0.9, 4, 32)
         );
+    }
+
+    /// `learning_starts` counts transitions observed, so it may exceed the memory: with a
+    /// memory of 8, batches of 4 and a start at 20, the 19th transition learns nothing and
+    /// the 20th does (under the old rule, "the memory holds 20", it never would). Per-episode
+    /// epsilon: 1 during episode 0, halfway after 1 of 2 episodes, the floor after 2.
+    #[test]
+    fn learning_starts_counts_transitions_and_epsilon_counts_episodes() {
+        let config = BdqConfig {
+            memory_capacity: 8,
+            batch_size: 4,
+            learning_starts: 20,
+            epsilon: EpsilonSchedule {
+                start: 1.0,
+                end: 0.2,
+                decay_steps: 0,
+                decay_episodes: 2,
+            },
+            ..small_config(5)
+        };
+        let mut bdq = Bdq::new(config, 3, &[2, 3], &Device::flex()).unwrap();
+        let s = [0.1, 0.2, 0.3];
+        for i in 1..=20 {
+            let loss = bdq.observe(&s, &[1, 2], 1.0, &s, false);
+            assert_eq!(loss.is_some(), i == 20, "transition {i}");
+        }
+        assert_eq!(bdq.epsilon(), 1.0);
+        Learner::finish_episode(&mut bdq);
+        assert!((bdq.epsilon() - 0.6).abs() < 1e-6);
+        Learner::finish_episode(&mut bdq);
+        assert_eq!(bdq.epsilon(), 0.2);
+        let stats = Learner::take_learn_stats(&mut bdq);
+        assert_eq!(stats.updates, 1);
+        assert!(stats.mean_grad_norm().is_some_and(|g| g > 0.0));
+        assert_eq!(Learner::take_learn_stats(&mut bdq).updates, 0);
     }
 
     fn small_config(seed: u64) -> BdqConfig {

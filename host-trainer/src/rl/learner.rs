@@ -7,9 +7,9 @@ use std::path::Path;
 
 use robocluster_shared::rng::derive_seed;
 
-use super::bdq::EpisodeStats;
+use super::bdq::{EpisodeStats, LearnStats};
 use super::env::Env;
-use super::net::NetError;
+use super::net::{NetError, NetHealth};
 
 /// A learner that trains on an [`Env`] episode by episode and saves its state.
 pub trait Learner {
@@ -59,6 +59,42 @@ pub trait Learner {
     /// Saves its whole resumable state under `dir` (networks, optimizer, replay memory,
     /// counters).
     fn save_state(&self, dir: &Path) -> Result<(), NetError>;
+
+    /// Greedy action for `state` (no exploration, no generator drawn), into `action`.
+    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]);
+
+    /// Its network's (networks') health on the probe states `probe` (row-major
+    /// `[n][state_len]`).
+    fn health(&mut self, probe: &[f32]) -> NetHealth;
+
+    /// What its learning steps did since the last call, resetting the count.
+    fn take_learn_stats(&mut self) -> LearnStats;
+}
+
+/// Runs one greedy episode of `learner` on `env` from `seed`, without learning or touching
+/// any of the learner's generators or counters (model selection, issue 22); cut after
+/// [`Learner::max_episode_steps`] iterations (if not 0). Returns the iterations run; the
+/// caller reads the episode's outcome from `env`.
+pub fn run_greedy<L: Learner + ?Sized, E: Env + ?Sized>(
+    learner: &mut L,
+    env: &mut E,
+    seed: u64,
+) -> usize {
+    let mut state = Vec::with_capacity(learner.state_len());
+    let mut next = Vec::with_capacity(learner.state_len());
+    let mut action = vec![0; learner.sub_actions().len()];
+    let max_steps = learner.max_episode_steps();
+    env.reset(seed, &mut state);
+    let mut steps = 0;
+    loop {
+        learner.act_greedy(&state, &mut action);
+        let step = env.step(&action, &mut next);
+        steps += 1;
+        if step.done || (max_steps > 0 && steps >= max_steps) {
+            return steps;
+        }
+        std::mem::swap(&mut state, &mut next);
+    }
 }
 
 /// Trains `learner` for `episodes` episodes on `env`, calling `on_episode` after each.

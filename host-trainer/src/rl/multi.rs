@@ -121,10 +121,10 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
 use serde::{Deserialize, Deserializer, Serialize};
 
-use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats};
+use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats, LearnStats};
 use super::env::Env;
 use super::learner::Learner;
-use super::net::{self, BranchingQNet, NetError};
+use super::net::{self, BranchingQNet, NetError, NetHealth};
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
@@ -1027,6 +1027,28 @@ impl Learner for MultiAgent {
 
     fn save_state(&self, dir: &Path) -> Result<(), NetError> {
         self.save_resumable(&dir.join("learner"))
+    }
+
+    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        MultiAgent::act_greedy(self, state, action)
+    }
+
+    /// The mean over the sub-agents of their networks' health.
+    fn health(&mut self, probe: &[f32]) -> NetHealth {
+        let all: Vec<NetHealth> = self
+            .agents
+            .iter_mut()
+            .map(|a| Learner::health(a, probe))
+            .collect();
+        NetHealth::mean(&all)
+    }
+
+    /// The sub-agents' learning steps together.
+    fn take_learn_stats(&mut self) -> LearnStats {
+        self.agents
+            .iter_mut()
+            .map(Learner::take_learn_stats)
+            .fold(LearnStats::default(), LearnStats::add)
     }
 }
 
