@@ -7,7 +7,7 @@ use robocluster_shared::faults::Faults;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval;
 use robocluster_trainer::method::{Method, Source};
-use robocluster_trainer::train::{self, LearnerKind, TrainPlan};
+use robocluster_trainer::train::{self, LearnerKind, Pick, TrainPlan};
 use robocluster_trainer::{fault_spec, settings_io, static_search};
 
 /// Learned task distribution for a robotic cluster of USVs (Gautier et al., T-ASE 2022).
@@ -89,12 +89,24 @@ struct TrainArgs {
     /// `[multi.agent]`), `[reward]`; see `train.json` of any run for every key.
     #[arg(long)]
     learner: Option<PathBuf>,
+    /// Model selection: evaluate the greedy policy every this many training missions (and
+    /// after the last) on --select-missions missions of training-side seeds, keep the best
+    /// (0: no selection, the last model only).
+    #[arg(long, default_value_t = train::DEFAULT_SELECT_EVERY as u64, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
+    select_every: u64,
+    /// Greedy missions per selection.
+    #[arg(long, default_value_t = train::DEFAULT_SELECT_MISSIONS as u64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    select_missions: u64,
+    /// Which model `model.*` is: the best of the selections or the last (both are written,
+    /// in `best/` and `last/`).
+    #[arg(long, value_enum, default_value_t = Pick::Best)]
+    pick: Pick,
     /// Continue the interrupted run in this directory from its newest good checkpoint, with
     /// the settings in its train.json (no other option may be given).
     #[arg(
         long,
         value_name = "DIR",
-        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config"]
+        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "select_every", "select_missions", "pick"]
     )]
     resume: Option<PathBuf>,
 }
@@ -156,6 +168,10 @@ struct EvaluateArgs {
     /// The trained model: the output directory of `train` (for learned methods).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Which model of a training directory: the best of its selections or the last
+    /// (default: its `model.*`, the one its plan chose).
+    #[arg(long, value_enum)]
+    pick: Option<Pick>,
     /// The fixed action of `--method static`: seven levels, e.g. `2,0,6,6,6,6,5`.
     #[arg(long)]
     action: Option<String>,
@@ -281,8 +297,21 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
         (Method::Static, Some(text)) => Some(static_search::parse_action(text)?),
         _ => None,
     };
+    let learned = args.method.learner().is_some();
+    anyhow::ensure!(
+        args.pick.is_none() || learned,
+        "--pick applies to learned methods (bdq, ma-t, ma-s), not --method {}",
+        args.method.name()
+    );
+    let (model, which) = match (&args.model, learned) {
+        (Some(dir), true) => {
+            let (path, which) = train::model_source(dir, args.pick)?;
+            (Some(path), Some(which))
+        }
+        (m, _) => (m.clone(), None),
+    };
     let decider = args.method.build(Source {
-        model: args.model.as_deref(),
+        model: model.as_deref(),
         action,
     })?;
     let runner = decider.runner(faults.auctioneer.is_some())?;
@@ -321,6 +350,9 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
         rows.len() as f64 / secs,
         secs
     );
+    if let Some(which) = &which {
+        text += &format!("  model             {which}\n");
+    }
     if let Some(out) = &args.out {
         text += &format!("  wrote             {}\n", out.display());
     }
@@ -348,6 +380,11 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
             let settings = args.mission.settings()?;
             let mut plan = TrainPlan::new(method, settings, args.missions as usize, args.seed);
             plan.checkpoint_every = args.checkpoint_every as usize;
+            plan.selection = train::Selection {
+                every: args.select_every as usize,
+                missions: args.select_missions as usize,
+                model: args.pick,
+            };
             if let Some(path) = &args.learner {
                 train::apply_learner_file(&mut plan, path)?;
             }
@@ -359,14 +396,18 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
     };
     let ok = rows.iter().filter(|r| r.success).count();
     say(&format!(
-        "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model*\n",
+        "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model* ({}), best/ and last/ beside it\n",
         plan.method.name(),
         plan.settings.task_set.number(),
         rows.len(),
         plan.seed,
         t0.elapsed().as_secs_f64(),
         ok,
-        out.display()
+        out.display(),
+        match plan.selection.every {
+            0 => "the last".to_string(),
+            _ => format!("the {} of the selections", plan.selection.model.name()),
+        }
     ))
 }
 

@@ -8,9 +8,31 @@
 //!     learner.bpk (+ .json, .target.bpk, .resume)   BDQ
 //!     learner/                                      MA-S, MA-T (one set per sub-agent)
 //!     progress.json                                 the log rows up to this mission
-//! DIR/model.bpk               BDQ: the final, frozen model (+ model.json)
-//! DIR/model/                  MA-S, MA-T: the final model
+//! DIR/model.bpk               BDQ: the model the plan uses (+ model.json): `best` or `last`
+//! DIR/model/                  MA-S, MA-T: the model the plan uses
+//! DIR/best/model.bpk|model/   the best model of the greedy selections (model selection)
+//! DIR/last/model.bpk|model/   the model after the last training mission
+//! DIR/selection.csv           the selection evaluations (mission, failure rate, iterations)
 //! ```
+//!
+//! # Model selection (issue 22)
+//!
+//! Every `selection.every` training missions and after the last one, the greedy policy runs
+//! `selection.missions` missions without learning; the model with the lowest failure rate
+//! (then the fewest mean iterations; the earlier on a tie) is kept in `best/`. Those missions
+//! are seeded `derive_seed(derive_seed(seed, SELECTION_SEED_LABEL), i)`, `i < missions`, the
+//! same missions at every selection: training-side seeds, never the evaluation seeds of
+//! `evaluate` and `reproduce` (`derive_seed(eval_seed, i)`). `model.*` is the one
+//! `selection.model` names; `train.json` gets a `result` with every evaluation.
+//!
+//! # The network's health
+//!
+//! After each training mission the log records the share of dead ReLU units per layer, mean
+//! |Q| and the mean gap between each branch's two best sub-actions on a fixed *probe set*:
+//! the first [`PROBE_STATES`] states of missions on training-side seeds
+//! (`derive_seed(derive_seed(seed, PROBE_SEED_LABEL), 2 + i)`) played with uniform random
+//! actions, i.e. the states training starts on (computed again on resume, never stored), and
+//! the mean |TD error| and gradient norm of the mission's learning steps.
 //!
 //! # Crash safety
 //!
@@ -32,8 +54,10 @@ use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
 use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats, EpsilonSchedule};
+use crate::rl::env::Env;
 use crate::rl::learner::{self, Learner};
 use crate::rl::multi::{MultiAgent, MultiConfig};
+use robocluster_shared::rng::{derive_seed, Rng};
 
 /// The three learners.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -71,6 +95,93 @@ pub fn exploration_episodes(missions: usize) -> u64 {
     ((missions as u64 * num + den / 2) / den).max(1)
 }
 
+/// Label of the selection missions' seeds under the run's seed (see the module doc).
+pub const SELECTION_SEED_LABEL: u64 = 0x5E1E_C710;
+
+/// Label of the probe missions' seeds under the run's seed (see the module doc).
+pub const PROBE_SEED_LABEL: u64 = 0x960B_E5E7;
+
+/// States in the probe set of the network's health.
+pub const PROBE_STATES: usize = 1024;
+
+/// Default selection period, in training missions (8 selections in the paper's 40).
+pub const DEFAULT_SELECT_EVERY: usize = 5;
+
+/// Default greedy missions per selection.
+pub const DEFAULT_SELECT_MISSIONS: usize = 20;
+
+/// Which model of a run: the best of the selections, or the last.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pick {
+    /// The best model of the greedy selections.
+    Best,
+    /// The model after the last training mission.
+    Last,
+}
+
+impl Pick {
+    /// Its name, which is also its directory in a training directory (`best`, `last`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Pick::Best => "best",
+            Pick::Last => "last",
+        }
+    }
+}
+
+/// Model selection during training (see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Selection {
+    /// Evaluate the greedy policy every this many training missions (0: never).
+    pub every: usize,
+    /// Greedy missions per evaluation.
+    pub missions: usize,
+    /// The model `model.*` is.
+    pub model: Pick,
+}
+
+impl Default for Selection {
+    /// No selection, the last model (what runs stored before selection existed did).
+    fn default() -> Self {
+        Selection {
+            every: 0,
+            missions: DEFAULT_SELECT_MISSIONS,
+            model: Pick::Last,
+        }
+    }
+}
+
+impl Selection {
+    /// The default of new plans: every [`DEFAULT_SELECT_EVERY`] missions on
+    /// [`DEFAULT_SELECT_MISSIONS`], `model.*` the best.
+    pub fn standard() -> Self {
+        Selection {
+            every: DEFAULT_SELECT_EVERY,
+            missions: DEFAULT_SELECT_MISSIONS,
+            model: Pick::Best,
+        }
+    }
+
+    /// Whether a selection runs after `done` of `total` missions.
+    pub fn due(&self, done: usize, total: usize) -> bool {
+        self.every > 0 && self.missions > 0 && (done % self.every == 0 || done == total)
+    }
+}
+
+/// One greedy evaluation of model selection.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SelectionRow {
+    /// Training missions done when it ran.
+    pub mission: usize,
+    /// Missions that failed, as a share.
+    pub failure_rate: f64,
+    /// Mean iterations of the missions.
+    pub mean_iterations: f64,
+    /// Whether it became the best so far.
+    pub best: bool,
+}
+
 /// What a training run does.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainPlan {
@@ -90,6 +201,9 @@ pub struct TrainPlan {
     pub bdq: BdqConfig,
     /// The multi-agent learner's settings (used for `ma-s` and `ma-t`).
     pub multi: MultiConfig,
+    /// Model selection (runs stored before it existed read: none, the last model).
+    #[serde(default)]
+    pub selection: Selection,
     /// Version of robocluster that ran it.
     pub version: String,
 }
@@ -129,6 +243,7 @@ impl TrainPlan {
             reward: RewardWeights::default(),
             bdq,
             multi,
+            selection: Selection::standard(),
             version: env!("CARGO_PKG_VERSION").into(),
         }
     }
@@ -153,6 +268,30 @@ pub struct LogRow {
     pub epsilon: f32,
     /// Mean TD loss over the mission's learning steps (empty before learning starts).
     pub mean_loss: Option<f32>,
+    /// Mean |TD error| over the mission's learning steps (batch and branches).
+    #[serde(default)]
+    pub mean_td_error: Option<f32>,
+    /// Mean global gradient norm (before clipping) over the mission's learning steps.
+    #[serde(default)]
+    pub grad_norm: Option<f32>,
+    /// Share of dead units of the first trunk layer on the probe set.
+    #[serde(default)]
+    pub dead_trunk_in: f32,
+    /// Share of dead units of the last trunk layer on the probe set.
+    #[serde(default)]
+    pub dead_trunk_out: f32,
+    /// Share of dead units of the value stream's hidden layer on the probe set.
+    #[serde(default)]
+    pub dead_value: f32,
+    /// Share of dead units of the branch hidden layers on the probe set.
+    #[serde(default)]
+    pub dead_branch: f32,
+    /// Mean |Q| on the probe set.
+    #[serde(default)]
+    pub mean_abs_q: f32,
+    /// Mean gap between the two best sub-actions of a branch on the probe set.
+    #[serde(default)]
+    pub mean_q_gap: f32,
 }
 
 /// Where the final BDQ model of a training directory is.
@@ -211,6 +350,9 @@ const CHECKPOINTS_KEPT: usize = 2;
 struct Progress {
     format: String,
     rows: Vec<LogRow>,
+    /// The selection evaluations so far.
+    #[serde(default)]
+    selections: Vec<SelectionRow>,
 }
 
 const PROGRESS_FORMAT: &str = "robocluster-train-progress/1";
@@ -240,7 +382,12 @@ fn sync_dir(dir: &Path) -> Result<()> {
 
 /// Write a resumable checkpoint of `learner` after `rows.len()` missions (see the module
 /// documentation), then drop all but the newest [`CHECKPOINTS_KEPT`].
-fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result<()> {
+fn save_checkpoint(
+    dir: &Path,
+    learner: &dyn Learner,
+    rows: &[LogRow],
+    selections: &[SelectionRow],
+) -> Result<()> {
     let root = checkpoints_dir(dir);
     let name = format!("{:06}", rows.len());
     let tmp = root.join(format!(".{name}.tmp"));
@@ -255,6 +402,7 @@ fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result
     let progress = Progress {
         format: PROGRESS_FORMAT.into(),
         rows: rows.to_vec(),
+        selections: selections.to_vec(),
     };
     write_atomic(&tmp.join("progress.json"), &serde_json::to_vec(&progress)?)?;
     // A multi-agent learner's state is a directory of its own.
@@ -271,18 +419,27 @@ fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result
     std::fs::rename(&tmp, &done)
         .with_context(|| format!("cannot rename {} onto {}", tmp.display(), done.display()))?;
     sync_dir(&root)?;
-    for (_, old) in list_checkpoints(&root).into_iter().skip(CHECKPOINTS_KEPT) {
+    prune_checkpoints(&root)
+}
+
+/// Remove all but the newest [`CHECKPOINTS_KEPT`] checkpoints of `root` (also on resume: a
+/// run killed between a checkpoint's rename and this leaves one more).
+fn prune_checkpoints(root: &Path) -> Result<()> {
+    for (_, old) in list_checkpoints(root).into_iter().skip(CHECKPOINTS_KEPT) {
         std::fs::remove_dir_all(&old)
             .with_context(|| format!("cannot remove {}", old.display()))?;
     }
     Ok(())
 }
 
+/// A learner with the log rows and selection evaluations of its missions.
+type Resumed = (Box<dyn Learner>, Vec<LogRow>, Vec<SelectionRow>);
+
 /// The newest checkpoint of `dir` that loads for `plan`, with its log rows; damaged ones are
 /// reported (log warning) and skipped.
-fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(Box<dyn Learner>, Vec<LogRow>)> {
+fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<Resumed> {
     for (done, path) in list_checkpoints(&checkpoints_dir(dir)) {
-        let loaded = (|| -> Result<(Box<dyn Learner>, Vec<LogRow>)> {
+        let loaded = (|| -> Result<Resumed> {
             let bytes = std::fs::read(path.join("progress.json"))?;
             let progress: Progress = serde_json::from_slice(&bytes)?;
             anyhow::ensure!(
@@ -294,7 +451,7 @@ fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(Box<dyn Learner>, 
                 progress.rows.len() == done && learner.episodes() == done as u64,
                 "its log and learner disagree on the missions done"
             );
-            Ok((learner, progress.rows))
+            Ok((learner, progress.rows, progress.selections))
         })();
         match loaded {
             Ok(found) => return Some(found),
@@ -352,7 +509,13 @@ pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<Lo
             .with_context(|| format!("cannot remove the old {}", root.display()))?;
     }
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
-    run(plan, dir, env, learner, Vec::new(), show_progress)
+    run(
+        plan,
+        dir,
+        env,
+        (learner, Vec::new(), Vec::new()),
+        show_progress,
+    )
 }
 
 /// Continue the training run in `dir` from its newest good checkpoint (see the module
@@ -371,33 +534,34 @@ pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>
         .with_context(|| format!("{} is not a training plan", plan_path.display()))?;
     check_plan(&plan).with_context(|| format!("{}", plan_path.display()))?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
-    let (learner, rows) = match latest_checkpoint(&plan, dir) {
+    let resumed = match latest_checkpoint(&plan, dir) {
         Some(found) => found,
         None => {
             log::warn!("no usable checkpoint in {}: starting over", dir.display());
-            (new_learner(&plan, &env)?, Vec::new())
+            (new_learner(&plan, &env)?, Vec::new(), Vec::new())
         }
     };
+    let done = resumed.1.len();
     anyhow::ensure!(
-        rows.len() <= plan.missions,
-        "the checkpoint has {} missions, the plan {}",
-        rows.len(),
+        done <= plan.missions,
+        "the checkpoint has {done} missions, the plan {}",
         plan.missions
     );
-    log::info!("resuming {} after {} missions", dir.display(), rows.len());
-    let rows = run(&plan, dir, env, learner, rows, show_progress)?;
+    log::info!("resuming {} after {done} missions", dir.display());
+    let rows = run(&plan, dir, env, resumed, show_progress)?;
     Ok((plan, rows))
 }
 
-/// The training loop from mission `rows.len()` to the plan's end: log, checkpoints, model.
+/// The training loop from mission `rows.len()` to the plan's end: log, health, selections,
+/// checkpoints, models.
 fn run(
     plan: &TrainPlan,
     dir: &Path,
     mut env: MissionEnv,
-    mut learner: Box<dyn Learner>,
-    mut rows: Vec<LogRow>,
+    resumed: Resumed,
     show_progress: bool,
 ) -> Result<Vec<LogRow>> {
+    let (mut learner, mut rows, mut selections) = resumed;
     let pb = progress_bar(
         plan.missions as u64,
         &format!("train {}", plan.method.name()),
@@ -406,40 +570,320 @@ fn run(
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     pb.set_position(rows.len() as u64);
+    restore_interrupted_swap(&dir.join(Pick::Best.name()))?;
+    prune_checkpoints(&checkpoints_dir(dir))?;
+    let probe = probe_states(plan, &mut env);
     let log_path = dir.join("train_log.csv");
     write_log(&log_path, &rows)?;
     for k in rows.len()..plan.missions {
         let Some(s) = train_one(learner.as_mut(), &mut env) else {
             continue;
         };
-        let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
-        let row = LogRow {
-            mission: s.episode,
-            steps: s.steps,
-            episode_return: s.episode_return,
-            success: m.success(),
-            outcome: m.outcome.map_or("running", |o| o.name()).into(),
-            iterations: m.iterations,
-            epsilon: s.epsilon,
-            mean_loss: s.mean_loss,
-        };
+        let row = log_row(&s, &env, learner.as_mut(), &probe);
         pb.set_message(format!(
             "{} in {} it, return {:.2}, eps {:.2}",
             row.outcome, row.iterations, row.episode_return, row.epsilon
         ));
         pb.inc(1);
         log::info!("mission {k}: {row:?}");
+        log::debug!(
+            "mission {k} health: dead trunk {:.3}/{:.3}, value {:.3}, branches {:.3}; mean |Q| {:.3}, gap {:.4}; |TD| {:?}, grad norm {:?}",
+            row.dead_trunk_in, row.dead_trunk_out, row.dead_value, row.dead_branch,
+            row.mean_abs_q, row.mean_q_gap, row.mean_td_error, row.grad_norm
+        );
         rows.push(row);
         write_log(&log_path, &rows)?;
+        if plan.selection.due(k + 1, plan.missions) {
+            select(plan, dir, learner.as_mut(), k + 1, &mut selections)?;
+        }
         if (k + 1) % plan.checkpoint_every == 0 {
-            save_checkpoint(dir, learner.as_ref(), &rows)?;
+            save_checkpoint(dir, learner.as_ref(), &rows, &selections)?;
         }
     }
-    learner
-        .save_model(dir, "model")
-        .context("saving the model")?;
+    finish(plan, dir, learner.as_ref(), &selections)?;
     pb.finish_and_clear();
     Ok(rows)
+}
+
+/// The log row of a finished training mission: its outcome, the learning steps' statistics
+/// and the network's health on `probe`.
+fn log_row(s: &EpisodeStats, env: &MissionEnv, learner: &mut dyn Learner, probe: &[f32]) -> LogRow {
+    let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
+    let stats = learner.take_learn_stats();
+    let h = learner.health(probe);
+    LogRow {
+        mission: s.episode,
+        steps: s.steps,
+        episode_return: s.episode_return,
+        success: m.success(),
+        outcome: m.outcome.map_or("running", |o| o.name()).into(),
+        iterations: m.iterations,
+        epsilon: s.epsilon,
+        mean_loss: s.mean_loss,
+        mean_td_error: stats.mean_td_error(),
+        grad_norm: stats.mean_grad_norm(),
+        dead_trunk_in: h.dead_trunk.first().copied().unwrap_or(0.0),
+        dead_trunk_out: h.dead_trunk.last().copied().unwrap_or(0.0),
+        dead_value: h.dead_value,
+        dead_branch: h.dead_branch,
+        mean_abs_q: h.mean_abs_q,
+        mean_q_gap: h.mean_gap,
+    }
+}
+
+/// The probe set of the network's health (see the module doc): [`PROBE_STATES`] states,
+/// row-major.
+fn probe_states(plan: &TrainPlan, env: &mut MissionEnv) -> Vec<f32> {
+    let root = derive_seed(plan.seed, PROBE_SEED_LABEL);
+    let mut rng = Rng::new(derive_seed(root, 1));
+    let n = env.state_len();
+    let sub_actions = env.sub_actions().to_vec();
+    let mut probe = Vec::with_capacity(PROBE_STATES * n);
+    let (mut state, mut next) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut action = vec![0; sub_actions.len()];
+    for i in 0.. {
+        env.reset(derive_seed(root, 2 + i), &mut state);
+        loop {
+            if probe.len() >= PROBE_STATES * n {
+                return probe;
+            }
+            probe.extend_from_slice(&state);
+            for (a, &k) in action.iter_mut().zip(&sub_actions) {
+                *a = rng.below(k as u64) as usize;
+            }
+            if env.step(&action, &mut next).done {
+                break;
+            }
+            std::mem::swap(&mut state, &mut next);
+        }
+    }
+    probe
+}
+
+/// The seed of selection mission `i` of `plan` (see the module doc).
+pub fn selection_seed(plan: &TrainPlan, i: usize) -> u64 {
+    derive_seed(derive_seed(plan.seed, SELECTION_SEED_LABEL), i as u64)
+}
+
+/// One model selection after `done` missions: the greedy policy on the selection missions,
+/// `best/` replaced if it beats every earlier evaluation, `selection.csv` rewritten.
+fn select(
+    plan: &TrainPlan,
+    dir: &Path,
+    learner: &mut dyn Learner,
+    done: usize,
+    selections: &mut Vec<SelectionRow>,
+) -> Result<()> {
+    let mut env = MissionEnv::new(plan.settings, plan.reward)?;
+    let (mut failed, mut iterations) = (0usize, 0u64);
+    for i in 0..plan.selection.missions {
+        learner::run_greedy(learner, &mut env, selection_seed(plan, i));
+        let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
+        failed += usize::from(!m.success());
+        iterations += u64::from(m.iterations);
+    }
+    let n = plan.selection.missions as f64;
+    let (failure_rate, mean_iterations) = (failed as f64 / n, iterations as f64 / n);
+    let best = selections
+        .iter()
+        .filter(|r| r.best)
+        .next_back()
+        .is_none_or(|b| (failure_rate, mean_iterations) < (b.failure_rate, b.mean_iterations));
+    if best {
+        save_model_dir(learner, &dir.join(Pick::Best.name()))?;
+    }
+    let row = SelectionRow {
+        mission: done,
+        failure_rate,
+        mean_iterations,
+        best,
+    };
+    log::info!("selection after {done} missions: {row:?}");
+    selections.push(row);
+    crate::fsutil::write_atomic_with(&dir.join("selection.csv"), |f| {
+        let mut w = csv::Writer::from_writer(f);
+        for r in selections.iter() {
+            w.serialize(r)?;
+        }
+        w.flush()?;
+        Ok(())
+    })
+}
+
+/// Save `learner`'s model as `model` in the directory `target`, replacing it whole: written
+/// into a temporary sibling, then swapped in by renames ([`restore_interrupted_swap`] undoes
+/// a swap cut in the middle).
+fn save_model_dir(learner: &dyn Learner, target: &Path) -> Result<()> {
+    let parent = target.parent().unwrap_or(Path::new("."));
+    let name = target
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model");
+    let tmp = parent.join(format!(".{name}.tmp"));
+    let old = parent.join(format!(".{name}.old"));
+    for d in [&tmp, &old] {
+        if d.exists() {
+            std::fs::remove_dir_all(d).with_context(|| format!("cannot remove {}", d.display()))?;
+        }
+    }
+    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    learner
+        .save_model(&tmp, "model")
+        .with_context(|| format!("saving a model in {}", tmp.display()))?;
+    if tmp.join("model").is_dir() {
+        sync_dir(&tmp.join("model"))?;
+    }
+    sync_dir(&tmp)?;
+    if target.exists() {
+        std::fs::rename(target, &old)
+            .with_context(|| format!("cannot rename {}", target.display()))?;
+    }
+    std::fs::rename(&tmp, target)
+        .with_context(|| format!("cannot rename {} onto {}", tmp.display(), target.display()))?;
+    sync_dir(parent)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)
+            .with_context(|| format!("cannot remove {}", old.display()))?;
+    }
+    Ok(())
+}
+
+/// Put back `target` if a [`save_model_dir`] was cut between its two renames.
+fn restore_interrupted_swap(target: &Path) -> Result<()> {
+    let parent = target.parent().unwrap_or(Path::new("."));
+    let name = target
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model");
+    let old = parent.join(format!(".{name}.old"));
+    if !target.exists() && old.exists() {
+        std::fs::rename(&old, target)
+            .with_context(|| format!("cannot rename {} back", old.display()))?;
+    }
+    Ok(())
+}
+
+/// What a finished run adds to `train.json`.
+#[derive(Serialize)]
+struct TrainRecord<'a> {
+    #[serde(flatten)]
+    plan: &'a TrainPlan,
+    result: TrainResult<'a>,
+}
+
+/// The models a finished run wrote and the selections that chose them.
+#[derive(Serialize)]
+struct TrainResult<'a> {
+    /// What `model.*` is.
+    model: Pick,
+    /// Training missions done when the best model was taken (`None`: no selection ran).
+    best_mission: Option<usize>,
+    /// Every selection evaluation.
+    selections: &'a [SelectionRow],
+}
+
+/// The end of a run: `last/`, `model.*` (the best or the last, as the plan says) and
+/// `train.json` with the result.
+fn finish(
+    plan: &TrainPlan,
+    dir: &Path,
+    learner: &dyn Learner,
+    selections: &[SelectionRow],
+) -> Result<()> {
+    save_model_dir(learner, &dir.join(Pick::Last.name())).context("saving the last model")?;
+    let best_mission = selections
+        .iter()
+        .filter(|r| r.best)
+        .next_back()
+        .map(|r| r.mission);
+    let model = match best_mission {
+        Some(_) => plan.selection.model,
+        None => Pick::Last,
+    };
+    match model {
+        Pick::Last => learner
+            .save_model(dir, "model")
+            .context("saving the model")?,
+        Pick::Best => copy_model(&dir.join(Pick::Best.name()), dir)?,
+    }
+    let record = TrainRecord {
+        plan,
+        result: TrainResult {
+            model,
+            best_mission,
+            selections,
+        },
+    };
+    write_atomic(
+        &dir.join("train.json"),
+        &serde_json::to_vec_pretty(&record)?,
+    )
+}
+
+/// Copy the model files of `from` (`model.bpk` + `model.json`, or the directory `model/`)
+/// into `to`, each file atomically.
+fn copy_model(from: &Path, to: &Path) -> Result<()> {
+    let copy = |src: &Path, dst: &Path| -> Result<()> {
+        let bytes = std::fs::read(src).with_context(|| format!("cannot read {}", src.display()))?;
+        write_atomic(dst, &bytes)
+    };
+    for name in ["model.bpk", "model.json"] {
+        if from.join(name).is_file() {
+            copy(&from.join(name), &to.join(name))?;
+        }
+    }
+    let sub = from.join("model");
+    if sub.is_dir() {
+        let dst = to.join("model");
+        std::fs::create_dir_all(&dst)
+            .with_context(|| format!("cannot create {}", dst.display()))?;
+        for e in
+            std::fs::read_dir(&sub).with_context(|| format!("cannot list {}", sub.display()))?
+        {
+            let e = e?;
+            copy(&e.path(), &dst.join(e.file_name()))?;
+        }
+        sync_dir(&dst)?;
+    }
+    Ok(())
+}
+
+/// The model directory of a training directory `dir` to load for `pick` (`None`: `model.*`,
+/// what the run's plan chose), with a sentence saying which model it is.
+pub fn model_source(dir: &Path, pick: Option<Pick>) -> Result<(PathBuf, String)> {
+    let record: serde_json::Value = std::fs::read(dir.join("train.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    let result = &record["result"];
+    let best_at = result["best_mission"].as_u64();
+    let chosen = result["model"].as_str();
+    Ok(match pick {
+        Some(p) => {
+            let sub = dir.join(p.name());
+            anyhow::ensure!(
+                sub.is_dir(),
+                "{}: no {} model (trained before model selection existed, or not finished)",
+                dir.display(),
+                p.name()
+            );
+            let what = match (p, best_at) {
+                (Pick::Best, Some(m)) => format!("the best model (selected after {m} missions)"),
+                _ => format!("the {} model", p.name()),
+            };
+            (sub, format!("{what}, {}", dir.join(p.name()).display()))
+        }
+        None => {
+            let what = match (chosen, best_at) {
+                (Some("best"), Some(m)) => {
+                    format!("model.* = the best model (selected after {m} missions)")
+                }
+                (Some(c), _) => format!("model.* = the {c} model"),
+                _ => "model.* (a run without model selection: the last model)".into(),
+            };
+            (dir.to_path_buf(), format!("{what}, in {}", dir.display()))
+        }
+    })
 }
 
 /// Overrides of a plan's learner settings, read from a TOML file (`train --learner FILE`).
@@ -531,5 +975,58 @@ mod tests {
         assert_eq!(exploration_episodes(40), 32);
         assert_eq!(exploration_episodes(1), 1);
         assert_eq!(exploration_episodes(3), 2);
+    }
+
+    #[test]
+    fn selection_is_due_every_k_missions_and_at_the_end() {
+        let s = Selection::standard();
+        let due: Vec<usize> = (1..=12).filter(|&d| s.due(d, 12)).collect();
+        assert_eq!(due, vec![5, 10, 12]);
+        assert!(!Selection::default().due(5, 12));
+    }
+
+    /// A small run with a selection after every mission: `best/`, `last/`, `model.*` (the
+    /// best's bytes), `selection.csv` and `train.json`'s result agree; `model_source` names
+    /// each; the health columns are filled.
+    #[test]
+    fn train_writes_best_and_last_with_the_selections() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), 3, 4);
+        plan.bdq.trunk = vec![16];
+        plan.bdq.value_hidden = 8;
+        plan.bdq.branch_hidden = 8;
+        plan.selection = Selection {
+            every: 1,
+            missions: 2,
+            model: Pick::Best,
+        };
+        let rows = train(&plan, tmp.path(), false).unwrap();
+        assert_eq!(rows.len(), 3);
+        assert!(rows
+            .iter()
+            .all(|r| r.mean_abs_q > 0.0 && r.dead_branch <= 1.0));
+        assert!(rows.iter().any(|r| r.grad_norm.is_some()));
+        let csv = std::fs::read_to_string(tmp.path().join("selection.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 1 + 3, "{csv}");
+        let record: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(tmp.path().join("train.json")).unwrap()).unwrap();
+        let best = record["result"]["best_mission"].as_u64().unwrap();
+        assert_eq!(record["result"]["model"], "best");
+        assert_eq!(record["result"]["selections"].as_array().unwrap().len(), 3);
+        let read = |p: &str| std::fs::read(tmp.path().join(p)).unwrap();
+        assert_eq!(read("model.bpk"), read("best/model.bpk"));
+        assert!(tmp.path().join("last/model.bpk").is_file());
+        let (dir, which) = model_source(tmp.path(), None).unwrap();
+        assert_eq!(dir, tmp.path());
+        assert!(
+            which.contains(&format!("best model (selected after {best} missions)")),
+            "{which}"
+        );
+        let (dir, which) = model_source(tmp.path(), Some(Pick::Last)).unwrap();
+        assert_eq!(dir, tmp.path().join("last"));
+        assert!(which.starts_with("the last model"), "{which}");
+        // The plan reads back from the train.json with its result.
+        let plan_back: TrainPlan = serde_json::from_value(record).unwrap();
+        assert_eq!(plan_back.selection, plan.selection);
     }
 }

@@ -19,7 +19,8 @@ const TINY: &str = "[bdq]\ntrunk = [32]\nvalue_hidden = 16\nbranch_hidden = 16\n
 fn train_cmd(method: &str, out: &Path, learner: &Path) -> Command {
     let mut c = Command::new(BIN);
     c.args(["train", "--method", method, "--set", "1", "--missions", "8"])
-        .args(["--seed", "11", "--checkpoint-every", "1", "--out"])
+        .args(["--seed", "11", "--checkpoint-every", "1"])
+        .args(["--select-every", "3", "--select-missions", "2", "--out"])
         .arg(out)
         .arg("--learner")
         .arg(learner)
@@ -116,6 +117,27 @@ fn a_run_killed_at_random_moments_resumes_to_the_uninterrupted_result() {
             model_q(method, &reference),
             "{method}: the resumed run's model is the uninterrupted run's"
         );
+        // Model selection: the same evaluations, the same best and last models.
+        assert_eq!(
+            std::fs::read_to_string(run.join("selection.csv")).unwrap(),
+            std::fs::read_to_string(reference.join("selection.csv")).unwrap(),
+            "{method}: the resumed run's selections are the uninterrupted run's"
+        );
+        assert_eq!(
+            std::fs::read_to_string(reference.join("selection.csv"))
+                .unwrap()
+                .lines()
+                .count(),
+            1 + 3,
+            "{method}: selections after 3, 6 and 8 missions"
+        );
+        for pick in ["best", "last"] {
+            assert_eq!(
+                model_q(method, &run.join(pick)),
+                model_q(method, &reference.join(pick)),
+                "{method}: the resumed run's {pick} model is the uninterrupted run's"
+            );
+        }
         // Only finished checkpoints remain, at most two.
         let left: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
             .unwrap()
