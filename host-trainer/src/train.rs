@@ -686,8 +686,7 @@ fn select(
     let (failure_rate, mean_iterations) = (failed as f64 / n, iterations as f64 / n);
     let best = selections
         .iter()
-        .filter(|r| r.best)
-        .next_back()
+        .rfind(|r| r.best)
         .is_none_or(|b| (failure_rate, mean_iterations) < (b.failure_rate, b.mean_iterations));
     if best {
         save_model_dir(learner, &dir.join(Pick::Best.name()))?;
@@ -791,11 +790,7 @@ fn finish(
     selections: &[SelectionRow],
 ) -> Result<()> {
     save_model_dir(learner, &dir.join(Pick::Last.name())).context("saving the last model")?;
-    let best_mission = selections
-        .iter()
-        .filter(|r| r.best)
-        .next_back()
-        .map(|r| r.mission);
+    let best_mission = selections.iter().rfind(|r| r.best).map(|r| r.mission);
     let model = match best_mission {
         Some(_) => plan.selection.model,
         None => Pick::Last,

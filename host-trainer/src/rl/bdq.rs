@@ -412,7 +412,7 @@ impl LearnStats {
     }
 
     /// The sums of `self` and `other`.
-    pub fn add(self, other: LearnStats) -> LearnStats {
+    pub fn plus(self, other: LearnStats) -> LearnStats {
         LearnStats {
             updates: self.updates + other.updates,
             td_abs_sum: self.td_abs_sum + other.td_abs_sum,
@@ -776,7 +776,7 @@ impl Bdq {
             .step(self.config.learning_rate, online, &mut grads);
         self.acting = None;
         self.updates += 1;
-        self.stats = self.stats.add(LearnStats {
+        self.stats = self.stats.plus(LearnStats {
             updates: 1,
             td_abs_sum: abs_td.into_scalar::<f32>() as f64,
             grad_norm_sum: self.optim.last_grad_norm() as f64,

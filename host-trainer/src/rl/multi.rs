@@ -1048,7 +1048,7 @@ impl Learner for MultiAgent {
         self.agents
             .iter_mut()
             .map(Learner::take_learn_stats)
-            .fold(LearnStats::default(), LearnStats::add)
+            .fold(LearnStats::default(), LearnStats::plus)
     }
 }
 
