@@ -396,7 +396,7 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
     };
     let ok = rows.iter().filter(|r| r.success).count();
     say(&format!(
-        "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model* ({}), best/ and last/ beside it\n",
+        "trained {} on set {} for {} missions (seed {}) in {:.1} s: {} succeeded during training; model in {}/model* ({})\n",
         plan.method.name(),
         plan.settings.task_set.number(),
         rows.len(),
@@ -405,8 +405,11 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         ok,
         out.display(),
         match plan.selection.every {
-            0 => "the last".to_string(),
-            _ => format!("the {} of the selections", plan.selection.model.name()),
+            0 => "the last model; also in last/".to_string(),
+            _ => format!(
+                "the {} of the selections; best/ and last/ beside it, selection.csv",
+                plan.selection.model.name()
+            ),
         }
     ))
 }
