@@ -121,10 +121,10 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
 use serde::{Deserialize, Deserializer, Serialize};
 
-use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats};
+use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats, LearnStats};
 use super::env::Env;
 use super::learner::Learner;
-use super::net::{self, BranchingQNet, NetError};
+use super::net::{self, BranchingQNet, NetError, NetHealth};
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
@@ -1007,6 +1007,10 @@ impl Learner for MultiAgent {
 
     fn finish_episode(&mut self) {
         self.episodes += 1;
+        // Each sub-agent counts episodes too: its epsilon may decay per episode.
+        for agent in &mut self.agents {
+            Learner::finish_episode(agent);
+        }
     }
 
     fn episode_seed_root(&self) -> u64 {
@@ -1023,6 +1027,28 @@ impl Learner for MultiAgent {
 
     fn save_state(&self, dir: &Path) -> Result<(), NetError> {
         self.save_resumable(&dir.join("learner"))
+    }
+
+    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        MultiAgent::act_greedy(self, state, action)
+    }
+
+    /// The mean over the sub-agents of their networks' health.
+    fn health(&mut self, probe: &[f32]) -> NetHealth {
+        let all: Vec<NetHealth> = self
+            .agents
+            .iter_mut()
+            .map(|a| Learner::health(a, probe))
+            .collect();
+        NetHealth::mean(&all)
+    }
+
+    /// The sub-agents' learning steps together.
+    fn take_learn_stats(&mut self) -> LearnStats {
+        self.agents
+            .iter_mut()
+            .map(Learner::take_learn_stats)
+            .fold(LearnStats::default(), LearnStats::plus)
     }
 }
 
@@ -1048,6 +1074,7 @@ mod tests {
                     start: 1.0,
                     end: 0.05,
                     decay_steps,
+                    decay_episodes: 0,
                 },
                 ..multi_agent_defaults()
             },
@@ -1181,6 +1208,7 @@ mod tests {
             start: 1.0,
             end: 1.0,
             decay_steps: 0,
+            decay_episodes: 0,
         };
         let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
         let gr = ma.grouping().clone();
@@ -1210,6 +1238,7 @@ mod tests {
             start: 0.3,
             end: 0.3,
             decay_steps: 0,
+            decay_episodes: 0,
         };
         let mut ma = MultiAgent::new(config, 5, &SUB_ACTIONS, &Device::flex()).unwrap();
         let mut next = vec![0.0f32; 5];
