@@ -19,6 +19,7 @@ use core::fmt::{self, Write};
 
 use robocluster_shared::auction::{Book, TaskStatus};
 use robocluster_shared::mission::Mission;
+use robocluster_shared::settings::FleetIndex;
 
 use crate::auctioneer::{AuctionError, AuctionOutcome, Auctioneer};
 use crate::model::{Decision, ForwardError, Model, Scratch};
@@ -38,6 +39,20 @@ impl Fnv {
     pub fn eat(&mut self, bytes: &[u8]) {
         for &b in bytes {
             self.0 = (self.0 ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+
+    /// Feeds a USV index of the book: one byte below 255 (every index of the default 32-USV
+    /// build, so its digests are those of the `u8` indices before issue 23), else 255 and
+    /// its two little-endian bytes (fleets of a `fleet-*` build past 255 USVs).
+    pub fn eat_index(&mut self, i: FleetIndex) {
+        let i = usize::from(i);
+        match u8::try_from(i) {
+            Ok(b) if b < u8::MAX => self.eat(&[b]),
+            _ => {
+                self.eat(&[u8::MAX]);
+                self.eat(&u16::try_from(i).unwrap_or(u16::MAX).to_le_bytes());
+            }
         }
     }
 
@@ -200,8 +215,8 @@ where
         write_decision(w, k, &out.decision, &mut digest)?;
         writeln!(w, " | staffed {staffed}/{}", out.allocation.tasks.len())?;
         digest.eat(&(staffed as u32).to_le_bytes());
-        for t in &out.allocation.tasks {
-            digest.eat(&t.workers);
+        for w in out.allocation.tasks.iter().flat_map(|t| t.workers.iter()) {
+            digest.eat_index(*w);
         }
         mission.close_auction(&out.action);
         k = k.saturating_add(1);

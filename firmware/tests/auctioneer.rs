@@ -30,7 +30,7 @@ use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::auction::{Book, BookError};
 use robocluster_shared::mission::{Mission, Mode};
 use robocluster_shared::observation::STATE_LEN;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{FleetIndex, Settings, TaskSet};
 
 const TINY: &[u8] = include_bytes!("data/tiny.rcq8");
 const TINY16: &[u8] = include_bytes!("data/tiny16.rcq8");
@@ -55,7 +55,11 @@ fn mission_books(auctioneer: &mut Auctioneer<'_>, seed: u64, digest: &mut Digest
         digest.bytes(&out.action.levels());
         for t in &out.allocation.tasks {
             digest.bytes(&[t.status as u8]);
-            digest.bytes(&t.workers);
+            // One byte per worker, as when indices were `u8` (a 20-USV fleet's indices fit
+            // in any build's `FleetIndex`).
+            for &w in &t.workers {
+                digest.bytes(&[u8::try_from(usize::from(w)).unwrap()]);
+            }
         }
         m.close_auction(&out.action);
         books.push(book);
@@ -216,7 +220,7 @@ fn malformed_books_are_errors_never_panics() {
                 }
                 2 if !b.tasks.is_empty() => {
                     let i = g.int(0, b.tasks.len() as i64 - 1) as usize;
-                    b.tasks[i].server = g.int(0, 255) as u8;
+                    b.tasks[i].server = g.int(0, 255) as FleetIndex;
                 }
                 3 if !b.tasks.is_empty() => {
                     let i = g.int(0, b.tasks.len() as i64 - 1) as usize;
@@ -224,7 +228,7 @@ fn malformed_books_are_errors_never_panics() {
                 }
                 4 if !b.offers.is_empty() => {
                     let i = g.int(0, b.offers.len() as i64 - 1) as usize;
-                    b.offers[i].task = g.int(0, 255) as u8;
+                    b.offers[i].task = g.int(0, 255) as FleetIndex;
                 }
                 5 if !b.offers.is_empty() => {
                     let i = g.int(0, b.offers.len() as i64 - 1) as usize;
@@ -232,7 +236,7 @@ fn malformed_books_are_errors_never_panics() {
                 }
                 6 if !b.bids.is_empty() => {
                     let i = g.int(0, b.bids.len() as i64 - 1) as usize;
-                    b.bids[i].usv = g.int(0, 255) as u8;
+                    b.bids[i].usv = g.int(0, 255) as FleetIndex;
                 }
                 7 if !b.bids.is_empty() => {
                     let i = g.int(0, b.bids.len() as i64 - 1) as usize;
@@ -242,7 +246,7 @@ fn malformed_books_are_errors_never_panics() {
                 _ => {
                     b.iteration = g.next_u32();
                     b.max_iterations = g.next_u32() % 3;
-                    b.running = [g.int(0, 255) as u8; 5];
+                    b.running = [g.int(0, 255) as FleetIndex; 5];
                 }
             }
         }

@@ -21,7 +21,7 @@ use heapless::Vec;
 
 use crate::action::{Action, Listing};
 use crate::area::Area;
-use crate::settings::{Needs, MAX_USVS, MAX_WORKERS};
+use crate::settings::{FleetIndex, Needs, MAX_USVS, MAX_WORKERS};
 use crate::task::TaskType;
 
 /// At most one new task per USV per auction.
@@ -56,7 +56,7 @@ pub struct TaskRequest {
     /// The task's type.
     pub kind: TaskType,
     /// Index of the USV running the server job.
-    pub server: u8,
+    pub server: FleetIndex,
     /// What one worker job needs (Table VIII).
     pub needs: Needs,
 }
@@ -78,7 +78,7 @@ impl TaskRequest {
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Offer {
     /// Index of the task in [`Book::tasks`].
-    pub task: u8,
+    pub task: FleetIndex,
     /// Price: CPU + RAM the job needs.
     pub price: f64,
 }
@@ -89,7 +89,7 @@ pub struct Offer {
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Bid {
     /// Index of the bidding USV.
-    pub usv: u8,
+    pub usv: FleetIndex,
     /// 0 for its first bid, then 1, 2, ... with decreasing values.
     pub rank: u8,
     /// CPU share offered.
@@ -128,7 +128,7 @@ pub struct Book {
     /// The capacity bids.
     pub bids: Vec<Bid, MAX_BIDS>,
     /// Tasks of each type running from earlier auctions (for the observation).
-    pub running: [u8; 5],
+    pub running: [FleetIndex; 5],
     /// Whether worker jobs of moving tasks follow the task's path (then a USV already on a
     /// path cannot take one).
     pub workers_follow_path: bool,
@@ -282,7 +282,7 @@ impl Book {
 /// `k` average jobs (`step`), and is published while it still covers the smallest job
 /// (`smallest`), at most [`MAX_BIDS_PER_USV`].
 pub fn capacity_bids(
-    usv: u8,
+    usv: FleetIndex,
     status: &UsvStatus,
     step: Needs,
     smallest: Needs,
@@ -335,7 +335,7 @@ pub struct TaskOutcome {
     /// What happened to it.
     pub status: TaskStatus,
     /// The USVs that run its worker jobs (empty unless staffed).
-    pub workers: Vec<u8, MAX_WORKERS>,
+    pub workers: Vec<FleetIndex, MAX_WORKERS>,
 }
 
 /// The auction's result: one outcome per task of the book, in book order.
@@ -401,7 +401,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
 
     // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank),
     //    prices and values compared in millionths ([`sort_key`]).
-    let mut offers: Vec<(u8, f64, u16), MAX_OFFERS> = Vec::new();
+    let mut offers: Vec<(FleetIndex, f64, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
         let live = alloc
             .tasks
@@ -418,7 +418,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             .then(a.2.cmp(&b.2))
     });
     // (value, usv, rank, index in book.bids)
-    let mut bids: Vec<(f64, u8, u8, usize), MAX_BIDS> = Vec::new();
+    let mut bids: Vec<(f64, FleetIndex, u8, usize), MAX_BIDS> = Vec::new();
     for (i, b) in book.bids.iter().enumerate() {
         let _ = bids.push((b.value(), b.usv, b.rank, i));
     }
@@ -516,12 +516,12 @@ mod tests {
         }
     }
 
-    fn book_with(usvs: &[UsvStatus], tasks: &[(TaskType, u8)], min_workers: u8) -> Book {
+    fn book_with(usvs: &[UsvStatus], tasks: &[(TaskType, FleetIndex)], min_workers: u8) -> Book {
         let mut b = Book::new(Area::new(0.0, 0.0), 0, 100, min_workers);
         let step = Needs { cpu: 0.3, mem: 0.3 };
         for (i, u) in usvs.iter().enumerate() {
             b.usvs.push(*u).unwrap();
-            for bid in capacity_bids(i as u8, u, step, step) {
+            for bid in capacity_bids(i as FleetIndex, u, step, step) {
                 b.bids.push(bid).unwrap();
             }
         }
@@ -536,7 +536,7 @@ mod tests {
             for _ in 0..5 {
                 b.offers
                     .push(Offer {
-                        task: k as u8,
+                        task: k as FleetIndex,
                         price: 0.6,
                     })
                     .unwrap();
@@ -625,7 +625,7 @@ mod tests {
                 .unwrap();
             b.offers
                 .push(Offer {
-                    task: k as u8,
+                    task: k as FleetIndex,
                     price: cpu + mem,
                 })
                 .unwrap();

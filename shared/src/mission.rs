@@ -23,7 +23,9 @@ use crate::auction::{
 use crate::energy::{energy_wh, power_mw};
 use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
 use crate::rng::Rng;
-use crate::settings::{AreaView, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
+use crate::settings::{
+    AreaView, FleetIndex, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS,
+};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
 
 /// Compile-time capacity: tasks running at once. A running task holds at least one server
@@ -174,9 +176,9 @@ struct UsvState {
 #[derive(Clone, Debug, PartialEq)]
 struct ActiveTask {
     kind: TaskType,
-    server: u8,
+    server: FleetIndex,
     /// Worker USVs (distributed), or empty for a local task.
-    workers: Vec<u8, MAX_WORKERS>,
+    workers: Vec<FleetIndex, MAX_WORKERS>,
     /// Worker jobs on the server itself (local tasks).
     local_workers: u32,
     needs: (u32, u32),
@@ -240,8 +242,8 @@ struct FaultState {
     /// The iteration at whose end the auctioneer's USV fails (cleared once it has).
     fail_at: Option<u32>,
     /// Fleet index of the auctioneer's USV and of its backup.
-    auctioneer: u8,
-    backup: u8,
+    auctioneer: FleetIndex,
+    backup: FleetIndex,
     /// A failure happened; the backup takes over at the next auction.
     failover_pending: bool,
     /// The backup (now the auctioneer) decides.
@@ -266,7 +268,7 @@ pub struct Mission {
     /// Local CPU load in thousandths: off a specific path, on one (III-A).
     local_milli: (u32, u32),
     /// Fleet index of each USV of the book (the live USVs, in fleet order).
-    fleet_of_book: Vec<u8, MAX_USVS>,
+    fleet_of_book: Vec<FleetIndex, MAX_USVS>,
     fault: FaultState,
 }
 
@@ -401,25 +403,25 @@ impl Mission {
     }
 
     /// Fleet index of the USV of book index `b`.
-    fn fleet_index(&self, b: u8) -> u8 {
+    fn fleet_index(&self, b: FleetIndex) -> FleetIndex {
         self.fleet_of_book
             .get(b as usize)
             .copied()
-            .unwrap_or(u8::MAX)
+            .unwrap_or(FleetIndex::MAX)
     }
 
     /// Fleet index of the acting auctioneer's USV.
-    pub fn auctioneer(&self) -> u8 {
+    pub fn auctioneer(&self) -> FleetIndex {
         self.fault.auctioneer
     }
 
     /// Fleet index of the backup's USV.
-    pub fn backup(&self) -> u8 {
+    pub fn backup(&self) -> FleetIndex {
         self.fault.backup
     }
 
     /// Whether the USV of fleet index `i` has failed and left the fleet.
-    pub fn has_failed(&self, i: u8) -> bool {
+    pub fn has_failed(&self, i: FleetIndex) -> bool {
         self.usvs.get(i as usize).is_some_and(|u| u.failed)
     }
 
@@ -528,8 +530,8 @@ impl Mission {
     }
 
     /// A random order of the fleet: the order USVs start tasks in (and so the book order).
-    fn shuffled_fleet(&mut self) -> Vec<u8, MAX_USVS> {
-        let mut order: Vec<u8, MAX_USVS> = (0..self.usvs.len() as u8).collect();
+    fn shuffled_fleet(&mut self) -> Vec<FleetIndex, MAX_USVS> {
+        let mut order: Vec<FleetIndex, MAX_USVS> = (0..self.usvs.len() as FleetIndex).collect();
         self.rng.shuffle(&mut order);
         order
     }
@@ -556,14 +558,14 @@ impl Mission {
         let (scpu, smem) = self.server_milli;
         // The book lists the USVs still in the fleet; `book_index` maps fleet to book indices
         // (the identity while no USV has failed).
-        let mut book_index = [u8::MAX; MAX_USVS];
+        let mut book_index = [FleetIndex::MAX; MAX_USVS];
         self.fleet_of_book.clear();
         for (i, u) in self.usvs.iter().enumerate() {
             if !u.failed {
                 if let Some(b) = book_index.get_mut(i) {
-                    *b = self.fleet_of_book.len() as u8;
+                    *b = self.fleet_of_book.len() as FleetIndex;
                 }
-                let _ = self.fleet_of_book.push(i as u8);
+                let _ = self.fleet_of_book.push(i as FleetIndex);
             }
         }
         // A USV that opened a moving task is on its path as far as this auction goes.
@@ -600,12 +602,12 @@ impl Mission {
                 }
             }
             let needs = self.settings.task_set.worker_needs(kind);
-            let task = book.tasks.len() as u8;
+            let task = book.tasks.len() as FleetIndex;
             if book
                 .tasks
                 .push(TaskRequest {
                     kind,
-                    server: book_index.get(i as usize).copied().unwrap_or(u8::MAX),
+                    server: book_index.get(i as usize).copied().unwrap_or(FleetIndex::MAX),
                     needs,
                 })
                 .is_err()
@@ -632,7 +634,7 @@ impl Mission {
             let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
             let status = self.status(u, on_path);
             let _ = book.usvs.push(status);
-            let b = book_index.get(i).copied().unwrap_or(u8::MAX);
+            let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
                     self.metrics.bids_lost += 1;
@@ -678,7 +680,7 @@ impl Mission {
             if out.status == TaskStatus::Staffed && !self.active.is_full() {
                 staffed += 1;
                 let needs = self.needs_milli(req.kind);
-                let mut workers: Vec<u8, MAX_WORKERS> = Vec::new();
+                let mut workers: Vec<FleetIndex, MAX_WORKERS> = Vec::new();
                 if let Some(u) = self.usvs.get_mut(server as usize) {
                     u.view = heard;
                 }
@@ -714,8 +716,8 @@ impl Mission {
     fn start_task(
         &mut self,
         kind: TaskType,
-        server: u8,
-        workers: Vec<u8, MAX_WORKERS>,
+        server: FleetIndex,
+        workers: Vec<FleetIndex, MAX_WORKERS>,
         local_workers: u32,
         needs: (u32, u32),
     ) {
@@ -857,7 +859,7 @@ impl Mission {
         }
         let new_auctioneer = self.fault.backup;
         self.fault.auctioneer = new_auctioneer;
-        self.fault.backup = (0..self.usvs.len() as u8)
+        self.fault.backup = (0..self.usvs.len() as FleetIndex)
             .find(|&i| i != new_auctioneer && !self.has_failed(i))
             .unwrap_or(new_auctioneer);
         self.fault.failover_pending = true;
@@ -1139,6 +1141,42 @@ mod tests {
             (m.trace_digest, m.iterations, m.outcome),
             (DIGEST_SET1_SEED7, ITERS_SET1_SEED7, OUTCOME_SET1_SEED7)
         );
+    }
+
+    /// Issue 23: a fleet as large as the build allows (32 by default, 256 with `fleet-256`,
+    /// which the host trainer enables) runs a Market mission; every book it opens is well
+    /// formed (indices inside the fleet and the book, running counts summing to the active
+    /// tasks), so no index type wrapped.
+    #[test]
+    fn a_fleet_at_capacity_runs_a_market_mission() {
+        let s = Settings {
+            usvs: MAX_USVS,
+            ..Settings::paper(TaskSet::Set1)
+        };
+        let mut m = Mission::new(&s, 3, Mode::Distributed).unwrap();
+        let mut market = Market::default();
+        let mut auctions = 0;
+        let mut largest_server = 0usize;
+        while !m.is_done() {
+            let book = m.open_auction().clone();
+            book.validate().unwrap();
+            assert_eq!(book.usvs.len(), MAX_USVS);
+            let running: usize = book.running.iter().map(|&r| r as usize).sum();
+            assert_eq!(running, m.active.len());
+            for t in &book.tasks {
+                largest_server = largest_server.max(t.server as usize);
+            }
+            let action = market.decide(&book);
+            let alloc = run_auction(&book, &action);
+            for w in alloc.tasks.iter().flat_map(|t| t.workers.iter()) {
+                assert!((*w as usize) < MAX_USVS);
+            }
+            m.close_auction(&action);
+            auctions += 1;
+        }
+        assert!(auctions > 1 && m.metrics().outcome.is_some());
+        // The shuffled book order reaches the last USVs of the fleet.
+        assert!(largest_server >= MAX_USVS - 8, "{largest_server}");
     }
 
     const DIGEST_SET1_SEED7: u64 = 6_642_209_105_425_477_795;

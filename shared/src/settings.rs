@@ -3,9 +3,9 @@
 
 use crate::task::TaskType;
 
-/// Compile-time capacity: the largest fleet the model (and the firmware's auction book)
-/// accepts.
-pub const MAX_USVS: usize = 32;
+// `MAX_USVS`, `MAX_USVS_SOURCE` and `FleetIndex`, written by build.rs from the `fleet-*`
+// features and `ROBOCLUSTER_MAX_USVS` (docs/model.md, "Fleet capacity").
+include!(concat!(env!("OUT_DIR"), "/capacity.rs"));
 /// Compile-time capacity: the most workers a task may ask for.
 pub const MAX_WORKERS: usize = 8;
 
@@ -154,6 +154,8 @@ pub enum Problem {
     NoRoomForServer,
     /// Above the compile-time capacity or the allowed range.
     TooLarge,
+    /// More USVs than this build's fleet capacity [`MAX_USVS`].
+    AboveFleetCapacity,
     /// A range whose low end is above its high end.
     EmptyRange,
     /// Not 1, 2 or 3.
@@ -181,6 +183,15 @@ impl core::fmt::Display for SettingsError {
             Problem::NotAFraction => "must lie in [0, 1]",
             Problem::NoRoomForServer => "leaves no room for a server job (local + server CPU > 1)",
             Problem::TooLarge => "is above the allowed maximum",
+            Problem::AboveFleetCapacity => {
+                return write!(
+                    f,
+                    "setting `{}` is above this build's fleet capacity of {} USVs ({}); \
+                     rebuild with ROBOCLUSTER_MAX_USVS=N or a cargo feature `fleet-64`, \
+                     `fleet-128`, `fleet-256` or `fleet-1024` of robocluster-shared to raise it",
+                    self.field, MAX_USVS, MAX_USVS_SOURCE
+                )
+            }
             Problem::EmptyRange => "is an empty range (low > high)",
             Problem::UnknownTaskSet => "must be 1, 2 or 3",
             Problem::MoreWorkersThanUsvs => "asks for more workers than the fleet has USVs",
@@ -356,7 +367,7 @@ impl Settings {
             return err("usvs", Problem::NotPositive);
         }
         if self.usvs > MAX_USVS {
-            return err("usvs", Problem::TooLarge);
+            return err("usvs", Problem::AboveFleetCapacity);
         }
         positive("battery_wh", self.battery_wh)?;
         positive("iteration_minutes", self.iteration_minutes)?;
@@ -432,6 +443,14 @@ impl Settings {
 mod tests {
     use super::*;
 
+    /// The error's message, without an allocator.
+    fn alloc_free_text(e: &SettingsError) -> heapless::String<512> {
+        use core::fmt::Write;
+        let mut s = heapless::String::new();
+        write!(s, "{e}").unwrap();
+        s
+    }
+
     #[test]
     fn table_vi_defaults() {
         let s = Settings::paper(TaskSet::Set1);
@@ -497,7 +516,11 @@ mod tests {
             }
         );
         assert_eq!(bad(|s| s.usvs = 0).field, "usvs");
-        assert_eq!(bad(|s| s.usvs = MAX_USVS + 1).problem, Problem::TooLarge);
+        let e = bad(|s| s.usvs = MAX_USVS + 1);
+        assert_eq!(e.problem, Problem::AboveFleetCapacity);
+        let text = alloc_free_text(&e);
+        assert!(text.contains("ROBOCLUSTER_MAX_USVS") && text.contains("fleet-256"));
+        assert!(text.contains(MAX_USVS_SOURCE));
         assert_eq!(bad(|s| s.min_workers = 6).field, "min_workers");
         assert_eq!(bad(|s| s.hazard_min = 0.9).field, "hazard_max");
         assert_eq!(TaskSet::from_number(4).unwrap_err().field, "task_set");
