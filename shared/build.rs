@@ -50,7 +50,11 @@ fn main() {
             }
         }
     }
-    let index = if 5 * cap < u8::MAX as usize { "u8" } else { "u16" };
+    let index = if 5 * cap < u8::MAX as usize {
+        "u8"
+    } else {
+        "u16"
+    };
     let code = format!(
         "/// Build-time capacity: the largest fleet the model (and the auction book) accepts \
          ({source}; `ROBOCLUSTER_MAX_USVS` or a `fleet-*` feature of robocluster-shared \

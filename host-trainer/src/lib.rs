@@ -17,6 +17,7 @@ pub mod plots;
 pub mod policies;
 pub mod reproduce;
 pub mod rl;
+pub mod scaling;
 pub mod settings_io;
 pub mod static_search;
 pub mod switch_search;

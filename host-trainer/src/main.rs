@@ -36,6 +36,10 @@ enum Command {
     ExportWeights(ExportArgs),
     /// Print settings as TOML.
     Config(ConfigArgs),
+    /// Failure rate and iterations against fleet size (issue 23): per task set and fleet
+    /// size, tune the static rule, then evaluate Market, it, and optionally a BDQ trained on
+    /// another size; writes scaling.json, scaling.csv and two figures into --out.
+    Scaling(ScalingArgs),
     /// Reproduce the paper's experiments (section VI) and write a report (REPORT.md, figures,
     /// CSV) into a directory. Resumable: finished phases are reused.
     Reproduce(ReproduceArgs),
@@ -212,6 +216,37 @@ struct StateValueArgs {
     /// Evaluation missions of each best policy (seeds `seed + i`, not the search's).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     eval_missions: u64,
+}
+
+#[derive(Args, Debug)]
+struct ScalingArgs {
+    /// Fleet sizes, e.g. `--sizes 5,10,20,40,80,160,256` (at most the built capacity).
+    #[arg(long, value_delimiter = ',', default_values_t = robocluster_trainer::scaling::DEFAULT_SIZES)]
+    sizes: Vec<usize>,
+    /// Task sets.
+    #[arg(long, value_delimiter = ',', default_values_t = [1u8, 2, 3], value_parser = clap::value_parser!(u8).range(1..=3))]
+    sets: Vec<u8>,
+    /// Initial battery per USV in Wh.
+    #[arg(long, default_value_t = 325.0)]
+    battery: f64,
+    /// Evaluation missions per set, size and method.
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    missions: u64,
+    /// Seed of the evaluation (the static search derives its own seeds from it).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Missions per trial of the static rule's search (training seeds).
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    tune_missions: u64,
+    /// Coordinate-descent passes of that search.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100))]
+    tune_passes: u64,
+    /// A BDQ trained by `train --method bdq` (any fleet size), evaluated at every size too.
+    #[arg(long)]
+    bdq: Option<PathBuf>,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -416,6 +451,52 @@ fn tune_static(args: &TuneStaticArgs) -> Result<()> {
     ))
 }
 
+fn scaling_cmd(args: &ScalingArgs) -> Result<()> {
+    use robocluster_trainer::scaling;
+    let t0 = std::time::Instant::now();
+    let plan = scaling::ScalingPlan {
+        sizes: args.sizes.clone(),
+        sets: args.sets.clone(),
+        battery_wh: args.battery,
+        missions: args.missions as usize,
+        seed: args.seed,
+        tune: robocluster_trainer::static_search::Budget {
+            missions: args.tune_missions as usize,
+            passes: args.tune_passes as usize,
+            restarts: 0,
+            max_trials: usize::MAX,
+        },
+        bdq: args.bdq.clone(),
+    };
+    scaling::check(&plan)?;
+    let total = plan.sizes.len() * plan.sets.len() * (2 + usize::from(plan.bdq.is_some()));
+    let pb = eval::progress_bar(total as u64, "scaling");
+    let points = scaling::run(&plan, |p| {
+        pb.inc(1);
+        let line = format!(
+            "set {} {:>4} USVs {:<7} failure {:5.1} % ({:5.1}-{:5.1}), mean iterations {:6.1}, action {:?}",
+            p.set,
+            p.usvs,
+            p.method,
+            100.0 * p.failure_rate,
+            100.0 * p.failure_rate_ci95[0],
+            100.0 * p.failure_rate_ci95[1],
+            p.mean_iterations,
+            p.action
+        );
+        pb.suspend(|| eprintln!("{line}"));
+    })?;
+    pb.finish_and_clear();
+    let files = scaling::write(&args.out, &plan, &points)?;
+    for f in files {
+        say(&format!("wrote {}\n", f.display()))?;
+    }
+    say(&format!(
+        "scaling done in {:.0} s\n",
+        t0.elapsed().as_secs_f64()
+    ))
+}
+
 fn check_json_out(out: Option<&std::path::Path>) -> Result<()> {
     if let Some(out) = out {
         anyhow::ensure!(
@@ -501,6 +582,7 @@ fn run() -> Result<()> {
             say(&settings_io::to_toml(&Settings::paper(set))?)
         }
         Command::Reproduce(a) => reproduce_cmd(&a),
+        Command::Scaling(a) => scaling_cmd(&a),
     }
 }
 

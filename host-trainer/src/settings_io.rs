@@ -89,4 +89,27 @@ mod tests {
         let e = format!("{:#}", parse("usvs = \"many\"").unwrap_err());
         assert!(e.contains("usvs") || e.contains("invalid type"), "{e}");
     }
+
+    /// Issue 23: the trainer is built for 256 USVs (shared's `fleet-256`); one more is refused
+    /// with a message naming the variable and the features that raise the capacity.
+    #[test]
+    fn fleets_up_to_the_built_capacity() {
+        use robocluster_shared::mission::{run_mission, Market};
+        use robocluster_shared::settings::MAX_USVS;
+        const { assert!(MAX_USVS >= 256) };
+        let s = parse("usvs = 256\n").unwrap();
+        let m = run_mission(&s, 1, &mut Market::default()).unwrap();
+        assert!(m.outcome.is_some() && m.iterations > 0);
+        let e = format!(
+            "{:#}",
+            parse(&format!("usvs = {}", MAX_USVS + 1)).unwrap_err()
+        );
+        assert!(
+            e.contains("`usvs`")
+                && e.contains("fleet capacity of")
+                && e.contains("ROBOCLUSTER_MAX_USVS")
+                && e.contains("fleet-1024"),
+            "{e}"
+        );
+    }
 }

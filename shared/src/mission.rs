@@ -607,7 +607,10 @@ impl Mission {
                 .tasks
                 .push(TaskRequest {
                     kind,
-                    server: book_index.get(i as usize).copied().unwrap_or(FleetIndex::MAX),
+                    server: book_index
+                        .get(i as usize)
+                        .copied()
+                        .unwrap_or(FleetIndex::MAX),
                     needs,
                 })
                 .is_err()
