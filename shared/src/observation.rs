@@ -185,4 +185,55 @@ mod tests {
         close(39, 0.5); // servers' batteries 0.95 and 0.05
         assert_eq!(encode(&book, &mut [0.0; 3]), Err(WrongLength { got: 3 }));
     }
+
+    /// Issue 23: the state is independent of the fleet's size. A fleet of 10 USVs and the
+    /// same fleet twice over (20 USVs, every task, bid and running count doubled) give the
+    /// same 43 features: every fleet feature is a mean, a share or an extreme.
+    #[test]
+    fn doubling_the_fleet_leaves_the_state_unchanged() {
+        use crate::auction::capacity_bids;
+        use crate::settings::FleetIndex;
+        let mut area = Area::new(0.3, 0.2);
+        area.exploration = 0.6;
+        let needs = Needs { cpu: 0.3, mem: 0.3 };
+        let build = |copies: usize| {
+            let mut book = Book::new(area, 40, 1000, 3);
+            for c in 0..copies {
+                for i in 0..10 {
+                    let u = UsvStatus {
+                        battery: 0.1 + 0.085 * i as f64,
+                        cpu_used: 0.05 * (i % 4) as f64,
+                        mem_used: 0.1,
+                        on_path: i % 3 == 0,
+                    };
+                    book.usvs.push(u).unwrap();
+                    let me = (c * 10 + i) as FleetIndex;
+                    for b in capacity_bids(me, &u, needs, needs) {
+                        book.bids.push(b).unwrap();
+                    }
+                    if i % 2 == 0 {
+                        let kind = TaskType::ALL[i / 2];
+                        book.tasks
+                            .push(TaskRequest {
+                                kind,
+                                server: me,
+                                needs,
+                            })
+                            .unwrap();
+                    }
+                }
+            }
+            let k = copies as FleetIndex;
+            book.running = [k, 0, 2 * k, 0, k];
+            book.validate().unwrap();
+            let mut out = [0.0f32; STATE_LEN];
+            encode(&book, &mut out).unwrap();
+            out
+        };
+        let (one, two) = (build(1), build(2));
+        for (i, (a, b)) in one.iter().zip(two.iter()).enumerate() {
+            assert!((a - b).abs() < 1e-6, "feature {i}: {a} != {b}");
+        }
+        assert!(one[29] > 0.0 && one[27] > 0.0 && one[24] > 0.0);
+    }
 }
