@@ -10,7 +10,7 @@
 //! - the memory of one mission: `size_of::<Mission>()` (no heap: every buffer is a
 //!   `heapless` vector sized by the build's `MAX_USVS`), and of the auction's `Book`.
 //!
-//! At the end, the exponent `b` of `time per iteration = a * usvs^b`, least squares on
+//! `--memory-only` prints the sizes and stops. At the end, the exponent `b` of `time per iteration = a * usvs^b`, least squares on
 //! log-log over the fleets of 20 USVs and more.
 //!
 //! ```text
@@ -109,6 +109,9 @@ fn main() {
         core::mem::size_of::<Mission>(),
         core::mem::size_of::<Book>()
     );
+    if std::env::args().any(|a| a == "--memory-only") {
+        return;
+    }
     println!(
         "| USVs | missions/s, 1 core (min / median) | missions/s, {threads} threads (min / median) \
          | us per iteration | mean iterations | failure rate |"

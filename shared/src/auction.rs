@@ -188,6 +188,22 @@ impl Book {
         }
     }
 
+    /// Makes this book what [`Book::new`] returns, in place: the vectors are cleared, not
+    /// replaced, so their buffers (sized by the build's capacity) are not copied.
+    pub fn reset(&mut self, area: Area, iteration: u32, max_iterations: u32, min_workers: u8) {
+        self.area = area;
+        self.iteration = iteration;
+        self.max_iterations = max_iterations;
+        self.min_workers = min_workers;
+        self.usvs.clear();
+        self.tasks.clear();
+        self.offers.clear();
+        self.bids.clear();
+        self.running = [0; 5];
+        self.workers_follow_path = false;
+        self.relative_thresholds = true;
+    }
+
     /// The fleet's mean battery fraction (0 for an empty fleet; values clamped to [0, 1]).
     pub fn mean_battery(&self) -> f64 {
         if self.usvs.is_empty() {
@@ -543,6 +559,17 @@ mod tests {
             }
         }
         b
+    }
+
+    #[test]
+    fn reset_is_new() {
+        let mut b = book_with(&[usv(0.5, 0.1), usv(0.9, 0.2)], &[(TaskType::Search, 1)], 3);
+        b.running = [1, 2, 3, 4, 5];
+        b.workers_follow_path = true;
+        b.relative_thresholds = false;
+        let area = Area::new(0.4, 0.3);
+        b.reset(area, 7, 90, 2);
+        assert_eq!(b, Book::new(area, 7, 90, 2));
     }
 
     #[test]

@@ -541,16 +541,17 @@ impl Mission {
     /// follows a specific path), opens its server job, and publishes its
     /// worker-job offers; every USV publishes its capacity bids. Returns the book.
     pub fn open_auction(&mut self) -> &Book {
-        let mut book = Book::new(
+        // Filled in place: a `Book` is sized by the build's capacity (88 KB at 256 USVs), and
+        // moving a new one in at every auction cost more than the auction (issue 23).
+        self.book.reset(
             self.area,
             self.iteration,
             self.settings.max_iterations,
             self.settings.min_workers as u8,
         );
-        book.workers_follow_path = self.settings.workers_follow_path;
-        book.relative_thresholds = self.settings.relative_thresholds;
+        self.book.workers_follow_path = self.settings.workers_follow_path;
+        self.book.relative_thresholds = self.settings.relative_thresholds;
         if self.is_done() {
-            self.book = book;
             self.book_open = false;
             return &self.book;
         }
@@ -602,8 +603,9 @@ impl Mission {
                 }
             }
             let needs = self.settings.task_set.worker_needs(kind);
-            let task = book.tasks.len() as FleetIndex;
-            if book
+            let task = self.book.tasks.len() as FleetIndex;
+            if self
+                .book
                 .tasks
                 .push(TaskRequest {
                     kind,
@@ -622,7 +624,7 @@ impl Mission {
                     self.metrics.offers_lost += 1;
                     continue;
                 }
-                let _ = book.offers.push(Offer {
+                let _ = self.book.offers.push(Offer {
                     task,
                     price: needs.cpu + needs.mem,
                 });
@@ -636,20 +638,19 @@ impl Mission {
             }
             let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
             let status = self.status(u, on_path);
-            let _ = book.usvs.push(status);
+            let _ = self.book.usvs.push(status);
             let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
                     self.metrics.bids_lost += 1;
                     continue;
                 }
-                let _ = book.bids.push(bid);
+                let _ = self.book.bids.push(bid);
             }
         }
         for t in &self.active {
-            book.running[t.kind as usize] += 1;
+            self.book.running[t.kind as usize] += 1;
         }
-        self.book = book;
         self.book_open = true;
         &self.book
     }
@@ -675,10 +676,12 @@ impl Mission {
     fn apply_allocation(&mut self, alloc: &Allocation) -> (u32, u32, u32) {
         let (scpu, smem) = self.server_milli;
         let (mut staffed, mut cancelled, mut disq) = (0, 0, 0);
-        let tasks = self.book.tasks.clone();
         // The area sent with the results to the USVs given a job (AreaView::LastHeard).
         let heard = self.book.area;
-        for (req, out) in tasks.iter().zip(alloc.tasks.iter()) {
+        for (k, out) in alloc.tasks.iter().enumerate() {
+            let Some(req) = self.book.tasks.get(k).copied() else {
+                break;
+            };
             let server = self.fleet_index(req.server);
             if out.status == TaskStatus::Staffed && !self.active.is_full() {
                 staffed += 1;
@@ -873,10 +876,33 @@ impl Mission {
     /// worker's job; a moving task ends its server's path, and its workers' when they follow
     /// it. Used when a task completes and when it is lost with a failed USV.
     fn release(&mut self, t: &ActiveTask, local: bool) {
+        self.releaser(local).apply(&mut self.usvs, t);
+    }
+
+    /// What [`Mission::release`] needs of the mission, apart from the fleet.
+    fn releaser(&self, local: bool) -> Release {
+        Release {
+            server_milli: self.server_milli,
+            follow: self.settings.workers_follow_path,
+            local,
+        }
+    }
+}
+
+/// Gives back what a task holds ([`Mission::release`]), borrowing only the fleet.
+#[derive(Clone, Copy)]
+struct Release {
+    server_milli: (u32, u32),
+    follow: bool,
+    local: bool,
+}
+
+impl Release {
+    fn apply(&self, usvs: &mut [UsvState], t: &ActiveTask) {
         let (c, m) = t.needs;
         let (scpu, smem) = self.server_milli;
-        let follow = self.settings.workers_follow_path;
-        if let Some(u) = self.usvs.get_mut(t.server as usize) {
+        let (follow, local) = (self.follow, self.local);
+        if let Some(u) = usvs.get_mut(t.server as usize) {
             if local {
                 u.cpu_milli = u.cpu_milli.saturating_sub(t.local_workers * c);
                 u.mem_milli = u.mem_milli.saturating_sub(t.local_workers * m);
@@ -890,7 +916,7 @@ impl Mission {
             }
         }
         for &w in &t.workers {
-            if let Some(u) = self.usvs.get_mut(w as usize) {
+            if let Some(u) = usvs.get_mut(w as usize) {
                 u.cpu_milli = u.cpu_milli.saturating_sub(c);
                 u.mem_milli = u.mem_milli.saturating_sub(m);
                 u.jobs = u.jobs.saturating_sub(1);
@@ -900,7 +926,9 @@ impl Mission {
             }
         }
     }
+}
 
+impl Mission {
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
     fn iterate(&mut self) {
         let s = self.settings;
@@ -930,18 +958,20 @@ impl Mission {
 
         // 1. Tasks: advance; the completed ones release their jobs.
         let local = self.mode == Mode::Local;
+        // In place, in order: the active tasks' buffer is sized by the build's capacity, and
+        // moving it out and back at every iteration cost more than the iteration (issue 23).
         let mut completed: Vec<(TaskType, usize, StartSnapshot), MAX_ACTIVE> = Vec::new();
-        let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
-        for mut t in core::mem::take(&mut self.active) {
+        let release = self.releaser(local);
+        let usvs = &mut self.usvs;
+        self.active.retain_mut(|t| {
             t.remaining = t.remaining.saturating_sub(1);
             if t.remaining > 0 {
-                let _ = still.push(t);
-                continue;
+                return true;
             }
-            self.release(&t, local);
+            release.apply(usvs, t);
             let _ = completed.push((t.kind, t.worker_count(), t.start));
-        }
-        self.active = still;
+            false
+        });
 
         // 2. Robots: energy for the iteration.
         let mut empty = false;
