@@ -23,7 +23,9 @@ use crate::auction::{
 use crate::energy::{energy_wh, power_mw};
 use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
 use crate::rng::Rng;
-use crate::settings::{AreaView, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS};
+use crate::settings::{
+    AreaView, FleetIndex, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS,
+};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
 
 /// Compile-time capacity: tasks running at once. A running task holds at least one server
@@ -174,9 +176,9 @@ struct UsvState {
 #[derive(Clone, Debug, PartialEq)]
 struct ActiveTask {
     kind: TaskType,
-    server: u8,
+    server: FleetIndex,
     /// Worker USVs (distributed), or empty for a local task.
-    workers: Vec<u8, MAX_WORKERS>,
+    workers: Vec<FleetIndex, MAX_WORKERS>,
     /// Worker jobs on the server itself (local tasks).
     local_workers: u32,
     needs: (u32, u32),
@@ -240,8 +242,8 @@ struct FaultState {
     /// The iteration at whose end the auctioneer's USV fails (cleared once it has).
     fail_at: Option<u32>,
     /// Fleet index of the auctioneer's USV and of its backup.
-    auctioneer: u8,
-    backup: u8,
+    auctioneer: FleetIndex,
+    backup: FleetIndex,
     /// A failure happened; the backup takes over at the next auction.
     failover_pending: bool,
     /// The backup (now the auctioneer) decides.
@@ -266,7 +268,7 @@ pub struct Mission {
     /// Local CPU load in thousandths: off a specific path, on one (III-A).
     local_milli: (u32, u32),
     /// Fleet index of each USV of the book (the live USVs, in fleet order).
-    fleet_of_book: Vec<u8, MAX_USVS>,
+    fleet_of_book: Vec<FleetIndex, MAX_USVS>,
     fault: FaultState,
 }
 
@@ -401,25 +403,25 @@ impl Mission {
     }
 
     /// Fleet index of the USV of book index `b`.
-    fn fleet_index(&self, b: u8) -> u8 {
+    fn fleet_index(&self, b: FleetIndex) -> FleetIndex {
         self.fleet_of_book
             .get(b as usize)
             .copied()
-            .unwrap_or(u8::MAX)
+            .unwrap_or(FleetIndex::MAX)
     }
 
     /// Fleet index of the acting auctioneer's USV.
-    pub fn auctioneer(&self) -> u8 {
+    pub fn auctioneer(&self) -> FleetIndex {
         self.fault.auctioneer
     }
 
     /// Fleet index of the backup's USV.
-    pub fn backup(&self) -> u8 {
+    pub fn backup(&self) -> FleetIndex {
         self.fault.backup
     }
 
     /// Whether the USV of fleet index `i` has failed and left the fleet.
-    pub fn has_failed(&self, i: u8) -> bool {
+    pub fn has_failed(&self, i: FleetIndex) -> bool {
         self.usvs.get(i as usize).is_some_and(|u| u.failed)
     }
 
@@ -528,8 +530,8 @@ impl Mission {
     }
 
     /// A random order of the fleet: the order USVs start tasks in (and so the book order).
-    fn shuffled_fleet(&mut self) -> Vec<u8, MAX_USVS> {
-        let mut order: Vec<u8, MAX_USVS> = (0..self.usvs.len() as u8).collect();
+    fn shuffled_fleet(&mut self) -> Vec<FleetIndex, MAX_USVS> {
+        let mut order: Vec<FleetIndex, MAX_USVS> = (0..self.usvs.len() as FleetIndex).collect();
         self.rng.shuffle(&mut order);
         order
     }
@@ -539,16 +541,17 @@ impl Mission {
     /// follows a specific path), opens its server job, and publishes its
     /// worker-job offers; every USV publishes its capacity bids. Returns the book.
     pub fn open_auction(&mut self) -> &Book {
-        let mut book = Book::new(
+        // Filled in place: a `Book` is sized by the build's capacity (88 KB at 256 USVs), and
+        // moving a new one in at every auction cost more than the auction (issue 23).
+        self.book.reset(
             self.area,
             self.iteration,
             self.settings.max_iterations,
             self.settings.min_workers as u8,
         );
-        book.workers_follow_path = self.settings.workers_follow_path;
-        book.relative_thresholds = self.settings.relative_thresholds;
+        self.book.workers_follow_path = self.settings.workers_follow_path;
+        self.book.relative_thresholds = self.settings.relative_thresholds;
         if self.is_done() {
-            self.book = book;
             self.book_open = false;
             return &self.book;
         }
@@ -556,14 +559,14 @@ impl Mission {
         let (scpu, smem) = self.server_milli;
         // The book lists the USVs still in the fleet; `book_index` maps fleet to book indices
         // (the identity while no USV has failed).
-        let mut book_index = [u8::MAX; MAX_USVS];
+        let mut book_index = [FleetIndex::MAX; MAX_USVS];
         self.fleet_of_book.clear();
         for (i, u) in self.usvs.iter().enumerate() {
             if !u.failed {
                 if let Some(b) = book_index.get_mut(i) {
-                    *b = self.fleet_of_book.len() as u8;
+                    *b = self.fleet_of_book.len() as FleetIndex;
                 }
-                let _ = self.fleet_of_book.push(i as u8);
+                let _ = self.fleet_of_book.push(i as FleetIndex);
             }
         }
         // A USV that opened a moving task is on its path as far as this auction goes.
@@ -600,12 +603,16 @@ impl Mission {
                 }
             }
             let needs = self.settings.task_set.worker_needs(kind);
-            let task = book.tasks.len() as u8;
-            if book
+            let task = self.book.tasks.len() as FleetIndex;
+            if self
+                .book
                 .tasks
                 .push(TaskRequest {
                     kind,
-                    server: book_index.get(i as usize).copied().unwrap_or(u8::MAX),
+                    server: book_index
+                        .get(i as usize)
+                        .copied()
+                        .unwrap_or(FleetIndex::MAX),
                     needs,
                 })
                 .is_err()
@@ -617,7 +624,7 @@ impl Mission {
                     self.metrics.offers_lost += 1;
                     continue;
                 }
-                let _ = book.offers.push(Offer {
+                let _ = self.book.offers.push(Offer {
                     task,
                     price: needs.cpu + needs.mem,
                 });
@@ -631,20 +638,19 @@ impl Mission {
             }
             let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
             let status = self.status(u, on_path);
-            let _ = book.usvs.push(status);
-            let b = book_index.get(i).copied().unwrap_or(u8::MAX);
+            let _ = self.book.usvs.push(status);
+            let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
                     self.metrics.bids_lost += 1;
                     continue;
                 }
-                let _ = book.bids.push(bid);
+                let _ = self.book.bids.push(bid);
             }
         }
         for t in &self.active {
-            book.running[t.kind as usize] += 1;
+            self.book.running[t.kind as usize] += 1;
         }
-        self.book = book;
         self.book_open = true;
         &self.book
     }
@@ -670,15 +676,17 @@ impl Mission {
     fn apply_allocation(&mut self, alloc: &Allocation) -> (u32, u32, u32) {
         let (scpu, smem) = self.server_milli;
         let (mut staffed, mut cancelled, mut disq) = (0, 0, 0);
-        let tasks = self.book.tasks.clone();
         // The area sent with the results to the USVs given a job (AreaView::LastHeard).
         let heard = self.book.area;
-        for (req, out) in tasks.iter().zip(alloc.tasks.iter()) {
+        for (k, out) in alloc.tasks.iter().enumerate() {
+            let Some(req) = self.book.tasks.get(k).copied() else {
+                break;
+            };
             let server = self.fleet_index(req.server);
             if out.status == TaskStatus::Staffed && !self.active.is_full() {
                 staffed += 1;
                 let needs = self.needs_milli(req.kind);
-                let mut workers: Vec<u8, MAX_WORKERS> = Vec::new();
+                let mut workers: Vec<FleetIndex, MAX_WORKERS> = Vec::new();
                 if let Some(u) = self.usvs.get_mut(server as usize) {
                     u.view = heard;
                 }
@@ -714,8 +722,8 @@ impl Mission {
     fn start_task(
         &mut self,
         kind: TaskType,
-        server: u8,
-        workers: Vec<u8, MAX_WORKERS>,
+        server: FleetIndex,
+        workers: Vec<FleetIndex, MAX_WORKERS>,
         local_workers: u32,
         needs: (u32, u32),
     ) {
@@ -857,7 +865,7 @@ impl Mission {
         }
         let new_auctioneer = self.fault.backup;
         self.fault.auctioneer = new_auctioneer;
-        self.fault.backup = (0..self.usvs.len() as u8)
+        self.fault.backup = (0..self.usvs.len() as FleetIndex)
             .find(|&i| i != new_auctioneer && !self.has_failed(i))
             .unwrap_or(new_auctioneer);
         self.fault.failover_pending = true;
@@ -868,10 +876,33 @@ impl Mission {
     /// worker's job; a moving task ends its server's path, and its workers' when they follow
     /// it. Used when a task completes and when it is lost with a failed USV.
     fn release(&mut self, t: &ActiveTask, local: bool) {
+        self.releaser(local).apply(&mut self.usvs, t);
+    }
+
+    /// What [`Mission::release`] needs of the mission, apart from the fleet.
+    fn releaser(&self, local: bool) -> Release {
+        Release {
+            server_milli: self.server_milli,
+            follow: self.settings.workers_follow_path,
+            local,
+        }
+    }
+}
+
+/// Gives back what a task holds ([`Mission::release`]), borrowing only the fleet.
+#[derive(Clone, Copy)]
+struct Release {
+    server_milli: (u32, u32),
+    follow: bool,
+    local: bool,
+}
+
+impl Release {
+    fn apply(&self, usvs: &mut [UsvState], t: &ActiveTask) {
         let (c, m) = t.needs;
         let (scpu, smem) = self.server_milli;
-        let follow = self.settings.workers_follow_path;
-        if let Some(u) = self.usvs.get_mut(t.server as usize) {
+        let (follow, local) = (self.follow, self.local);
+        if let Some(u) = usvs.get_mut(t.server as usize) {
             if local {
                 u.cpu_milli = u.cpu_milli.saturating_sub(t.local_workers * c);
                 u.mem_milli = u.mem_milli.saturating_sub(t.local_workers * m);
@@ -885,7 +916,7 @@ impl Mission {
             }
         }
         for &w in &t.workers {
-            if let Some(u) = self.usvs.get_mut(w as usize) {
+            if let Some(u) = usvs.get_mut(w as usize) {
                 u.cpu_milli = u.cpu_milli.saturating_sub(c);
                 u.mem_milli = u.mem_milli.saturating_sub(m);
                 u.jobs = u.jobs.saturating_sub(1);
@@ -895,7 +926,9 @@ impl Mission {
             }
         }
     }
+}
 
+impl Mission {
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
     fn iterate(&mut self) {
         let s = self.settings;
@@ -925,18 +958,20 @@ impl Mission {
 
         // 1. Tasks: advance; the completed ones release their jobs.
         let local = self.mode == Mode::Local;
+        // In place, in order: the active tasks' buffer is sized by the build's capacity, and
+        // moving it out and back at every iteration cost more than the iteration (issue 23).
         let mut completed: Vec<(TaskType, usize, StartSnapshot), MAX_ACTIVE> = Vec::new();
-        let mut still: Vec<ActiveTask, MAX_ACTIVE> = Vec::new();
-        for mut t in core::mem::take(&mut self.active) {
+        let release = self.releaser(local);
+        let usvs = &mut self.usvs;
+        self.active.retain_mut(|t| {
             t.remaining = t.remaining.saturating_sub(1);
             if t.remaining > 0 {
-                let _ = still.push(t);
-                continue;
+                return true;
             }
-            self.release(&t, local);
+            release.apply(usvs, t);
             let _ = completed.push((t.kind, t.worker_count(), t.start));
-        }
-        self.active = still;
+            false
+        });
 
         // 2. Robots: energy for the iteration.
         let mut empty = false;
@@ -1139,6 +1174,42 @@ mod tests {
             (m.trace_digest, m.iterations, m.outcome),
             (DIGEST_SET1_SEED7, ITERS_SET1_SEED7, OUTCOME_SET1_SEED7)
         );
+    }
+
+    /// Issue 23: a fleet as large as the build allows (32 by default, 256 with `fleet-256`,
+    /// which the host trainer enables) runs a Market mission; every book it opens is well
+    /// formed (indices inside the fleet and the book, running counts summing to the active
+    /// tasks), so no index type wrapped.
+    #[test]
+    fn a_fleet_at_capacity_runs_a_market_mission() {
+        let s = Settings {
+            usvs: MAX_USVS,
+            ..Settings::paper(TaskSet::Set1)
+        };
+        let mut m = Mission::new(&s, 3, Mode::Distributed).unwrap();
+        let mut market = Market::default();
+        let mut auctions = 0;
+        let mut largest_server = 0usize;
+        while !m.is_done() {
+            let book = m.open_auction().clone();
+            book.validate().unwrap();
+            assert_eq!(book.usvs.len(), MAX_USVS);
+            let running: usize = book.running.iter().map(|&r| r as usize).sum();
+            assert_eq!(running, m.active.len());
+            for t in &book.tasks {
+                largest_server = largest_server.max(t.server as usize);
+            }
+            let action = market.decide(&book);
+            let alloc = run_auction(&book, &action);
+            for w in alloc.tasks.iter().flat_map(|t| t.workers.iter()) {
+                assert!((*w as usize) < MAX_USVS);
+            }
+            m.close_auction(&action);
+            auctions += 1;
+        }
+        assert!(auctions > 1 && m.metrics().outcome.is_some());
+        // The shuffled book order reaches the last USVs of the fleet.
+        assert!(largest_server >= MAX_USVS - 8, "{largest_server}");
     }
 
     const DIGEST_SET1_SEED7: u64 = 6_642_209_105_425_477_795;
