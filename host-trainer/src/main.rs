@@ -94,9 +94,13 @@ struct TrainArgs {
     #[arg(
         long,
         value_name = "DIR",
-        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config"]
+        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "force"]
     )]
     resume: Option<PathBuf>,
+    /// Replace the training run already in `--out` (its files are removed first). Without
+    /// it, a directory holding another run is refused.
+    #[arg(long)]
+    force: bool,
 }
 
 /// Settings shared by every verb that runs missions.
@@ -130,6 +134,7 @@ impl MissionArgs {
             s.battery_wh = b;
         }
         s.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        settings_io::check_host_limits(&s).context("--battery")?;
         Ok(s)
     }
 }
@@ -277,6 +282,7 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             .build_global()
             .context("thread pool")?;
     }
+    check_method_options(args)?;
     let action = match (args.method, args.action.as_deref()) {
         (Method::Static, Some(text)) => Some(static_search::parse_action(text)?),
         _ => None,
@@ -327,6 +333,21 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
     say(&text)
 }
 
+/// Options a method does not use are errors, not silently ignored: `--action` is for
+/// `static` only, `--model` for the learned methods and `firmware`.
+fn check_method_options(args: &EvaluateArgs) -> Result<()> {
+    let m = args.method;
+    anyhow::ensure!(
+        args.action.is_none() || m == Method::Static,
+        "--action is for --method static only; --method {m} does not use it"
+    );
+    anyhow::ensure!(
+        args.model.is_none() || m.learner().is_some() || m == Method::Firmware,
+        "--model is for the learned methods (bdq, ma-t, ma-s) and firmware; --method {m} does not use it"
+    );
+    Ok(())
+}
+
 /// Print to stdout; a closed pipe (`robocluster ... | head`) ends the output quietly.
 fn say(text: &str) -> Result<()> {
     use std::io::Write;
@@ -351,7 +372,7 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
             if let Some(path) = &args.learner {
                 train::apply_learner_file(&mut plan, path)?;
             }
-            let rows = train::train(&plan, out, true)?;
+            let rows = train::train_with(&plan, out, true, args.force)?;
             (plan, rows, out.clone())
         }
         // clap requires --method and --out unless --resume is given.

@@ -43,7 +43,24 @@ pub fn parse(text: &str) -> Result<Settings> {
         .try_into()
         .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
     settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    check_host_limits(&settings)?;
     Ok(settings)
+}
+
+/// Largest initial battery accepted, in Wh (Table VI: 325): sums of batteries over 20 USVs,
+/// ten times for Local 3250 Wh, and millions of missions stay finite in every summary.
+pub const MAX_BATTERY_WH: f64 = 1e9;
+
+/// The trainer's limits beyond [`Settings::validate`]: a battery of at most
+/// [`MAX_BATTERY_WH`], so every number of a summary is finite.
+pub fn check_host_limits(settings: &Settings) -> Result<()> {
+    anyhow::ensure!(
+        settings.battery_wh <= MAX_BATTERY_WH,
+        "setting `battery_wh` must be at most {MAX_BATTERY_WH:e} Wh (got {:e}): larger \
+         batteries overflow the summaries' sums",
+        settings.battery_wh
+    );
+    Ok(())
 }
 
 /// The settings as TOML text (what `robocluster config --default` prints).

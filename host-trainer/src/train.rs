@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
-use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats, EpsilonSchedule};
+use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats};
 use crate::rl::learner::{self, Learner};
 use crate::rl::multi::{MultiAgent, MultiConfig};
 
@@ -173,14 +173,24 @@ fn load_learner(plan: &TrainPlan, dir: &Path) -> Result<Box<dyn Learner>> {
         LearnerKind::Bdq => {
             let l = Bdq::load_resumable(&dir.join("learner.bpk"), &device)?;
             anyhow::ensure!(l.config() == &plan.bdq, same);
+            check_finite_bdq(&l, &dir.join("learner.bpk"))?;
             Box::new(l)
         }
         LearnerKind::MaS | LearnerKind::MaT => {
             let l = MultiAgent::load_resumable(&dir.join("learner"), &device)?;
             anyhow::ensure!(l.config() == &plan.multi, same);
+            for (g, a) in l.agents().iter().enumerate() {
+                check_finite_bdq(a, &dir.join("learner").join(format!("agent {g}")))?;
+            }
             Box::new(l)
         }
     })
+}
+
+/// Refuses a loaded BDQ whose online or target network is not finite (run_dir::check_finite).
+fn check_finite_bdq(l: &Bdq, file: &Path) -> Result<()> {
+    crate::run_dir::check_finite(l.online(), file)?;
+    crate::run_dir::check_finite(l.target(), &file.with_extension("target.bpk"))
 }
 
 /// One training mission of `learner` on `env`.
@@ -206,7 +216,7 @@ struct Progress {
 const PROGRESS_FORMAT: &str = "robocluster-train-progress/1";
 
 /// The finished checkpoints in `root`, newest first: (missions done, directory).
-fn list_checkpoints(root: &Path) -> Vec<(usize, PathBuf)> {
+pub(crate) fn list_checkpoints(root: &Path) -> Vec<(usize, PathBuf)> {
     let mut found: Vec<(usize, PathBuf)> = std::fs::read_dir(root)
         .into_iter()
         .flatten()
@@ -230,7 +240,12 @@ fn sync_dir(dir: &Path) -> Result<()> {
 
 /// Write a resumable checkpoint of `learner` after `rows.len()` missions (see the module
 /// documentation), then drop all but the newest [`CHECKPOINTS_KEPT`].
-fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result<()> {
+fn save_checkpoint(
+    dir: &Path,
+    plan: &TrainPlan,
+    learner: &dyn Learner,
+    rows: &[LogRow],
+) -> Result<()> {
     let root = checkpoints_dir(dir);
     let name = format!("{:06}", rows.len());
     let tmp = root.join(format!(".{name}.tmp"));
@@ -247,6 +262,7 @@ fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result
         rows: rows.to_vec(),
     };
     write_atomic(&tmp.join("progress.json"), &serde_json::to_vec(&progress)?)?;
+    crate::run_dir::seal(&tmp, dir, plan)?;
     // A multi-agent learner's state is a directory of its own.
     if tmp.join("learner").is_dir() {
         sync_dir(&tmp.join("learner"))?;
@@ -273,6 +289,7 @@ fn save_checkpoint(dir: &Path, learner: &dyn Learner, rows: &[LogRow]) -> Result
 fn latest_checkpoint(plan: &TrainPlan, dir: &Path) -> Option<(Box<dyn Learner>, Vec<LogRow>)> {
     for (done, path) in list_checkpoints(&checkpoints_dir(dir)) {
         let loaded = (|| -> Result<(Box<dyn Learner>, Vec<LogRow>)> {
+            crate::run_dir::verify_checkpoint(&path, plan)?;
             let bytes = std::fs::read(path.join("progress.json"))?;
             let progress: Progress = serde_json::from_slice(&bytes)?;
             anyhow::ensure!(
@@ -315,8 +332,8 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     train(plan, dir, show_progress)
 }
 
-/// The checks a plan passes before a run starts: valid settings, at least one mission, a
-/// checkpoint period of at least one mission.
+/// The checks a plan passes before a run starts: valid settings within the host's limits, at
+/// least one mission, a checkpoint period of at least one mission, learner values in range.
 fn check_plan(plan: &TrainPlan) -> Result<()> {
     plan.settings
         .validate()
@@ -326,21 +343,29 @@ fn check_plan(plan: &TrainPlan) -> Result<()> {
         plan.checkpoint_every >= 1,
         "--checkpoint-every must be at least 1"
     );
-    Ok(())
+    crate::settings_io::check_host_limits(&plan.settings)?;
+    crate::learner_file::check(plan)
 }
 
-/// Train the learner of `plan`, writing everything into `dir` (a fresh run: checkpoints of an
-/// earlier run in `dir` are removed). Returns the log rows.
+/// Train the learner of `plan`, writing everything into `dir`, a fresh run replacing any
+/// earlier run in `dir` ([`train_with`] with `force`). Returns the log rows.
 pub fn train(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Vec<LogRow>> {
+    train_with(plan, dir, show_progress, true)
+}
+
+/// Train the learner of `plan` into `dir`, which it owns and locks for the run
+/// ([`crate::run_dir::claim_fresh`]): a directory holding another run is refused unless
+/// `force`, which clears it first. Returns the log rows.
+pub fn train_with(
+    plan: &TrainPlan,
+    dir: &Path,
+    show_progress: bool,
+    force: bool,
+) -> Result<Vec<LogRow>> {
     check_plan(plan)?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
     let learner = new_learner(plan, &env)?;
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let root = checkpoints_dir(dir);
-    if root.exists() {
-        std::fs::remove_dir_all(&root)
-            .with_context(|| format!("cannot remove the old {}", root.display()))?;
-    }
+    let _lock = crate::run_dir::claim_fresh(dir, force)?;
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
     run(plan, dir, env, learner, Vec::new(), show_progress)
 }
@@ -360,6 +385,8 @@ pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>
     let plan: TrainPlan = serde_json::from_slice(&bytes)
         .with_context(|| format!("{} is not a training plan", plan_path.display()))?;
     check_plan(&plan).with_context(|| format!("{}", plan_path.display()))?;
+    let _lock = crate::run_dir::lock(dir)?;
+    crate::run_dir::check_plan_binding(dir, &plan, &bytes)?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
     let (learner, rows) = match latest_checkpoint(&plan, dir) {
         Some(found) => found,
@@ -396,6 +423,7 @@ fn run(
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     pb.set_position(rows.len() as u64);
+    crate::run_dir::remove_manifest(dir)?;
     let log_path = dir.join("train_log.csv");
     write_log(&log_path, &rows)?;
     for k in rows.len()..plan.missions {
@@ -422,72 +450,20 @@ fn run(
         rows.push(row);
         write_log(&log_path, &rows)?;
         if (k + 1) % plan.checkpoint_every == 0 {
-            save_checkpoint(dir, learner.as_ref(), &rows)?;
+            save_checkpoint(dir, plan, learner.as_ref(), &rows)?;
         }
     }
     learner
         .save_model(dir, "model")
         .context("saving the model")?;
+    crate::run_dir::seal(dir, dir, plan).context("writing the model's manifest")?;
     pb.finish_and_clear();
     Ok(rows)
 }
 
-/// Overrides of a plan's learner settings, read from a TOML file (`train --learner FILE`).
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct LearnerFile {
-    bdq: Option<BdqConfig>,
-    multi: Option<MultiConfig>,
-    reward: Option<RewardWeights>,
-}
-
-/// Apply a learner settings file to `plan`. Tables present replace the plan's (missing keys
-/// take their defaults); the run's seed always stays the plan's, and an `epsilon` table left
-/// out keeps the plan's schedule.
+/// Apply a learner settings file to `plan` ([`crate::learner_file`]): tables `[bdq]`,
+/// `[multi]` (with `[multi.agent]`) and `[reward]`; keys given replace the plan's, keys left
+/// out keep them; unknown keys and values out of range are refused by name.
 pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
-    let table: toml::Table = text
-        .parse()
-        .with_context(|| format!("{}: not valid TOML", path.display()))?;
-    let has_eps = |t: &str| {
-        table.get(t).and_then(|v| v.as_table()).is_some_and(|t| {
-            t.contains_key("epsilon")
-                || t.get("agent")
-                    .and_then(|a| a.as_table())
-                    .is_some_and(|a| a.contains_key("epsilon"))
-        })
-    };
-    let (bdq_eps, multi_eps) = (has_eps("bdq"), has_eps("multi"));
-    let file: LearnerFile = toml::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
-    if let Some(mut b) = file.bdq {
-        b.seed = plan.seed;
-        b.iterations_per_step = plan.bdq.iterations_per_step;
-        if !bdq_eps {
-            b.epsilon = EpsilonSchedule { ..plan.bdq.epsilon };
-        }
-        plan.bdq = b;
-    }
-    let multi_kind = table
-        .get("multi")
-        .and_then(|v| v.as_table())
-        .is_some_and(|t| t.contains_key("kind"));
-    if let Some(mut m) = file.multi {
-        m.agent.seed = plan.seed;
-        m.agent.iterations_per_step = plan.multi.agent.iterations_per_step;
-        if !multi_kind {
-            m.kind = plan.multi.kind.clone();
-        }
-        if !multi_eps {
-            m.agent.epsilon = EpsilonSchedule {
-                ..plan.multi.agent.epsilon
-            };
-        }
-        plan.multi = m;
-    }
-    if let Some(r) = file.reward {
-        plan.reward = r;
-    }
-    Ok(())
+    crate::learner_file::load(plan, path)
 }

@@ -20,7 +20,8 @@ use robocluster_shared::observation::{encode, STATE_LEN};
 use crate::failover::{ReplicaPolicy, WeightFile};
 use crate::rl::multi::MultiPolicy;
 use crate::rl::net::{BranchingNetConfig, BranchingQNet, LayerWeights};
-use crate::train::{model_path, multi_model_dir};
+use crate::run_dir;
+use crate::train::{model_path, multi_model_dir, LearnerKind};
 
 /// A frozen BDQ deciding every auction greedily (argmax per branch).
 #[derive(Clone)]
@@ -67,14 +68,11 @@ impl BdqPolicy {
     }
 
     /// Loads the final BDQ of a training directory (`DIR/model.bpk` and its `.json`), with a
-    /// clear error when there is none, and checks that it is an auctioneer's network.
+    /// clear error when there is none, after verifying the directory's manifest (a BDQ's, every
+    /// file intact: [`run_dir::verify_model`]), and checks that it is an auctioneer's network
+    /// with finite weights.
     pub fn load_net(model_dir: &Path) -> anyhow::Result<BranchingQNet> {
-        anyhow::ensure!(
-            model_dir.is_dir(),
-            "{} is not a training directory (train one with `robocluster train --method bdq --out {}`)",
-            model_dir.display(),
-            model_dir.display()
-        );
+        let manifest = run_dir::verify_model(model_dir, &[LearnerKind::Bdq])?;
         let path = model_path(model_dir);
         anyhow::ensure!(
             path.is_file(),
@@ -82,8 +80,12 @@ impl BdqPolicy {
             path.display(),
             model_dir.display()
         );
+        for f in ["model.bpk", "model.json"] {
+            manifest.require(model_dir, f)?;
+        }
         let net = BranchingQNet::load(&path, &Device::flex())
             .with_context(|| format!("loading {}", path.display()))?;
+        run_dir::check_finite(&net, &path)?;
         let c = net.config();
         anyhow::ensure!(
             c.inputs == STATE_LEN && c.sub_actions == SUB_ACTIONS,
@@ -193,6 +195,13 @@ impl MaPolicy {
     /// The greedy policy of the final multi-agent model (MA-S or MA-T) of a training
     /// directory.
     pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        Self::load_as(dir, &[LearnerKind::MaS, LearnerKind::MaT])
+    }
+
+    /// [`load`](Self::load), the directory's manifest verified first and its learner required
+    /// to be one of `kinds` (an error naming both otherwise); weights required finite.
+    pub fn load_as(dir: &Path, kinds: &[LearnerKind]) -> anyhow::Result<Self> {
+        let manifest = run_dir::verify_model(dir, kinds)?;
         let path = multi_model_dir(dir);
         anyhow::ensure!(
             path.join("multi.json").exists(),
@@ -200,8 +209,12 @@ impl MaPolicy {
             path.display(),
             dir.display()
         );
+        manifest.require(dir, "model")?;
         let policy = MultiPolicy::load(&path, &Device::flex())
             .with_context(|| format!("loading {}", path.display()))?;
+        for (g, net) in policy.nets().iter().enumerate() {
+            run_dir::check_finite(net, &path.join(format!("sub-agent {g}")))?;
+        }
         Self::new(policy)
     }
 }

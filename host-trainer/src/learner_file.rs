@@ -1,0 +1,377 @@
+//! Learner settings files (`train --learner FILE`, TOML), as strict as `--config`: tables
+//! `[bdq]`, `[multi]` (with `[multi.agent]`) and `[reward]` overlay a plan's values, every
+//! unknown key is refused by its full name in every table, a value of the wrong type names
+//! its key, and [`check`] range-checks every value of a plan (NaN and infinities refused)
+//! with the key in the message, so nothing non-finite reaches `train.json`.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use robocluster_shared::action::SUB_ACTIONS;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::rl::bdq::{BdqConfig, TdLoss};
+use crate::train::TrainPlan;
+
+/// The tables a learner file may hold.
+pub const TABLES: [&str; 3] = ["bdq", "multi", "reward"];
+
+/// Widest hidden layer accepted (the paper-sized network is 512 wide).
+pub const MAX_WIDTH: usize = 4096;
+
+/// Most trunk layers accepted.
+pub const MAX_TRUNK_LAYERS: usize = 8;
+
+/// Largest replay memory accepted (Table VII: 256).
+pub const MAX_MEMORY: usize = 10_000_000;
+
+/// Largest magnitude of a reward weight.
+pub const MAX_REWARD_WEIGHT: f32 = 1e6;
+
+/// Keys a learner file cannot set: the plan derives them (the run's `--seed`, the
+/// settings' auction period).
+const DERIVED: [&str; 2] = ["seed", "iterations_per_step"];
+
+/// Reads a learner file and applies it to `plan` (see the module documentation); the error
+/// names the file and the key.
+pub fn load(plan: &mut TrainPlan, path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
+    apply(plan, &text).with_context(|| format!("in learner settings {}", path.display()))
+}
+
+/// Applies learner-file text to `plan`: keys given replace the plan's, keys left out keep
+/// them; then [`check`]s the result. `plan` is unchanged on error.
+pub fn apply(plan: &mut TrainPlan, text: &str) -> Result<()> {
+    let table: toml::Table = text.parse().context("not valid TOML")?;
+    let mut next = plan.clone();
+    for (name, value) in &table {
+        anyhow::ensure!(
+            TABLES.contains(&name.as_str()),
+            "unknown table `[{name}]` (allowed: {})",
+            TABLES.map(|t| format!("[{t}]")).join(", ")
+        );
+        let t = value
+            .as_table()
+            .with_context(|| format!("`{name}` must be a table `[{name}]`"))?;
+        match name.as_str() {
+            "bdq" => {
+                refuse_derived(t, "bdq")?;
+                next.bdq = overlay_agent(&next.bdq, t, "bdq")?;
+            }
+            "multi" => {
+                if let Some(a) = t.get("agent").and_then(|a| a.as_table()) {
+                    refuse_derived(a, "multi.agent")?;
+                }
+                let seed = next.multi.agent.seed;
+                next.multi.agent.seed = 0;
+                next.multi = overlay(&next.multi, t, "multi")?;
+                next.multi.agent.seed = seed;
+            }
+            _ => next.reward = overlay(&next.reward, t, "reward")?,
+        }
+    }
+    check(&next)?;
+    *plan = next;
+    Ok(())
+}
+
+/// Refuses the [`DERIVED`] keys in table `t` (named `prefix`).
+fn refuse_derived(t: &toml::Table, prefix: &str) -> Result<()> {
+    for k in DERIVED {
+        anyhow::ensure!(
+            !t.contains_key(k),
+            "`{prefix}.{k}` cannot be set in a learner file: the plan derives it (the run's \
+             --seed, the settings' auction period)"
+        );
+    }
+    Ok(())
+}
+
+/// [`overlay`] of a BDQ's settings, its seed kept out of TOML (a `u64` TOML cannot hold).
+fn overlay_agent(base: &BdqConfig, patch: &toml::Table, prefix: &str) -> Result<BdqConfig> {
+    let plain = BdqConfig {
+        seed: 0,
+        ..base.clone()
+    };
+    Ok(BdqConfig {
+        seed: base.seed,
+        ..overlay(&plain, patch, prefix)?
+    })
+}
+
+/// `base` with the keys of `patch` replaced (recursively in sub-tables); an unknown key or
+/// a value of the wrong type is an error naming `prefix.key`.
+pub fn overlay<T: Serialize + DeserializeOwned>(
+    base: &T,
+    patch: &toml::Table,
+    prefix: &str,
+) -> Result<T> {
+    let base = toml::Table::try_from(base).context("internal: settings to TOML")?;
+    let mut merged = base.clone();
+    let mut leaves = Vec::new();
+    merge(&mut merged, patch, prefix, &mut leaves)?;
+    match T::deserialize(merged) {
+        Ok(v) => Ok(v),
+        Err(e) => {
+            // Name the key: the first one that fails alone.
+            for (path, value) in leaves {
+                let mut one = base.clone();
+                set(&mut one, &path[1..], value);
+                if let Err(e) = T::deserialize(one) {
+                    anyhow::bail!("`{}`: {}", path.join("."), e.message().trim());
+                }
+            }
+            anyhow::bail!("`{prefix}`: {}", e.message().trim())
+        }
+    }
+}
+
+/// Merges `patch` into `base`, refusing keys `base` lacks; records every replaced leaf
+/// with its path (starting with `prefix`).
+fn merge(
+    base: &mut toml::Table,
+    patch: &toml::Table,
+    prefix: &str,
+    leaves: &mut Vec<(Vec<String>, toml::Value)>,
+) -> Result<()> {
+    let parts: Vec<String> = prefix.split('.').map(String::from).collect();
+    merge_at(base, patch, &parts, leaves)
+}
+
+fn merge_at(
+    base: &mut toml::Table,
+    patch: &toml::Table,
+    path: &[String],
+    leaves: &mut Vec<(Vec<String>, toml::Value)>,
+) -> Result<()> {
+    for (k, v) in patch {
+        let mut p = path.to_vec();
+        p.push(k.clone());
+        let Some(slot) = base.get_mut(k) else {
+            let mut allowed: Vec<&String> = base.keys().collect();
+            allowed.sort();
+            anyhow::bail!(
+                "unknown key `{}` (allowed in `[{}]`: {})",
+                p.join("."),
+                path.join("."),
+                allowed
+                    .iter()
+                    .map(|s| s.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        };
+        match (slot.as_table_mut(), v.as_table()) {
+            (Some(b), Some(t)) => merge_at(b, t, &p, leaves)?,
+            _ => {
+                *slot = v.clone();
+                leaves.push((p, v.clone()));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Sets the value at `path` (relative to `table`), creating nothing that is missing.
+fn set(table: &mut toml::Table, path: &[String], value: toml::Value) {
+    match path {
+        [] => {}
+        [k] => {
+            table.insert(k.clone(), value);
+        }
+        [k, rest @ ..] => {
+            if let Some(t) = table.get_mut(k).and_then(|t| t.as_table_mut()) {
+                set(t, rest, value);
+            }
+        }
+    }
+}
+
+/// A finite `x` in `lo..=hi`, else an error naming `key`.
+fn range(key: &str, x: f64, lo: f64, hi: f64) -> Result<()> {
+    anyhow::ensure!(
+        x.is_finite() && (lo..=hi).contains(&x),
+        "`{key}` must be a finite number in [{lo}, {hi}] (got {x})"
+    );
+    Ok(())
+}
+
+/// A finite `x > 0` at most `hi`, else an error naming `key`.
+fn positive(key: &str, x: f64, hi: f64) -> Result<()> {
+    anyhow::ensure!(
+        x.is_finite() && x > 0.0 && x <= hi,
+        "`{key}` must be a finite number in (0, {hi}] (got {x})"
+    );
+    Ok(())
+}
+
+/// An integer in `lo..=hi`, else an error naming `key`.
+fn count(key: &str, n: u64, lo: u64, hi: u64) -> Result<()> {
+    anyhow::ensure!(
+        (lo..=hi).contains(&n),
+        "`{key}` must be an integer in [{lo}, {hi}] (got {n})"
+    );
+    Ok(())
+}
+
+/// Range-checks a BDQ's (or a sub-agent's) settings, keys named under `prefix`.
+pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
+    let k = |name: &str| format!("{prefix}.{name}");
+    positive(&k("learning_rate"), c.learning_rate, 1.0)?;
+    positive(&k("adam_epsilon"), f64::from(c.adam_epsilon), 1.0)?;
+    range(&k("gamma"), f64::from(c.gamma), 0.0, 1.0)?;
+    count(&k("target_update_every"), c.target_update_every, 1, u64::MAX)?;
+    count(&k("iterations_per_step"), c.iterations_per_step, 1, u64::MAX)?;
+    let cap = c.memory_capacity as u64;
+    count(&k("memory_capacity"), cap, 1, MAX_MEMORY as u64)?;
+    count(&k("batch_size"), c.batch_size as u64, 1, cap)?;
+    count(&k("learning_starts"), c.learning_starts as u64, 0, cap)?;
+    count(&k("train_every"), c.train_every, 1, u64::MAX)?;
+    range(&k("grad_clip_norm"), f64::from(c.grad_clip_norm), 0.0, 1e30)?;
+    if let TdLoss::Huber(d) = c.loss {
+        positive(&k("loss.Huber"), f64::from(d), 1e30)?;
+    }
+    range(&k("epsilon.start"), f64::from(c.epsilon.start), 0.0, 1.0)?;
+    range(&k("epsilon.end"), f64::from(c.epsilon.end), 0.0, 1.0)?;
+    count(&k("trunk"), c.trunk.len() as u64, 1, MAX_TRUNK_LAYERS as u64)
+        .context("the number of trunk layers")?;
+    for (i, &w) in c.trunk.iter().enumerate() {
+        count(&format!("{prefix}.trunk[{i}]"), w as u64, 1, MAX_WIDTH as u64)?;
+    }
+    count(&k("value_hidden"), c.value_hidden as u64, 1, MAX_WIDTH as u64)?;
+    count(&k("branch_hidden"), c.branch_hidden as u64, 1, MAX_WIDTH as u64)
+}
+
+/// Range-checks every learner value of `plan` (both learners' settings and the reward
+/// weights), naming the key: what `train` and `train --resume` accept.
+pub fn check(plan: &TrainPlan) -> Result<()> {
+    check_agent(&plan.bdq, "bdq")?;
+    check_agent(&plan.multi.agent, "multi.agent")?;
+    count(
+        "multi.mission_budget",
+        plan.multi.mission_budget as u64,
+        0,
+        SUB_ACTIONS[2..5].iter().map(|&n| n as u64 - 1).sum(),
+    )?;
+    plan.multi
+        .grouping(&SUB_ACTIONS)
+        .map_err(|e| anyhow::anyhow!("`multi.kind`: {e}"))?;
+    let m = f64::from(MAX_REWARD_WEIGHT);
+    for (name, w) in toml::Table::try_from(plan.reward)? {
+        let w = w.as_float().unwrap_or(f64::NAN);
+        range(&format!("reward.{name}"), w, -m, m)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robocluster_shared::settings::{Settings, TaskSet};
+
+    use crate::train::LearnerKind;
+
+    fn plan() -> TrainPlan {
+        TrainPlan::new(LearnerKind::MaT, Settings::paper(TaskSet::Set1), 40, 7)
+    }
+
+    fn err(text: &str) -> String {
+        let mut p = plan();
+        let before = serde_json::to_string(&p).unwrap();
+        let e = format!("{:#}", apply(&mut p, text).unwrap_err());
+        assert_eq!(serde_json::to_string(&p).unwrap(), before, "plan unchanged");
+        e
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_by_full_name_in_every_table() {
+        for (text, key) in [
+            ("[bdq]\nlearnin_rate = 0.1", "`bdq.learnin_rate`"),
+            ("[bdq.epsilon]\nstrat = 0.5", "`bdq.epsilon.strat`"),
+            ("[multi]\nkinds = \"ma_s\"", "`multi.kinds`"),
+            ("[multi.agent]\ngama = 0.5", "`multi.agent.gama`"),
+            ("[multi.agent.epsilon]\nend_ = 0.5", "`multi.agent.epsilon.end_`"),
+            ("[reward]\nprogres = 1.0", "`reward.progres`"),
+        ] {
+            let e = err(text);
+            assert!(e.contains(&format!("unknown key {key}")), "{text}: {e}");
+        }
+        assert!(err("[bdqq]\ngamma = 0.5").contains("unknown table `[bdqq]`"));
+        assert!(err("gamma = 0.5").contains("unknown table `[gamma]`"));
+    }
+
+    #[test]
+    fn non_finite_and_out_of_range_values_are_refused_by_name() {
+        for (text, key) in [
+            ("[bdq]\nlearning_rate = nan", "`bdq.learning_rate`"),
+            ("[bdq]\nlearning_rate = -1.0", "`bdq.learning_rate`"),
+            ("[bdq]\ngamma = 2.0", "`bdq.gamma`"),
+            ("[bdq]\ngamma = inf", "`bdq.gamma`"),
+            ("[bdq]\nbatch_size = 0", "`bdq.batch_size`"),
+            ("[bdq]\nbatch_size = 300", "`bdq.batch_size`"),
+            ("[bdq]\ntrunk = []", "`bdq.trunk`"),
+            ("[bdq]\ntrunk = [32, 0]", "`bdq.trunk[1]`"),
+            ("[bdq]\nloss = { Huber = -1.0 }", "`bdq.loss.Huber`"),
+            ("[bdq.epsilon]\nstart = 1.5", "`bdq.epsilon.start`"),
+            ("[multi.agent]\nlearning_rate = nan", "`multi.agent.learning_rate`"),
+            ("[multi]\nmission_budget = 99", "`multi.mission_budget`"),
+            ("[reward]\nprogress = nan", "`reward.progress`"),
+            ("[reward]\nfailure = -inf", "`reward.failure`"),
+        ] {
+            let e = err(text);
+            assert!(e.contains(key), "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn wrong_types_and_derived_keys_name_the_key() {
+        let e = err("[bdq]\nbatch_size = \"many\"");
+        assert!(e.contains("`bdq.batch_size`"), "{e}");
+        let e = err("[bdq]\nvalue_hidden = -3");
+        assert!(e.contains("`bdq.value_hidden`"), "{e}");
+        let e = err("[multi]\nkind = \"ma_x\"");
+        assert!(e.contains("`multi.kind`"), "{e}");
+        let e = err("[bdq]\nseed = 3");
+        assert!(e.contains("`bdq.seed` cannot be set"), "{e}");
+        let e = err("[multi.agent]\niterations_per_step = 3");
+        assert!(e.contains("`multi.agent.iterations_per_step` cannot be set"), "{e}");
+        assert!(err("[bdq]\n= 1").contains("not valid TOML"));
+    }
+
+    #[test]
+    fn keys_left_out_keep_the_plan_and_the_seed_stays_the_runs() {
+        let mut p = plan();
+        p.seed = u64::MAX;
+        p.multi.agent.seed = u64::MAX;
+        p.bdq.seed = u64::MAX;
+        let before = p.clone();
+        apply(
+            &mut p,
+            "[bdq]\ngamma = 0.5\n[bdq.epsilon]\nend = 0.1\n\
+             [multi]\nkind = \"ma_s\"\n[multi.agent]\ntrunk = [32]\n[reward]\ntime = 0.5\n",
+        )
+        .unwrap();
+        assert_eq!(p.bdq.gamma, 0.5);
+        assert_eq!(p.bdq.epsilon.end, 0.1);
+        assert_eq!(p.bdq.epsilon.start, before.bdq.epsilon.start);
+        assert_eq!(p.bdq.epsilon.decay_steps, before.bdq.epsilon.decay_steps);
+        assert_eq!(p.bdq.seed, u64::MAX);
+        assert_eq!(p.multi.agent.seed, u64::MAX);
+        assert_eq!(p.multi.kind, crate::rl::multi::MultiKind::MaS);
+        assert_eq!(p.multi.agent.trunk, [32]);
+        assert_eq!(p.multi.agent.gamma, before.multi.agent.gamma);
+        assert_eq!(p.reward.time, 0.5);
+        assert_eq!(p.reward.progress, before.reward.progress);
+        apply(&mut p, "[bdq]\nloss = { Huber = 1.0 }").unwrap();
+        assert_eq!(p.bdq.loss, TdLoss::Huber(1.0));
+    }
+
+    #[test]
+    fn the_default_plans_pass_the_checks() {
+        for k in [LearnerKind::Bdq, LearnerKind::MaS, LearnerKind::MaT] {
+            check(&TrainPlan::new(k, Settings::paper(TaskSet::Set3), 1, 0)).unwrap();
+        }
+    }
+}
