@@ -18,7 +18,7 @@ if ! [[ $secs =~ ^[0-9]+$ ]] || [ "$secs" -lt 1 ]; then
   echo "usage: scripts/fuzz.sh [SECONDS_PER_TARGET]   (a positive integer; got '$secs')" >&2
   exit 2
 fi
-read -r -a targets <<<"${FUZZ_TARGETS:-weight_file auction_book mission_settings}"
+read -r -a targets <<<"${FUZZ_TARGETS:-weight_file auction_book mission_settings learner_file manifest}"
 
 say() { printf '==> %s\n' "$*"; }
 die() { printf '\nFUZZ FAILED: %s\n' "$*" >&2; exit 1; }

@@ -368,3 +368,52 @@ pub fn mission_settings(data: &[u8]) {
     let again = run_mission(&settings, seed, driver, actions, false);
     assert_eq!(first, again, "the same mission twice gave two traces");
 }
+
+/// Target `learner_file`: the bytes (as text, lossily) as a learner settings file applied to
+/// a paper plan of each learner. Must not panic; a file that is accepted leaves a plan that
+/// passes `learner_file::check`, whose `train.json` has no `null` (nothing non-finite) and
+/// parses back to the same plan, as `train --resume` reads it. A refused file leaves the plan
+/// unchanged.
+pub fn learner_file(data: &[u8]) {
+    use robocluster_shared::settings::{Settings, TaskSet};
+    use robocluster_trainer::learner_file::{apply, check};
+    use robocluster_trainer::train::{LearnerKind, TrainPlan};
+    let text = String::from_utf8_lossy(data);
+    for kind in [LearnerKind::Bdq, LearnerKind::MaT] {
+        let mut plan = TrainPlan::new(kind, Settings::paper(TaskSet::Set1), 40, u64::MAX);
+        let before = serde_json::to_string(&plan).expect("a plan serializes");
+        match apply(&mut plan, &text) {
+            Ok(()) => {
+                assert!(check(&plan).is_ok(), "an accepted plan passes the checks");
+                let json = serde_json::to_string(&plan).expect("a plan serializes");
+                assert!(!json.contains("null"), "non-finite value in train.json: {json}");
+                let back: TrainPlan = serde_json::from_str(&json).expect("train.json parses back");
+                assert_eq!(back.bdq, plan.bdq);
+                assert_eq!(back.multi, plan.multi);
+                assert_eq!(back.reward, plan.reward);
+                assert_eq!(plan.seed, u64::MAX, "the seed stays the run's");
+            }
+            Err(e) => {
+                assert!(!e.to_string().is_empty());
+                let after = serde_json::to_string(&plan).expect("a plan serializes");
+                assert_eq!(after, before, "a refused file changes nothing");
+            }
+        }
+    }
+}
+
+/// Target `manifest`: the bytes as a `MANIFEST` file. Must not panic; a manifest that parses
+/// has only plain relative paths and 8-hex-digit CRCs, and writes back to bytes that parse
+/// to the same manifest.
+pub fn manifest(data: &[u8]) {
+    use robocluster_trainer::manifest::Manifest;
+    if let Ok(m) = Manifest::parse(data) {
+        for (path, e) in &m.files {
+            assert!(!path.is_empty() && !path.starts_with('/') && !path.contains(".."));
+            assert_eq!(e.crc32.len(), 8);
+        }
+        let bytes = m.to_bytes().expect("a parsed manifest serializes");
+        let back = Manifest::parse(&bytes).expect("a written manifest parses");
+        assert_eq!(back, m);
+    }
+}

@@ -87,10 +87,38 @@ fn mission_settings_seeds_and_regressions() {
 }
 
 #[test]
+fn learner_file_seeds_and_regressions() {
+    assert!(
+        replay("learner_file", targets::learner_file) > 0,
+        "no seeds"
+    );
+    use robocluster_shared::settings::{Settings, TaskSet};
+    use robocluster_trainer::train::{LearnerKind, TrainPlan};
+    for (name, bytes) in inputs("seeds", "learner_file") {
+        let mut plan = TrainPlan::new(LearnerKind::Bdq, Settings::paper(TaskSet::Set1), 4, 0);
+        let text = String::from_utf8(bytes).expect("a text seed");
+        let ok = robocluster_trainer::learner_file::apply(&mut plan, &text).is_ok();
+        let bad = name.starts_with("typo") || name.starts_with("non_finite");
+        assert_eq!(ok, !bad, "seed {name}");
+    }
+}
+
+#[test]
+fn manifest_seeds_and_regressions() {
+    assert!(replay("manifest", targets::manifest) > 0, "no seeds");
+    for (name, bytes) in inputs("seeds", "manifest") {
+        let parsed = robocluster_trainer::manifest::Manifest::parse(&bytes);
+        assert!(parsed.is_ok(), "seed {name}: {parsed:?}");
+    }
+}
+
+#[test]
 fn degenerate_inputs() {
     for data in [&[][..], &[0], &[0xFF; 64], &[0x00; 4096]] {
         targets::weight_file(data);
         targets::auction_book(data);
         targets::mission_settings(data);
+        targets::learner_file(data);
+        targets::manifest(data);
     }
 }
