@@ -8,9 +8,15 @@
 //!     learner.bpk (+ .json, .target.bpk, .resume)   BDQ
 //!     learner/                                      MA-S, MA-T (one set per sub-agent)
 //!     progress.json                                 the log rows up to this mission
+//!     MANIFEST                                      CRC-32 of each file, written last
 //! DIR/model.bpk               BDQ: the final, frozen model (+ model.json)
 //! DIR/model/                  MA-S, MA-T: the final model
+//! DIR/MANIFEST                CRC-32 of every file but the checkpoints, after the model
+//! DIR/.lock                   the run's advisory lock
 //! ```
+//!
+//! Manifests, the lock, who owns a directory and how an edited plan is refused:
+//! [`crate::run_dir`], [`crate::manifest`] and docs/files.md.
 //!
 //! # Crash safety
 //!

@@ -247,8 +247,12 @@ fn a_run_directory_is_owned_and_a_killed_retrain_never_loads_as_the_new_run() {
         child.wait().unwrap();
         let o = evaluate("bdq", &dir);
         if o.status.success() {
+            // Killed before it claimed the directory (the old run intact), or finished: the
+            // model that loads is the one of the plan in train.json.
             let m = Manifest::read(&dir).unwrap();
-            assert_eq!(m.plan["seed"], 9, "a model that loads is the new run's");
+            let plan: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap();
+            assert_eq!(m.plan["seed"], plan["seed"], "the model is train.json's run's");
         } else {
             assert!(stderr(&o).contains("no MANIFEST"), "{}", stderr(&o));
         }

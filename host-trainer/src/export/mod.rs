@@ -233,11 +233,12 @@ mod tests {
         let e = export_weights(&dir.path().join("nope"), &out, 1, 0, &s).unwrap_err();
         assert!(e.to_string().contains("not a training directory"), "{e}");
         let e = export_weights(dir.path(), &out, 1, 0, &s).unwrap_err();
-        assert!(e.to_string().contains("no BDQ model"), "{e}");
+        assert!(e.to_string().contains("no MANIFEST"), "{e}");
+        // Model files without the manifest of a finished run are not loaded.
         std::fs::write(dir.path().join("model.bpk"), b"junk").unwrap();
         std::fs::write(dir.path().join("model.json"), b"{}").unwrap();
         let e = export_weights(dir.path(), &out, 1, 0, &s).unwrap_err();
-        assert!(e.to_string().contains("loading"), "{e}");
+        assert!(e.to_string().contains("no MANIFEST"), "{e}");
         assert!(!out.exists());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
     }
