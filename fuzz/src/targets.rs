@@ -386,7 +386,10 @@ pub fn learner_file(data: &[u8]) {
             Ok(()) => {
                 assert!(check(&plan).is_ok(), "an accepted plan passes the checks");
                 let json = serde_json::to_string(&plan).expect("a plan serializes");
-                assert!(!json.contains("null"), "non-finite value in train.json: {json}");
+                assert!(
+                    !json.contains("null"),
+                    "non-finite value in train.json: {json}"
+                );
                 let back: TrainPlan = serde_json::from_str(&json).expect("train.json parses back");
                 assert_eq!(back.bdq, plan.bdq);
                 assert_eq!(back.multi, plan.multi);

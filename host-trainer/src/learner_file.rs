@@ -222,8 +222,18 @@ pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
     positive(&k("learning_rate"), c.learning_rate, 1.0)?;
     positive(&k("adam_epsilon"), f64::from(c.adam_epsilon), 1.0)?;
     range(&k("gamma"), f64::from(c.gamma), 0.0, 1.0)?;
-    count(&k("target_update_every"), c.target_update_every, 1, u64::MAX)?;
-    count(&k("iterations_per_step"), c.iterations_per_step, 1, u64::MAX)?;
+    count(
+        &k("target_update_every"),
+        c.target_update_every,
+        1,
+        u64::MAX,
+    )?;
+    count(
+        &k("iterations_per_step"),
+        c.iterations_per_step,
+        1,
+        u64::MAX,
+    )?;
     let cap = c.memory_capacity as u64;
     count(&k("memory_capacity"), cap, 1, MAX_MEMORY as u64)?;
     count(&k("batch_size"), c.batch_size as u64, 1, cap)?;
@@ -235,13 +245,33 @@ pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
     }
     range(&k("epsilon.start"), f64::from(c.epsilon.start), 0.0, 1.0)?;
     range(&k("epsilon.end"), f64::from(c.epsilon.end), 0.0, 1.0)?;
-    count(&k("trunk"), c.trunk.len() as u64, 1, MAX_TRUNK_LAYERS as u64)
-        .context("the number of trunk layers")?;
+    count(
+        &k("trunk"),
+        c.trunk.len() as u64,
+        1,
+        MAX_TRUNK_LAYERS as u64,
+    )
+    .context("the number of trunk layers")?;
     for (i, &w) in c.trunk.iter().enumerate() {
-        count(&format!("{prefix}.trunk[{i}]"), w as u64, 1, MAX_WIDTH as u64)?;
+        count(
+            &format!("{prefix}.trunk[{i}]"),
+            w as u64,
+            1,
+            MAX_WIDTH as u64,
+        )?;
     }
-    count(&k("value_hidden"), c.value_hidden as u64, 1, MAX_WIDTH as u64)?;
-    count(&k("branch_hidden"), c.branch_hidden as u64, 1, MAX_WIDTH as u64)
+    count(
+        &k("value_hidden"),
+        c.value_hidden as u64,
+        1,
+        MAX_WIDTH as u64,
+    )?;
+    count(
+        &k("branch_hidden"),
+        c.branch_hidden as u64,
+        1,
+        MAX_WIDTH as u64,
+    )
 }
 
 /// Range-checks every learner value of `plan` (both learners' settings and the reward
@@ -292,7 +322,10 @@ mod tests {
             ("[bdq.epsilon]\nstrat = 0.5", "`bdq.epsilon.strat`"),
             ("[multi]\nkinds = \"ma_s\"", "`multi.kinds`"),
             ("[multi.agent]\ngama = 0.5", "`multi.agent.gama`"),
-            ("[multi.agent.epsilon]\nend_ = 0.5", "`multi.agent.epsilon.end_`"),
+            (
+                "[multi.agent.epsilon]\nend_ = 0.5",
+                "`multi.agent.epsilon.end_`",
+            ),
             ("[reward]\nprogres = 1.0", "`reward.progres`"),
         ] {
             let e = err(text);
@@ -315,7 +348,10 @@ mod tests {
             ("[bdq]\ntrunk = [32, 0]", "`bdq.trunk[1]`"),
             ("[bdq]\nloss = { Huber = -1.0 }", "`bdq.loss.Huber`"),
             ("[bdq.epsilon]\nstart = 1.5", "`bdq.epsilon.start`"),
-            ("[multi.agent]\nlearning_rate = nan", "`multi.agent.learning_rate`"),
+            (
+                "[multi.agent]\nlearning_rate = nan",
+                "`multi.agent.learning_rate`",
+            ),
             ("[multi]\nmission_budget = 99", "`multi.mission_budget`"),
             ("[reward]\nprogress = nan", "`reward.progress`"),
             ("[reward]\nfailure = -inf", "`reward.failure`"),
@@ -336,7 +372,10 @@ mod tests {
         let e = err("[bdq]\nseed = 3");
         assert!(e.contains("`bdq.seed` cannot be set"), "{e}");
         let e = err("[multi.agent]\niterations_per_step = 3");
-        assert!(e.contains("`multi.agent.iterations_per_step` cannot be set"), "{e}");
+        assert!(
+            e.contains("`multi.agent.iterations_per_step` cannot be set"),
+            "{e}"
+        );
         assert!(err("[bdq]\n= 1").contains("not valid TOML"));
     }
 

@@ -184,7 +184,8 @@ impl Manifest {
     /// Reads and parses the manifest of `dir`; the error names the file.
     pub fn read(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
-        let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
         Self::parse(&bytes).with_context(|| format!("{}", path.display()))
     }
 
@@ -194,7 +195,10 @@ impl Manifest {
         for (rel, e) in &self.files {
             let path = dir.join(rel);
             let bytes = std::fs::read(&path).with_context(|| {
-                format!("{}: listed in its manifest but cannot be read", path.display())
+                format!(
+                    "{}: listed in its manifest but cannot be read",
+                    path.display()
+                )
             })?;
             anyhow::ensure!(
                 bytes.len() as u64 == e.bytes,
@@ -226,11 +230,7 @@ impl Manifest {
         } else {
             vec![rel.to_string()]
         };
-        anyhow::ensure!(
-            !wanted.is_empty(),
-            "{}: an empty directory",
-            path.display()
-        );
+        anyhow::ensure!(!wanted.is_empty(), "{}: an empty directory", path.display());
         for f in wanted {
             anyhow::ensure!(
                 self.files.contains_key(&f),
@@ -249,7 +249,11 @@ impl Manifest {
             "{} holds a {} model (its {MANIFEST}), not {}: evaluate it with --method {}",
             dir.display(),
             self.learner.name(),
-            kinds.iter().map(|k| k.name()).collect::<Vec<_>>().join(" or "),
+            kinds
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(" or "),
             self.learner.name()
         );
         Ok(())
@@ -282,8 +286,9 @@ pub fn first_difference(
             keys.into_iter().find_map(|k| {
                 let (va, vb) = (x.get(k), y.get(k));
                 match (va, vb) {
-                    (Some(va), Some(vb)) => first_difference(va, vb)
-                        .map(|(p, l, r)| (join_key(k, &p), l, r)),
+                    (Some(va), Some(vb)) => {
+                        first_difference(va, vb).map(|(p, l, r)| (join_key(k, &p), l, r))
+                    }
                     _ => Some((k.clone(), show(va), show(vb))),
                 }
             })
@@ -365,7 +370,10 @@ mod tests {
         data[1] ^= 0x10;
         std::fs::write(tmp.path().join("sub/b.json"), data).unwrap();
         let e = m.verify_files(tmp.path()).unwrap_err().to_string();
-        assert!(e.contains("sub/b.json") && e.contains("CRC mismatch"), "{e}");
+        assert!(
+            e.contains("sub/b.json") && e.contains("CRC mismatch"),
+            "{e}"
+        );
         std::fs::write(tmp.path().join("sub/b.json"), b"{} ").unwrap();
         let e = m.verify_files(tmp.path()).unwrap_err().to_string();
         assert!(e.contains("3 bytes"), "{e}");
@@ -396,7 +404,10 @@ mod tests {
         let a = serde_json::json!({"seed": 1, "settings": {"battery_wh": 325.0, "x": [1, 2]}});
         let b = serde_json::json!({"seed": 1, "settings": {"battery_wh": 300.0, "x": [1, 2]}});
         let (k, l, r) = first_difference(&a, &b).unwrap();
-        assert_eq!((k.as_str(), l.as_str(), r.as_str()), ("settings.battery_wh", "325.0", "300.0"));
+        assert_eq!(
+            (k.as_str(), l.as_str(), r.as_str()),
+            ("settings.battery_wh", "325.0", "300.0")
+        );
         let c = serde_json::json!({"seed": 1, "settings": {"battery_wh": 325.0, "x": [1, 3]}});
         assert_eq!(first_difference(&a, &c).unwrap().0, "settings.x[1]");
         assert!(first_difference(&a, &a).is_none());

@@ -212,7 +212,10 @@ impl Method {
             }
             Method::Bdq => with_backup(BdqPolicy::load(model()?)?, Arc::new(BdqPolicy::restore)),
             Method::MaT | Method::MaS => Decider::Policy {
-                make: cloned(MaPolicy::load_as(model()?, &[self.learner().unwrap_or(LearnerKind::MaT)])?),
+                make: cloned(MaPolicy::load_as(
+                    model()?,
+                    &[self.learner().unwrap_or(LearnerKind::MaT)],
+                )?),
                 replicated: None,
             },
             Method::Firmware => with_backup(

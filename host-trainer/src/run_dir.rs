@@ -15,7 +15,7 @@
 //!   binding model and checkpoints to the plan: a plan edited by hand is refused by the name
 //!   of the key that changed ([`check_plan_binding`]).
 
-use std::fs::{File, OpenOptions, TryLockError};
+use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
@@ -53,9 +53,10 @@ pub fn lock(dir: &Path) -> Result<RunLock> {
         .truncate(false)
         .open(&path)
         .with_context(|| format!("cannot open the lock {}", path.display()))?;
-    match file.try_lock() {
+    use rustix::fs::{flock, FlockOperation};
+    match flock(&file, FlockOperation::NonBlockingLockExclusive) {
         Ok(()) => {}
-        Err(TryLockError::WouldBlock) => {
+        Err(rustix::io::Errno::WOULDBLOCK) => {
             let mut pid = String::new();
             let _ = file.read_to_string(&mut pid);
             anyhow::bail!(
@@ -65,8 +66,9 @@ pub fn lock(dir: &Path) -> Result<RunLock> {
                 pid.trim()
             );
         }
-        Err(TryLockError::Error(e)) => {
-            return Err(e).with_context(|| format!("cannot lock {}", path.display()))
+        Err(e) => {
+            return Err(std::io::Error::from(e))
+                .with_context(|| format!("cannot lock {}", path.display()))
         }
     }
     file.set_len(0)?;
@@ -192,7 +194,11 @@ pub fn claim_fresh(dir: &Path, force: bool) -> Result<RunLock> {
     let lock = lock(dir)?;
     refuse(dir)?;
     if holds_run(dir) {
-        log::warn!("--force: replacing the run in {} ({})", dir.display(), describe_run(dir));
+        log::warn!(
+            "--force: replacing the run in {} ({})",
+            dir.display(),
+            describe_run(dir)
+        );
         clear(dir)?;
     }
     Ok(lock)
@@ -336,11 +342,7 @@ pub fn check_plan_binding(dir: &Path, plan: &TrainPlan, bytes: &[u8]) -> Result<
     let newest = crate::train::list_checkpoints(&root)
         .into_iter()
         .find_map(|(_, p)| verify_checkpoint_files(&p).map(|m| (m, p.join(MANIFEST))));
-    let reference = newest.or_else(|| {
-        Manifest::read(dir)
-            .ok()
-            .map(|m| (m, dir.join(MANIFEST)))
-    });
+    let reference = newest.or_else(|| Manifest::read(dir).ok().map(|m| (m, dir.join(MANIFEST))));
     let Some((m, from)) = reference else {
         return Ok(());
     };
@@ -432,7 +434,11 @@ mod tests {
         assert_eq!(std::fs::read_dir(&foreign).unwrap().count(), 1);
         let run = tmp.path().join("run");
         std::fs::create_dir_all(run.join("checkpoints/000001")).unwrap();
-        std::fs::write(run.join(PLAN), br#"{"method": "bdq", "seed": 4, "missions": 2}"#).unwrap();
+        std::fs::write(
+            run.join(PLAN),
+            br#"{"method": "bdq", "seed": 4, "missions": 2}"#,
+        )
+        .unwrap();
         std::fs::write(run.join("model.bpk"), b"old").unwrap();
         let e = claim_fresh(&run, false).unwrap_err().to_string();
         assert!(e.contains("holds another training run (bdq, seed 4"), "{e}");

@@ -144,8 +144,14 @@ fn a_flipped_bit_in_any_file_of_a_checkpoint_falls_back_to_the_one_before() {
         let o = run(&["train", "--resume"], &[&run_dir]);
         let e = stderr(&o);
         assert!(o.status.success(), "{f}: {e}");
-        assert!(e.contains("skipping checkpoint") && e.contains("000003"), "{f}: {e}");
-        assert!(e.contains(f.as_str()), "{f}: the warning names the file: {e}");
+        assert!(
+            e.contains("skipping checkpoint") && e.contains("000003"),
+            "{f}: {e}"
+        );
+        assert!(
+            e.contains(f.as_str()),
+            "{f}: the warning names the file: {e}"
+        );
         // Resumed from 000002: mission 3 again, the same log.
         assert_eq!(
             std::fs::read_to_string(run_dir.join("train_log.csv")).unwrap(),
@@ -174,9 +180,15 @@ fn non_finite_weights_are_refused_by_name_even_with_a_matching_manifest() {
     let o = evaluate("bdq", &dir);
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
-    assert!(e.contains("model.bpk") && e.contains("layer 1") && e.contains("NaN"), "{e}");
+    assert!(
+        e.contains("model.bpk") && e.contains("layer 1") && e.contains("NaN"),
+        "{e}"
+    );
     let w = tmp.path().join("w.bin");
-    let o = run(&["export-weights", "--out"], &[&w, Path::new("--model"), &dir]);
+    let o = run(
+        &["export-weights", "--out"],
+        &[&w, Path::new("--model"), &dir],
+    );
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("not finite"), "{}", stderr(&o));
 }
@@ -185,10 +197,16 @@ fn non_finite_weights_are_refused_by_name_even_with_a_matching_manifest() {
 fn learner_file_typos_and_non_finite_values_are_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
     for (text, key) in [
-        ("[bdq]\nlearnin_rate = 0.1\n", "unknown key `bdq.learnin_rate`"),
+        (
+            "[bdq]\nlearnin_rate = 0.1\n",
+            "unknown key `bdq.learnin_rate`",
+        ),
         ("[bdq]\nlearning_rate = nan\n", "`bdq.learning_rate`"),
         ("[bdq]\ngamma = 2.0\n", "`bdq.gamma`"),
-        ("[multi.agent]\nlearnin_rate = 0.1\n", "`multi.agent.learnin_rate`"),
+        (
+            "[multi.agent]\nlearnin_rate = 0.1\n",
+            "`multi.agent.learnin_rate`",
+        ),
         ("[multi]\nmision_budget = 3\n", "`multi.mision_budget`"),
         ("[reward]\nprogress = nan\n", "`reward.progress`"),
         ("[bdq]\nbatch_size = -1\n", "`bdq.batch_size`"),
@@ -206,7 +224,15 @@ fn learner_file_typos_and_non_finite_values_are_refused_by_name() {
     }
     // The JSON summary holds only finite numbers: a battery it cannot sum is refused.
     let o = run(
-        &["evaluate", "--method", "market", "--missions", "1", "--battery", "1e308"],
+        &[
+            "evaluate",
+            "--method",
+            "market",
+            "--missions",
+            "1",
+            "--battery",
+            "1e308",
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(1));
@@ -237,7 +263,10 @@ fn a_run_directory_is_owned_and_a_killed_retrain_never_loads_as_the_new_run() {
     let o = retrain("9", false).output().unwrap();
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
-    assert!(e.contains("holds another training run (bdq, seed 5") && e.contains("--force"), "{e}");
+    assert!(
+        e.contains("holds another training run (bdq, seed 5") && e.contains("--force"),
+        "{e}"
+    );
     assert_eq!(std::fs::read(dir.join(MANIFEST)).unwrap(), before);
     // With --force, killed early: the old model never loads as the new run's.
     for wait in [Duration::from_millis(300), Duration::from_millis(1500)] {
@@ -252,7 +281,10 @@ fn a_run_directory_is_owned_and_a_killed_retrain_never_loads_as_the_new_run() {
             let m = Manifest::read(&dir).unwrap();
             let plan: serde_json::Value =
                 serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap();
-            assert_eq!(m.plan["seed"], plan["seed"], "the model is train.json's run's");
+            assert_eq!(
+                m.plan["seed"], plan["seed"],
+                "the model is train.json's run's"
+            );
         } else {
             assert!(stderr(&o).contains("no MANIFEST"), "{}", stderr(&o));
         }
@@ -265,7 +297,11 @@ fn a_run_directory_is_owned_and_a_killed_retrain_never_loads_as_the_new_run() {
     args.extend(["--force", "--out"]);
     let o = run(&args, &[&foreign]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("holds no training run"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("holds no training run"),
+        "{}",
+        stderr(&o)
+    );
     assert_eq!(std::fs::read_dir(&foreign).unwrap().count(), 1);
 }
 
@@ -276,7 +312,11 @@ fn an_edited_plan_is_refused_on_resume_naming_the_key() {
     let plan = std::fs::read_to_string(dir.join("train.json")).unwrap();
     for (from, to, key) in [
         ("\"seed\": 5", "\"seed\": 6", "`seed`"),
-        ("\"battery_wh\": 325.0", "\"battery_wh\": 300.0", "`settings.battery_wh`"),
+        (
+            "\"battery_wh\": 325.0",
+            "\"battery_wh\": 300.0",
+            "`settings.battery_wh`",
+        ),
     ] {
         assert!(plan.contains(from), "{plan}");
         std::fs::write(dir.join("train.json"), plan.replacen(from, to, 1)).unwrap();
@@ -333,20 +373,42 @@ fn two_trainings_of_one_directory_cannot_run_at_once_and_stale_temporaries_go() 
 fn method_and_model_kinds_and_unused_options_are_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let mat = train(tmp.path(), "mat", "ma-t", "1");
-    for (method, want) in [("ma-s", "holds a ma-t model"), ("bdq", "holds a ma-t model")] {
+    for (method, want) in [
+        ("ma-s", "holds a ma-t model"),
+        ("bdq", "holds a ma-t model"),
+    ] {
         let o = evaluate(method, &mat);
         let e = stderr(&o);
         assert_eq!(o.status.code(), Some(1), "{e}");
-        assert!(e.contains(want) && e.contains(&format!("not {method}")), "{e}");
+        assert!(
+            e.contains(want) && e.contains(&format!("not {method}")),
+            "{e}"
+        );
     }
     assert!(evaluate("ma-t", &mat).status.success());
     let o = run(
-        &["evaluate", "--method", "market", "--missions", "1", "--action", "0,0,6,6,6,6,5"],
+        &[
+            "evaluate",
+            "--method",
+            "market",
+            "--missions",
+            "1",
+            "--action",
+            "0,0,6,6,6,6,5",
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("--action is for --method static"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--action is for --method static"),
+        "{}",
+        stderr(&o)
+    );
     let o = evaluate("market", &mat);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("--method market does not use it"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--method market does not use it"),
+        "{}",
+        stderr(&o)
+    );
 }
