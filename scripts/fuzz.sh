@@ -4,6 +4,8 @@
 #
 #   scripts/fuzz.sh [SECONDS_PER_TARGET]     # default 20; from anywhere in the repository
 #   FUZZ_TARGETS="auction_book" scripts/fuzz.sh 60     # a subset
+#   FUZZ_TRAINER=1 scripts/fuzz.sh                       # also the trainer's parsers (learner
+#                                                        # files, manifests): builds burn too
 #
 # Installs what is missing: the nightly toolchain (rustup) and cargo-fuzz (crates.io).
 # Prints one summary line per target (executions, coverage, corpus) and exits non-zero,
@@ -18,7 +20,16 @@ if ! [[ $secs =~ ^[0-9]+$ ]] || [ "$secs" -lt 1 ]; then
   echo "usage: scripts/fuzz.sh [SECONDS_PER_TARGET]   (a positive integer; got '$secs')" >&2
   exit 2
 fi
-read -r -a targets <<<"${FUZZ_TARGETS:-weight_file auction_book mission_settings learner_file manifest}"
+# The trainer's targets link burn (its nightly AddressSanitizer build takes minutes on two
+# cores): built and run with FUZZ_TRAINER=1 (feature `trainer` of fuzz/), not by default.
+if [ "${FUZZ_TRAINER:-0}" = 1 ]; then
+  default_targets="weight_file auction_book mission_settings learner_file manifest"
+  features=(--features trainer)
+else
+  default_targets="weight_file auction_book mission_settings"
+  features=()
+fi
+read -r -a targets <<<"${FUZZ_TARGETS:-$default_targets}"
 
 say() { printf '==> %s\n' "$*"; }
 die() { printf '\nFUZZ FAILED: %s\n' "$*" >&2; exit 1; }
@@ -50,7 +61,7 @@ cd "$root/fuzz"
 unset CARGO_TARGET_DIR
 say "building the fuzz targets (cargo +nightly fuzz build -O -a)"
 start_build=$(date +%s)
-cargo +nightly fuzz build -O -a || die "cargo +nightly fuzz build failed"
+cargo +nightly fuzz build -O -a "${features[@]}" || die "cargo +nightly fuzz build failed"
 say "built in $(( $(date +%s) - start_build )) s"
 host=$(rustc +nightly -vV | sed -n 's/^host: //p')
 # Where cargo put them: fuzz/target unless CARGO_TARGET_DIR (or a config) says otherwise.

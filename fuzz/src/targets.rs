@@ -374,6 +374,7 @@ pub fn mission_settings(data: &[u8]) {
 /// passes `learner_file::check`, whose `train.json` has no `null` (nothing non-finite) and
 /// parses back to the same plan, as `train --resume` reads it. A refused file leaves the plan
 /// unchanged.
+#[cfg(feature = "trainer")]
 pub fn learner_file(data: &[u8]) {
     use robocluster_shared::settings::{Settings, TaskSet};
     use robocluster_trainer::learner_file::{apply, check};
@@ -408,6 +409,7 @@ pub fn learner_file(data: &[u8]) {
 /// Target `manifest`: the bytes as a `MANIFEST` file. Must not panic; a manifest that parses
 /// has only plain relative paths and 8-hex-digit CRCs, and writes back to bytes that parse
 /// to the same manifest.
+#[cfg(feature = "trainer")]
 pub fn manifest(data: &[u8]) {
     use robocluster_trainer::manifest::Manifest;
     if let Ok(m) = Manifest::parse(data) {

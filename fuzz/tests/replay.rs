@@ -86,6 +86,7 @@ fn mission_settings_seeds_and_regressions() {
     }
 }
 
+#[cfg(feature = "trainer")]
 #[test]
 fn learner_file_seeds_and_regressions() {
     assert!(
@@ -103,6 +104,7 @@ fn learner_file_seeds_and_regressions() {
     }
 }
 
+#[cfg(feature = "trainer")]
 #[test]
 fn manifest_seeds_and_regressions() {
     assert!(replay("manifest", targets::manifest) > 0, "no seeds");
@@ -118,7 +120,10 @@ fn degenerate_inputs() {
         targets::weight_file(data);
         targets::auction_book(data);
         targets::mission_settings(data);
-        targets::learner_file(data);
-        targets::manifest(data);
+        #[cfg(feature = "trainer")]
+        {
+            targets::learner_file(data);
+            targets::manifest(data);
+        }
     }
 }
