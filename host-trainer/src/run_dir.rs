@@ -270,10 +270,21 @@ pub fn network_shape(plan: &TrainPlan) -> Result<serde_json::Value> {
     })
 }
 
-/// The bytes of `dir`'s `train.json`.
+/// The bytes of `dir`'s `train.json`, its plan only ([`plan_only`]).
 fn plan_bytes(dir: &Path) -> Result<Vec<u8>> {
     let p = dir.join(PLAN);
-    std::fs::read(&p).with_context(|| format!("cannot read {}", p.display()))
+    let bytes = std::fs::read(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    plan_only(&bytes).with_context(|| format!("{}: not a training plan", p.display()))
+}
+
+/// The plan part of a `train.json`: all of it but the `result` a run adds as it goes (the
+/// model selections of issue 22), which a manifest must not bind.
+fn plan_only(bytes: &[u8]) -> Result<Vec<u8>> {
+    let mut v: serde_json::Value = serde_json::from_slice(bytes)?;
+    if let Some(o) = v.as_object_mut() {
+        o.remove("result");
+    }
+    Ok(serde_json::to_vec_pretty(&v)?)
 }
 
 /// Writes the manifest of `target` (a checkpoint directory, or the run directory `dir`
@@ -346,10 +357,11 @@ pub fn check_plan_binding(dir: &Path, plan: &TrainPlan, bytes: &[u8]) -> Result<
     let Some((m, from)) = reference else {
         return Ok(());
     };
-    if m.plan_crc32 == crc_hex(bytes) {
+    let bytes = plan_only(bytes)?;
+    if m.plan_crc32 == crc_hex(&bytes) {
         return Ok(());
     }
-    let now: serde_json::Value = serde_json::from_slice(bytes)?;
+    let now: serde_json::Value = serde_json::from_slice(&bytes)?;
     let path = dir.join(PLAN);
     match first_difference(&m.plan, &now) {
         Some((key, was, is)) => anyhow::bail!(
