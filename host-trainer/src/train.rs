@@ -740,17 +740,26 @@ fn select(
     })
 }
 
-/// Save `learner`'s model as `model` in the directory `target`, replacing it whole: written
-/// into a temporary sibling, then swapped in by renames ([`restore_interrupted_swap`] undoes
-/// a swap cut in the middle).
-fn save_model_dir(learner: &dyn Learner, target: &Path) -> Result<()> {
+/// The directories of a model swap of `target`: its parent, the temporary sibling the new
+/// model is written into (`.NAME.tmp`) and the one the old model is moved to (`.NAME.old`).
+fn swap_paths(target: &Path) -> (&Path, PathBuf, PathBuf) {
     let parent = target.parent().unwrap_or(Path::new("."));
     let name = target
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("model");
-    let tmp = parent.join(format!(".{name}.tmp"));
-    let old = parent.join(format!(".{name}.old"));
+    (
+        parent,
+        parent.join(format!(".{name}.tmp")),
+        parent.join(format!(".{name}.old")),
+    )
+}
+
+/// Save `learner`'s model as `model` in the directory `target`, replacing it whole: written
+/// into a temporary sibling, then swapped in by renames ([`restore_interrupted_swap`] undoes
+/// a swap cut in the middle).
+fn save_model_dir(learner: &dyn Learner, target: &Path) -> Result<()> {
+    let (parent, tmp, old) = swap_paths(target);
     for d in [&tmp, &old] {
         if d.exists() {
             std::fs::remove_dir_all(d).with_context(|| format!("cannot remove {}", d.display()))?;
@@ -780,12 +789,7 @@ fn save_model_dir(learner: &dyn Learner, target: &Path) -> Result<()> {
 
 /// Put back `target` if a [`save_model_dir`] was cut between its two renames.
 fn restore_interrupted_swap(target: &Path) -> Result<()> {
-    let parent = target.parent().unwrap_or(Path::new("."));
-    let name = target
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("model");
-    let old = parent.join(format!(".{name}.old"));
+    let (_, _, old) = swap_paths(target);
     if !target.exists() && old.exists() {
         std::fs::rename(&old, target)
             .with_context(|| format!("cannot rename {} back", old.display()))?;
