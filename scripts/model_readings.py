@@ -42,10 +42,14 @@ def config_with(binary, change):
 
 
 def evaluate(binary, cfg_path, method, task_set, missions, battery=None):
+    """The JSON summary of `robocluster evaluate ... --seed 0` (`cfg_path` None: the
+    built-in settings); scripts/state_value.py uses it too."""
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "run.json")
         cmd = [binary, "evaluate", "--method", method, "--set", str(task_set),
-               "--missions", str(missions), "--seed", "0", "--config", cfg_path, "--out", out]
+               "--missions", str(missions), "--seed", "0", "--out", out]
+        if cfg_path is not None:
+            cmd += ["--config", cfg_path]
         if battery is not None:
             cmd += ["--battery", str(battery)]
         subprocess.run(cmd, check=True, capture_output=True)

@@ -12,7 +12,8 @@ import argparse
 import json
 import os
 import subprocess
-import tempfile
+
+from model_readings import evaluate
 
 SEARCH = ["--max-trials", "150", "--restarts", "2", "--passes", "3", "--seed", "0",
           "--eval-missions", "1000"]
@@ -25,16 +26,6 @@ def levels(xs):
 def pct(ev):
     lo, hi = ev["failure_rate_ci95"]
     return f"{100 * ev['failure_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
-
-
-def market(binary, s):
-    with tempfile.TemporaryDirectory() as d:
-        out = os.path.join(d, "m.json")
-        subprocess.run([binary, "evaluate", "--method", "market", "--set", str(s),
-                        "--missions", "1000", "--seed", "0", "--out", out],
-                       check=True, capture_output=True)
-        with open(out) as f:
-            return json.load(f)["summary"]
 
 
 def main():
@@ -59,7 +50,7 @@ def main():
         with open(path) as f:
             sv = json.load(f)
         st, sw = sv["static_best"], sv["switching_best"]
-        m = market(args.bin, s)
+        m = evaluate(args.bin, None, "market", s, 1000)
         switch = (f"{levels(sw['below'])} below {sw['feature'].replace('_', ' ')} "
                   f"{sw['level']}, {levels(sw['above'])} above")
         md.append(f"| {s} | {100 * m['failure_rate']:.1f} % | {levels(st['below'])} "
