@@ -7,7 +7,13 @@ cd "$(dirname "$0")/.."
 
 step() { printf '\n\033[1m==> %s\033[0m\n' "$*"; }
 fail() { printf '\n\033[31mFAILED: %s\033[0m\n' "$*" >&2; exit 1; }
-run() { local name=$1; shift; step "$name"; "$@" || fail "$name ($*)"; }
+# Each step's wall time, printed as a table at the end (where CI's minutes go).
+timings=()
+run() {
+  local name=$1 t0=$SECONDS; shift; step "$name"
+  "$@" || fail "$name ($*)"
+  timings+=("$(printf '%5d s  %s' $((SECONDS - t0)) "$name")")
+}
 
 sudo_if_needed() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
@@ -117,4 +123,7 @@ fi
 run "reproduce --quick as Slurm job arrays = one process, byte for byte (scripts/slurm/ci.sh)" \
   scripts/slurm/ci.sh "${CARGO_TARGET_DIR:-target}/debug/robocluster"
 
+printf '\n\033[1m==> wall time per step\033[0m\n'
+printf '%s\n' "${timings[@]}"
+printf '%5d s  in all\n' "$SECONDS"
 printf '\n\033[32mall checks passed\033[0m\n'
