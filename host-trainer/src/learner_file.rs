@@ -2,7 +2,14 @@
 //! `[bdq]`, `[multi]` (with `[multi.agent]`) and `[reward]` overlay a plan's values, every
 //! unknown key is refused by its full name in every table, a value of the wrong type names
 //! its key, and [`check`] range-checks every value of a plan (NaN and infinities refused)
-//! with the key in the message, so nothing non-finite reaches `train.json`.
+//! with the key in the message, so nothing non-finite reaches `train.json`. A table
+//! `[demonstrator]` (`policy`, `missions`; [`crate::demos`]) sets the demonstrations
+//! (`missions = 0`: none).
+//!
+//! One top-level key is allowed besides the tables: `protocol = "paper" | "robocluster"`, the
+//! protocol the plan is built from ([`crate::protocol`]; `train` reads it with
+//! [`protocol_of`] before building the plan); [`apply`] refuses a file whose protocol is not
+//! the plan's.
 
 use std::path::Path;
 
@@ -11,11 +18,13 @@ use robocluster_shared::action::SUB_ACTIONS;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::rl::bdq::{BdqConfig, TdLoss};
+use crate::demos::{DemoPolicy, Demonstrator, MAX_DEMO_MISSIONS};
+use crate::protocol::Protocol;
+use crate::rl::bdq::{BdqConfig, DemoConfig, TdLoss};
 use crate::train::TrainPlan;
 
 /// The tables a learner file may hold.
-pub const TABLES: [&str; 3] = ["bdq", "multi", "reward"];
+pub const TABLES: [&str; 4] = ["bdq", "multi", "reward", "demonstrator"];
 
 /// Widest hidden layer accepted (the paper-sized network is 512 wide).
 pub const MAX_WIDTH: usize = 4096;
@@ -50,9 +59,19 @@ pub fn apply(plan: &mut TrainPlan, text: &str) -> Result<()> {
     let table: toml::Table = text.parse().context("not valid TOML")?;
     let mut next = plan.clone();
     for (name, value) in &table {
+        if name == PROTOCOL_KEY {
+            let p = protocol_value(value)?;
+            anyhow::ensure!(
+                p == plan.protocol,
+                "`protocol = \"{}\"`, but the plan was built from the `{}` protocol",
+                p.name(),
+                plan.protocol.name()
+            );
+            continue;
+        }
         anyhow::ensure!(
             TABLES.contains(&name.as_str()),
-            "unknown table `[{name}]` (allowed: {})",
+            "unknown table `[{name}]` (allowed: {}, and the key `{PROTOCOL_KEY}`)",
             TABLES.map(|t| format!("[{t}]")).join(", ")
         );
         let t = value
@@ -72,12 +91,47 @@ pub fn apply(plan: &mut TrainPlan, text: &str) -> Result<()> {
                 next.multi = overlay(&next.multi, t, "multi")?;
                 next.multi.agent.seed = seed;
             }
+            "demonstrator" => {
+                let base = next.demonstrator.unwrap_or(Demonstrator {
+                    policy: DemoPolicy::TunedStatic,
+                    missions: 0,
+                });
+                let d: Demonstrator = overlay(&base, t, "demonstrator")?;
+                // `missions = 0` switches demonstrations off.
+                next.demonstrator = (d.missions > 0).then_some(d);
+            }
             _ => next.reward = overlay(&next.reward, t, "reward")?,
         }
     }
     check(&next)?;
     *plan = next;
     Ok(())
+}
+
+/// The top-level key naming a protocol.
+pub const PROTOCOL_KEY: &str = "protocol";
+
+/// The protocol a learner file names (`protocol = "..."`), if it names one; the error names
+/// the file and the value.
+pub fn protocol_of(path: &Path) -> Result<Option<Protocol>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
+    let table: toml::Table = text
+        .parse()
+        .with_context(|| format!("in learner settings {}: not valid TOML", path.display()))?;
+    table
+        .get(PROTOCOL_KEY)
+        .map(protocol_value)
+        .transpose()
+        .with_context(|| format!("in learner settings {}", path.display()))
+}
+
+fn protocol_value(v: &toml::Value) -> Result<Protocol> {
+    let s = v
+        .as_str()
+        .context("`protocol` must be a string: \"paper\" or \"robocluster\"")?;
+    s.parse::<Protocol>()
+        .map_err(|e| anyhow::anyhow!("`protocol`: {e}"))
 }
 
 /// Refuses the [`DERIVED`] keys in table `t` (named `prefix`).
@@ -219,8 +273,44 @@ fn count(key: &str, n: u64, lo: u64, hi: u64) -> Result<()> {
     Ok(())
 }
 
+/// Most pre-training steps accepted.
+pub const MAX_PRETRAIN_STEPS: u64 = 10_000_000;
+
+/// Range-checks the demonstration settings of a BDQ (or a sub-agent), keys named under
+/// `prefix`.
+fn check_demo(c: &DemoConfig, prefix: &str) -> Result<()> {
+    let k = |name: &str| format!("{prefix}.demo.{name}");
+    range(&k("margin_weight"), f64::from(c.margin_weight), 0.0, 1e6)?;
+    range(&k("margin"), f64::from(c.margin), 0.0, 1e6)?;
+    count(
+        &k("pretrain_steps"),
+        c.pretrain_steps,
+        0,
+        MAX_PRETRAIN_STEPS,
+    )?;
+    range(&k("batch_share"), f64::from(c.batch_share), 0.0, 1.0)
+}
+
+/// Checks a plan's demonstrator: its missions in range, a fixed action a real action.
+fn check_demonstrator(d: &Demonstrator) -> Result<()> {
+    count(
+        "demonstrator.missions",
+        d.missions as u64,
+        1,
+        MAX_DEMO_MISSIONS as u64,
+    )?;
+    if let DemoPolicy::Static(levels) = d.policy {
+        let idx: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
+        robocluster_shared::action::Action::from_indices(&idx).map_err(|e| {
+            anyhow::anyhow!("`demonstrator.policy`: {levels:?} is not an action ({e:?})")
+        })?;
+    }
+    Ok(())
+}
+
 /// Range-checks a BDQ's (or a sub-agent's) settings, keys named under `prefix`.
 pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
+    check_demo(&c.demo, prefix)?;
     let k = |name: &str| format!("{prefix}.{name}");
     positive(&k("learning_rate"), c.learning_rate, 1.0)?;
     positive(&k("adam_epsilon"), f64::from(c.adam_epsilon), 1.0)?;
@@ -286,6 +376,9 @@ pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
 /// Range-checks every learner value of `plan` (both learners' settings and the reward
 /// weights), naming the key: what `train` and `train --resume` accept.
 pub fn check(plan: &TrainPlan) -> Result<()> {
+    if let Some(d) = &plan.demonstrator {
+        check_demonstrator(d)?;
+    }
     check_agent(&plan.bdq, "bdq")?;
     check_agent(&plan.multi.agent, "multi.agent")?;
     count(
@@ -342,6 +435,36 @@ mod tests {
         }
         assert!(err("[bdqq]\ngamma = 0.5").contains("unknown table `[bdqq]`"));
         assert!(err("gamma = 0.5").contains("unknown table `[gamma]`"));
+    }
+
+    #[test]
+    fn the_protocol_key_must_name_the_plans_protocol() {
+        let mut p = plan();
+        apply(&mut p, "protocol = \"paper\"\n[bdq]\ngamma = 0.5").unwrap();
+        assert_eq!(p.bdq.gamma, 0.5);
+        let e = err("protocol = \"robocluster\"\n[bdq]\ngamma = 0.5");
+        assert!(e.contains("`paper` protocol"), "{e}");
+        assert!(err("protocol = \"table-vii\"").contains("unknown protocol `table-vii`"));
+        assert!(err("protocol = 7").contains("`protocol` must be a string"));
+        let mut r = plan();
+        crate::protocol::Protocol::Robocluster.apply(&mut r);
+        apply(&mut r, "protocol = \"robocluster\"").unwrap();
+    }
+
+    #[test]
+    fn protocol_of_reads_the_key_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("l.toml");
+        std::fs::write(&f, "protocol = \"robocluster\"\n").unwrap();
+        assert_eq!(protocol_of(&f).unwrap(), Some(Protocol::Robocluster));
+        std::fs::write(&f, "[bdq]\ngamma = 0.5\n").unwrap();
+        assert_eq!(protocol_of(&f).unwrap(), None);
+        std::fs::write(&f, "protocol = \"x\"\n").unwrap();
+        let e = format!("{:#}", protocol_of(&f).unwrap_err());
+        assert!(
+            e.contains("l.toml") && e.contains("unknown protocol `x`"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -6,6 +6,7 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod demos;
 pub mod eval;
 pub mod export;
 pub mod failover;
@@ -17,6 +18,7 @@ pub mod method;
 pub mod mission_env;
 pub mod plots;
 pub mod policies;
+pub mod protocol;
 pub mod reproduce;
 pub mod rl;
 pub mod run_dir;

@@ -7,6 +7,7 @@ use robocluster_shared::faults::Faults;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval;
 use robocluster_trainer::method::{Method, Source};
+use robocluster_trainer::protocol::Protocol;
 use robocluster_trainer::train::{self, LearnerKind, Pick, TrainPlan};
 use robocluster_trainer::{fault_spec, settings_io, static_search};
 
@@ -77,9 +78,14 @@ struct TrainArgs {
     method: Option<LearnerKind>,
     #[command(flatten)]
     mission: MissionArgs,
-    /// Training missions (the paper's protocol: 40).
-    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
-    missions: u64,
+    /// The training protocol the plan starts from: `paper` (Table VII, 40 missions) or
+    /// `robocluster` (our recipe, 400 missions; docs/results.md). A learner file's
+    /// `protocol = "..."` chooses it too (the two must agree).
+    #[arg(long, value_enum)]
+    protocol: Option<Protocol>,
+    /// Training missions [default: the protocol's: paper 40, robocluster 400].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    missions: Option<u64>,
     /// Seed of the run (network, exploration, replay, missions).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -93,14 +99,15 @@ struct TrainArgs {
     /// `[multi.agent]`), `[reward]`; see `train.json` of any run for every key.
     #[arg(long)]
     learner: Option<PathBuf>,
-    /// Model selection: evaluate the greedy policy every this many training missions (and
-    /// after the last) on --select-missions missions of training-side seeds, keep the best
-    /// (0: no selection, the last model only).
-    #[arg(long, default_value_t = train::DEFAULT_SELECT_EVERY as u64, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
-    select_every: u64,
-    /// Greedy missions per selection.
-    #[arg(long, default_value_t = train::DEFAULT_SELECT_MISSIONS as u64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
-    select_missions: u64,
+    /// Model selection and learning curve: evaluate the greedy policy every this many
+    /// training missions (and after the last) on --select-missions missions of training-side
+    /// seeds, keep the best (0: no selection, the last model only) [default: the
+    /// protocol's: paper 5, robocluster 20].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
+    select_every: Option<u64>,
+    /// Greedy missions per selection [default: the protocol's: paper 20, robocluster 100].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    select_missions: Option<u64>,
     /// Which model `model.*` is: the best of the selections or the last (both are written,
     /// in `best/` and `last/`).
     #[arg(long, value_enum, default_value_t = Pick::Best)]
@@ -110,7 +117,7 @@ struct TrainArgs {
     #[arg(
         long,
         value_name = "DIR",
-        conflicts_with_all = ["method", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "select_every", "select_missions", "pick", "force"]
+        conflicts_with_all = ["method", "protocol", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "select_every", "select_missions", "pick", "force"]
     )]
     resume: Option<PathBuf>,
     /// Replace the training run already in `--out` (its files are removed first). Without
@@ -446,6 +453,26 @@ fn say(text: &str) -> Result<()> {
     }
 }
 
+/// The protocol of a `train` run: `--protocol`, else the learner file's `protocol` key, else
+/// `paper`; the two given and different is an error naming both.
+fn train_protocol(args: &TrainArgs) -> Result<Protocol> {
+    let in_file = match &args.learner {
+        Some(path) => robocluster_trainer::learner_file::protocol_of(path)?,
+        None => None,
+    };
+    match (args.protocol, in_file) {
+        (Some(a), Some(b)) if a != b => anyhow::bail!(
+            "--protocol {} disagrees with `protocol = \"{}\"` in the learner file {}",
+            a.name(),
+            b.name(),
+            args.learner
+                .as_deref()
+                .map_or(String::new(), |p| p.display().to_string())
+        ),
+        (a, b) => Ok(a.or(b).unwrap_or_default()),
+    }
+}
+
 fn train_cmd(args: &TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let (plan, rows, out) = match (&args.resume, args.method, &args.out) {
@@ -455,11 +482,18 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         }
         (None, Some(method), Some(out)) => {
             let settings = args.mission.settings()?;
-            let mut plan = TrainPlan::new(method, settings, args.missions as usize, args.seed);
+            let protocol = train_protocol(args)?;
+            let mut plan = TrainPlan::with_protocol(method, settings, protocol, args.seed);
+            if let Some(m) = args.missions {
+                plan.set_missions(m as usize);
+            }
             plan.checkpoint_every = args.checkpoint_every as usize;
+            let defaults = protocol.selection();
             plan.selection = train::Selection {
-                every: args.select_every as usize,
-                missions: args.select_missions as usize,
+                every: args.select_every.map_or(defaults.every, |n| n as usize),
+                missions: args
+                    .select_missions
+                    .map_or(defaults.missions, |n| n as usize),
                 model: args.pick,
             };
             if let Some(path) = &args.learner {
@@ -488,7 +522,18 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
                 plan.selection.model.name()
             ),
         }
-    ))
+    ))?;
+    // The learning curve: the greedy failure rate on the training-side selection missions.
+    let curve = out.join("selection.csv");
+    if plan.selection.every > 0 {
+        let text = std::fs::read_to_string(&curve)
+            .with_context(|| format!("cannot read {}", curve.display()))?;
+        say(&format!(
+            "learning curve ({} greedy training-side missions every {} training missions):\n{text}",
+            plan.selection.missions, plan.selection.every
+        ))?;
+    }
+    Ok(())
 }
 
 fn export_cmd(args: &ExportArgs) -> Result<()> {

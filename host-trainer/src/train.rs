@@ -56,9 +56,11 @@ use anyhow::{Context, Result};
 use robocluster_shared::settings::Settings;
 use serde::{Deserialize, Serialize};
 
+use crate::demos::{self, Demonstrator};
 use crate::eval::progress_bar;
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
+use crate::protocol::Protocol;
 use crate::rl::bdq::{Bdq, BdqConfig, EpisodeStats};
 use crate::rl::env::Env;
 use crate::rl::learner::{self, Learner};
@@ -161,7 +163,7 @@ impl Default for Selection {
 impl Selection {
     /// The default of new plans: every [`DEFAULT_SELECT_EVERY`] missions on
     /// [`DEFAULT_SELECT_MISSIONS`], `model.*` the best.
-    pub fn standard() -> Self {
+    pub const fn standard() -> Self {
         Selection {
             every: DEFAULT_SELECT_EVERY,
             missions: DEFAULT_SELECT_MISSIONS,
@@ -210,6 +212,14 @@ pub struct TrainPlan {
     /// Model selection (runs stored before it existed read: none, the last model).
     #[serde(default)]
     pub selection: Selection,
+    /// The protocol the plan was built from (runs stored before protocols existed read
+    /// `paper`); see [`crate::protocol`].
+    #[serde(default)]
+    pub protocol: Protocol,
+    /// Demonstrations the learner starts from ([`crate::demos`]; none when absent). Stored
+    /// resolved: a tuned demonstrator is stored as the action its search found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstrator: Option<Demonstrator>,
     /// Version of robocluster that ran it.
     pub version: String,
 }
@@ -250,8 +260,31 @@ impl TrainPlan {
             bdq,
             multi,
             selection: Selection::standard(),
+            protocol: Protocol::Paper,
+            demonstrator: None,
             version: env!("CARGO_PKG_VERSION").into(),
         }
+    }
+
+    /// A plan for `method` under `protocol` (see [`crate::protocol`]).
+    pub fn with_protocol(
+        method: LearnerKind,
+        settings: Settings,
+        protocol: Protocol,
+        seed: u64,
+    ) -> Self {
+        let mut plan = Self::new(method, settings, protocol.missions(), seed);
+        protocol.apply(&mut plan);
+        plan
+    }
+
+    /// Sets the training missions and, with them, the exploration schedule of every learner
+    /// ([`exploration_episodes`]).
+    pub fn set_missions(&mut self, missions: usize) {
+        let decay = exploration_episodes(missions);
+        self.missions = missions;
+        self.bdq.epsilon.decay_episodes = decay;
+        self.multi.agent.epsilon.decay_episodes = decay;
     }
 }
 
@@ -310,14 +343,37 @@ pub fn multi_model_dir(dir: &Path) -> PathBuf {
     dir.join("model")
 }
 
-/// A fresh learner for `plan`.
+/// A fresh learner for `plan`, given the plan's demonstrations and pre-trained on them.
 fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
-    Ok(match plan.method {
+    let mut learner: Box<dyn Learner> = match plan.method {
         LearnerKind::Bdq => Box::new(Bdq::for_env(plan.bdq.clone(), env)?),
         LearnerKind::MaS | LearnerKind::MaT => {
             Box::new(MultiAgent::for_env(plan.multi.clone(), env)?)
         }
-    })
+    };
+    if let Some(demo) = &plan.demonstrator {
+        let mut demo_env = MissionEnv::new(plan.settings, plan.reward)?;
+        let (memory, succeeded) = demos::record(demo, &mut demo_env, plan.seed)?;
+        learner.set_demonstrations(&memory)?;
+        let loss = learner.pretrain();
+        log::info!(
+            "demonstrations: {:?} played {} missions ({succeeded} succeeded), {} transitions; \
+             pre-training loss {loss:?}",
+            demo.policy,
+            demo.missions,
+            memory.len()
+        );
+    }
+    Ok(learner)
+}
+
+/// `plan` with its demonstrator resolved ([`demos::resolve`]).
+pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
+    let mut plan = plan.clone();
+    if let Some(d) = plan.demonstrator {
+        plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed)?);
+    }
+    Ok(plan)
 }
 
 /// Read the resumable checkpoint in `dir`, which must be of `plan`'s learner and settings.
@@ -533,8 +589,9 @@ pub fn train_with(
 ) -> Result<Vec<LogRow>> {
     check_plan(plan)?;
     let env = MissionEnv::new(plan.settings, plan.reward)?;
-    let learner = new_learner(plan, &env)?;
     let _lock = crate::run_dir::claim_fresh(dir, force)?;
+    let plan = &resolve_demonstrator(plan)?;
+    let learner = new_learner(plan, &env)?;
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
     run(
         plan,
@@ -605,6 +662,10 @@ fn run(
     crate::run_dir::remove_manifest(dir)?;
     let log_path = dir.join("train_log.csv");
     write_log(&log_path, &rows)?;
+    // A pre-trained learner's curve starts at mission 0, and that model can be the best.
+    if plan.demonstrator.is_some() && rows.is_empty() && plan.selection.every > 0 {
+        select(plan, dir, learner.as_mut(), 0, &mut selections)?;
+    }
     for k in rows.len()..plan.missions {
         let Some(s) = train_one(learner.as_mut(), &mut env) else {
             continue;

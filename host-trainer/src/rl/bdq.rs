@@ -203,6 +203,47 @@ pub struct BdqConfig {
     /// How the network's parameters are drawn (default [`InitScheme::Uniform`];
     /// `"xavier-zero-bias"`: the BDQ reference's Xavier-uniform weights and zero biases).
     pub init: InitScheme,
+    /// Learning from demonstrations (default: off; see [`DemoConfig`]).
+    pub demo: DemoConfig,
+}
+
+/// Learning from demonstrations, DQfD's way (Hester et al. 2018; issue 15): transitions of
+/// a demonstrator's missions are kept apart from the replay memory for the whole run
+/// ([`Bdq::set_demonstrations`]); [`Bdq::pretrain`] learns on them alone before the first
+/// mission, and every later learning step draws [`batch_share`](Self::batch_share) of its
+/// batch from them. On demonstration rows the loss adds `margin_weight` times the
+/// large-margin loss of [`margin_loss`], which pushes the demonstrator's sub-action above
+/// the others by `margin`. The defaults switch all of it off.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DemoConfig {
+    /// Weight of the large-margin loss (DQfD: 1; default 0, none).
+    pub margin_weight: f32,
+    /// The margin `l(a_E, a)` for `a != a_E` (DQfD: 0.8).
+    pub margin: f32,
+    /// Learning steps on the demonstrations alone before the first mission (default 0).
+    pub pretrain_steps: u64,
+    /// Share of each later learning step's batch drawn from the demonstrations (default 0).
+    pub batch_share: f32,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        DemoConfig {
+            margin_weight: 0.0,
+            margin: 0.8,
+            pretrain_steps: 0,
+            batch_share: 0.0,
+        }
+    }
+}
+
+impl DemoConfig {
+    /// Rows of a batch of `batch` drawn from the demonstrations when the replay memory can
+    /// also be sampled: `round(batch_share * batch)`, at most `batch`.
+    pub fn demo_rows(&self, batch: usize) -> usize {
+        ((self.batch_share.clamp(0.0, 1.0) * batch as f32).round() as usize).min(batch)
+    }
 }
 
 /// Whether the target network is copied after learner step `step` (1-based): when the
@@ -236,6 +277,7 @@ impl Default for BdqConfig {
             value_hidden: 128,
             branch_hidden: 128,
             init: InitScheme::Uniform,
+            demo: DemoConfig::default(),
         }
     }
 }
@@ -374,6 +416,48 @@ pub fn loss_of_errors(errors: &[Tensor<2>], loss: TdLoss) -> Tensor<1> {
     total.div_scalar(n as f32)
 }
 
+/// DQfD's large-margin loss (Hester et al. 2018, eq. 2) on rows of demonstrations, per
+/// branch: `J_E = max_a [Q_d(s, a) + l(a_E, a)] - Q_d(s, a_E)` with `l(a_E, a) = margin` for
+/// `a != a_E` and 0 for `a = a_E`, so that it is zero once the demonstrator's sub-action
+/// leads every other by the margin; mean over the rows, then over the branches. `q[d]` is
+/// `[R, n_d]` (the demonstration rows), `actions` the demonstrator's sub-actions, `[R][N]`
+/// row-major; `allowed[d][a]` (if given) leaves disqualified sub-actions out of the max. A
+/// one-element tensor.
+pub fn margin_loss(
+    q: &[Tensor<2>],
+    actions: &[i64],
+    margin: f32,
+    allowed: Option<&[Vec<bool>]>,
+) -> Tensor<1> {
+    let dims = q.len();
+    let total = q
+        .iter()
+        .enumerate()
+        .map(|(d, q_d)| {
+            let [rows, n] = q_d.dims();
+            let mut l = vec![margin; rows * n];
+            for r in 0..rows {
+                let a_e = actions[r * dims + d] as usize;
+                l[r * n + a_e] = 0.0;
+                if let Some(mask) = allowed {
+                    for (a, &ok) in mask[d].iter().enumerate() {
+                        if !ok && a != a_e {
+                            l[r * n + a] = -1e9;
+                        }
+                    }
+                }
+            }
+            let l = Tensor::<2>::from_data(TensorData::new(l, [rows, n]), &q_d.device());
+            let a_e: Vec<i64> = (0..rows).map(|r| actions[r * dims + d]).collect();
+            let a_e = Tensor::<2, Int>::from_data(TensorData::new(a_e, [rows, 1]), &q_d.device());
+            let best = (q_d.clone() + l).max_dim(1);
+            (best - q_d.clone().gather(1, a_e)).mean()
+        })
+        .reduce(|a, b| a + b)
+        .expect("at least one branch");
+    total.div_scalar(dims as f32)
+}
+
 /// The BDQ loss: `(1/N) sum_d mean_b l(Q_d(s_b, a_{b,d}) - y_b)` with `l` the squared error or
 /// Huber ([`td_errors`] then [`loss_of_errors`]).
 ///
@@ -476,6 +560,8 @@ pub struct Bdq {
     target: BranchingQNet,
     optim: Adam,
     memory: ReplayMemory,
+    /// The demonstrations ([`DemoConfig`]), kept for the whole run.
+    demos: Option<ReplayMemory>,
     batch: Batch,
     explore_rng: Rng,
     replay_rng: Rng,
@@ -527,6 +613,7 @@ impl Bdq {
         let dims = sub_actions.len();
         Ok(Bdq {
             memory: ReplayMemory::new(config.memory_capacity, state_len, dims),
+            demos: None,
             batch: Batch::new(config.batch_size, state_len, dims),
             explore_rng: Rng::new(derive_seed(config.seed, 1)),
             replay_rng: Rng::new(derive_seed(config.seed, 2)),
@@ -719,10 +806,28 @@ impl Bdq {
     ///
     /// If the replay memory is empty.
     pub fn learn_step(&mut self) -> f32 {
+        let b = self.batch.size();
+        // 3.1 a batch, copied into the preallocated host buffers; demonstration rows last
+        // (all of them while the replay memory is empty: pre-training).
+        let k = match &self.demos {
+            Some(_) if self.memory.is_empty() => b,
+            Some(_) => self.config.demo.demo_rows(b),
+            None => 0,
+        };
+        if k < b {
+            self.memory
+                .sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b - k);
+        }
+        if let Some(demos) = self.demos.as_ref().filter(|_| k > 0) {
+            demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, b - k..b);
+        }
+        self.learn_on_batch(k)
+    }
+
+    /// Steps 3.2 to 3.5 on the batch in `self.batch`, whose last `demo_rows` rows are
+    /// demonstrations (the large-margin loss of [`margin_loss`] is added on them).
+    fn learn_on_batch(&mut self, demo_rows: usize) -> f32 {
         let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
-        // 3.1 a batch, copied into the preallocated host buffers.
-        self.memory
-            .sample_into(&mut self.replay_rng, &mut self.batch);
         let plain = self.plain.clone();
         let host = |v: &[f32], shape: [usize; 2], device: &Device| {
             Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
@@ -766,7 +871,18 @@ impl Bdq {
         );
         let errors = td_errors(&q, actions, y);
         let abs_td = Tensor::cat(errors.clone(), 1).detach().abs().mean();
-        let loss = loss_of_errors(&errors, self.config.loss);
+        let mut loss = loss_of_errors(&errors, self.config.loss);
+        let demo = &self.config.demo;
+        if demo_rows > 0 && demo.margin_weight > 0.0 {
+            let k = demo_rows;
+            let rows: Vec<Tensor<2>> = q
+                .iter()
+                .map(|q_d| q_d.clone().narrow(0, b - k, k))
+                .collect();
+            let a_e = &self.batch.actions[(b - k) * dims..];
+            let j_e = margin_loss(&rows, a_e, demo.margin, self.mask.as_deref());
+            loss = loss + j_e.mul_scalar(demo.margin_weight);
+        }
 
         // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`).
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.online);
@@ -782,6 +898,53 @@ impl Bdq {
             grad_norm_sum: self.optim.last_grad_norm() as f64,
         });
         loss.into_scalar::<f32>()
+    }
+
+    /// Keep `demos` as the run's demonstrations ([`DemoConfig`]); they must be transitions of
+    /// this learner's state length and sub-actions.
+    pub fn set_demonstrations(&mut self, demos: ReplayMemory) -> Result<(), NetError> {
+        demos
+            .validate(
+                demos.capacity(),
+                self.net_config.inputs,
+                &self.net_config.sub_actions,
+            )
+            .map_err(|e| NetError::Invalid(format!("demonstrations: {}", e.0)))?;
+        if demos.is_empty() {
+            return Err(NetError::Invalid("demonstrations: none".into()));
+        }
+        self.demos = Some(demos);
+        Ok(())
+    }
+
+    /// The demonstrations, if any.
+    pub fn demonstrations(&self) -> Option<&ReplayMemory> {
+        self.demos.as_ref()
+    }
+
+    /// DQfD's pre-training: [`DemoConfig::pretrain_steps`] learning steps on the
+    /// demonstrations alone, the target network copied on the schedule of
+    /// [`target_update_due`] counted in these steps. Environment steps and epsilon do not
+    /// move. Returns the mean loss (`None` without demonstrations or steps). Call it before
+    /// the first mission (while the replay memory is empty).
+    pub fn pretrain(&mut self) -> Option<f32> {
+        let n = self.config.demo.pretrain_steps;
+        if self.demos.is_none() || n == 0 {
+            return None;
+        }
+        let b = self.batch.size();
+        let mut sum = 0.0;
+        for step in 1..=n {
+            if let Some(demos) = &self.demos {
+                demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b);
+            }
+            sum += self.learn_on_batch(b);
+            if target_update_due(&self.config, step) {
+                self.target = self.online.valid();
+            }
+        }
+        self.target = self.online.valid();
+        Some(sum / n as f32)
     }
 
     /// Train for `episodes` episodes on `env`, calling `on_episode` after each. Episode `k`
@@ -867,11 +1030,11 @@ impl Bdq {
             explore_rng: self.explore_rng.clone(),
             replay_rng: self.replay_rng.clone(),
         };
-        let mut bytes = postcard::to_allocvec(&state)
-            .map_err(|e| NetError::Invalid(format!("encoding the resume state: {e}")))?;
-        let crc = robocluster_firmware::format::crc32(&bytes);
-        bytes.extend_from_slice(&crc.to_le_bytes());
-        net::write_atomic(&resume_path(path), &bytes)
+        write_sealed(&resume_path(path), &state)?;
+        match &self.demos {
+            Some(d) => write_sealed(&demos_path(path), d),
+            None => Ok(()),
+        }
     }
 
     /// Load a checkpoint written by [`save_resumable`](Self::save_resumable) onto `device`,
@@ -882,18 +1045,7 @@ impl Bdq {
         let file = resume_path(path);
         let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
         let mismatch = |why: super::StateMismatch| bad(why.0);
-        let bytes = std::fs::read(&file).map_err(|source| NetError::Io {
-            path: file.display().to_string(),
-            source,
-        })?;
-        let Some((payload, crc)) = bytes.split_last_chunk::<4>() else {
-            return Err(bad("shorter than its CRC".into()));
-        };
-        if robocluster_firmware::format::crc32(payload) != u32::from_le_bytes(*crc) {
-            return Err(bad("CRC mismatch: the file is corrupt".into()));
-        }
-        let state: ResumeState =
-            postcard::from_bytes(payload).map_err(|e| bad(format!("cannot decode: {e}")))?;
+        let state: ResumeState = read_sealed(&file)?;
         if state.format != RESUME_FORMAT {
             return Err(bad(format!(
                 "format {:?}, expected {RESUME_FORMAT:?}",
@@ -913,8 +1065,45 @@ impl Bdq {
         bdq.memory = state.memory;
         bdq.explore_rng = state.explore_rng;
         bdq.replay_rng = state.replay_rng;
+        let demos = demos_path(path);
+        if demos.exists() {
+            bdq.set_demonstrations(read_sealed(&demos)?)
+                .map_err(|e| NetError::Invalid(format!("{}: {e}", demos.display())))?;
+        }
         Ok(bdq)
     }
+}
+
+/// The demonstrations' file of the resumable checkpoint at `path` (only with
+/// demonstrations).
+fn demos_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("demos")
+}
+
+/// Writes `value` as postcard followed by the CRC-32 of those bytes (little-endian),
+/// atomically.
+fn write_sealed<T: Serialize>(file: &Path, value: &T) -> Result<(), NetError> {
+    let mut bytes = postcard::to_allocvec(value)
+        .map_err(|e| NetError::Invalid(format!("encoding {}: {e}", file.display())))?;
+    let crc = robocluster_firmware::format::crc32(&bytes);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    net::write_atomic(file, &bytes)
+}
+
+/// Reads what [`write_sealed`] wrote, the CRC checked first.
+fn read_sealed<T: serde::de::DeserializeOwned>(file: &Path) -> Result<T, NetError> {
+    let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
+    let bytes = std::fs::read(file).map_err(|source| NetError::Io {
+        path: file.display().to_string(),
+        source,
+    })?;
+    let Some((payload, crc)) = bytes.split_last_chunk::<4>() else {
+        return Err(bad("shorter than its CRC".into()));
+    };
+    if robocluster_firmware::format::crc32(payload) != u32::from_le_bytes(*crc) {
+        return Err(bad("CRC mismatch: the file is corrupt".into()));
+    }
+    postcard::from_bytes(payload).map_err(|e| bad(format!("cannot decode: {e}")))
 }
 
 impl Learner for Bdq {
@@ -939,6 +1128,14 @@ impl Learner for Bdq {
         done: bool,
     ) -> Option<f32> {
         Bdq::observe(self, state, action, reward, next_state, done)
+    }
+
+    fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
+        Bdq::set_demonstrations(self, demos.clone())
+    }
+
+    fn pretrain(&mut self) -> Option<f32> {
+        Bdq::pretrain(self)
     }
 
     fn epsilon(&self) -> f32 {
@@ -1159,6 +1356,94 @@ mod tests {
         assert_eq!(stats.updates, 1);
         assert!(stats.mean_grad_norm().is_some_and(|g| g > 0.0));
         assert_eq!(Learner::take_learn_stats(&mut bdq).updates, 0);
+    }
+
+    /// DQfD's large-margin loss by hand, margin 0.8. Branch 0 (three sub-actions), row 1
+    /// `q = [1, 2, 0.5]`, `a_E = 0`: `max(1 + 0, 2 + 0.8, 0.5 + 0.8) - 1 = 1.8`; row 2 the same
+    /// `q`, `a_E = 1`: `max(1.8, 2, 1.3) - 2 = 0`; mean 0.9. Branch 1 (two), `q = [0, 0]` in
+    /// both rows, `a_E = 1`: `max(0.8, 0) - 0 = 0.8`. Mean over the branches: 0.85. With
+    /// sub-action 1 of branch 0 disqualified: row 1 `max(1, 1.3) - 1 = 0.3`, row 2 (the
+    /// demonstrator's own sub-action stays) 0, branch 0's mean 0.15, the loss 0.475.
+    #[test]
+    fn margin_loss_by_hand() {
+        let d = Device::flex();
+        let q = vec![
+            t2(&[1.0, 2.0, 0.5, 1.0, 2.0, 0.5], [2, 3], &d),
+            t2(&[0.0, 0.0, 0.0, 0.0], [2, 2], &d),
+        ];
+        let actions = [0i64, 1, 1, 1];
+        let l = margin_loss(&q, &actions, 0.8, None).into_scalar::<f32>();
+        assert!((l - 0.85).abs() < 1e-6, "{l}");
+        let mask = vec![vec![true, false, true], vec![true, true]];
+        let l = margin_loss(&q, &actions, 0.8, Some(&mask)).into_scalar::<f32>();
+        assert!((l - 0.475).abs() < 1e-6, "{l}");
+        // Zero once the demonstrator's sub-action leads by the margin.
+        let q = vec![t2(&[2.0, 1.0, 1.2], [1, 3], &d)];
+        let l = margin_loss(&q, &[0], 0.8, None).into_scalar::<f32>();
+        assert_eq!(l, 0.0);
+    }
+
+    /// Pre-training on demonstrations alone makes the demonstrator's action the greedy one
+    /// in the states it was shown (a state-dependent demonstrator, so that the network has
+    /// to read the state), moves neither the environment steps nor epsilon, and a learner
+    /// with demonstrations saves and loads them with its resumable checkpoint.
+    #[test]
+    fn pretraining_on_demonstrations_imitates_them_and_resumes() {
+        let config = BdqConfig {
+            learning_rate: 1e-3,
+            demo: DemoConfig {
+                margin_weight: 1.0,
+                margin: 0.8,
+                pretrain_steps: 300,
+                batch_share: 0.5,
+            },
+            ..small_config(11)
+        };
+        let mut bdq = Bdq::new(config, 3, &[3, 2], &Device::flex()).unwrap();
+        assert_eq!(bdq.pretrain(), None, "no demonstrations, no pre-training");
+        let states = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let demo_action = |i: usize| [i, i % 2];
+        let mut demos = ReplayMemory::new(30, 3, 2);
+        for k in 0..30 {
+            let (i, j) = (k % 3, (k + 1) % 3);
+            demos.push(&states[i], &demo_action(i), 0.1, &states[j], k % 10 == 9);
+        }
+        assert!(
+            bdq.set_demonstrations(ReplayMemory::new(4, 3, 2)).is_err(),
+            "empty"
+        );
+        assert!(
+            bdq.set_demonstrations(ReplayMemory::new(4, 2, 2)).is_err(),
+            "sizes"
+        );
+        bdq.set_demonstrations(demos).unwrap();
+        let loss = bdq.pretrain().unwrap();
+        assert!(loss.is_finite());
+        assert_eq!((bdq.steps(), bdq.epsilon()), (0, 1.0));
+        assert_eq!(bdq.updates(), 300);
+        for (i, s) in states.iter().enumerate() {
+            let mut a = [9, 9];
+            bdq.act_greedy(s, &mut a);
+            assert_eq!(a, demo_action(i), "state {i}");
+        }
+        // A later learning step mixes the memory and the demonstrations.
+        for _ in 0..40 {
+            bdq.observe(&states[0], &[2, 1], -1.0, &states[1], false);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("l.bpk");
+        bdq.save_resumable(&path).unwrap();
+        let back = Bdq::load_resumable(&path, &Device::flex()).unwrap();
+        assert_eq!(back.demonstrations(), bdq.demonstrations());
+        // A damaged demonstrations file is refused by name.
+        let demos_file = path.with_extension("demos");
+        let mut bytes = std::fs::read(&demos_file).unwrap();
+        bytes[3] ^= 0x40;
+        std::fs::write(&demos_file, bytes).unwrap();
+        let e = Bdq::load_resumable(&path, &Device::flex())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("l.demos") && e.contains("CRC"), "{e}");
     }
 
     fn small_config(seed: u64) -> BdqConfig {

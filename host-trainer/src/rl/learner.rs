@@ -10,6 +10,7 @@ use robocluster_shared::rng::derive_seed;
 use super::bdq::{EpisodeStats, LearnStats};
 use super::env::Env;
 use super::net::{NetError, NetHealth};
+use super::replay::ReplayMemory;
 
 /// A learner that trains on an [`Env`] episode by episode and saves its state.
 pub trait Learner {
@@ -32,6 +33,14 @@ pub trait Learner {
         next_state: &[f32],
         done: bool,
     ) -> Option<f32>;
+
+    /// Keep `demos` (transitions of a demonstrator, with the environment's actions) for
+    /// learning from demonstrations ([`super::bdq::DemoConfig`]).
+    fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError>;
+
+    /// Learn on the demonstrations alone before the first episode
+    /// ([`super::bdq::Bdq::pretrain`]); the mean loss, `None` if nothing was learned.
+    fn pretrain(&mut self) -> Option<f32>;
 
     /// The current exploration rate.
     fn epsilon(&self) -> f32;

@@ -125,6 +125,7 @@ use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats, LearnStats}
 use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError, NetHealth};
+use super::replay::ReplayMemory;
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
@@ -756,6 +757,43 @@ impl MultiAgent {
         (n > 0).then(|| (sum / n as f64) as f32)
     }
 
+    /// Keep `demos` (transitions with the environment's full actions) as every sub-agent's
+    /// demonstrations ([`Bdq::set_demonstrations`]), each action encoded as the group's joint
+    /// sub-action. An action a group's mask disqualifies is an error naming the group.
+    pub fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
+        let mut per_agent: Vec<ReplayMemory> = (0..self.agents.len())
+            .map(|_| ReplayMemory::new(demos.len().max(1), self.state_len, 1))
+            .collect();
+        let mut action = vec![0usize; self.grouping.sub_actions().len()];
+        for i in 0..demos.len() {
+            let (s, a, r, s2, done) = demos.get(i);
+            for (dst, &x) in action.iter_mut().zip(a) {
+                *dst = x as usize;
+            }
+            self.grouping.encode_all(&action, &mut self.joints);
+            for (g, (memory, &j)) in per_agent.iter_mut().zip(&self.joints).enumerate() {
+                if !self.grouping.is_allowed(g, j) {
+                    return Err(NetError::Invalid(format!(
+                        "demonstrations: action {action:?} is disqualified by the mask of group \
+                         `{}`",
+                        self.grouping.groups()[g].name
+                    )));
+                }
+                memory.push(s, &[j], r, s2, done);
+            }
+        }
+        for (agent, memory) in self.agents.iter_mut().zip(per_agent) {
+            agent.set_demonstrations(memory)?;
+        }
+        Ok(())
+    }
+
+    /// Every sub-agent's pre-training ([`Bdq::pretrain`]); the mean of their mean losses.
+    pub fn pretrain(&mut self) -> Option<f32> {
+        let losses: Vec<f32> = self.agents.iter_mut().filter_map(Bdq::pretrain).collect();
+        (!losses.is_empty()).then(|| losses.iter().sum::<f32>() / losses.len() as f32)
+    }
+
     /// Train for `episodes` episodes on `env`, calling `on_episode` after each; the same loop
     /// as [`Bdq::train`] (episode `k` reset with `derive_seed(derive_seed(agent.seed, 3), k)`,
     /// episodes cut after `agent.max_episode_steps`). `mean_loss` is over the learning steps
@@ -991,6 +1029,14 @@ impl Learner for MultiAgent {
         done: bool,
     ) -> Option<f32> {
         MultiAgent::observe(self, state, action, reward, next_state, done)
+    }
+
+    fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
+        MultiAgent::set_demonstrations(self, demos)
+    }
+
+    fn pretrain(&mut self) -> Option<f32> {
+        MultiAgent::pretrain(self)
     }
 
     fn epsilon(&self) -> f32 {

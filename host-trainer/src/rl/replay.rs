@@ -6,6 +6,8 @@
 //! seeded [`Rng`] and copies it into a preallocated [`Batch`], so a learning step allocates
 //! nothing on the host side.
 
+use std::ops::Range;
+
 use super::StateMismatch;
 use robocluster_shared::rng::Rng;
 use serde::{Deserialize, Serialize};
@@ -151,11 +153,22 @@ impl ReplayMemory {
     ///
     /// If the memory is empty or the batch was made for other sizes.
     pub fn sample_into(&self, rng: &mut Rng, batch: &mut Batch) {
+        self.sample_rows_into(rng, batch, 0..batch.size);
+    }
+
+    /// Fill rows `rows` of `batch` with transitions drawn uniformly with replacement (the
+    /// other rows are left as they are).
+    ///
+    /// # Panics
+    ///
+    /// If the memory is empty, the batch was made for other sizes or `rows` reaches past it.
+    pub fn sample_rows_into(&self, rng: &mut Rng, batch: &mut Batch, rows: Range<usize>) {
         assert!(!self.is_empty(), "cannot sample an empty replay memory");
         assert_eq!(batch.state_len, self.state_len, "batch state length");
         assert_eq!(batch.dims, self.dims, "batch action dimensions");
+        assert!(rows.end <= batch.size, "rows past the batch");
         let (sl, dims) = (self.state_len, self.dims);
-        for b in 0..batch.size {
+        for b in rows {
             let i = rng.below(self.len as u64) as usize;
             batch.indices[b] = i;
             batch.states[b * sl..(b + 1) * sl].copy_from_slice(&self.states[i * sl..(i + 1) * sl]);

@@ -1,0 +1,151 @@
+//! Demonstrations for a training run (issue 15): which policy demonstrates, and its missions
+//! recorded as transitions for the learner ([`crate::rl::bdq::DemoConfig`] says how they are
+//! learned from).
+//!
+//! An auctioneer deployed on a fleet has the missions of the rule it replaces from its first
+//! deployment; here the demonstrator plays [`Demonstrator::missions`] missions of the
+//! training-side seeds `derive_seed(derive_seed(seed, DEMO_SEED_LABEL), i)` on the learner's
+//! own environment (same state encoding, same team reward), and every auction becomes one
+//! transition `(s, a_E, r, s', done)`.
+//!
+//! The demonstrator is Market's action, one fixed action, or the best fixed action that
+//! `tune-static`'s search finds on the run's training side
+//! ([`DemoPolicy::TunedStatic`], searched with [`TUNED_BUDGET`] on seeds derived from the
+//! run's seed and [`DEMO_SEARCH_LABEL`], never the evaluation seeds). [`resolve`] replaces
+//! `tuned-static` by the action found before the plan is written, so `train.json` names the
+//! action the demonstrations came from and a resumed run never searches again.
+
+use anyhow::{Context, Result};
+use robocluster_shared::action::{Action, DIMS};
+use robocluster_shared::rng::derive_seed;
+use serde::{Deserialize, Serialize};
+
+use crate::mission_env::MissionEnv;
+use crate::rl::env::Env;
+use crate::rl::replay::ReplayMemory;
+use crate::static_search::{self, Budget};
+
+/// Label of the demonstration missions' seeds under the run's seed.
+pub const DEMO_SEED_LABEL: u64 = 0xDE30_5EED;
+
+/// Label of the tuned demonstrator's search seed under the run's seed.
+pub const DEMO_SEARCH_LABEL: u64 = 0xDE30_7E5E;
+
+/// Most demonstration missions accepted.
+pub const MAX_DEMO_MISSIONS: usize = 100_000;
+
+/// The search behind [`DemoPolicy::TunedStatic`]: `tune-static`'s defaults (200 missions
+/// per trial, at most 3 coordinate-descent passes from Market's action, no restart).
+pub const TUNED_BUDGET: Budget = Budget {
+    missions: 200,
+    passes: 3,
+    restarts: 0,
+    max_trials: usize::MAX,
+};
+
+/// Who demonstrates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DemoPolicy {
+    /// Market's action (every task kept, every battery admitted).
+    Market,
+    /// One fixed action, by its levels (as `evaluate --action`).
+    Static([u8; DIMS]),
+    /// The best fixed action of `tune-static`'s search on the run's training side (see the
+    /// module documentation); [`resolve`] turns it into [`DemoPolicy::Static`].
+    TunedStatic,
+}
+
+/// The demonstrations of a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Demonstrator {
+    /// Who demonstrates.
+    pub policy: DemoPolicy,
+    /// Missions it plays.
+    pub missions: usize,
+}
+
+/// `demo` with [`DemoPolicy::TunedStatic`] replaced by the action the search finds on the
+/// training side of `seed` (the search's missions and the action are logged); anything else
+/// as it is.
+pub fn resolve(
+    demo: Demonstrator,
+    settings: &robocluster_shared::settings::Settings,
+    seed: u64,
+) -> Result<Demonstrator> {
+    if demo.policy != DemoPolicy::TunedStatic {
+        return Ok(demo);
+    }
+    let search_seed = derive_seed(seed, DEMO_SEARCH_LABEL);
+    let r = static_search::search_with_budget(settings, search_seed, &TUNED_BUDGET, |_| {})
+        .context("the demonstrator's static search")?;
+    log::info!(
+        "demonstrator: tuned static action {:?} ({} trials of {} missions; {:.1} % failed)",
+        r.best.levels,
+        r.trials.len(),
+        TUNED_BUDGET.missions,
+        100.0 * r.best.failure_rate
+    );
+    Ok(Demonstrator {
+        policy: DemoPolicy::Static(r.best.levels),
+        ..demo
+    })
+}
+
+/// The action a resolved demonstrator takes at every auction.
+fn action_of(policy: DemoPolicy) -> Result<Action> {
+    match policy {
+        DemoPolicy::Market => Ok(Action::KEEP_ALL),
+        DemoPolicy::Static(levels) => {
+            let idx: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
+            Action::from_indices(&idx)
+                .map_err(|e| anyhow::anyhow!("demonstrator action {levels:?}: {e:?}"))
+        }
+        DemoPolicy::TunedStatic => {
+            anyhow::bail!("internal: the tuned demonstrator was not resolved before recording")
+        }
+    }
+}
+
+/// The demonstrator's missions on `env`, seeded from `seed` (module documentation), as a
+/// memory of transitions; also how many of them succeeded.
+pub fn record(
+    demo: &Demonstrator,
+    env: &mut MissionEnv,
+    seed: u64,
+) -> Result<(ReplayMemory, usize)> {
+    anyhow::ensure!(
+        (1..=MAX_DEMO_MISSIONS).contains(&demo.missions),
+        "demonstration missions must be in 1..={MAX_DEMO_MISSIONS} (got {})",
+        demo.missions
+    );
+    let levels: Vec<usize> = action_of(demo.policy)?
+        .levels()
+        .iter()
+        .map(|&l| usize::from(l))
+        .collect();
+    let mut transitions = Vec::new();
+    let mut succeeded = 0;
+    let (mut state, mut next) = (Vec::new(), Vec::new());
+    for i in 0..demo.missions {
+        env.reset(
+            derive_seed(derive_seed(seed, DEMO_SEED_LABEL), i as u64),
+            &mut state,
+        );
+        loop {
+            let step = env.step(&levels, &mut next);
+            transitions.push((state.clone(), step.reward, next.clone(), step.done));
+            std::mem::swap(&mut state, &mut next);
+            if step.done {
+                break;
+            }
+        }
+        succeeded += usize::from(env.mission().is_some_and(|m| m.metrics().success()));
+    }
+    let mut memory = ReplayMemory::new(transitions.len().max(1), env.state_len(), DIMS);
+    for (s, r, s2, done) in &transitions {
+        memory.push(s, &levels, *r, s2, *done);
+    }
+    Ok((memory, succeeded))
+}
