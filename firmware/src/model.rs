@@ -75,10 +75,11 @@ pub const MODEL_BYTES: usize = core::mem::size_of::<Model>();
 #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
 pub const TILED_BYTES: usize = core::mem::size_of::<Tiled>();
 /// Bytes the build kernel's load-time layout adds to a [`Model`] (included in
-/// [`MODEL_BYTES`]): on aarch64, the NEON kernel's aligned requantization parameters (16
+/// [`MODEL_BYTES`]): on aarch64, the NEON kernel's copy of the weights in panels (each
+/// layer's rows padded to a multiple of four) and its aligned requantization parameters (16
 /// bytes per channel, each layer from a new quad of channels).
 #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-pub const TILED_BYTES: usize = core::mem::size_of::<neon::Params>();
+pub const TILED_BYTES: usize = core::mem::size_of::<neon::Layout>();
 /// Bytes the VNNI kernel's tiled weights add to a [`Model`] (included in [`MODEL_BYTES`]):
 /// 0 unless the build enables AVX-VNNI on x86-64 ([`VNNI_KERNEL`]).
 #[cfg(not(any(
@@ -350,9 +351,9 @@ pub struct Model {
     loaded: bool,
     #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
     tiled: Tiled,
-    /// The NEON kernel's requantization parameters, laid out at load time.
+    /// The NEON kernel's weights and requantization parameters, laid out at load time.
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-    quads: neon::Params,
+    neon: neon::Layout,
 }
 
 impl Default for Model {
@@ -421,7 +422,7 @@ impl Model {
             #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
             tiled: Tiled::new(),
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-            quads: neon::Params::new(),
+            neon: neon::Layout::new(),
         }
     }
 
@@ -440,7 +441,7 @@ impl Model {
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         let mut tile_at = (0usize, 0usize);
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-        let mut quad_at = 0usize;
+        let mut neon_at = (0usize, 0usize);
         for (i, (p, l)) in plan.layers.iter().zip(wire.layers()).enumerate() {
             if let Some(n) = self.narrow.get_mut(i) {
                 *n = !l.weights.contains(&i8::MIN.to_le_bytes()[0]);
@@ -485,9 +486,13 @@ impl Model {
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
             {
                 let channels = layer_channels(&self.bias, &self.multiplier, &self.shift, p)?;
-                quad_at = self
-                    .quads
-                    .fill(i, quad_at, channels)
+                let rows = p
+                    .weight_range()
+                    .and_then(|r| self.weights.get(r))
+                    .ok_or(FormatError::TooLarge)?;
+                neon_at = self
+                    .neon
+                    .fill(i, neon_at, (rows, p.row_blocks), channels)
                     .ok_or(FormatError::TooLarge)?;
             }
         }
@@ -624,14 +629,10 @@ impl Model {
         self.narrow.get(i).copied().unwrap_or(false)
     }
 
-    /// Layer `i`'s NEON parameters, one chunk of 4 quads per group of 16 rows.
+    /// Layer `i` in the NEON kernel's layout.
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-    fn neon_quads(
-        &self,
-        i: usize,
-    ) -> Result<core::slice::Chunks<'_, neon::QuadParams>, ForwardError> {
-        let q = self.quads.layer(i).ok_or(ForwardError::Corrupt)?;
-        Ok(q.chunks(LANES / 4))
+    fn neon_layer(&self, i: usize) -> Result<neon::PanelLayer<'_>, ForwardError> {
+        self.neon.layer(i).ok_or(ForwardError::Corrupt)
     }
 
     /// The VNNI kernel's view of layer `i`.
@@ -682,14 +683,8 @@ impl Model {
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         if !portable && self.is_narrow(i) {
-            let mut quads = self.neon_quads(i)?;
-            return Ok(kernel::fully_connected_relu_with(
-                t,
-                input,
-                p.out_zero_point,
-                out,
-                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
-            )?);
+            let l = self.neon_layer(i)?;
+            return Ok(neon::relu_layer(&l, input, p.out_zero_point, out)?);
         }
         let _ = (i, portable);
         Ok(kernel::fully_connected_relu(
@@ -717,13 +712,8 @@ impl Model {
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         if !portable && self.is_narrow(i) {
-            let mut quads = self.neon_quads(i)?;
-            return Ok(kernel::fully_connected_i32_with(
-                t,
-                input.len(),
-                out,
-                |g, q| neon::group(g, quads.next().unwrap_or(&[]), input, q),
-            )?);
+            let l = self.neon_layer(i)?;
+            return Ok(neon::i32_layer(&l, input, out)?);
         }
         let _ = (i, portable);
         Ok(kernel::fully_connected_i32(t, input, out)?)
@@ -873,9 +863,11 @@ mod tests {
         // The VNNI build's tiles, requantization blocks and offsets (docs/firmware.md).
         #[cfg(all(target_arch = "x86_64", target_feature = "avxvnni"))]
         assert_eq!(TILED_BYTES, 647_648);
-        // The NEON build's requantization quads: (2 817 / 4 + 21) x 64, and the offsets.
+        // The NEON build's panels, (524 288 / 16 + 3 x 32 x 21) x 16 = 556 544, its
+        // requantization quads, (ceil(2 817 / 4) + 21) x 64 = 46 464, and the layer table,
+        // 21 x 32 = 672.
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-        assert_eq!(TILED_BYTES, 46_800);
+        assert_eq!(TILED_BYTES, 603_680);
         assert!(core::mem::size_of::<Decision>() <= 768);
     }
 

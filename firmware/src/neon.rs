@@ -32,14 +32,14 @@
 //! bare-metal image: `docs/firmware.md`, "The NEON kernel".
 
 use core::arch::aarch64::{
-    int32x4_t, int8x16_t, vaddq_s32, vaddvq_s32, vandq_s32, vdupq_n_s32, vget_low_s8,
+    int32x4_t, int8x16_t, int8x16x4_t, vaddq_s32, vandq_s32, vdupq_n_s32, vget_low_s8, vld1q_s8_x4,
     vmlal_high_s8, vmull_s8, vpadalq_s16, vpaddq_s32, vqaddq_s32, vqrdmulhq_s32, vqshlq_s32,
     vrshlq_s32, vshrq_n_s32,
 };
 
-use crate::config::{MAX_CHANNELS, MAX_LAYERS};
-use crate::kernel::{Block, Group};
-use crate::quant::{multiply_by_quantized_multiplier, MAX_SHIFT, MIN_SHIFT};
+use crate::config::{MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
+use crate::kernel::{blocks_for, ActivationBlock, Block, ShapeError, LANES};
+use crate::quant::{MAX_SHIFT, MIN_SHIFT};
 
 /// The block as one NEON register, by an aligned 128-bit load. (`vld1q_s8` takes an `i8`
 /// pointer, so under `aarch64-unknown-none`'s `+strict-align` LLVM made it 16 byte loads.)
@@ -55,68 +55,9 @@ fn load(b: &Block) -> int8x16_t {
 /// `acc + pairwise(low(x) * low(w) + high(x) * high(w))` for one block (module docs).
 #[inline]
 #[target_feature(enable = "neon")]
-fn mac(acc: int32x4_t, x: int8x16_t, w: &Block) -> int32x4_t {
-    let w = load(w);
+fn mac(acc: int32x4_t, x: int8x16_t, w: int8x16_t) -> int32x4_t {
     let p = vmull_s8(vget_low_s8(x), vget_low_s8(w));
     vpadalq_s16(acc, vmlal_high_s8(p, x, w))
-}
-
-/// The dot products of eight rows with `x`, over their common number of blocks, as the four
-/// lanes of two registers (rows 0 to 3, then 4 to 7): one activation load per eight rows.
-#[inline]
-#[target_feature(enable = "neon")]
-fn dots8(x: &[Block], r: [&[Block]; 8]) -> (int32x4_t, int32x4_t) {
-    let z = vdupq_n_s32(0);
-    let mut a = [z; 8];
-    let [r0, r1, r2, r3, r4, r5, r6, r7] = r;
-    let rows = x.iter().zip(r0.iter().zip(r1).zip(r2.iter().zip(r3)));
-    let rows = rows.zip(r4.iter().zip(r5).zip(r6.iter().zip(r7)));
-    for ((xb, ((w0, w1), (w2, w3))), ((w4, w5), (w6, w7))) in rows {
-        let xv = load(xb);
-        let [a0, a1, a2, a3, a4, a5, a6, a7] = &mut a;
-        *a0 = mac(*a0, xv, w0);
-        *a1 = mac(*a1, xv, w1);
-        *a2 = mac(*a2, xv, w2);
-        *a3 = mac(*a3, xv, w3);
-        *a4 = mac(*a4, xv, w4);
-        *a5 = mac(*a5, xv, w5);
-        *a6 = mac(*a6, xv, w6);
-        *a7 = mac(*a7, xv, w7);
-    }
-    let [a0, a1, a2, a3, a4, a5, a6, a7] = a;
-    (
-        vpaddq_s32(vpaddq_s32(a0, a1), vpaddq_s32(a2, a3)),
-        vpaddq_s32(vpaddq_s32(a4, a5), vpaddq_s32(a6, a7)),
-    )
-}
-
-/// The dot products of four rows with `x`, over their common number of blocks, as the four
-/// lanes of one register.
-#[inline]
-#[target_feature(enable = "neon")]
-fn dots4(x: &[Block], r: [&[Block]; 4]) -> int32x4_t {
-    let z = vdupq_n_s32(0);
-    let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
-    let [r0, r1, r2, r3] = r;
-    for ((((xb, w0), w1), w2), w3) in x.iter().zip(r0).zip(r1).zip(r2).zip(r3) {
-        let xv = load(xb);
-        a0 = mac(a0, xv, w0);
-        a1 = mac(a1, xv, w1);
-        a2 = mac(a2, xv, w2);
-        a3 = mac(a3, xv, w3);
-    }
-    vpaddq_s32(vpaddq_s32(a0, a1), vpaddq_s32(a2, a3))
-}
-
-/// The dot product of one row with `x`.
-#[inline]
-#[target_feature(enable = "neon")]
-fn dot1(x: &[Block], row: &[Block]) -> i32 {
-    let mut a = vdupq_n_s32(0);
-    for (xb, w) in x.iter().zip(row) {
-        a = mac(a, load(xb), w);
-    }
-    vaddvq_s32(a)
 }
 
 /// Four `i32` as one register.
@@ -202,194 +143,369 @@ impl QuadParams {
 /// Quads of the pool: every layer starts on a new quad, so at most one partial quad each.
 pub(crate) const MAX_QUADS: usize = MAX_CHANNELS.div_ceil(4) + MAX_LAYERS;
 
-/// Every layer's [`QuadParams`], layer after layer, and where each layer's start.
-#[derive(Clone, Debug)]
-pub(crate) struct Params {
-    /// The pool.
-    quads: [QuadParams; MAX_QUADS],
-    /// First quad and number of quads of each layer.
-    at: [(usize, usize); MAX_LAYERS],
+/// Rows of a group: the 16 channels of one output block, one panel of 16 rows (or, for a
+/// layer's last rows, panels of 8 and 4).
+const GROUP: usize = LANES;
+
+/// Blocks of the longest row a layer can have (it reads the input, a trunk layer or a head's
+/// hidden layer).
+const MAX_ROW_BLOCKS: usize = blocks_for(max(max(MAX_INPUTS, MAX_WIDTH), MAX_HIDDEN));
+
+/// The larger of `a` and `b`, in a constant.
+const fn max(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
 }
 
-impl Params {
-    /// An empty pool.
-    pub const fn new() -> Self {
-        Params {
-            quads: [QuadParams::ZERO; MAX_QUADS],
-            at: [(0, 0); MAX_LAYERS],
+/// Blocks of the panel pool. A layer of `rows` rows of `rb` blocks takes
+/// `ceil(rows / 4) * 4 * rb` blocks (its rows padded with zero rows to a multiple of four),
+/// at most `3 * rb` more than in the row-major pool, which [`MAX_WEIGHTS`] bounds: so every
+/// file the loader accepts fits.
+pub(crate) const MAX_PANEL_BLOCKS: usize = MAX_WEIGHTS / LANES + 3 * MAX_ROW_BLOCKS * MAX_LAYERS;
+
+/// The rows of the panels of a group of `quads` quads of rows (1 to 4): 16 rows in one
+/// panel, or 8 then 4, or 8, or 4. The layout ([`Layout::fill`]) and the kernel
+/// ([`group_sums`]) both split a group by this.
+fn panels(quads: usize) -> (usize, usize) {
+    match quads {
+        4.. => (16, 0),
+        3 => (8, 4),
+        2 => (8, 0),
+        _ => (4, 0),
+    }
+}
+
+/// Writes the rows of `src` (row-major, `rb` blocks each, at most `p`) into the panel `dst`
+/// of `p` rows: block `j` of row `r` at `j * p + r`.
+fn interleave(dst: &mut [Block], src: &[Block], p: usize, rb: usize) {
+    for (r, row) in src.chunks_exact(rb.max(1)).take(p).enumerate() {
+        for (j, b) in row.iter().enumerate() {
+            if let Some(d) = j
+                .checked_mul(p)
+                .and_then(|k| dst.get_mut(k.checked_add(r)?))
+            {
+                *d = *b;
+            }
         }
     }
+}
 
-    /// Lays out layer `i`'s channels (`bias`, `multiplier`, `shift`, one per channel) from
-    /// quad `from` on and returns the next free quad; `None` if the pool or the layer table
-    /// is too small (which the capacities rule out).
-    pub fn fill(&mut self, i: usize, from: usize, c: (&[i32], &[i32], &[i8])) -> Option<usize> {
-        let n = c.0.len().div_ceil(4);
-        let end = from.checked_add(n)?;
-        *self.at.get_mut(i)? = (from, n);
-        let quads = self.quads.get_mut(from..end)?;
-        let channels = c.0.chunks(4).zip(c.1.chunks(4)).zip(c.2.chunks(4));
-        for (q, ((b, m), s)) in quads.iter_mut().zip(channels) {
-            *q = QuadParams::ZERO;
-            for (k, ((&b, &m), &s)) in b.iter().zip(m).zip(s).enumerate() {
-                let (l, r) = split_shift(s);
-                for (dst, v) in [
-                    (&mut q.bias, b),
-                    (&mut q.multiplier, m),
-                    (&mut q.left, l),
-                    (&mut q.right, r),
-                ] {
-                    if let Some(d) = dst.get_mut(k) {
-                        *d = v;
-                    }
+/// Writes the channels `c` into `quads`, four by four (the shifts split by [`split_shift`],
+/// the lanes past the last channel zero).
+fn fill_quads(quads: &mut [QuadParams], c: (&[i32], &[i32], &[i8])) {
+    let channels = c.0.chunks(4).zip(c.1.chunks(4)).zip(c.2.chunks(4));
+    for (q, ((b, m), s)) in quads.iter_mut().zip(channels) {
+        *q = QuadParams::ZERO;
+        for (k, ((&b, &m), &s)) in b.iter().zip(m).zip(s).enumerate() {
+            let (l, r) = split_shift(s);
+            for (dst, v) in [
+                (&mut q.bias, b),
+                (&mut q.multiplier, m),
+                (&mut q.left, l),
+                (&mut q.right, r),
+            ] {
+                if let Some(d) = dst.get_mut(k) {
+                    *d = v;
                 }
             }
         }
+    }
+}
+
+/// Where a layer lies in the [`Layout`].
+#[derive(Clone, Copy, Debug, Default)]
+struct LayerAt {
+    /// First block in the panel pool.
+    panels: usize,
+    /// First quad in the quad pool.
+    quads: usize,
+    /// Rows (output channels).
+    rows: usize,
+    /// Blocks per row.
+    row_blocks: usize,
+}
+
+impl LayerAt {
+    const EMPTY: LayerAt = LayerAt {
+        panels: 0,
+        quads: 0,
+        rows: 0,
+        row_blocks: 0,
+    };
+}
+
+/// The NEON kernel's load-time layout of every layer, layer after layer: the weights in
+/// panels (each group of 16 rows of the row-major pool with its rows interleaved block by
+/// block, so that one `LD1` of four registers reads the same block of four rows) and the
+/// requantization parameters in [`QuadParams`].
+#[derive(Clone, Debug)]
+pub(crate) struct Layout {
+    /// The weights, in panels.
+    panels: [Block; MAX_PANEL_BLOCKS],
+    /// The requantization parameters.
+    quads: [QuadParams; MAX_QUADS],
+    /// Where each layer lies.
+    at: [LayerAt; MAX_LAYERS],
+}
+
+/// One layer in the NEON layout, as the kernel reads it.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PanelLayer<'a> {
+    /// `ceil(rows / 4) * 4 * row_blocks` blocks of panels.
+    pub panels: &'a [Block],
+    /// `ceil(rows / 4)` quads of requantization parameters.
+    pub quads: &'a [QuadParams],
+    /// Rows (output channels).
+    pub rows: usize,
+    /// Blocks per row, and of the input.
+    pub row_blocks: usize,
+}
+
+impl Layout {
+    /// An empty layout.
+    pub const fn new() -> Self {
+        Layout {
+            panels: [Block::ZERO; MAX_PANEL_BLOCKS],
+            quads: [QuadParams::ZERO; MAX_QUADS],
+            at: [LayerAt::EMPTY; MAX_LAYERS],
+        }
+    }
+
+    /// Lays out layer `i` from `from` (first panel block, first quad) on: its row-major
+    /// `weights` (`rb` blocks per row) and its channels (`bias`, `multiplier`, `shift`, one
+    /// per row). Returns where the next layer starts; `None` if a pool or the layer table is
+    /// too small (which the capacities rule out) or the lengths disagree.
+    pub fn fill(
+        &mut self,
+        i: usize,
+        from: (usize, usize),
+        (weights, rb): (&[Block], usize),
+        c: (&[i32], &[i32], &[i8]),
+    ) -> Option<(usize, usize)> {
+        let rows = c.0.len();
+        if rb == 0 || weights.len() != rows.checked_mul(rb)? {
+            return None;
+        }
+        let n = rows.div_ceil(4);
+        let end = (from.0.checked_add(n * 4 * rb)?, from.1.checked_add(n)?);
+        *self.at.get_mut(i)? = LayerAt {
+            panels: from.0,
+            quads: from.1,
+            rows,
+            row_blocks: rb,
+        };
+        let dst = self.panels.get_mut(from.0..end.0)?;
+        dst.fill(Block::ZERO);
+        for (d, s) in dst.chunks_mut(GROUP * rb).zip(weights.chunks(GROUP * rb)) {
+            let (p0, p1) = panels(d.len() / (4 * rb));
+            let (d0, d1) = d.split_at_mut_checked(p0 * rb)?;
+            let (s0, s1) = s.split_at(s.len().min(p0 * rb));
+            interleave(d0, s0, p0, rb);
+            interleave(d1, s1, p1, rb);
+        }
+        fill_quads(self.quads.get_mut(from.1..end.1)?, c);
         Some(end)
     }
 
-    /// Layer `i`'s quads.
-    pub fn layer(&self, i: usize) -> Option<&[QuadParams]> {
-        let (from, n) = *self.at.get(i)?;
-        self.quads.get(from..from.checked_add(n)?)
+    /// Layer `i` as the kernel reads it.
+    pub fn layer(&self, i: usize) -> Option<PanelLayer<'_>> {
+        let a = *self.at.get(i)?;
+        let n = a.rows.div_ceil(4);
+        let blocks = n.checked_mul(4 * a.row_blocks)?;
+        Some(PanelLayer {
+            panels: self.panels.get(a.panels..a.panels.checked_add(blocks)?)?,
+            quads: self.quads.get(a.quads..a.quads.checked_add(n)?)?,
+            rows: a.rows,
+            row_blocks: a.row_blocks,
+        })
     }
 }
 
-/// The first `N` rows of `rb` blocks of `rows`, if it has them.
-#[inline]
-fn split<const N: usize>(rows: &[Block], rb: usize) -> Option<[&[Block]; N]> {
-    let mut rest = rows;
-    let mut r: [&[Block]; N] = [&[]; N];
-    for slot in &mut r {
-        let (row, tail) = rest.split_at_checked(rb)?;
-        *slot = row;
-        rest = tail;
-    }
-    Some(r)
-}
-
-/// The first two quads of `v` for writing, if it has eight values.
-fn halves_mut<T>(v: &mut [T]) -> Option<(&mut [T; 4], &mut [T; 4])> {
-    let (lo, rest) = v.split_first_chunk_mut::<4>()?;
-    Some((lo, rest.first_chunk_mut::<4>()?))
-}
-
-/// Stores `q` into `out`: one aligned 128-bit store when `out` is 16-byte aligned (the
-/// kernel's buffers are), else lane by lane.
+/// Four blocks as four registers, by one `LD1` of four registers.
 #[inline]
 #[target_feature(enable = "neon")]
-fn store_quad(out: &mut [i32; 4], q: int32x4_t) {
-    let p = core::ptr::from_mut(out);
-    if p.cast::<int32x4_t>().is_aligned() {
-        // SAFETY: `out` is four writable `i32` at an address aligned for `int32x4_t`, whose
-        // size they have.
-        unsafe { core::ptr::write(p.cast::<int32x4_t>(), q) }
-    } else {
-        store4(out, q);
-    }
+fn load_x4(w: &[Block; 4]) -> int8x16x4_t {
+    // SAFETY: `w` is 64 initialised, readable bytes (four `Block`s of 16 `i8`), which is what
+    // `LD1 {4 registers}` reads; it has no alignment requirement beyond the byte.
+    unsafe { vld1q_s8_x4(w.as_ptr().cast::<i8>()) }
 }
 
-/// `requant(bias + sums)` of eight rows (`p`: their two quads of parameters).
+/// The dot products of the `4 * Q` rows of one panel (`w`: block `j` of row `r` at
+/// `j * 4Q + r`) with `x`, as `Q` registers of four rows each: one activation load per
+/// panel block, one `LD1` of four registers per four rows.
 #[inline]
 #[target_feature(enable = "neon")]
-fn eight(x: &[Block], rows: &[Block], rb: usize, p: &[QuadParams], out: &mut [i32]) {
-    let pair = p.first_chunk::<2>().map(|[p0, p1]| (p0, p1));
-    let (Some((p0, p1)), Some((o0, o1))) = (pair, halves_mut(out)) else {
-        return;
-    };
-    let Some(r) = split::<8>(rows, rb) else {
-        return;
-    };
-    let (lo, hi) = dots8(x, r);
-    store_quad(o0, requantize_quad(lo, p0));
-    store_quad(o1, requantize_quad(hi, p1));
+fn dots<const Q: usize>(x: &[Block], w: &[Block]) -> [int32x4_t; Q] {
+    let z = vdupq_n_s32(0);
+    let mut a = [[z; 4]; Q];
+    for (xb, wp) in x.iter().zip(w.chunks_exact(4 * Q)) {
+        let xv = load(xb);
+        for (acc, wq) in a.iter_mut().zip(wp.chunks_exact(4)) {
+            let Some(wq) = wq.first_chunk::<4>() else {
+                continue;
+            };
+            let v = load_x4(wq);
+            let [a0, a1, a2, a3] = acc;
+            *a0 = mac(*a0, xv, v.0);
+            *a1 = mac(*a1, xv, v.1);
+            *a2 = mac(*a2, xv, v.2);
+            *a3 = mac(*a3, xv, v.3);
+        }
+    }
+    a.map(|[a0, a1, a2, a3]| vpaddq_s32(vpaddq_s32(a0, a1), vpaddq_s32(a2, a3)))
 }
 
-/// `requant(bias + sums)` of four rows (`p`: their quad of parameters).
+/// The sums of one group's rows (`w`: its panels, `rb` blocks per row; `quads`: its
+/// number of quads of rows) as four registers, the quads past the group's zero.
 #[inline]
 #[target_feature(enable = "neon")]
-fn four(x: &[Block], rows: &[Block], rb: usize, p: &QuadParams, out: &mut [i32]) {
-    let Some(o) = out.first_chunk_mut::<4>() else {
-        return;
-    };
-    let Some(r) = split::<4>(rows, rb) else {
-        return;
-    };
-    store_quad(o, requantize_quad(dots4(x, r), p));
+fn group_sums(x: &[Block], w: &[Block], rb: usize, quads: usize) -> [int32x4_t; 4] {
+    let z = vdupq_n_s32(0);
+    match panels(quads) {
+        (16, _) => dots::<4>(x, w),
+        (8, 0) => {
+            let [s0, s1] = dots::<2>(x, w);
+            [s0, s1, z, z]
+        }
+        (8, _) => {
+            let (w0, w1) = w.split_at(w.len().min(8 * rb));
+            let [s0, s1] = dots::<2>(x, w0);
+            let [s2] = dots::<1>(x, w1);
+            [s0, s1, s2, z]
+        }
+        _ => {
+            let [s0] = dots::<1>(x, w);
+            [s0, z, z, z]
+        }
+    }
 }
 
+/// The requantized sums `requant(bias + W x)` of `layer`'s rows, one group of 16 at a time,
+/// handed to `emit` (the last group's lanes past the layer's rows are padding).
+#[inline]
 #[target_feature(enable = "neon")]
-fn group_neon(g: &Group<'_>, params: &[QuadParams], x: &[Block], out: &mut [i32]) {
-    let rb = g.row_blocks.max(1);
-    let mut at = 0;
-    while let (Some(o), Some(rows), Some(p)) = (
-        out.get_mut(at..at + 8),
-        g.rows.get(at * rb..(at + 8) * rb),
-        params.get(at / 4..at / 4 + 2),
-    ) {
-        eight(x, rows, rb, p, o);
-        at += 8;
+fn for_each_group(
+    layer: &PanelLayer<'_>,
+    x: &[Block],
+    mut emit: impl FnMut(&[i32; GROUP]),
+) -> Result<(), ShapeError> {
+    let rb = layer.row_blocks;
+    let n = layer.rows.div_ceil(4);
+    if rb == 0 || x.len() != rb || layer.quads.len() != n || layer.panels.len() != n * 4 * rb {
+        return Err(ShapeError);
     }
-    if let (Some(o), Some(rows), Some(p)) = (
-        out.get_mut(at..at + 4),
-        g.rows.get(at * rb..(at + 4) * rb),
-        params.get(at / 4),
-    ) {
-        four(x, rows, rb, p, o);
-        at += 4;
-    }
-    let rest = (g.bias.get(at..), g.multiplier.get(at..), g.shift.get(at..));
-    let (Some(o), (Some(bias), Some(mult), Some(shifts))) = (out.get_mut(at..), rest) else {
-        return;
-    };
-    let rows = g.rows.get(at * rb..).unwrap_or(&[]).chunks_exact(rb);
-    for ((o, row), ((&b, &m), &s)) in o
-        .iter_mut()
-        .zip(rows)
-        .zip(bias.iter().zip(mult).zip(shifts))
+    for (w, q) in layer
+        .panels
+        .chunks(GROUP * rb)
+        .zip(layer.quads.chunks(GROUP / 4))
     {
-        *o = multiply_by_quantized_multiplier(b.wrapping_add(dot1(x, row)), m, i32::from(s));
+        let sums = group_sums(x, w, rb, q.len());
+        let mut out = [0i32; GROUP];
+        for ((o, s), p) in out.chunks_exact_mut(4).zip(sums).zip(q) {
+            if let Some(o) = o.first_chunk_mut::<4>() {
+                store4(o, requantize_quad(s, p));
+            }
+        }
+        emit(&out);
     }
+    Ok(())
 }
 
-/// The NEON kernel's group (`kernel::portable_group`'s contract, bit for bit):
-/// `out[k] = requant(bias[k] + row_k . x)` for the group's rows. Exact only if no weight is
-/// -128 (module docs).
-///
-/// `params` are the group's [`QuadParams`] (the layer's from quad `4k` on for its `k`-th
-/// group of 16 rows); rows without a quad there take the scalar requantization of `g`.
-pub(crate) fn group(g: &Group<'_>, params: &[QuadParams], x: &[Block], out: &mut [i32]) {
+#[target_feature(enable = "neon")]
+fn relu_layer_neon<B: ActivationBlock>(
+    layer: &PanelLayer<'_>,
+    x: &[Block],
+    out_zero_point: i8,
+    out: &mut [B],
+) -> Result<(), ShapeError> {
+    if out.len() != blocks_for(layer.rows) {
+        return Err(ShapeError);
+    }
+    let zp = i32::from(out_zero_point);
+    let (mut outs, mut left) = (out.iter_mut(), layer.rows);
+    for_each_group(layer, x, |q| {
+        let n = left.min(GROUP);
+        left -= n;
+        if let (Some(o), Some(q)) = (outs.next(), q.get(..n)) {
+            o.store_relu(q, zp);
+        }
+    })
+}
+
+/// A hidden layer on the NEON layout, [`crate::kernel::fully_connected_relu`]'s contract bit
+/// for bit: `out[c] = clamp(z_out + requant(bias[c] + W[c] . x), z_out, MAX)` into `i8`
+/// or `i16` blocks. Exact only if no weight is -128 (module docs).
+pub(crate) fn relu_layer<B: ActivationBlock>(
+    layer: &PanelLayer<'_>,
+    x: &[Block],
+    out_zero_point: i8,
+    out: &mut [B],
+) -> Result<(), ShapeError> {
     // SAFETY: the module is compiled only when the target has NEON
     // (`cfg(target_feature = "neon")` in lib.rs), so the target feature is present.
-    unsafe { group_neon(g, params, x, out) }
+    unsafe { relu_layer_neon(layer, x, out_zero_point, out) }
+}
+
+#[target_feature(enable = "neon")]
+fn i32_layer_neon(layer: &PanelLayer<'_>, x: &[Block], out: &mut [i32]) -> Result<(), ShapeError> {
+    if out.len() != layer.rows {
+        return Err(ShapeError);
+    }
+    let mut outs = out.chunks_mut(GROUP);
+    for_each_group(layer, x, |q| {
+        if let Some(o) = outs.next() {
+            for (o, &v) in o.iter_mut().zip(q) {
+                *o = v;
+            }
+        }
+    })
+}
+
+/// An output layer on the NEON layout, [`crate::kernel::fully_connected_i32`]'s contract
+/// bit for bit on `i8` activations: `out[c] = requant(bias[c] + W[c] . x)`. Exact only if
+/// no weight is -128 (module docs).
+pub(crate) fn i32_layer(
+    layer: &PanelLayer<'_>,
+    x: &[Block],
+    out: &mut [i32],
+) -> Result<(), ShapeError> {
+    // SAFETY: as in `relu_layer`.
+    unsafe { i32_layer_neon(layer, x, out) }
 }
 
 #[cfg(test)]
 mod tests {
     extern crate std;
     use super::*;
-    use crate::kernel::portable_group;
+    use crate::kernel::{fully_connected_i32, fully_connected_relu, Block16, LayerTensors};
+    use crate::quant::multiply_by_quantized_multiplier;
     use core::arch::aarch64::{vgetq_lane_s32, vld1q_s32};
     use robocluster_shared::rng::Rng;
 
-    /// Groups of every size 1 to 16 (the quads and the remainder) over 1 to 33 blocks,
-    /// weights in [-127, 127] with the extreme products forced, any activation, biases and
-    /// multipliers over the whole `i32` range (`MIN`, `MAX` and 0 included) and every shift
-    /// of [-31, 30] (and beyond, clamped): the NEON group equals the portable one.
+    /// Random layers of 1 to 40 rows (every remainder of a group of 16, one to three
+    /// groups) over 1 to 33 blocks, weights in [-127, 127] with the extreme products forced,
+    /// any activation, biases and multipliers over the whole `i32` range (`MIN`, `MAX` and 0
+    /// included) and every shift of [-31, 30] (and beyond, clamped), laid out by
+    /// `Layout::fill` after another layer: the NEON layers (ReLU into `i8` and `i16`, and
+    /// `i32` out) equal the portable ones.
     #[test]
-    fn neon_groups_equal_the_portable_kernel() {
+    fn neon_layers_equal_the_portable_kernel() {
         let mut g = Rng::new(17);
         let mut int = |lo: i64, hi: i64| lo + g.below((hi - lo + 1) as u64) as i64;
+        let mut layout = std::boxed::Box::new(Layout::new());
         let mut checked = 0;
-        for trial in 0..600 {
-            let n = 1 + trial % 16;
+        for trial in 0..480 {
+            let n = 1 + trial % 40;
             let rb = [1usize, 2, 3, 8, 16, 33][trial % 6];
-            let mut rows = [Block::ZERO; 16 * 33];
-            let mut x = [Block::ZERO; 33];
-            for v in rows.iter_mut().take(n * rb).flat_map(|b| b.0.iter_mut()) {
+            let mut rows = std::vec![Block::ZERO; n * rb];
+            let mut x = std::vec![Block::ZERO; rb];
+            for v in rows.iter_mut().flat_map(|b| b.0.iter_mut()) {
                 *v = int(-127, 127) as i8;
             }
-            for v in x.iter_mut().take(rb).flat_map(|b| b.0.iter_mut()) {
+            for v in x.iter_mut().flat_map(|b| b.0.iter_mut()) {
                 *v = int(-128, 127) as i8;
             }
             // -128 x -127 twice in one i16 pair, and 127 x 127.
@@ -398,9 +514,8 @@ mod tests {
             x[0].0[0] = -128;
             x[0].0[8] = -128;
             let extreme = [i32::MIN, i32::MAX, 0, 1 << 30, -1];
-            let mut bias = [0i32; 16];
-            let mut multiplier = [0i32; 16];
-            let mut shift = [0i8; 16];
+            let (mut bias, mut multiplier) = (std::vec![0i32; n], std::vec![0i32; n]);
+            let mut shift = std::vec![0i8; n];
             for k in 0..n {
                 bias[k] = match int(0, 5) {
                     0 => extreme[int(0, 4) as usize],
@@ -417,33 +532,75 @@ mod tests {
                     _ => int(-31, 0) as i8,
                 };
             }
-            let grp = Group {
-                rows: &rows[..n * rb],
+            let t = LayerTensors {
+                weights: &rows,
+                bias: &bias,
+                multiplier: &multiplier,
+                shift: &shift,
                 row_blocks: rb,
-                bias: &bias[..n],
-                multiplier: &multiplier[..n],
-                shift: &shift[..n],
             };
-            let mut params = std::boxed::Box::new(Params::new());
-            let c = (&bias[..n], &multiplier[..n], &shift[..n]);
-            assert_eq!(params.fill(0, 0, c), Some(n.div_ceil(4)));
-            let quads = params.layer(0).unwrap();
-            let (mut got, mut want) = ([0i32; 16], [0i32; 16]);
-            group(&grp, quads, &x[..rb], &mut got[..n]);
-            // Without (some of) the quads, the rows take the scalar requantization.
-            let mut got_scalar = [0i32; 16];
-            group(
-                &grp,
-                &quads[..quads.len() / 2],
-                &x[..rb],
-                &mut got_scalar[..n],
+            // The layer after one of `trial % 7` rows, so that it starts anywhere.
+            let before = trial % 7;
+            let first = (
+                &std::vec![Block([1; 16]); before * rb][..],
+                &std::vec![7; before][..],
+                &std::vec![0; before][..],
             );
-            assert_eq!(got_scalar, got, "trial {trial}: scalar rows");
-            portable_group(&grp, &x[..rb], &mut want[..n]);
-            assert_eq!(got, want, "trial {trial}: {n} rows of {rb} blocks");
+            let at = layout.fill(0, (0, 0), (first.0, rb), (first.1, first.1, first.2));
+            let next = layout.fill(1, at.unwrap(), (&rows, rb), (&bias, &multiplier, &shift));
+            assert!(next.is_some());
+            let l = layout.layer(1).unwrap();
+            let zp = int(-128, 127) as i8;
+            let mut got = std::vec![Block([5; 16]); blocks_for(n)];
+            let mut want = got.clone();
+            relu_layer(&l, &x, zp, &mut got).unwrap();
+            fully_connected_relu(&t, &x, zp, &mut want).unwrap();
+            assert_eq!(got, want, "trial {trial}: {n} rows of {rb} blocks, i8");
+            let mut got = std::vec![Block16([5; 16]); blocks_for(n)];
+            let mut want = got.clone();
+            relu_layer(&l, &x, 0, &mut got).unwrap();
+            fully_connected_relu(&t, &x, 0, &mut want).unwrap();
+            assert_eq!(got, want, "trial {trial}: {n} rows of {rb} blocks, i16");
+            let (mut got, mut want) = (std::vec![0i32; n], std::vec![0i32; n]);
+            i32_layer(&l, &x, &mut got).unwrap();
+            fully_connected_i32(&t, &x, &mut want).unwrap();
+            assert_eq!(got, want, "trial {trial}: {n} rows of {rb} blocks, i32");
             checked += n;
         }
-        assert!(checked > 4_000);
+        assert!(checked > 9_000);
+    }
+
+    /// Every shape disagreement is an error, and nothing is written.
+    #[test]
+    fn neon_layers_check_their_shapes() {
+        let mut layout = std::boxed::Box::new(Layout::new());
+        let rows = [Block([3; 16]); 5 * 2];
+        let c = ([1i32; 5], [1 << 30; 5], [0i8; 5]);
+        let c = (&c.0[..], &c.1[..], &c.2[..]);
+        assert_eq!(layout.fill(0, (0, 0), (&rows, 2), c), Some((8 * 2, 2)));
+        assert_eq!(layout.fill(1, (0, 0), (&rows[..9], 2), c), None);
+        assert_eq!(layout.fill(1, (0, 0), (&rows, 0), c), None);
+        assert_eq!(layout.fill(MAX_LAYERS, (0, 0), (&rows, 2), c), None);
+        assert_eq!(
+            layout.fill(1, (MAX_PANEL_BLOCKS - 15, 0), (&rows, 2), c),
+            None
+        );
+        let l = layout.layer(0).unwrap();
+        let x = [Block([1; 16]); 2];
+        let mut out = [Block::ZERO; 1];
+        assert_eq!(relu_layer(&l, &x[..1], 0, &mut out), Err(ShapeError));
+        assert_eq!(
+            relu_layer(&l, &x, 0, &mut [Block::ZERO; 2]),
+            Err(ShapeError)
+        );
+        assert_eq!(i32_layer(&l, &x, &mut [0; 4]), Err(ShapeError));
+        assert_eq!(out, [Block::ZERO]);
+        // 1 + 32 * 3 * 1 = 97 at a factor of 0.5: 48.5, the tie toward +inf, 49; the lanes
+        // past the five rows are left as they were.
+        relu_layer(&l, &x, 0, &mut out).unwrap();
+        let mut want = [0i8; 16];
+        want[..5].fill(49);
+        assert_eq!(out, [Block(want)]);
     }
 
     /// The requantization alone on the lanes that are hard for it: ties at every shift,
