@@ -68,6 +68,10 @@ pub trait ActivationBlock: Copy {
     /// without the overflow, in `[zp, MAX]`, which always fits the lane type. The other lanes
     /// are left as they were.
     fn store_relu(&mut self, q: &[i32], zp: i32);
+    /// The block of 16 activations given as `i16` lanes, each already within the lane type
+    /// (an `i8` block keeps each lane's low byte): how the aarch64 NEON kernel stores a
+    /// whole block of ReLU activations it narrowed itself.
+    fn from_i16(v: [i16; LANES]) -> Self;
     /// `sum_j x[j] * w[j]` of these activations and a row of `i8` weights over their common
     /// number of blocks, exact (wrapping) in `i32`.
     fn dot(x: &[Self], w: &[Block]) -> i32;
@@ -75,6 +79,10 @@ pub trait ActivationBlock: Copy {
 
 impl ActivationBlock for Block {
     const MAX: i32 = ActivationWidth::I8.max_code();
+    #[inline]
+    fn from_i16(v: [i16; LANES]) -> Self {
+        Block(v.map(|x| x as i8))
+    }
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks(w, x)
@@ -97,6 +105,10 @@ impl ActivationBlock for Block {
 
 impl ActivationBlock for Block16 {
     const MAX: i32 = ActivationWidth::I16.max_code();
+    #[inline]
+    fn from_i16(v: [i16; LANES]) -> Self {
+        Block16(v)
+    }
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks_i16(x, w)

@@ -32,9 +32,9 @@
 //! bare-metal image: `docs/firmware.md`, "The NEON kernel".
 
 use core::arch::aarch64::{
-    int32x4_t, int8x16_t, int8x16x4_t, vaddq_s32, vandq_s32, vdupq_n_s32, vget_low_s8, vld1q_s8_x4,
-    vmlal_high_s8, vmull_s8, vpadalq_s16, vpaddq_s32, vqaddq_s32, vqrdmulhq_s32, vqshlq_s32,
-    vrshlq_s32, vshrq_n_s32,
+    int16x8_t, int32x4_t, int8x16_t, int8x16x4_t, vaddq_s32, vandq_s32, vdupq_n_s32, vget_low_s8,
+    vld1q_s8_x4, vmaxq_s32, vminq_s32, vmlal_high_s8, vmovn_high_s32, vmovn_s32, vmull_s8,
+    vpadalq_s16, vpaddq_s32, vqaddq_s32, vqrdmulhq_s32, vqshlq_s32, vrshlq_s32, vshrq_n_s32,
 };
 
 use crate::config::{MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
@@ -358,14 +358,14 @@ fn dots<const Q: usize>(x: &[Block], w: &[Block]) -> [int32x4_t; Q] {
     a.map(|[a0, a1, a2, a3]| vpaddq_s32(vpaddq_s32(a0, a1), vpaddq_s32(a2, a3)))
 }
 
-/// The sums of one group's rows (`w`: its panels, `rb` blocks per row; `quads`: its
-/// number of quads of rows) as four registers, the quads past the group's zero.
-#[inline]
+/// The sums of a layer's last group when it has fewer than 16 rows (`w`: its panels, `rb`
+/// blocks per row; `quads`: its number of quads of rows, 1 to 3) as four registers, the
+/// quads past the group's zero. Out of line: one call per layer at most.
+#[inline(never)]
 #[target_feature(enable = "neon")]
-fn group_sums(x: &[Block], w: &[Block], rb: usize, quads: usize) -> [int32x4_t; 4] {
+fn partial_sums(x: &[Block], w: &[Block], rb: usize, quads: usize) -> [int32x4_t; 4] {
     let z = vdupq_n_s32(0);
     match panels(quads) {
-        (16, _) => dots::<4>(x, w),
         (8, 0) => {
             let [s0, s1] = dots::<2>(x, w);
             [s0, s1, z, z]
@@ -376,42 +376,80 @@ fn group_sums(x: &[Block], w: &[Block], rb: usize, quads: usize) -> [int32x4_t; 
             let [s2] = dots::<1>(x, w1);
             [s0, s1, s2, z]
         }
-        _ => {
+        (4, _) => {
             let [s0] = dots::<1>(x, w);
             [s0, z, z, z]
         }
+        _ => dots::<4>(x, w),
     }
 }
 
-/// The requantized sums `requant(bias + W x)` of `layer`'s rows, one group of 16 at a time,
-/// handed to `emit` (the last group's lanes past the layer's rows are padding).
+/// The requantized sums `requant(bias + W x)` of `layer`'s rows, one group of 16 at a time
+/// as four registers of four rows, handed to `emit` with the number of the group's rows
+/// (the lanes past them are padding).
 #[inline]
 #[target_feature(enable = "neon")]
 fn for_each_group(
     layer: &PanelLayer<'_>,
     x: &[Block],
-    mut emit: impl FnMut(&[i32; GROUP]),
+    mut emit: impl FnMut([int32x4_t; 4], usize),
 ) -> Result<(), ShapeError> {
     let rb = layer.row_blocks;
     let n = layer.rows.div_ceil(4);
     if rb == 0 || x.len() != rb || layer.quads.len() != n || layer.panels.len() != n * 4 * rb {
         return Err(ShapeError);
     }
+    let mut left = layer.rows;
     for (w, q) in layer
         .panels
         .chunks(GROUP * rb)
         .zip(layer.quads.chunks(GROUP / 4))
     {
-        let sums = group_sums(x, w, rb, q.len());
-        let mut out = [0i32; GROUP];
-        for ((o, s), p) in out.chunks_exact_mut(4).zip(sums).zip(q) {
-            if let Some(o) = o.first_chunk_mut::<4>() {
-                store4(o, requantize_quad(s, p));
+        let sums = match q {
+            [p0, p1, p2, p3] => {
+                let [s0, s1, s2, s3] = dots::<4>(x, w);
+                [(s0, p0), (s1, p1), (s2, p2), (s3, p3)].map(|(s, p)| requantize_quad(s, p))
             }
-        }
-        emit(&out);
+            _ => {
+                let mut s = partial_sums(x, w, rb, q.len());
+                for (s, p) in s.iter_mut().zip(q) {
+                    *s = requantize_quad(*s, p);
+                }
+                s
+            }
+        };
+        let rows = left.min(GROUP);
+        left -= rows;
+        emit(sums, rows);
     }
     Ok(())
+}
+
+/// The four registers of a group's sums as 16 `i32`.
+#[inline]
+#[target_feature(enable = "neon")]
+fn lanes16(q: [int32x4_t; 4]) -> [i32; GROUP] {
+    let mut out = [0i32; GROUP];
+    for (o, q) in out.chunks_exact_mut(4).zip(q) {
+        if let Some(o) = o.first_chunk_mut::<4>() {
+            store4(o, q);
+        }
+    }
+    out
+}
+
+/// [`ActivationBlock::store_relu`] of 16 requantized lanes on four registers:
+/// `zp + clamp(q, 0, MAX - zp)`, in `[zp, MAX]`, narrowed to `i16` (exact: `[-128, 32767]`).
+#[inline]
+#[target_feature(enable = "neon")]
+fn relu16<B: ActivationBlock>(q: [int32x4_t; 4], zp: i32) -> B {
+    let (lo, hi, z) = (vdupq_n_s32(0), vdupq_n_s32(B::MAX - zp), vdupq_n_s32(zp));
+    let [r0, r1, r2, r3] = q.map(|v| vaddq_s32(vminq_s32(vmaxq_s32(v, lo), hi), z));
+    let a = vmovn_high_s32(vmovn_s32(r0), r1);
+    let b = vmovn_high_s32(vmovn_s32(r2), r3);
+    // SAFETY: two `int16x8_t` are 16 `i16`, the same size, and every bit pattern is valid
+    // for both.
+    B::from_i16(unsafe { core::mem::transmute::<[int16x8_t; 2], [i16; GROUP]>([a, b]) })
 }
 
 #[target_feature(enable = "neon")]
@@ -425,11 +463,14 @@ fn relu_layer_neon<B: ActivationBlock>(
         return Err(ShapeError);
     }
     let zp = i32::from(out_zero_point);
-    let (mut outs, mut left) = (out.iter_mut(), layer.rows);
-    for_each_group(layer, x, |q| {
-        let n = left.min(GROUP);
-        left -= n;
-        if let (Some(o), Some(q)) = (outs.next(), q.get(..n)) {
+    let mut outs = out.iter_mut();
+    for_each_group(layer, x, |q, rows| {
+        let Some(o) = outs.next() else {
+            return;
+        };
+        if rows == GROUP {
+            *o = relu16(q, zp);
+        } else if let Some(q) = lanes16(q).get(..rows) {
             o.store_relu(q, zp);
         }
     })
@@ -455,9 +496,9 @@ fn i32_layer_neon(layer: &PanelLayer<'_>, x: &[Block], out: &mut [i32]) -> Resul
         return Err(ShapeError);
     }
     let mut outs = out.chunks_mut(GROUP);
-    for_each_group(layer, x, |q| {
+    for_each_group(layer, x, |q, _| {
         if let Some(o) = outs.next() {
-            for (o, &v) in o.iter_mut().zip(q) {
+            for (o, v) in o.iter_mut().zip(lanes16(q)) {
                 *o = v;
             }
         }
