@@ -34,7 +34,8 @@
 use core::arch::aarch64::{
     int16x8_t, int32x4_t, int8x16_t, int8x16x4_t, vaddq_s32, vandq_s32, vdupq_n_s32, vget_low_s8,
     vld1q_s8_x4, vmaxq_s32, vminq_s32, vmlal_high_s8, vmovn_high_s32, vmovn_s32, vmull_s8,
-    vpadalq_s16, vpaddq_s32, vqaddq_s32, vqrdmulhq_s32, vqshlq_s32, vrshlq_s32, vshrq_n_s32,
+    vpadalq_s16, vpaddlq_s16, vpaddq_s32, vqaddq_s32, vqrdmulhq_s32, vqshlq_s32, vrshlq_s32,
+    vshrq_n_s32,
 };
 
 use crate::config::{MAX_CHANNELS, MAX_HIDDEN, MAX_INPUTS, MAX_LAYERS, MAX_WEIGHTS, MAX_WIDTH};
@@ -333,14 +334,34 @@ fn load_x4(w: &[Block; 4]) -> int8x16x4_t {
     unsafe { vld1q_s8_x4(w.as_ptr().cast::<i8>()) }
 }
 
+/// `pairwise(low(x) * low(w) + high(x) * high(w))` for one block: [`mac`] into a new
+/// accumulator (`SADDLP`), for a panel's first block.
+#[inline]
+#[target_feature(enable = "neon")]
+fn mac0(x: int8x16_t, w: int8x16_t) -> int32x4_t {
+    let p = vmull_s8(vget_low_s8(x), vget_low_s8(w));
+    vpaddlq_s16(vmlal_high_s8(p, x, w))
+}
+
 /// The dot products of the `4 * Q` rows of one panel (`w`: block `j` of row `r` at
 /// `j * 4Q + r`) with `x`, as `Q` registers of four rows each: one activation load per
-/// panel block, one `LD1` of four registers per four rows.
+/// panel block, one `LD1` of four registers per four rows. The first block starts the
+/// accumulators ([`mac0`]), so none is zeroed.
 #[inline]
 #[target_feature(enable = "neon")]
 fn dots<const Q: usize>(x: &[Block], w: &[Block]) -> [int32x4_t; Q] {
     let z = vdupq_n_s32(0);
+    let (Some((x0, x)), Some((w0, w))) = (x.split_first(), w.split_at_checked(4 * Q)) else {
+        return [z; Q];
+    };
+    let x0 = load(x0);
     let mut a = [[z; 4]; Q];
+    for (acc, wq) in a.iter_mut().zip(w0.chunks_exact(4)) {
+        if let Some(wq) = wq.first_chunk::<4>() {
+            let v = load_x4(wq);
+            *acc = [v.0, v.1, v.2, v.3].map(|w| mac0(x0, w));
+        }
+    }
     for (xb, wp) in x.iter().zip(w.chunks_exact(4 * Q)) {
         let xv = load(xb);
         for (acc, wq) in a.iter_mut().zip(wp.chunks_exact(4)) {
