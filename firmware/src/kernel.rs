@@ -255,9 +255,9 @@ pub fn fully_connected_relu<B: ActivationBlock>(
 }
 
 /// [`fully_connected_relu`] with each group of (at most) 16 rows computed by
-/// `group(g, out)`: the requantized `bias[c] + W[c] . x` of the group's rows (the portable
-/// kernel's [`portable_group`], or the aarch64 NEON kernel's).
-pub(crate) fn fully_connected_relu_with<B: ActivationBlock>(
+/// `group(g, out)`: the requantized `bias[c] + W[c] . x` of the group's rows
+/// ([`portable_group`]).
+fn fully_connected_relu_with<B: ActivationBlock>(
     layer: &LayerTensors<'_>,
     input: &[Block],
     out_zero_point: i8,
@@ -278,7 +278,7 @@ pub(crate) fn fully_connected_relu_with<B: ActivationBlock>(
 
 /// Up to 16 consecutive rows of a layer with their requantization parameters.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Group<'a> {
+struct Group<'a> {
     /// The rows, `row_blocks` blocks each.
     pub rows: &'a [Block],
     /// Blocks per row.
@@ -321,7 +321,7 @@ fn groups(
 }
 
 /// The portable kernel's group: `out[k] = requant(bias[k] + row_k . input)`.
-pub(crate) fn portable_group<B: ActivationBlock>(g: &Group<'_>, input: &[B], out: &mut [i32]) {
+fn portable_group<B: ActivationBlock>(g: &Group<'_>, input: &[B], out: &mut [i32]) {
     for (((v, row), &b), (&m, &s)) in out
         .iter_mut()
         .zip(g.rows.chunks_exact(g.row_blocks.max(1)))
@@ -346,7 +346,7 @@ pub fn fully_connected_i32<B: ActivationBlock>(
 
 /// [`fully_connected_i32`] on `input_blocks` blocks of input with each group of (at most)
 /// 16 rows computed by `group(g, out)` (as in [`fully_connected_relu_with`]).
-pub(crate) fn fully_connected_i32_with(
+fn fully_connected_i32_with(
     layer: &LayerTensors<'_>,
     input_blocks: usize,
     out: &mut [i32],
