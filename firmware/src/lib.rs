@@ -12,7 +12,8 @@
 //! |---|---|
 //! | [`quant`] | the scheme: per-channel symmetric int8 weights, int32 bias, asymmetric int8 activations, symmetric int16 head activations ([`quant::ActivationWidth`]), Q31 requantization (shared with the host exporter) |
 //! | [`kernel`] | the `i8 x i8` and `i16 x i8` dot products (auto-vectorized) and the fully connected layer kinds |
-//! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD` (the `i16` inputs split into two bytes), bit-exact; the crate's only `unsafe` |
+//! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD` (the `i16` inputs split into two bytes), bit-exact; `unsafe`, as `neon` |
+//! | `neon` | aarch64 only: the `i8 x i8` layers as `SMULL` + `SMLAL2` + `SADALP` on weights laid out at load time in panels of 16 rows, bit-exact; `unsafe`, as `simd` |
 //! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
 //! | [`config`] | the capacities: the largest network a [`Model`] holds |
 //! | [`model`] | the capacities (re-exported), the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
@@ -40,7 +41,8 @@
 //!
 //! Nothing here allocates, nothing panics on any input (files, states, buffers), and there is
 //! no `unsafe` outside the x86-64 `simd` module (compiled only when the build enables
-//! AVX-VNNI; `docs/firmware.md` gives the measured need). The integer forward pass gives the same bits on x86-64 and aarch64; the tests
+//! AVX-VNNI) and the aarch64 `neon` module; `docs/firmware.md` gives the measured need of
+//! each. The integer forward pass gives the same bits on x86-64 and aarch64; the tests
 //! check it with a digest that must be equal on both (`cargo test --target
 //! aarch64-unknown-linux-gnu` runs them under qemu). `docs/firmware.md` gives the file format,
 //! the RAM and the stack the firmware needs.

@@ -29,7 +29,9 @@
 //!
 //! An x86-64 build with AVX-VNNI enabled ([`VNNI_KERNEL`]) also keeps the weights in the
 //! tiled layout of its kernel (`crate::simd`): [`TILED_BYTES`] = 647 648 more bytes in the
-//! `Model`, 1 198 464 in all.
+//! `Model`, 1 198 464 in all. An aarch64 build keeps them in the panels of its NEON kernel
+//! (`crate::neon`) and the requantization parameters in aligned quads: 603 680 more bytes,
+//! 1 154 496 in all.
 //!
 //! # The forward pass
 //!

@@ -13,23 +13,26 @@
 //! lanes wrap like the portable kernel's, so the two give the same integer modulo 2^32, bit
 //! for bit.
 //!
-//! Eight rows share each load of the activations, with eight accumulators (then one quad
-//! of four rows, then single rows, for what is left of a group); the sums of four rows come
-//! out of three `ADDP` and are requantized together ([`requantize4`]: `SQSHL`, `SQRDMULH`,
-//! `SRSHL`, bit-exact with the scalar Q31 requantization) with the parameters that
-//! `Model::load_into` laid out as aligned [`QuadParams`] (the shifts already clamped and
-//! split). The ReLU store and every shape check are the portable kernel's
-//! (`kernel::fully_connected_relu_with`).
+//! `Model::load_into` lays every layer out once more (`Layout`): the weights in panels,
+//! each group of 16 rows (one output block) with its rows interleaved block by block, so that
+//! the 16 rows' blocks for one activation block are 256 adjacent bytes (a layer's last group
+//! padded with zero rows to a multiple of four and split into panels of 8 and 4), and the
+//! requantization parameters as aligned `QuadParams` (the shifts already clamped and
+//! split). A layer then runs in one call (`relu_layer`, `i32_layer`), its shapes checked
+//! once: per group, 16 accumulators, one activation load and 8 `LDP` of weights per block;
+//! the sums of four rows come out of three `ADDP` and are requantized together
+//! (`requantize4`: `SQSHL`, `SQRDMULH`, `SRSHL`, bit-exact with the scalar Q31
+//! requantization), and a full group's ReLU activations are narrowed and stored as one block
+//! from the registers.
 //!
-//! **Why `unsafe`.** The loads read a `Block` as an `int8x16_t` through a pointer cast, an
-//! `[i32; 4]` is moved to and from an `int32x4_t` by `transmute` (the intrinsics
+//! **Why `unsafe`.** The loads read a `Block` as an `int8x16_t` through a pointer cast and
+//! four adjacent blocks with `vld1q_s8_x4`, an `[i32; 4]` is moved to and from an
+//! `int32x4_t` and two `int16x8_t` to 16 `i16` by `transmute` (the intrinsics
 //! `vld1q_s32`/`vst1q_s32` are unaligned accesses, which `+strict-align` splits into bytes),
-//! a quad of outputs is stored through a pointer whose alignment is checked first, and the
-//! NEON functions are `#[target_feature(enable = "neon")]`, which a caller without that
-//! attribute may only call
-//! in an `unsafe` block even though every aarch64 target Rust supports has NEON
-//! (`cfg(target_feature = "neon")` guards the module). The need was measured on the
-//! bare-metal image: `docs/firmware.md`, "The NEON kernel".
+//! and the NEON functions are `#[target_feature(enable = "neon")]`, which a caller without
+//! that attribute may only call in an `unsafe` block even though every aarch64 target Rust
+//! supports has NEON (`cfg(target_feature = "neon")` guards the module). The need was
+//! measured on the bare-metal image: `docs/firmware.md`, "The aarch64 NEON kernel".
 
 use core::arch::aarch64::{
     int16x8_t, int32x4_t, int8x16_t, int8x16x4_t, vaddq_s32, vandq_s32, vdupq_n_s32, vget_low_s8,
