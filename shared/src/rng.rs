@@ -50,6 +50,31 @@ impl Rng {
         result
     }
 
+    /// The next 32 random bits: the high half of [`Rng::next_u64`].
+    pub fn next_u32(&mut self) -> u32 {
+        (self.next_u64() >> 32) as u32
+    }
+
+    /// A uniform integer in `lo..=hi` ([`Rng::below`] on the span; `lo` if `hi <= lo`; the
+    /// whole `i64` range is one draw).
+    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
+        if hi <= lo {
+            return lo;
+        }
+        // hi - lo as an unsigned span, exact since hi > lo.
+        let span = hi.wrapping_sub(lo) as u64;
+        match span.checked_add(1) {
+            Some(n) => lo.wrapping_add(self.below(n) as i64),
+            None => self.next_u64() as i64,
+        }
+    }
+
+    /// A uniform `f32` in `[-1, 1)`, a multiple of 2^-23 (24 random bits, so the value and
+    /// its arithmetic are exact and the same on every target).
+    pub fn signed_unit_f32(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / 8_388_608.0 - 1.0
+    }
+
     /// A uniform float in `[0, 1)` with 53 random bits.
     pub fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
@@ -122,6 +147,35 @@ mod tests {
         let mut sorted = v;
         sorted.sort();
         assert_eq!(sorted, [1, 2, 3, 4, 5, 6, 7, 8]);
+    }
+
+    /// `next_u32` is the high half of the stream (seed 42's first two draws above);
+    /// `int` covers `lo..=hi` (both ends reached), an empty span gives `lo` and the whole
+    /// range is one draw; `signed_unit_f32` stays in `[-1, 1)` on multiples of 2^-23, and
+    /// seed 42's first draw, top 24 bits 0x15780B = 1 406 987, gives
+    /// 1 406 987 / 2^23 - 1 = -6 981 621 / 2^23 (worked by hand, exact in `f32`).
+    #[test]
+    fn u32_integers_in_a_range_and_signed_units() {
+        let mut a = Rng::new(42);
+        assert_eq!(a.next_u32(), 0x1578_0B2E);
+        assert_eq!(a.next_u32(), 0x6104_D986);
+        assert_eq!(Rng::new(42).signed_unit_f32(), -6_981_621.0 / 8_388_608.0);
+        let mut r = Rng::new(3);
+        let mut seen = [false; 255];
+        for _ in 0..20_000 {
+            let v = r.int(-127, 127);
+            assert!((-127..=127).contains(&v));
+            seen[(v + 127) as usize] = true;
+        }
+        assert!(seen.iter().all(|&s| s));
+        assert_eq!(r.int(5, 5), 5);
+        assert_eq!(r.int(5, -5), 5);
+        let _ = r.int(i64::MIN, i64::MAX);
+        for _ in 0..10_000 {
+            let x = r.signed_unit_f32();
+            assert!((-1.0..1.0).contains(&x));
+            assert_eq!((x * 8_388_608.0).fract(), 0.0);
+        }
     }
 
     #[test]
