@@ -21,7 +21,7 @@
 
 mod common;
 
-use common::{random_int8_net, seal, Digest, Lcg};
+use common::{random_int8_net, seal, Digest, Rng};
 use robocluster_firmware::auctioneer::AuctionError;
 use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::statefile::TextStates;
@@ -203,7 +203,7 @@ fn malformed_books_are_errors_never_panics() {
     assert!(e.to_string().contains("outside the book"));
 
     // Random damage to real books: any error is a book error, and nothing panics.
-    let mut g = Lcg(0xb00c);
+    let mut g = Rng::new(0xb00c);
     let mut rejected = 0;
     for round in 0..2000 {
         let mut b = books[round % books.len()].clone();
@@ -304,13 +304,13 @@ fn bad_files_never_reach_the_auctioneer() {
     // Resealed with the fixture's own version (1: it predates the head width byte).
     let version = u16::from_le_bytes([TINY[4], TINY[5]]);
     assert_eq!(version, format::MIN_VERSION);
-    let mut g = Lcg(0xf11e);
+    let mut g = Rng::new(0xf11e);
     let (mut loaded, mut auctioned) = (0, 0);
     for _ in 0..400 {
         let mut p = payload.clone();
         for _ in 0..1 + g.int(0, 4) {
             let i = g.int(0, p.len() as i64 - 1) as usize;
-            p[i] = g.i8() as u8;
+            p[i] = g.int(-128, 127) as i8 as u8;
         }
         if m.load_into(&seal(&p, version)).is_err() {
             continue;

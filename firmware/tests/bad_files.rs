@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{load, payload, random_int8_net, seal, tiny, Lcg, Net};
+use common::{load, payload, random_int8_net, seal, tiny, Net, Rng};
 use robocluster_firmware::format::{self, FormatError, HEADER_LEN, MIN_VERSION, VERSION};
 use robocluster_firmware::model::{
     MAX_BRANCHES, MAX_HIDDEN, MAX_INPUTS, MAX_SUB_ACTIONS, MAX_TRUNK_LAYERS, MAX_WIDTH,
@@ -309,7 +309,7 @@ fn a_rejected_file_leaves_the_loaded_model_unchanged() {
 fn corrupted_payloads_with_valid_crc_never_panic() {
     let file = tiny().encode();
     let p = payload(&file).to_vec();
-    let mut g = Lcg(99);
+    let mut g = Rng::new(99);
     let mut m = Box::new(Model::new());
     let mut s = Scratch::new();
     let (mut ok, mut err) = (0, 0);
@@ -326,7 +326,7 @@ fn corrupted_payloads_with_valid_crc_never_panic() {
             Ok(()) => {
                 ok += 1;
                 let n = m.topology().inputs();
-                let x: Vec<i8> = (0..n).map(|_| g.i8()).collect();
+                let x: Vec<i8> = (0..n).map(|_| g.int(-128, 127) as i8).collect();
                 m.forward_quantized(&x, &mut s).unwrap();
             }
             Err(_) => err += 1,

@@ -8,7 +8,7 @@
 
 mod common;
 
-use common::{load, random_int8_net, random_net, Digest, Lcg};
+use common::{load, random_int8_net, random_net, Digest, Rng};
 use robocluster_firmware::format;
 use robocluster_firmware::model::{MAX_WEIGHTS, MODEL_BYTES, TILED_BYTES};
 use robocluster_firmware::quant::ActivationWidth;
@@ -18,18 +18,18 @@ use robocluster_shared::action::SUB_ACTIONS;
 /// Runs `states` float states and as many raw int8 inputs through `model`.
 fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
     let n = model.topology().inputs();
-    let mut g = Lcg(seed);
+    let mut g = Rng::new(seed);
     let mut s = Scratch::new();
     let mut dg = Digest::new();
     let mut decisions = Vec::new();
     for k in 0..states {
         // Mostly within the input range (scale 1/64 covers [-2, 2)), some beyond it.
         let spread = if k % 4 == 3 { 4.0 } else { 1.5 };
-        let x: Vec<f32> = (0..n).map(|_| g.unit() * spread).collect();
+        let x: Vec<f32> = (0..n).map(|_| g.signed_unit_f32() * spread).collect();
         let d = model.forward(&x, &mut s).unwrap();
         dg.decision_and_reals(&d);
         decisions.push(d.action_indices().unwrap());
-        let xq: Vec<i8> = (0..n).map(|_| g.i8()).collect();
+        let xq: Vec<i8> = (0..n).map(|_| g.int(-128, 127) as i8).collect();
         let d = model.forward_quantized(&xq, &mut s).unwrap();
         dg.decision_and_reals(&d);
     }
@@ -56,8 +56,8 @@ fn medium_network_digest_is_target_independent() {
     assert_eq!((fd.value(), digest), (FILE_DIGEST, FORWARD_DIGEST));
 }
 
-const FILE_DIGEST: u64 = 0x93b7_2868_8d5f_41e8;
-const FORWARD_DIGEST: u64 = 0x349a_248a_0a6b_8cf7;
+const FILE_DIGEST: u64 = 0x9a6c_be9b_7014_515d;
+const FORWARD_DIGEST: u64 = 0x0886_c769_25f3_1124;
 
 #[test]
 fn reference_network_fits_and_is_target_independent() {
@@ -82,14 +82,16 @@ fn reference_network_fits_and_is_target_independent() {
     assert_eq!(digest, REFERENCE_DIGEST);
 }
 
-const REFERENCE_DIGEST: u64 = 0xe6d5_aa98_ff8a_b054;
+const REFERENCE_DIGEST: u64 = 0x0aa9_459f_f83f_6142;
 
 #[test]
 fn network_with_16x8_heads_is_target_independent() {
     // The medium network's shape with i16 head activations: the i8 x i8 heads' hidden layers
     // write i16, the output layers multiply i16 x i8. Portable and build kernels agree.
+    // Seed 0x5eed_0004: with shared's generator, 0x5eed_0003's network always picks the same
+    // sub-action in branch 6 on these states (1 of the 12 seeds from it on does).
     let net = random_net(
-        0x5eed_0003,
+        0x5eed_0004,
         (40, &[96, 64], 32, 32, &SUB_ACTIONS),
         ActivationWidth::I16,
     );
@@ -100,10 +102,10 @@ fn network_with_16x8_heads_is_target_independent() {
         let distinct: std::collections::BTreeSet<_> = decisions.iter().map(|d| d[b]).collect();
         assert!(distinct.len() >= 2, "branch {b} always picks {distinct:?}");
     }
-    let mut g = Lcg(45);
+    let mut g = Rng::new(45);
     let (mut s, mut t) = (Scratch::new(), Scratch::new());
     for _ in 0..32 {
-        let xq: Vec<i8> = (0..40).map(|_| g.i8()).collect();
+        let xq: Vec<i8> = (0..40).map(|_| g.int(-128, 127) as i8).collect();
         assert_eq!(
             model.forward_quantized(&xq, &mut s),
             model.forward_quantized_portable(&xq, &mut t)
@@ -113,4 +115,4 @@ fn network_with_16x8_heads_is_target_independent() {
     assert_eq!(digest, DIGEST_16X8);
 }
 
-const DIGEST_16X8: u64 = 0x9b11_59d3_b185_216c;
+const DIGEST_16X8: u64 = 0x1a73_0ac5_9e8e_ca0f;

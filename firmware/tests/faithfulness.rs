@@ -2,23 +2,32 @@
 //! export, calibrated on 512 states and evaluated on 2 000 others.
 //!
 //! The network is random (He-initialised), so more of its decisions are near ties than a
-//! trained network's. Measured on x86-64, and the same digits on aarch64 under qemu:
-//! per-branch argmax agreement 98.91 % (13 847 of 14 000), all seven branches agreeing on
-//! 92.65 % of the states, and the Q-value lost by a disagreeing choice is 0.006 % of the
-//! branch's Q spread (mean regret / mean spread); the largest Q error is 0.26 for a mean
-//! spread of 1.9. The assertions keep a margin under these figures.
+//! trained network's. Measured on x86-64, and the same digits on aarch64 under qemu (the
+//! network and the states from shared's `rng::Rng`): per-branch argmax agreement 98.99 %
+//! (13 858 of 14 000), all seven branches agreeing on 93.00 % of the states, and the
+//! Q-value lost by a disagreeing choice is 0.003 % of the branch's Q spread (mean regret /
+//! mean spread); the largest Q error is 0.24 for a mean spread of 2.05. With 16x8 heads:
+//! 98.98 % (13 857), 93.00 %, 0.003 %. The assertions keep a margin under these figures.
+//!
+//! On random networks the 16x8 heads' gain in agreement is small and not systematic: over
+//! the eight networks of seeds 0xf10a7 to 0xf10ae (this test's and the next seven, release
+//! build), the per-branch agreement was higher with 16x8 heads on 6, lower on 2 (this one by
+//! one decision in 14 000; mean 99.13 % against 99.07 %), and the relative regret lower on
+//! all 8. A random network's error is mostly its int8 weights; on trained networks the heads'
+//! activations dominate (docs/firmware.md, "Measured agreement"). So the 16x8 test asserts
+//! the lower regret, not a higher agreement.
 
 mod common;
 
-use common::{argmax, load, quantize_fnet, FNet, Lcg};
+use common::{argmax, load, quantize_fnet, FNet, Rng};
 use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::Scratch;
 use robocluster_shared::action::SUB_ACTIONS;
 
 fn states(seed: u64, n: usize, inputs: usize) -> Vec<Vec<f32>> {
-    let mut g = Lcg(seed);
+    let mut g = Rng::new(seed);
     (0..n)
-        .map(|_| (0..inputs).map(|_| g.unit()).collect())
+        .map(|_| (0..inputs).map(|_| g.signed_unit_f32()).collect())
         .collect()
 }
 
@@ -95,19 +104,18 @@ fn int8_decisions_agree_with_the_float_network() {
 }
 
 #[test]
-fn int16_heads_agree_more_closely() {
+fn int16_heads_lose_less_than_int8_heads() {
     let (m8, m16) = (measure(ActivationWidth::I8), measure(ActivationWidth::I16));
     assert!(
-        m16.per_branch >= 0.99,
+        m16.per_branch >= 0.98,
         "per-branch agreement {}",
         m16.per_branch
     );
+    assert!(m16.joint >= 0.90, "joint agreement {}", m16.joint);
     assert!(
-        m16.per_branch > m8.per_branch,
-        "{} vs {}",
-        m16.per_branch,
-        m8.per_branch
+        m16.rel_regret < m8.rel_regret,
+        "relative regret {} vs {}",
+        m16.rel_regret,
+        m8.rel_regret
     );
-    assert!(m16.joint > m8.joint, "{} vs {}", m16.joint, m8.joint);
-    assert!(m16.rel_regret < m8.rel_regret);
 }

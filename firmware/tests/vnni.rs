@@ -5,17 +5,17 @@
 
 mod common;
 
-use common::{load, random_int8_net, random_net, Lcg};
+use common::{load, random_int8_net, random_net, Rng};
 use robocluster_firmware::model::VNNI_KERNEL;
 use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::Scratch;
 use robocluster_shared::action::SUB_ACTIONS;
 
-fn same_decisions(file: &[u8], inputs: usize, states: usize, g: &mut Lcg) {
+fn same_decisions(file: &[u8], inputs: usize, states: usize, g: &mut Rng) {
     let model = load(file);
     let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
     for _ in 0..states {
-        let x: Vec<i8> = (0..inputs).map(|_| g.i8()).collect();
+        let x: Vec<i8> = (0..inputs).map(|_| g.int(-128, 127) as i8).collect();
         let fast = model.forward_quantized(&x, &mut s1).unwrap();
         let slow = model.forward_quantized_portable(&x, &mut s2).unwrap();
         assert_eq!(fast, slow);
@@ -26,7 +26,7 @@ fn same_decisions(file: &[u8], inputs: usize, states: usize, g: &mut Lcg) {
 #[test]
 fn the_reference_network_gives_the_portable_bits() {
     const { assert!(VNNI_KERNEL) };
-    let mut g = Lcg(8);
+    let mut g = Rng::new(8);
     for seed in 0..3 {
         let net = random_int8_net(seed, 43, &[512, 256], 128, 128, &SUB_ACTIONS);
         same_decisions(&net.encode(), 43, 300, &mut g);
@@ -39,7 +39,7 @@ fn the_reference_network_gives_the_portable_bits() {
 
 #[test]
 fn random_shapes_give_the_portable_bits() {
-    let mut g = Lcg(88);
+    let mut g = Rng::new(88);
     for seed in 0..24 {
         let inputs = g.int(1, 128) as usize;
         let depth = g.int(0, 3) as usize;

@@ -51,6 +51,7 @@ use robocluster_firmware::report;
 use robocluster_firmware::statefile::{self, BinaryStates, StateFileError, TextStates};
 use robocluster_firmware::{Auctioneer, Model};
 use robocluster_shared::mission::{Mission, Mode};
+use robocluster_shared::rng::Rng;
 use robocluster_shared::settings::{Settings, TaskSet};
 
 fn main() -> ExitCode {
@@ -134,21 +135,6 @@ fn mission(weights: &str, seed: &str) -> Result<(), String> {
 // --demo: a seeded network of the reference size and a few states
 // ---------------------------------------------------------------------------------------------
 
-struct Lcg(u64);
-
-impl Lcg {
-    fn next(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 32) as u32
-    }
-    fn int(&mut self, lo: i64, hi: i64) -> i64 {
-        lo + (u64::from(self.next()) % (hi - lo + 1) as u64) as i64
-    }
-}
-
 struct OwnedLayer {
     weights: Vec<i8>,
     bias: Vec<i32>,
@@ -158,7 +144,7 @@ struct OwnedLayer {
 }
 
 impl OwnedLayer {
-    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams) -> Result<Self, String> {
+    fn random(g: &mut Rng, rows: usize, cols: usize, output: QuantParams) -> Result<Self, String> {
         let real = 48.0 / ((cols as f64).sqrt() * 5476.0);
         let (m, s) = quant::quantize_multiplier(real).map_err(|e| format!("{e:?}"))?;
         Ok(OwnedLayer {
@@ -183,7 +169,7 @@ impl OwnedLayer {
 fn demo(weights: &str, states: &str) -> Result<(), String> {
     let (inputs, trunk, hidden) = (64usize, [512usize, 256], 128usize);
     let subs = robocluster_shared::action::SUB_ACTIONS;
-    let mut g = Lcg(2022);
+    let mut g = Rng::new(2022);
     let relu = QuantParams {
         scale: 0.02,
         zero_point: -128,

@@ -1,5 +1,5 @@
 //! Helpers of the firmware's integration tests: owned networks (what the host trainer holds)
-//! and their borrowed views, a seeded generator, a float BDQ with its reference forward pass
+//! and their borrowed views, the seeded generator (shared's `rng::Rng`, re-exported), a float BDQ with its reference forward pass
 //! and a post-training quantizer built on `robocluster_firmware::quant` (a worked example of
 //! the exporter).
 #![allow(dead_code)]
@@ -8,6 +8,7 @@ use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, Topology
 use robocluster_firmware::ptq;
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_firmware::{Decision, Model, Topology};
+pub use robocluster_shared::rng::Rng;
 
 /// A quantized layer in owned buffers.
 #[derive(Clone, Debug)]
@@ -153,34 +154,9 @@ pub fn payload(file: &[u8]) -> &[u8] {
     &file[format::HEADER_LEN..file.len() - format::CRC_LEN]
 }
 
-/// Knuth's MMIX linear congruential generator: the same numbers everywhere.
-pub struct Lcg(pub u64);
-
-impl Lcg {
-    pub fn next_u32(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 32) as u32
-    }
-    /// Uniform in `lo..=hi`.
-    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
-        let span = (hi - lo + 1) as u64;
-        lo + (u64::from(self.next_u32()) % span) as i64
-    }
-    pub fn i8(&mut self) -> i8 {
-        (self.next_u32() >> 24) as u8 as i8
-    }
-    /// Uniform in `[-1, 1)`, exact multiples of 2^-23.
-    pub fn unit(&mut self) -> f32 {
-        (self.next_u32() >> 8) as f32 / 8_388_608.0 - 1.0
-    }
-}
-
 /// A random (but well-scaled) int8 layer; `gain` scales the requantized output's spread
 /// (256 for a layer writing i16 activations, 1/256 for one reading them).
-fn random_layer(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
+fn random_layer(g: &mut Rng, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
     let weights: Vec<i8> = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
     let bias: Vec<i32> = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
     // A product of two uniform int8 values has a standard deviation near 74 * 74; aim the
@@ -234,14 +210,14 @@ pub fn random_net(
     ),
     heads: ActivationWidth,
 ) -> Net {
-    let mut g = Lcg(seed);
+    let mut g = Rng::new(seed);
     let wide = heads == ActivationWidth::I16;
     let (up, down) = if wide {
         (256.0, 1.0 / 256.0)
     } else {
         (1.0, 1.0)
     };
-    let head_act = |g: &mut Lcg| {
+    let head_act = |g: &mut Rng| {
         let p = QuantParams {
             scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
             zero_point: g.int(-128, -100) as i8,
@@ -256,7 +232,7 @@ pub fn random_net(
         }
     };
     let q_scale = 0.001953125; // 2^-9
-    let act = |g: &mut Lcg| QuantParams {
+    let act = |g: &mut Rng| QuantParams {
         scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
         zero_point: g.int(-128, -100) as i8,
     };
@@ -318,14 +294,14 @@ pub struct FLayer {
 }
 
 impl FLayer {
-    pub fn random(g: &mut Lcg, rows: usize, cols: usize) -> FLayer {
+    pub fn random(g: &mut Rng, rows: usize, cols: usize) -> FLayer {
         // Uniform He-style initialisation keeps activations of similar size through depth.
         let a = (6.0 / cols as f32).sqrt();
         FLayer {
             rows,
             cols,
-            w: (0..rows * cols).map(|_| g.unit() * a).collect(),
-            b: (0..rows).map(|_| g.unit() * 0.1).collect(),
+            w: (0..rows * cols).map(|_| g.signed_unit_f32() * a).collect(),
+            b: (0..rows).map(|_| g.signed_unit_f32() * 0.1).collect(),
         }
     }
 
@@ -372,7 +348,7 @@ impl FNet {
         hidden: usize,
         sub_actions: &[usize],
     ) -> FNet {
-        let mut g = Lcg(seed);
+        let mut g = Rng::new(seed);
         let mut cols = inputs;
         let mut layers = Vec::new();
         for &w in trunk {
