@@ -10,32 +10,7 @@ use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, Topology
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
-
-/// Knuth's MMIX linear congruential generator: the same numbers on every target.
-#[derive(Clone, Debug)]
-pub struct Lcg(pub u64);
-
-impl Lcg {
-    /// The next 32 bits.
-    pub fn next_u32(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 32) as u32
-    }
-
-    /// Uniform in `lo..=hi`.
-    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
-        let span = (hi - lo + 1) as u64;
-        lo + (u64::from(self.next_u32()) % span) as i64
-    }
-
-    /// Uniform in `[-1, 1)`.
-    pub fn unit(&mut self) -> f32 {
-        (self.next_u32() >> 8) as f32 / 8_388_608.0 - 1.0
-    }
-}
+use robocluster_shared::rng::Rng;
 
 /// One quantized layer in owned buffers.
 #[derive(Clone, Debug)]
@@ -61,7 +36,7 @@ impl Layer {
     /// Random but well-scaled (`gain` widens the output's spread: 256 for a layer writing
     /// i16, 1/256 for one reading them); about one channel in 16 gets a zero multiplier
     /// (allowed by the format: the channel then outputs its zero point).
-    fn random(g: &mut Lcg, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
+    fn random(g: &mut Rng, rows: usize, cols: usize, output: QuantParams, gain: f64) -> Layer {
         let weights = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
         let bias = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
         let target = gain * 48.0 / ((cols.max(1) as f64).sqrt() * 5476.0);
@@ -108,12 +83,12 @@ pub struct Shape<'a> {
 
 /// The weight file of a random network of `shape`, from `seed`.
 pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
-    let mut g = Lcg(seed);
+    let mut g = Rng::new(seed);
     let q = QuantParams {
         scale: 0.001_953_125, // 2^-9, bit-identical on every head
         zero_point: 0,
     };
-    let act = |g: &mut Lcg| QuantParams {
+    let act = |g: &mut Rng| QuantParams {
         scale: 0.01 + (g.next_u32() % 100) as f32 * 1e-4,
         // Mostly the ReLU's -128, sometimes anything.
         zero_point: if g.next_u32().is_multiple_of(4) {
@@ -139,7 +114,7 @@ pub fn random_file(seed: u64, shape: Shape<'_>) -> Vec<u8> {
     } else {
         (1.0, 1.0)
     };
-    let head_act = |g: &mut Lcg| {
+    let head_act = |g: &mut Rng| {
         let p = act(g);
         if wide {
             QuantParams {

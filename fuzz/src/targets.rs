@@ -9,10 +9,11 @@ use robocluster_firmware::{AuctionError, Auctioneer, Decision, ForwardError, Mod
 use robocluster_shared::action::DIMS;
 use robocluster_shared::auction::run_auction;
 use robocluster_shared::mission::{Mission, Mode};
+use robocluster_shared::rng::Rng;
 
 use crate::book::{action_from, check_allocation, check_observation, read_book};
 use crate::bytes::Reader;
-use crate::nets::{self, Lcg};
+use crate::nets;
 use crate::settings::read_settings;
 
 // ---------------------------------------------------------------------------------------------
@@ -82,7 +83,7 @@ fn check_decision(t: &Topology, d: &Decision) {
 
 /// A state of `n` inputs from the generator: mostly in `[-2, 2]`, some zeros, extremes and
 /// subnormals.
-fn state(g: &mut Lcg, n: usize) -> Vec<f32> {
+fn state(g: &mut Rng, n: usize) -> Vec<f32> {
     (0..n)
         .map(|_| match g.next_u32() % 24 {
             0 => 0.0,
@@ -93,8 +94,8 @@ fn state(g: &mut Lcg, n: usize) -> Vec<f32> {
             5 => -1e30,
             6 => f32::MIN_POSITIVE,
             7 => f32::from_bits(1),
-            8 => g.unit() * 300.0,
-            _ => g.unit() * 2.0,
+            8 => g.signed_unit_f32() * 300.0,
+            _ => g.signed_unit_f32() * 2.0,
         })
         .collect()
 }
@@ -104,7 +105,7 @@ fn exercise_forward(model: &Model, data: &[u8]) {
     let t = *model.topology();
     let n = t.inputs();
     let mut scratch = Scratch::new();
-    let mut g = Lcg(fnv(data));
+    let mut g = Rng::new(fnv(data));
     for _ in 0..3 {
         let s = state(&mut g, n);
         let d = model
