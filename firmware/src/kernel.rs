@@ -368,6 +368,7 @@ fn fully_connected_i32_with(
 mod tests {
     extern crate std;
     use super::*;
+    use robocluster_shared::rng::Rng;
 
     fn naive(a: &[i8], b: &[i8]) -> i32 {
         a.iter()
@@ -380,12 +381,10 @@ mod tests {
     fn dot_matches_naive_sum_for_every_tail_length() {
         let mut a = [0i8; 70];
         let mut b = [0i8; 70];
-        let mut s: u32 = 12345;
+        let mut g = Rng::new(12345);
         for (x, y) in a.iter_mut().zip(b.iter_mut()) {
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *x = (s >> 24) as i8;
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *y = (s >> 24) as i8;
+            *x = g.int(-128, 127) as i8;
+            *y = g.int(-128, 127) as i8;
         }
         for n in 0..=70 {
             assert_eq!(dot_i8(&a[..n], &b[..n]), naive(&a[..n], &b[..n]), "n = {n}");
@@ -418,11 +417,10 @@ mod tests {
 
     #[test]
     fn blocks_match_the_slice_dot_product() {
-        let mut g: u32 = 777;
+        let mut g = Rng::new(777);
         let mut v = [0i8; 96];
         for x in v.iter_mut() {
-            g = g.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *x = (g >> 24) as i8;
+            *x = g.int(-128, 127) as i8;
         }
         for n in [1, 15, 16, 17, 40, 48] {
             let a = blocks(&v[..n], n, blocks_for(n));
