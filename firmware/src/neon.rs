@@ -172,7 +172,7 @@ pub(crate) const MAX_PANEL_BLOCKS: usize = MAX_WEIGHTS / LANES + 3 * MAX_ROW_BLO
 
 /// The rows of the panels of a group of `quads` quads of rows (1 to 4): 16 rows in one
 /// panel, or 8 then 4, or 8, or 4. The layout ([`Layout::fill`]) and the kernel
-/// ([`group_sums`]) both split a group by this.
+/// ([`partial_sums`]; a full group is one panel of 16) both split a group by this.
 fn panels(quads: usize) -> (usize, usize) {
     match quads {
         4.. => (16, 0),
@@ -294,7 +294,8 @@ impl Layout {
             return None;
         }
         let n = rows.div_ceil(4);
-        let end = (from.0.checked_add(n * 4 * rb)?, from.1.checked_add(n)?);
+        let blocks = n.checked_mul(4)?.checked_mul(rb)?;
+        let end = (from.0.checked_add(blocks)?, from.1.checked_add(n)?);
         *self.at.get_mut(i)? = LayerAt {
             panels: from.0,
             quads: from.1,
@@ -328,12 +329,12 @@ impl Layout {
     }
 }
 
-/// Four blocks as four registers, by one `LD1` of four registers.
+/// Four adjacent blocks as four registers (`vld1q_s8_x4`; LLVM emits it as two `LDP`).
 #[inline]
 #[target_feature(enable = "neon")]
 fn load_x4(w: &[Block; 4]) -> int8x16x4_t {
     // SAFETY: `w` is 64 initialised, readable bytes (four `Block`s of 16 `i8`), which is what
-    // `LD1 {4 registers}` reads; it has no alignment requirement beyond the byte.
+    // the four-register load reads; it needs no alignment beyond the byte's.
     unsafe { vld1q_s8_x4(w.as_ptr().cast::<i8>()) }
 }
 
@@ -348,7 +349,7 @@ fn mac0(x: int8x16_t, w: int8x16_t) -> int32x4_t {
 
 /// The dot products of the `4 * Q` rows of one panel (`w`: block `j` of row `r` at
 /// `j * 4Q + r`) with `x`, as `Q` registers of four rows each: one activation load per
-/// panel block, one `LD1` of four registers per four rows. The first block starts the
+/// panel block, one four-register load ([`load_x4`]) per four rows. The first block starts the
 /// accumulators ([`mac0`]), so none is zeroed.
 #[inline]
 #[target_feature(enable = "neon")]
@@ -420,7 +421,8 @@ fn for_each_group(
 ) -> Result<(), ShapeError> {
     let rb = layer.row_blocks;
     let n = layer.rows.div_ceil(4);
-    if rb == 0 || x.len() != rb || layer.quads.len() != n || layer.panels.len() != n * 4 * rb {
+    let blocks = n.checked_mul(4).and_then(|q| q.checked_mul(rb));
+    if rb == 0 || x.len() != rb || layer.quads.len() != n || blocks != Some(layer.panels.len()) {
         return Err(ShapeError);
     }
     let mut left = layer.rows;
