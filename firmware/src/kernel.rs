@@ -68,6 +68,10 @@ pub trait ActivationBlock: Copy {
     /// without the overflow, in `[zp, MAX]`, which always fits the lane type. The other lanes
     /// are left as they were.
     fn store_relu(&mut self, q: &[i32], zp: i32);
+    /// The block of 16 activations given as `i16` lanes, each already within the lane type
+    /// (an `i8` block keeps each lane's low byte): how the aarch64 NEON kernel stores a
+    /// whole block of ReLU activations it narrowed itself.
+    fn from_i16(v: [i16; LANES]) -> Self;
     /// `sum_j x[j] * w[j]` of these activations and a row of `i8` weights over their common
     /// number of blocks, exact (wrapping) in `i32`.
     fn dot(x: &[Self], w: &[Block]) -> i32;
@@ -75,6 +79,10 @@ pub trait ActivationBlock: Copy {
 
 impl ActivationBlock for Block {
     const MAX: i32 = ActivationWidth::I8.max_code();
+    #[inline]
+    fn from_i16(v: [i16; LANES]) -> Self {
+        Block(v.map(|x| x as i8))
+    }
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks(w, x)
@@ -97,6 +105,10 @@ impl ActivationBlock for Block {
 
 impl ActivationBlock for Block16 {
     const MAX: i32 = ActivationWidth::I16.max_code();
+    #[inline]
+    fn from_i16(v: [i16; LANES]) -> Self {
+        Block16(v)
+    }
     #[inline]
     fn dot(x: &[Self], w: &[Block]) -> i32 {
         dot_blocks_i16(x, w)
@@ -243,9 +255,9 @@ pub fn fully_connected_relu<B: ActivationBlock>(
 }
 
 /// [`fully_connected_relu`] with each group of (at most) 16 rows computed by
-/// `group(g, out)`: the requantized `bias[c] + W[c] . x` of the group's rows (the portable
-/// kernel's [`portable_group`], or the aarch64 NEON kernel's).
-pub(crate) fn fully_connected_relu_with<B: ActivationBlock>(
+/// `group(g, out)`: the requantized `bias[c] + W[c] . x` of the group's rows
+/// ([`portable_group`]).
+fn fully_connected_relu_with<B: ActivationBlock>(
     layer: &LayerTensors<'_>,
     input: &[Block],
     out_zero_point: i8,
@@ -266,7 +278,7 @@ pub(crate) fn fully_connected_relu_with<B: ActivationBlock>(
 
 /// Up to 16 consecutive rows of a layer with their requantization parameters.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Group<'a> {
+struct Group<'a> {
     /// The rows, `row_blocks` blocks each.
     pub rows: &'a [Block],
     /// Blocks per row.
@@ -309,7 +321,7 @@ fn groups(
 }
 
 /// The portable kernel's group: `out[k] = requant(bias[k] + row_k . input)`.
-pub(crate) fn portable_group<B: ActivationBlock>(g: &Group<'_>, input: &[B], out: &mut [i32]) {
+fn portable_group<B: ActivationBlock>(g: &Group<'_>, input: &[B], out: &mut [i32]) {
     for (((v, row), &b), (&m, &s)) in out
         .iter_mut()
         .zip(g.rows.chunks_exact(g.row_blocks.max(1)))
@@ -334,7 +346,7 @@ pub fn fully_connected_i32<B: ActivationBlock>(
 
 /// [`fully_connected_i32`] on `input_blocks` blocks of input with each group of (at most)
 /// 16 rows computed by `group(g, out)` (as in [`fully_connected_relu_with`]).
-pub(crate) fn fully_connected_i32_with(
+fn fully_connected_i32_with(
     layer: &LayerTensors<'_>,
     input_blocks: usize,
     out: &mut [i32],
@@ -356,6 +368,7 @@ pub(crate) fn fully_connected_i32_with(
 mod tests {
     extern crate std;
     use super::*;
+    use robocluster_shared::rng::Rng;
 
     fn naive(a: &[i8], b: &[i8]) -> i32 {
         a.iter()
@@ -368,12 +381,10 @@ mod tests {
     fn dot_matches_naive_sum_for_every_tail_length() {
         let mut a = [0i8; 70];
         let mut b = [0i8; 70];
-        let mut s: u32 = 12345;
+        let mut g = Rng::new(12345);
         for (x, y) in a.iter_mut().zip(b.iter_mut()) {
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *x = (s >> 24) as i8;
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *y = (s >> 24) as i8;
+            *x = g.int(-128, 127) as i8;
+            *y = g.int(-128, 127) as i8;
         }
         for n in 0..=70 {
             assert_eq!(dot_i8(&a[..n], &b[..n]), naive(&a[..n], &b[..n]), "n = {n}");
@@ -406,11 +417,10 @@ mod tests {
 
     #[test]
     fn blocks_match_the_slice_dot_product() {
-        let mut g: u32 = 777;
+        let mut g = Rng::new(777);
         let mut v = [0i8; 96];
         for x in v.iter_mut() {
-            g = g.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            *x = (g >> 24) as i8;
+            *x = g.int(-128, 127) as i8;
         }
         for n in [1, 15, 16, 17, 40, 48] {
             let a = blocks(&v[..n], n, blocks_for(n));
