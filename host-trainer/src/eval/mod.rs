@@ -6,6 +6,7 @@
 //! on its own, so the results are identical whatever the number of threads.
 //! [`closed_loop`] compares the float BDQ and its int8 export on the same missions.
 
+#[cfg(feature = "learn")]
 pub mod closed_loop;
 
 use std::io::Write;

@@ -12,11 +12,16 @@
 //! | [`multi`] | IV-B-2, Figs. 7-8, Table VII | MA-S and MA-T: one dueling double DQN per group of dimensions |
 //! | [`synthetic`] | — | independent contextual bandits for testing learners |
 
+#[cfg(feature = "learn")]
 pub mod adam;
+#[cfg(feature = "learn")]
 pub mod bdq;
 pub mod env;
+#[cfg(feature = "learn")]
 pub mod learner;
+#[cfg(feature = "learn")]
 pub mod multi;
+#[cfg(feature = "learn")]
 pub mod net;
 pub mod replay;
 pub mod synthetic;
