@@ -452,6 +452,42 @@ mod tests {
     }
 
     #[test]
+    fn the_demonstrator_table_sets_checks_and_clears_demonstrations() {
+        let mut p = plan();
+        apply(
+            &mut p,
+            "[demonstrator]\npolicy = { static = [2, 1, 2, 1, 2, 1, 2] }\nmissions = 5",
+        )
+        .unwrap();
+        assert_eq!(
+            p.demonstrator,
+            Some(Demonstrator {
+                policy: DemoPolicy::Static([2, 1, 2, 1, 2, 1, 2]),
+                missions: 5
+            })
+        );
+        apply(&mut p, "[demonstrator]\nmissions = 0").unwrap();
+        assert_eq!(p.demonstrator, None);
+        apply(&mut p, "[demonstrator]\npolicy = \"market\"\nmissions = 3").unwrap();
+        assert_eq!(p.demonstrator.map(|d| d.policy), Some(DemoPolicy::Market));
+        let e = err("[demonstrator]\npolicy = { static = [9, 1, 2, 1, 2, 1, 2] }\nmissions = 5");
+        assert!(e.contains("`demonstrator.policy`"), "{e}");
+        let e = err("[demonstrator]\nmissions = 1000000");
+        assert!(e.contains("`demonstrator.missions`"), "{e}");
+        assert!(err("[demonstrator]\nmisions = 3").contains("unknown key `demonstrator.misions`"));
+        for (text, key) in [
+            ("[bdq.demo]\nbatch_share = 1.5", "`bdq.demo.batch_share`"),
+            ("[bdq.demo]\nmargin = nan", "`bdq.demo.margin`"),
+            (
+                "[multi.agent.demo]\nmargin_weight = -1.0",
+                "`multi.agent.demo.margin_weight`",
+            ),
+        ] {
+            assert!(err(text).contains(key), "{text}");
+        }
+    }
+
+    #[test]
     fn protocol_of_reads_the_key_or_none() {
         let dir = tempfile::tempdir().unwrap();
         let f = dir.path().join("l.toml");

@@ -1067,4 +1067,57 @@ mod tests {
         let plan_back: TrainPlan = serde_json::from_value(record).unwrap();
         assert_eq!(plan_back.selection, plan.selection);
     }
+
+    /// A run with demonstrations: they are recorded and kept with every checkpoint, the
+    /// pre-trained model is selected at mission 0 (the curve's first point), and
+    /// `train.json` names the demonstrator. The pre-trained greedy policy plays the
+    /// demonstrator's action on the missions it was shown.
+    #[test]
+    fn train_with_demonstrations_starts_the_curve_at_the_pretrained_model() {
+        use crate::demos::{DemoPolicy, Demonstrator};
+        let tmp = tempfile::tempdir().unwrap();
+        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), 2, 4);
+        plan.bdq.trunk = vec![32];
+        plan.bdq.value_hidden = 16;
+        plan.bdq.branch_hidden = 16;
+        plan.bdq.learning_starts = 64;
+        plan.bdq.demo = crate::rl::bdq::DemoConfig {
+            margin_weight: 1.0,
+            margin: 0.8,
+            pretrain_steps: 300,
+            batch_share: 0.25,
+        };
+        let levels = [2, 1, 2, 1, 2, 1, 2];
+        plan.demonstrator = Some(Demonstrator {
+            policy: DemoPolicy::Static(levels),
+            missions: 2,
+        });
+        plan.checkpoint_every = 1;
+        plan.selection = Selection {
+            every: 1,
+            missions: 2,
+            model: Pick::Best,
+        };
+        train(&plan, tmp.path(), false).unwrap();
+        let csv = std::fs::read_to_string(tmp.path().join("selection.csv")).unwrap();
+        assert!(csv.lines().nth(1).unwrap().starts_with("0,"), "{csv}");
+        assert_eq!(csv.lines().count(), 1 + 3, "{csv}");
+        let ckpt = checkpoints_dir(tmp.path()).join("000002");
+        assert!(ckpt.join("learner.demos").is_file());
+        let record: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(tmp.path().join("train.json")).unwrap()).unwrap();
+        assert_eq!(record["demonstrator"]["missions"], 2);
+        assert_eq!(record["demonstrator"]["policy"]["static"][0], 2);
+        // The pre-trained model imitates: its greedy action in the first demonstration
+        // mission's first state is the demonstrator's.
+        let mut learner =
+            new_learner(&plan, &MissionEnv::new(plan.settings, plan.reward).unwrap()).unwrap();
+        let mut env = MissionEnv::new(plan.settings, plan.reward).unwrap();
+        let mut state = Vec::new();
+        let seed = derive_seed(derive_seed(plan.seed, crate::demos::DEMO_SEED_LABEL), 0);
+        env.reset(seed, &mut state);
+        let mut a = [0usize; 7];
+        learner.act_greedy(&state, &mut a);
+        assert_eq!(a.map(|x| x as u8), levels);
+    }
 }

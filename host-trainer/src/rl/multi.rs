@@ -1245,6 +1245,41 @@ mod tests {
         assert_eq!(mission_mask(0).iter().filter(|&&x| x).count(), 4);
     }
 
+    /// Demonstrations reach every sub-agent as its group's joint sub-action; an action that
+    /// a group's mask disqualifies (all three mission tasks unbounded) is refused by the
+    /// group's name and leaves the learner without demonstrations.
+    #[test]
+    fn demonstrations_are_split_into_joint_sub_actions() {
+        let mut ma = MultiAgent::new(
+            small(MultiKind::MaT, 3, 0),
+            5,
+            &SUB_ACTIONS,
+            &Device::flex(),
+        )
+        .unwrap();
+        let gr = ma.grouping().clone();
+        let (s, s2) = ([0.1f32; 5], [0.2f32; 5]);
+        let mut bad = ReplayMemory::new(2, 5, 7);
+        bad.push(&s, &[2, 1, 6, 6, 6, 1, 2], 1.0, &s2, false);
+        let e = ma.set_demonstrations(&bad).unwrap_err().to_string();
+        assert!(e.contains("`mission`"), "{e}");
+        assert!(ma.agents().iter().all(|a| a.demonstrations().is_none()));
+        let action = [2usize, 1, 2, 1, 2, 1, 2];
+        let mut good = ReplayMemory::new(3, 5, 7);
+        good.push(&s, &action, 1.0, &s2, false);
+        good.push(&s2, &action, -1.0, &s, true);
+        ma.set_demonstrations(&good).unwrap();
+        for (g, agent) in ma.agents().iter().enumerate() {
+            let d = agent.demonstrations().unwrap();
+            assert_eq!(d.len(), 2);
+            let (st, a, r, st2, done) = d.get(1);
+            assert_eq!(
+                (st, a[0] as usize, r, st2, done),
+                (&s2[..], gr.encode(g, &action), -1.0, &s[..], true)
+            );
+        }
+    }
+
     /// No masked joint sub-action is ever taken: at epsilon 1 (every allowed one is drawn),
     /// at epsilon 0.3, and greedily over states where the unmasked argmax is often masked.
     #[test]
