@@ -13,6 +13,8 @@
 #![deny(missing_docs)]
 
 #[cfg(feature = "learn")]
+pub mod curves;
+#[cfg(feature = "learn")]
 pub mod demos;
 pub mod eval;
 #[cfg(feature = "learn")]

@@ -41,6 +41,10 @@ enum Command {
     /// size, tune the static rule, then evaluate Market, it, and optionally a BDQ trained on
     /// another size; writes scaling.json, scaling.csv and two figures into --out.
     Scaling(ScalingArgs),
+    /// Learning curves of training runs: the greedy failure rate on each run's training-side
+    /// selection missions (selection.csv), mean and min-max band over the runs of each
+    /// learner, set and protocol; writes STEM.csv and STEM.{svg,png}.
+    Curves(CurvesArgs),
     /// Reproduce the paper's experiments (section VI) and write a report (REPORT.md, figures,
     /// CSV) into a directory. Resumable: finished phases are reused.
     Reproduce(ReproduceArgs),
@@ -124,6 +128,17 @@ struct TrainArgs {
     /// it, a directory holding another run is refused.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Args, Debug)]
+struct CurvesArgs {
+    /// Output stem: STEM.csv, STEM.svg and STEM.png are written.
+    #[arg(long)]
+    out: PathBuf,
+    /// Training run directories (each with train.json and selection.csv), each `DIR` (grouped
+    /// by learner, set and protocol) or `LABEL=DIR` (grouped by the label).
+    #[arg(required = true)]
+    runs: Vec<String>,
 }
 
 /// Settings shared by every verb that runs missions.
@@ -743,6 +758,11 @@ fn run() -> Result<()> {
         }
         Command::Reproduce(a) => reproduce_cmd(&a),
         Command::Scaling(a) => scaling_cmd(&a),
+        Command::Curves(a) => {
+            let files = robocluster_trainer::curves::write(&a.out, &a.runs)?;
+            let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+            say(&format!("wrote {}\n", names.join(", ")))
+        }
     }
 }
 

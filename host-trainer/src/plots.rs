@@ -62,7 +62,8 @@ pub struct BarChart {
     pub rate: bool,
 }
 
-/// A line chart: x values and one line per series, `ys[series][i]`.
+/// A line chart: x values and one line per series, `ys[series][i]`; a non-finite value is a
+/// point the series does not have (left out of its line).
 #[derive(Clone, Debug)]
 pub struct LineChart {
     /// Title.
@@ -252,6 +253,7 @@ where
             c.xs.iter()
                 .copied()
                 .zip(c.ys.get(s).into_iter().flatten().map(|b| b.value))
+                .filter(|(_, y)| y.is_finite())
                 .collect();
         chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
