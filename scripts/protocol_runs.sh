@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The runs behind docs/results.md, "The robocluster protocol (issue 15)": trainings under the
+# `robocluster` protocol and the recipe without its demonstrations, each followed by a
+# 1000-mission evaluation of the model `train` selected (`evaluate`'s default seed 0, the
+# evaluation missions); and the best fixed rule of each set (`tune-static`, then the same
+# 1000 missions). Finished runs are reused, so the script can be stopped and started again.
+#
+# Usage: scripts/protocol_runs.sh OUT_DIR JOB...
+#   JOB = KIND:SET:SEED, KIND one of
+#     R   BDQ, `train --protocol robocluster`
+#     M   MA-T, `train --protocol robocluster`
+#     B   BDQ, the robocluster recipe without demonstrations (learner file below)
+#     S   the best fixed rule of SET (SEED ignored)
+#   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
+# Then: python3 scripts/protocol_summary.py OUT_DIR
+set -euo pipefail
+OUT=${1:?usage: protocol_runs.sh OUT_DIR JOB...}
+shift
+RC=${ROBOCLUSTER:-cargo run -q --release -p robocluster-trainer --}
+mkdir -p "$OUT"
+# The robocluster protocol's learner settings without its demonstrations, on the `paper`
+# protocol's plan with the robocluster protocol's missions and curve: what RL alone reaches
+# with the same stability changes.
+cat >"$OUT/no-demos.toml" <<'TOML'
+[bdq]
+learning_rate = 1e-4
+loss = { Huber = 1.0 }
+init = "xavier-zero-bias"
+learning_starts = 1000
+memory_capacity = 10000
+target_update_every = 2000
+TOML
+run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
+for job in "$@"; do
+  IFS=: read -r kind set seed <<<"$job"
+  dir="$OUT/$kind-set$set-s$seed"
+  [ -f "$dir/eval.json" ] && continue
+  case $kind in
+    S)
+      mkdir -p "$dir"
+      run tune-static --set "$set" --out "$dir/tune.json" >"$dir.log" 2>&1
+      action=$(python3 -c 'import json,sys; print(",".join(map(str, json.load(open(sys.argv[1]))["best"]["levels"])))' "$dir/tune.json")
+      run evaluate --method static --action "$action" --set "$set" --missions 1000 --threads 1 \
+        --out "$dir/eval.json" >>"$dir.log" 2>&1
+      continue ;;
+    R) method=bdq; args=(--protocol robocluster) ;;
+    M) method=ma-t; args=(--protocol robocluster) ;;
+    B) method=bdq
+       args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    *) echo "unknown job $job" >&2; exit 2 ;;
+  esac
+  if [ ! -f "$dir/model.bpk" ] && [ ! -d "$dir/model" ]; then
+    run train --method "$method" --set "$set" --seed "$seed" --out "$dir" --force "${args[@]}" \
+      >"$dir.log" 2>&1
+  fi
+  run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
+    --out "$dir/eval.json" >>"$dir.log" 2>&1
+done

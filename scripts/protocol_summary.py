@@ -1,0 +1,104 @@
+#!/usr/bin/env python3
+"""Summarises scripts/protocol_runs.sh's OUT_DIR for docs/results.md ("The robocluster
+protocol"), printing two Markdown tables:
+
+1. the ablation, on training seeds only: each run's greedy failure rate on its 100
+   training-side selection missions (selection.csv), at the first and last evaluation and at
+   the model `train` selected, mean and min-max over the seeds of a row;
+2. the protocol on the evaluation missions: each selected model's failure rate on the 1000
+   evaluation missions (eval.json), per learner and set, against the best fixed rule of the
+   same set, with the goal (at most the rule + 1 point, a spread over seeds of at most 5).
+
+Usage: python3 scripts/protocol_summary.py OUT_DIR
+"""
+import csv
+import glob
+import json
+import os
+import re
+import sys
+
+KINDS = {
+    "R": "BDQ, robocluster protocol",
+    "M": "MA-T, robocluster protocol",
+    "B": "BDQ, robocluster recipe without demonstrations",
+}
+
+
+def runs(out):
+    found = {}
+    for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
+        m = re.fullmatch(r"([RMB])-set(\d)-s(\d+)", os.path.basename(d))
+        # Finished runs only: protocol_runs.sh evaluates a run when its training is done.
+        if m and os.path.exists(os.path.join(d, "eval.json")):
+            found.setdefault((m[1], int(m[2])), []).append(d)
+    return found
+
+
+def selections(d):
+    path = os.path.join(d, "selection.csv")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    return rows or None
+
+
+def spread(xs):
+    xs = [100 * x for x in xs]
+    if not xs:
+        return "-"
+    return f"{sum(xs) / len(xs):.1f} ({min(xs):.1f}-{max(xs):.1f})"
+
+
+def failure(path):
+    with open(path) as f:
+        return json.load(f)["summary"]["failure_rate"]
+
+
+def main(out):
+    found = runs(out)
+    print("| set | row | seeds | first evaluation | last evaluation | selected model |")
+    print("|---|---|---|---|---|---|")
+    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        sel = [r for r in map(selections, dirs) if r]
+        if not sel:
+            continue
+        first = [float(r[0]["failure_rate"]) for r in sel]
+        last = [float(r[-1]["failure_rate"]) for r in sel]
+        best = [float([x for x in r if x["best"] == "true"][-1]["failure_rate"]) for r in sel]
+        first_at = sorted({r[0]["mission"] for r in sel})
+        last_at = sorted({r[-1]["mission"] for r in sel})
+        print(f"| {s} | {KINDS[kind]} | {len(sel)} | {spread(first)} (after {'/'.join(first_at)}) "
+              f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} |")
+    print()
+    print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | spread | "
+          "best fixed rule | goal: at most rule + 1, spread at most 5 |")
+    print("|---|---|---|---|---|---|---|")
+    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        if kind == "B":
+            continue
+        evals = [failure(os.path.join(d, "eval.json")) for d in dirs
+                 if os.path.exists(os.path.join(d, "eval.json"))]
+        rule_path = os.path.join(out, f"S-set{s}-s0", "eval.json")
+        rule = failure(rule_path) if os.path.exists(rule_path) else None
+        if not evals:
+            continue
+        pts = [100 * x for x in evals]
+        sp = max(pts) - min(pts)
+        if rule is None:
+            verdict, rule_txt = "no rule measured", "-"
+        else:
+            ok = max(pts) <= 100 * rule + 1.0 and sp <= 5.0 and len(pts) >= 5
+            verdict = "met" if ok else ("missed" if len(pts) >= 5 else f"{len(pts)} of 5 seeds")
+            if len(pts) < 5 and max(pts) > 100 * rule + 1.0:
+                verdict = "missed"
+            rule_txt = f"{100 * rule:.1f}"
+        print(f"| {s} | {KINDS[kind].split(',')[0]} | {len(pts)} | {spread(evals)} | {sp:.1f} | "
+              f"{rule_txt} | {verdict} |")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    main(sys.argv[1])
