@@ -72,14 +72,15 @@ def main(out):
         print(f"| {s} | {KINDS[kind]} | {len(sel)} | {spread(first)} (after {'/'.join(first_at)}) "
               f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} |")
     print()
-    print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | spread | "
-          "best fixed rule | goal: at most rule + 1, spread at most 5 |")
-    print("|---|---|---|---|---|---|---|")
+    print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | per seed | "
+          "spread | best fixed rule | goal: at most rule + 1, spread at most 5 |")
+    print("|---|---|---|---|---|---|---|---|")
     for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         if kind == "B":
             continue
-        evals = [failure(os.path.join(d, "eval.json")) for d in dirs
-                 if os.path.exists(os.path.join(d, "eval.json"))]
+        done = [d for d in dirs if os.path.exists(os.path.join(d, "eval.json"))]
+        evals = [failure(os.path.join(d, "eval.json")) for d in done]
+        per_seed = ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(done, evals))
         rule_path = os.path.join(out, f"S-set{s}-s0", "eval.json")
         rule = failure(rule_path) if os.path.exists(rule_path) else None
         if not evals:
@@ -94,7 +95,7 @@ def main(out):
             if len(pts) < 5 and max(pts) > 100 * rule + 1.0:
                 verdict = "missed"
             rule_txt = f"{100 * rule:.1f}"
-        print(f"| {s} | {KINDS[kind].split(',')[0]} | {len(pts)} | {spread(evals)} | {sp:.1f} | "
+        print(f"| {s} | {KINDS[kind].split(',')[0]} | {len(pts)} | {spread(evals)} | {per_seed} | {sp:.1f} | "
               f"{rule_txt} | {verdict} |")
 
 
