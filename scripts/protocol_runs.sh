@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The runs behind docs/results.md, "The robocluster protocol (issue 15)": trainings under the
 # `robocluster` protocol and the recipe without its demonstrations, each followed by a
-# 1000-mission evaluation of the model `train` selected (`evaluate`'s default seed 0, the
-# evaluation missions); and the best fixed rule of each set (`tune-static`, then the same
+# 1000-mission evaluation of the model `train` selected on held-out missions (`--seed 99`) and,
+# for the protocol's runs, on the evaluation missions (`evaluate`'s default seed 0); and the best fixed rule of each set (`tune-static`, then the same
 # 1000 missions). Finished runs are reused, so the script can be stopped and started again.
 #
 # Usage: scripts/protocol_runs.sh OUT_DIR JOB...
@@ -10,6 +10,8 @@
 #     R   BDQ, `train --protocol robocluster`
 #     M   MA-T, `train --protocol robocluster`
 #     B   BDQ, the robocluster recipe without demonstrations (learner file below)
+#     T   BDQ, issue 22's combined recipe with Table VII's memory and target period, 400
+#         missions (learner file below; trained, not evaluated: an ablation row)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -30,11 +32,19 @@ learning_starts = 1000
 memory_capacity = 10000
 target_update_every = 2000
 TOML
+cat >"$OUT/table-vii-target.toml" <<'TOML'
+[bdq]
+learning_rate = 1e-4
+loss = { Huber = 1.0 }
+init = "xavier-zero-bias"
+learning_starts = 1000
+TOML
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
 for job in "$@"; do
   IFS=: read -r kind set seed <<<"$job"
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && continue
+  [ -f "$dir/heldout.json" ] && { [ "$kind" = T ] || [ "$kind" = B ]; } && continue
   case $kind in
     S)
       mkdir -p "$dir"
@@ -47,12 +57,20 @@ for job in "$@"; do
     M) method=ma-t; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    T) method=bdq
+       args=(--learner "$OUT/table-vii-target.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     *) echo "unknown job $job" >&2; exit 2 ;;
   esac
   if [ ! -f "$dir/model.bpk" ] && [ ! -d "$dir/model" ]; then
     run train --method "$method" --set "$set" --seed "$seed" --out "$dir" --force "${args[@]}" \
       >"$dir.log" 2>&1
   fi
+  # Every trained run: its selected model on 1000 held-out missions (seed 99: neither its
+  # selection missions nor the evaluation missions), the ablation's unbiased column.
+  [ -f "$dir/heldout.json" ] ||
+    run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --seed 99 \
+      --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
+  [ "$kind" = T ] || [ "$kind" = B ] && continue   # ablation rows: no evaluation missions
   run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
     --out "$dir/eval.json" >>"$dir.log" 2>&1
 done

@@ -4,7 +4,9 @@ protocol"), printing two Markdown tables:
 
 1. the ablation, on training seeds only: each run's greedy failure rate on its 100
    training-side selection missions (selection.csv), at the first and last evaluation and at
-   the model `train` selected, mean and min-max over the seeds of a row;
+   the model `train` selected (optimistic: the lowest of the evaluations on those very
+   missions), and the selected model on 1000 held-out missions (heldout.json, `evaluate
+   --seed 99`), mean and min-max over the seeds of a row;
 2. the protocol on the evaluation missions: each selected model's failure rate on the 1000
    evaluation missions (eval.json), per learner and set, against the best fixed rule of the
    same set, with the goal (at most the rule + 1 point, a spread over seeds of at most 5).
@@ -22,15 +24,26 @@ KINDS = {
     "R": "BDQ, robocluster protocol",
     "M": "MA-T, robocluster protocol",
     "B": "BDQ, robocluster recipe without demonstrations",
+    "T": "BDQ, issue 22's recipe, Table VII memory and target, 400 missions",
 }
+
+
+def finished(d):
+    """A run whose training is done: its last selection is at its plan's last mission."""
+    rows = selections(d)
+    try:
+        with open(os.path.join(d, "train.json")) as f:
+            missions = json.load(f)["missions"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return bool(rows) and int(rows[-1]["mission"]) == missions
 
 
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMB])-set(\d)-s(\d+)", os.path.basename(d))
-        # Finished runs only: protocol_runs.sh evaluates a run when its training is done.
-        if m and os.path.exists(os.path.join(d, "eval.json")):
+        m = re.fullmatch(r"([RMBT])-set(\d)-s(\d+)", os.path.basename(d))
+        if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found
 
@@ -58,8 +71,9 @@ def failure(path):
 
 def main(out):
     found = runs(out)
-    print("| set | row | seeds | first evaluation | last evaluation | selected model |")
-    print("|---|---|---|---|---|---|")
+    print("| set | row | seeds | first evaluation | last evaluation | selected model | "
+          "selected model, 1000 held-out missions |")
+    print("|---|---|---|---|---|---|---|")
     for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         sel = [r for r in map(selections, dirs) if r]
         if not sel:
@@ -69,14 +83,17 @@ def main(out):
         best = [float([x for x in r if x["best"] == "true"][-1]["failure_rate"]) for r in sel]
         first_at = sorted({r[0]["mission"] for r in sel})
         last_at = sorted({r[-1]["mission"] for r in sel})
+        held = [failure(os.path.join(d, "heldout.json")) for d in dirs
+                if os.path.exists(os.path.join(d, "heldout.json"))]
+        held_txt = spread(held) + ("" if len(held) == len(sel) else f" ({len(held)} seeds)")
         print(f"| {s} | {KINDS[kind]} | {len(sel)} | {spread(first)} (after {'/'.join(first_at)}) "
-              f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} |")
+              f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} | {held_txt} |")
     print()
     print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | per seed | "
           "spread | best fixed rule | goal: at most rule + 1, spread at most 5 |")
     print("|---|---|---|---|---|---|---|---|")
     for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        if kind == "B":
+        if kind in "BT":
             continue
         done = [d for d in dirs if os.path.exists(os.path.join(d, "eval.json"))]
         evals = [failure(os.path.join(d, "eval.json")) for d in done]
