@@ -207,11 +207,15 @@ mod tests {
     fn a_directory_without_a_run_is_named_and_nothing_is_written() {
         let tmp = tempfile::tempdir().unwrap();
         let stem = tmp.path().join("curves");
-        let e = format!(
-            "{:#}",
-            write(&stem, &[tmp.path().join("nope")]).unwrap_err()
-        );
+        let nope = tmp.path().join("nope").display().to_string();
+        let e = format!("{:#}", write(&stem, &[format!("B={nope}")]).unwrap_err());
         assert!(e.contains("nope") && e.contains("train.json"), "{e}");
+        assert_eq!(
+            parse_run_arg(&format!("B={nope}")),
+            (Some("B".into()), nope.into())
+        );
+        let here = tmp.path().display().to_string();
+        assert_eq!(parse_run_arg(&here), (None, here.clone().into()));
         assert!(!stem.with_extension("csv").exists());
     }
 }
