@@ -222,6 +222,27 @@ fn learner_file_typos_and_non_finite_values_are_refused_by_name() {
         assert!(e.contains(key), "{text}: {e}");
         assert!(!out.exists(), "{text}: nothing written");
     }
+    // A protocol named twice must be one; an unknown one is refused by clap with the choices.
+    let file = tmp.path().join("learner.toml");
+    std::fs::write(&file, "protocol = \"robocluster\"\n").unwrap();
+    let out = tmp.path().join("never");
+    let mut args = train_args("bdq", "1", "0");
+    args.extend([
+        "--protocol",
+        "paper",
+        "--learner",
+        file.to_str().unwrap(),
+        "--out",
+    ]);
+    let o = run(&args, &[&out]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("disagrees"), "{}", stderr(&o));
+    let mut args = train_args("bdq", "1", "0");
+    args.extend(["--protocol", "table-vii", "--out"]);
+    let o = run(&args, &[&out]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("robocluster"), "{}", stderr(&o));
+    assert!(!out.exists(), "nothing written");
     // The JSON summary holds only finite numbers: a battery it cannot sum is refused.
     let o = run(
         &[
