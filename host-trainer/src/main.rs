@@ -735,7 +735,7 @@ fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
         t.phases_run,
         t.phases_reused,
         t.total_phase_seconds(),
-        t.training_seconds()
+        t.training_seconds(&plan)
     ))
 }
 

@@ -122,7 +122,7 @@ fn quick_reproduction_on_tiny_sizes() {
         serde_json::from_slice(&std::fs::read(out.join("timing.json")).unwrap()).unwrap();
     assert_eq!(timing.phase_seconds.len(), phase_list(&plan).len());
     assert!(timing.total_phase_seconds() > 0.0);
-    assert!(timing.training_seconds() > 0.0);
+    assert!(timing.training_seconds(&plan) > 0.0);
 
     // Two workers, each its share stage by stage, at once: every phase computed once, and a
     // plain `reproduce` on their directory computes nothing and renders the same bytes.

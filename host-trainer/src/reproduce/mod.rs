@@ -720,12 +720,13 @@ impl Timing {
         self.phase_seconds.values().sum()
     }
 
-    /// The sum of the recorded times of the trainings.
-    pub fn training_seconds(&self) -> f64 {
-        self.phase_seconds
+    /// The sum of the recorded times of `plan`'s trainings (its [`Spec::Train`] phases, by
+    /// their names).
+    pub fn training_seconds(&self, plan: &ReproducePlan) -> f64 {
+        phase_list(plan)
             .iter()
-            .filter(|(k, _)| k.starts_with("train-"))
-            .map(|(_, v)| v)
+            .filter(|s| matches!(s, Spec::Train { .. }))
+            .filter_map(|s| self.phase_seconds.get(&s.name()))
             .sum()
     }
 }
