@@ -6,7 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval;
-use robocluster_trainer::method::{Method, Source};
+use robocluster_trainer::method::{Decider, Method, Source};
 use robocluster_trainer::protocol::Protocol;
 use robocluster_trainer::train::{self, LearnerKind, Pick, TrainPlan};
 use robocluster_trainer::{fault_spec, settings_io, static_search};
@@ -351,11 +351,12 @@ struct ConfigArgs {
     set: u8,
 }
 
-fn evaluate(args: &EvaluateArgs) -> Result<()> {
-    let settings = args.mission.settings()?;
+/// `evaluate`'s checks of its options against the settings (nothing runs before they pass);
+/// sets up the thread pool. Returns the faults to inject.
+fn evaluate_checks(args: &EvaluateArgs, settings: &Settings) -> Result<Faults> {
     let faults = args.faults.unwrap_or(Faults::NONE);
     faults
-        .validate(&settings)
+        .validate(settings)
         .map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
     anyhow::ensure!(
         !(faults.any() && args.method == Method::Local),
@@ -377,6 +378,12 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
             .context("thread pool")?;
     }
     check_method_options(args)?;
+    Ok(faults)
+}
+
+/// The decider `evaluate` runs (the method, its model or action) and, for a learned method,
+/// which model of the training directory it is.
+fn evaluate_decider(args: &EvaluateArgs) -> Result<(Decider, Option<String>)> {
     let action = match (args.method, args.action.as_deref()) {
         (Method::Static, Some(text)) => Some(static_search::parse_action(text)?),
         _ => None,
@@ -398,6 +405,13 @@ fn evaluate(args: &EvaluateArgs) -> Result<()> {
         model: model.as_deref(),
         action,
     })?;
+    Ok((decider, which))
+}
+
+fn evaluate(args: &EvaluateArgs) -> Result<()> {
+    let settings = args.mission.settings()?;
+    let faults = evaluate_checks(args, &settings)?;
+    let (decider, which) = evaluate_decider(args)?;
     let runner = decider.runner(faults.auctioneer.is_some())?;
     let name = args.method.name();
     let pb = eval::progress_bar(args.missions, name);
