@@ -296,6 +296,35 @@ impl Default for Settings {
     }
 }
 
+/// `Err` naming `field` and `problem`.
+fn err(field: &'static str, problem: Problem) -> Result<(), SettingsError> {
+    Err(SettingsError { field, problem })
+}
+/// `field` must be finite and above 0.
+fn positive(field: &'static str, x: f64) -> Result<(), SettingsError> {
+    if x.is_finite() && x > 0.0 {
+        Ok(())
+    } else {
+        err(field, Problem::NotPositive)
+    }
+}
+/// `field` must be finite and at least 0.
+fn non_negative(field: &'static str, x: f64) -> Result<(), SettingsError> {
+    if x.is_finite() && x >= 0.0 {
+        Ok(())
+    } else {
+        err(field, Problem::Negative)
+    }
+}
+/// `field` must be in [0, 1].
+fn fraction(field: &'static str, x: f64) -> Result<(), SettingsError> {
+    if (0.0..=1.0).contains(&x) {
+        Ok(())
+    } else {
+        err(field, Problem::NotAFraction)
+    }
+}
+
 impl Settings {
     /// The paper's settings (Table VI) for `task_set`, with this project's documented choices.
     pub const fn paper(task_set: TaskSet) -> Self {
@@ -339,30 +368,13 @@ impl Settings {
 
     /// Check every field; the error names the first field that is out of range.
     pub fn validate(&self) -> Result<(), SettingsError> {
-        fn err(field: &'static str, problem: Problem) -> Result<(), SettingsError> {
-            Err(SettingsError { field, problem })
-        }
-        fn positive(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if x.is_finite() && x > 0.0 {
-                Ok(())
-            } else {
-                err(field, Problem::NotPositive)
-            }
-        }
-        fn non_negative(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if x.is_finite() && x >= 0.0 {
-                Ok(())
-            } else {
-                err(field, Problem::Negative)
-            }
-        }
-        fn fraction(field: &'static str, x: f64) -> Result<(), SettingsError> {
-            if (0.0..=1.0).contains(&x) {
-                Ok(())
-            } else {
-                err(field, Problem::NotAFraction)
-            }
-        }
+        self.validate_fleet()?;
+        self.validate_loads()?;
+        self.validate_environment()
+    }
+
+    /// [`Settings::validate`]'s fleet, battery, worker, task and auction checks, in order.
+    fn validate_fleet(&self) -> Result<(), SettingsError> {
         if self.usvs == 0 {
             return err("usvs", Problem::NotPositive);
         }
@@ -389,6 +401,11 @@ impl Settings {
         if self.auction_every == 0 {
             return err("auction_every", Problem::NotPositive);
         }
+        Ok(())
+    }
+
+    /// [`Settings::validate`]'s rates and CPU shares, in order.
+    fn validate_loads(&self) -> Result<(), SettingsError> {
         non_negative("mu1", self.mu1)?;
         non_negative("mu2", self.mu2)?;
         non_negative("lambda_p", self.lambda_p)?;
@@ -406,6 +423,11 @@ impl Settings {
                 return err(field, Problem::NoRoomForServer);
             }
         }
+        Ok(())
+    }
+
+    /// [`Settings::validate`]'s needs, effects, hazard, density, speed and length checks, in order.
+    fn validate_environment(&self) -> Result<(), SettingsError> {
         non_negative("path_need_per_job", self.path_need_per_job)?;
         non_negative("merge_need_per_task", self.merge_need_per_task)?;
         positive("effect_scale", self.effect_scale)?;
