@@ -40,6 +40,7 @@ init = "xavier-zero-bias"
 learning_starts = 1000
 TOML
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
+failed=0
 for job in "$@"; do
   IFS=: read -r kind set seed <<<"$job"
   dir="$OUT/$kind-set$set-s$seed"
@@ -62,8 +63,14 @@ for job in "$@"; do
     *) echo "unknown job $job" >&2; exit 2 ;;
   esac
   if [ ! -f "$dir/model.bpk" ] && [ ! -d "$dir/model" ]; then
-    run train --method "$method" --set "$set" --seed "$seed" --out "$dir" --force "${args[@]}" \
-      >"$dir.log" 2>&1
+    # A training that fails (e.g. MA-T refusing a demonstrator its mask disqualifies) is
+    # reported with its log and the other jobs go on; the script then exits 1.
+    if ! run train --method "$method" --set "$set" --seed "$seed" --out "$dir" --force \
+      "${args[@]}" >"$dir.log" 2>&1; then
+      echo "$job failed: $(tail -1 "$dir.log")" >&2
+      failed=1
+      continue
+    fi
   fi
   # Every trained run: its selected model on 1000 held-out missions (seed 99: neither its
   # selection missions nor the evaluation missions), the ablation's unbiased column.
@@ -74,3 +81,4 @@ for job in "$@"; do
   run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
     --out "$dir/eval.json" >>"$dir.log" 2>&1
 done
+exit $failed
