@@ -66,6 +66,24 @@ pub struct Demonstrator {
     pub missions: usize,
 }
 
+impl Demonstrator {
+    /// Checks the demonstrations a plan may hold: missions in `1..=MAX_DEMO_MISSIONS`, a
+    /// fixed action a real action; the error names the learner file's key.
+    pub fn check(&self) -> Result<()> {
+        anyhow::ensure!(
+            (1..=MAX_DEMO_MISSIONS).contains(&self.missions),
+            "`demonstrator.missions` must be in 1..={MAX_DEMO_MISSIONS} (got {})",
+            self.missions
+        );
+        if let DemoPolicy::Static(levels) = self.policy {
+            Action::new(levels).map_err(|e| {
+                anyhow::anyhow!("`demonstrator.policy`: {levels:?} is not an action ({e:?})")
+            })?;
+        }
+        Ok(())
+    }
+}
+
 /// `demo` with [`DemoPolicy::TunedStatic`] replaced by the action the search finds on the
 /// training side of `seed` (the search's missions and the action are logged); anything else
 /// as it is.
@@ -97,11 +115,8 @@ pub fn resolve(
 fn action_of(policy: DemoPolicy) -> Result<Action> {
     match policy {
         DemoPolicy::Market => Ok(Action::KEEP_ALL),
-        DemoPolicy::Static(levels) => {
-            let idx: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
-            Action::from_indices(&idx)
-                .map_err(|e| anyhow::anyhow!("demonstrator action {levels:?}: {e:?}"))
-        }
+        DemoPolicy::Static(levels) => Action::new(levels)
+            .map_err(|e| anyhow::anyhow!("demonstrator action {levels:?}: {e:?}")),
         DemoPolicy::TunedStatic => {
             anyhow::bail!("internal: the tuned demonstrator was not resolved before recording")
         }
@@ -115,11 +130,7 @@ pub fn record(
     env: &mut MissionEnv,
     seed: u64,
 ) -> Result<(ReplayMemory, usize)> {
-    anyhow::ensure!(
-        (1..=MAX_DEMO_MISSIONS).contains(&demo.missions),
-        "demonstration missions must be in 1..={MAX_DEMO_MISSIONS} (got {})",
-        demo.missions
-    );
+    demo.check()?;
     let levels: Vec<usize> = action_of(demo.policy)?
         .levels()
         .iter()

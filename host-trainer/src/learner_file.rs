@@ -18,7 +18,7 @@ use robocluster_shared::action::SUB_ACTIONS;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::demos::{DemoPolicy, Demonstrator, MAX_DEMO_MISSIONS};
+use crate::demos::{DemoPolicy, Demonstrator};
 use crate::protocol::Protocol;
 use crate::rl::bdq::{BdqConfig, DemoConfig, TdLoss};
 use crate::train::TrainPlan;
@@ -291,23 +291,6 @@ fn check_demo(c: &DemoConfig, prefix: &str) -> Result<()> {
     range(&k("batch_share"), f64::from(c.batch_share), 0.0, 1.0)
 }
 
-/// Checks a plan's demonstrator: its missions in range, a fixed action a real action.
-fn check_demonstrator(d: &Demonstrator) -> Result<()> {
-    count(
-        "demonstrator.missions",
-        d.missions as u64,
-        1,
-        MAX_DEMO_MISSIONS as u64,
-    )?;
-    if let DemoPolicy::Static(levels) = d.policy {
-        let idx: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
-        robocluster_shared::action::Action::from_indices(&idx).map_err(|e| {
-            anyhow::anyhow!("`demonstrator.policy`: {levels:?} is not an action ({e:?})")
-        })?;
-    }
-    Ok(())
-}
-
 /// Range-checks a BDQ's (or a sub-agent's) settings, keys named under `prefix`.
 pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
     check_demo(&c.demo, prefix)?;
@@ -377,7 +360,7 @@ pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
 /// weights), naming the key: what `train` and `train --resume` accept.
 pub fn check(plan: &TrainPlan) -> Result<()> {
     if let Some(d) = &plan.demonstrator {
-        check_demonstrator(d)?;
+        d.check()?;
     }
     check_agent(&plan.bdq, "bdq")?;
     check_agent(&plan.multi.agent, "multi.agent")?;
