@@ -235,22 +235,19 @@ impl TrainPlan {
     /// A plan for `method` with the paper's settings (Table VII: gamma 0.95 for BDQ, 0.90 for
     /// the multi-agent learners) and the exploration schedule of [`TrainPlan::bdq`].
     pub fn new(method: LearnerKind, settings: Settings, missions: usize, seed: u64) -> Self {
-        let decay = exploration_episodes(missions);
         let iterations_per_step = u64::from(settings.auction_every);
-        let mut bdq = BdqConfig {
+        let bdq = BdqConfig {
             seed,
             iterations_per_step,
             ..BdqConfig::default()
         };
-        bdq.epsilon.decay_episodes = decay;
         let mut multi = match method {
             LearnerKind::MaS => MultiConfig::ma_s(),
             _ => MultiConfig::ma_t(),
         };
         multi.agent.seed = seed;
         multi.agent.iterations_per_step = iterations_per_step;
-        multi.agent.epsilon.decay_episodes = decay;
-        TrainPlan {
+        let mut plan = TrainPlan {
             method,
             settings,
             missions,
@@ -263,7 +260,9 @@ impl TrainPlan {
             protocol: Protocol::Paper,
             demonstrator: None,
             version: env!("CARGO_PKG_VERSION").into(),
-        }
+        };
+        plan.set_missions(missions);
+        plan
     }
 
     /// A plan for `method` under `protocol` (see [`crate::protocol`]).
