@@ -23,15 +23,8 @@ mkdir -p "$OUT"
 # The robocluster protocol's learner settings without its demonstrations, on the `paper`
 # protocol's plan with the robocluster protocol's missions and curve: what RL alone reaches
 # with the same stability changes.
-cat >"$OUT/no-demos.toml" <<'TOML'
-[bdq]
-learning_rate = 1e-4
-loss = { Huber = 1.0 }
-init = "xavier-zero-bias"
-learning_starts = 1000
-memory_capacity = 10000
-target_update_every = 2000
-TOML
+# Issue 22's combined recipe (the T row, with Table VII's memory and target period) and the
+# same with the robocluster protocol's memory and target period (the B row).
 cat >"$OUT/table-vii-target.toml" <<'TOML'
 [bdq]
 learning_rate = 1e-4
@@ -39,6 +32,8 @@ loss = { Huber = 1.0 }
 init = "xavier-zero-bias"
 learning_starts = 1000
 TOML
+{ cat "$OUT/table-vii-target.toml"; printf 'memory_capacity = 10000\ntarget_update_every = 2000\n'; } \
+  >"$OUT/no-demos.toml"
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
 failed=0
 for job in "$@"; do
