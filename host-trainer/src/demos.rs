@@ -16,7 +16,7 @@
 //! action the demonstrations came from and a resumed run never searches again.
 
 use anyhow::{Context, Result};
-use robocluster_shared::action::{Action, DIMS};
+use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 use robocluster_shared::rng::derive_seed;
 use serde::{Deserialize, Serialize};
 
@@ -87,10 +87,18 @@ impl Demonstrator {
 /// `demo` with [`DemoPolicy::TunedStatic`] replaced by the action the search finds on the
 /// training side of `seed` (the search's missions and the action are logged); anything else
 /// as it is.
+///
+/// `allowed` is the learner's action mask (its argument: an action's levels), `None` for a
+/// learner that may take any action. A learner can only learn from demonstrations it could
+/// have made, so when the search's best action is outside the mask, the search goes on
+/// inside it: from the allowed action nearest to that best one
+/// ([`static_search::nearest_allowed`]), coordinate descent over the allowed actions with the
+/// same budget and seeds ([`static_search::search_within`]).
 pub fn resolve(
     demo: Demonstrator,
     settings: &robocluster_shared::settings::Settings,
     seed: u64,
+    allowed: Option<&dyn Fn(&[u8]) -> bool>,
 ) -> Result<Demonstrator> {
     if demo.policy != DemoPolicy::TunedStatic {
         return Ok(demo);
@@ -105,8 +113,34 @@ pub fn resolve(
         TUNED_BUDGET.missions,
         100.0 * r.best.failure_rate
     );
+    let mut levels = r.best.levels;
+    if let Some(allowed) = allowed.filter(|a| !a(&levels)) {
+        let start = static_search::nearest_allowed(&SUB_ACTIONS, &levels, allowed)
+            .and_then(|p| <[u8; DIMS]>::try_from(p).ok())
+            .context("the learner's mask allows no action")?;
+        let start = Action::new(start)
+            .map_err(|e| anyhow::anyhow!("internal: nearest allowed action: {e:?}"))?;
+        let inside = static_search::search_within(
+            settings,
+            search_seed,
+            &TUNED_BUDGET,
+            start,
+            allowed,
+            |_| {},
+        )
+        .context("the demonstrator's static search inside the learner's mask")?;
+        log::info!(
+            "demonstrator: {levels:?} is outside the learner's mask; from the nearest allowed \
+             action {:?}, the best inside it is {:?} ({} trials; {:.1} % failed)",
+            start.levels(),
+            inside.best.levels,
+            inside.trials.len(),
+            100.0 * inside.best.failure_rate
+        );
+        levels = inside.best.levels;
+    }
     Ok(Demonstrator {
-        policy: DemoPolicy::Static(r.best.levels),
+        policy: DemoPolicy::Static(levels),
         ..demo
     })
 }

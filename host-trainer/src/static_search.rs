@@ -99,8 +99,31 @@ pub fn coordinate_descent(
     start: &[u8],
     budget: &Budget,
     restart_seed: u64,
+    score: impl FnMut(&[u8]) -> Result<(f64, f64)>,
+) -> Result<Descent> {
+    coordinate_descent_within(sizes, start, budget, restart_seed, |_| true, score)
+}
+
+/// Random draws a restart may spend looking for an allowed point before the search gives up
+/// on that restart.
+pub const RESTART_DRAWS: usize = 100_000;
+
+/// [`coordinate_descent`] over the points `allowed` admits (a learner's action mask): a move
+/// to a point it refuses is not tried (nor scored, nor counted in the budget), a restart
+/// draws random points until one is allowed (at most [`RESTART_DRAWS`], then that restart is
+/// skipped), and `start` must be allowed.
+pub fn coordinate_descent_within(
+    sizes: &[usize],
+    start: &[u8],
+    budget: &Budget,
+    restart_seed: u64,
+    allowed: impl Fn(&[u8]) -> bool,
     mut score: impl FnMut(&[u8]) -> Result<(f64, f64)>,
 ) -> Result<Descent> {
+    anyhow::ensure!(
+        allowed(start),
+        "the search's start {start:?} is outside the points it may use"
+    );
     let mut cache: std::collections::HashMap<Vec<u8>, (f64, f64)> = Default::default();
     let mut scored = Vec::new();
     let mut eval =
@@ -120,10 +143,16 @@ pub fn coordinate_descent(
     let mut best: Option<(Vec<u8>, (f64, f64))> = None;
     let mut passes = 0;
     for r in 0..=budget.restarts {
-        let mut point: Vec<u8> = if r == 0 {
-            start.to_vec()
+        let point = if r == 0 {
+            Some(start.to_vec())
         } else {
-            sizes.iter().map(|&n| rng.below(n as u64) as u8).collect()
+            (0..RESTART_DRAWS)
+                .map(|_| -> Vec<u8> { sizes.iter().map(|&n| rng.below(n as u64) as u8).collect() })
+                .find(|p| allowed(p))
+        };
+        let Some(mut point) = point else {
+            log::warn!("restart {r}: no allowed point in {RESTART_DRAWS} random draws");
+            continue;
         };
         let Some(mut current) = eval(&point, &mut scored)? else {
             break;
@@ -136,6 +165,9 @@ pub fn coordinate_descent(
                 for level in 0..n as u8 {
                     let mut p = point.clone();
                     p[d] = level;
+                    if !allowed(&p) {
+                        continue;
+                    }
                     let Some(v) = eval(&p, &mut scored)? else {
                         break 'passes;
                     };
@@ -164,6 +196,44 @@ pub fn coordinate_descent(
     })
 }
 
+/// The point of the grid (`sizes[d]` levels in dimension `d`) nearest to `point` in L1
+/// distance that `allowed` admits, ties to the first in mixed-radix order (the first
+/// dimension slowest); `None` if it admits none. Every point of the grid is visited once.
+pub fn nearest_allowed(
+    sizes: &[usize],
+    point: &[u8],
+    allowed: impl Fn(&[u8]) -> bool,
+) -> Option<Vec<u8>> {
+    if sizes.len() != point.len() || sizes.iter().any(|&n| n == 0 || n > 256) {
+        return None;
+    }
+    let mut p = vec![0u8; sizes.len()];
+    let mut best: Option<(u32, Vec<u8>)> = None;
+    loop {
+        let dist: u32 = p
+            .iter()
+            .zip(point)
+            .map(|(a, b)| u32::from(a.abs_diff(*b)))
+            .sum();
+        if best.as_ref().is_none_or(|(d, _)| dist < *d) && allowed(&p) {
+            best = Some((dist, p.clone()));
+        }
+        // Next point in mixed radix, the last dimension fastest.
+        let mut d = sizes.len();
+        loop {
+            if d == 0 {
+                return best.map(|(_, p)| p);
+            }
+            d -= 1;
+            if usize::from(p[d]) + 1 < sizes[d] {
+                p[d] += 1;
+                break;
+            }
+            p[d] = 0;
+        }
+    }
+}
+
 /// Search the best static action with `missions` missions per trial, on seeds derived from
 /// `seed` and [`SEARCH_SEED_TAG`], by coordinate descent from Market's action (no restart,
 /// at most `max_passes` passes). `on_trial` is called after each trial (progress).
@@ -189,14 +259,28 @@ pub fn search_with_budget(
     settings: &Settings,
     seed: u64,
     budget: &Budget,
+    on_trial: impl FnMut(&Trial),
+) -> Result<SearchResult> {
+    search_within(settings, seed, budget, Action::KEEP_ALL, |_| true, on_trial)
+}
+
+/// [`search_with_budget`] from `start`, over the actions `allowed` admits (its argument: the
+/// action's levels), as [`coordinate_descent_within`] does.
+pub fn search_within(
+    settings: &Settings,
+    seed: u64,
+    budget: &Budget,
+    start: Action,
+    allowed: impl Fn(&[u8]) -> bool,
     mut on_trial: impl FnMut(&Trial),
 ) -> Result<SearchResult> {
     let search_seed = derive_seed(seed, SEARCH_SEED_TAG);
-    let d = coordinate_descent(
+    let d = coordinate_descent_within(
         &SUB_ACTIONS,
-        &Action::KEEP_ALL.levels(),
+        &start.levels(),
         budget,
         derive_seed(search_seed, 1),
+        allowed,
         |p| {
             let action = Action::from_indices(&p.iter().map(|&l| l as usize).collect::<Vec<_>>())
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -262,6 +346,62 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("comma-separated"));
+    }
+
+    /// Worked by hand: on a 3 x 3 grid, the points with levels summing to at most 2 nearest
+    /// to (2, 2) are (0, 2), (1, 1) and (2, 0), at distance 2; the first in mixed-radix order
+    /// is (0, 2). An allowed point is its own nearest; a predicate admitting nothing gives
+    /// `None`, as does a point of the wrong length.
+    #[test]
+    fn nearest_allowed_is_the_first_of_the_closest() {
+        let sum_at_most_2 = |p: &[u8]| p.iter().map(|&l| u32::from(l)).sum::<u32>() <= 2;
+        assert_eq!(
+            nearest_allowed(&[3, 3], &[2, 2], sum_at_most_2),
+            Some(vec![0, 2])
+        );
+        assert_eq!(
+            nearest_allowed(&[3, 3], &[1, 0], sum_at_most_2),
+            Some(vec![1, 0])
+        );
+        assert_eq!(nearest_allowed(&[3, 3], &[2, 2], |_| false), None);
+        assert_eq!(nearest_allowed(&[3, 3], &[2], |_| true), None);
+    }
+
+    /// Worked by hand: the score (x - 4)^2 + (y - 4)^2 on a 5 x 5 grid under x + y <= 4, from
+    /// (0, 0) without restarts. Pass 1 moves x to 4 (score 16; (4, y) for y > 0 is refused,
+    /// so y stays 0); pass 2 changes nothing: the descent ends at (4, 0), score 16, having
+    /// scored only allowed points (the unconstrained descent ends at (4, 4), score 0). With
+    /// `|_| true`, `coordinate_descent_within` scores exactly what `coordinate_descent` does,
+    /// restarts included.
+    #[test]
+    fn descent_within_never_scores_a_refused_point() {
+        let score = |p: &[u8]| -> Result<(f64, f64)> {
+            let d = |v: u8| (f64::from(v) - 4.0).powi(2);
+            Ok((d(p[0]) + d(p[1]), 0.0))
+        };
+        let allowed = |p: &[u8]| p[0] + p[1] <= 4;
+        let mut budget = Budget {
+            missions: 1,
+            passes: 10,
+            restarts: 0,
+            max_trials: usize::MAX,
+        };
+        let d = coordinate_descent_within(&[5, 5], &[0, 0], &budget, 7, allowed, score).unwrap();
+        assert!(d.scored.iter().all(|(p, _)| allowed(p)));
+        assert_eq!(d.best, (vec![4, 0], (16.0, 0.0)));
+        assert_eq!(d.passes, 2);
+        let free = coordinate_descent(&[5, 5], &[0, 0], &budget, 7, score).unwrap();
+        assert_eq!(free.best, (vec![4, 4], (0.0, 0.0)));
+        // A start outside is refused.
+        assert!(coordinate_descent_within(&[5, 5], &[4, 4], &budget, 7, allowed, score).is_err());
+        // Restarts draw allowed points only.
+        budget.restarts = 5;
+        let d = coordinate_descent_within(&[5, 5], &[0, 0], &budget, 7, allowed, score).unwrap();
+        assert!(d.scored.iter().all(|(p, _)| allowed(p)));
+        // No constraint: the same trials as coordinate_descent.
+        let a = coordinate_descent(&[5, 5], &[0, 0], &budget, 7, score).unwrap();
+        let b = coordinate_descent_within(&[5, 5], &[0, 0], &budget, 7, |_| true, score).unwrap();
+        assert_eq!(a, b);
     }
 
     #[test]

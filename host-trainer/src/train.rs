@@ -53,6 +53,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::settings::Settings;
 use serde::{Deserialize, Serialize};
 
@@ -366,11 +367,21 @@ fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
     Ok(learner)
 }
 
-/// `plan` with its demonstrator resolved ([`demos::resolve`]).
+/// `plan` with its demonstrator resolved ([`demos::resolve`]), inside the action mask of
+/// the plan's learner (MA-T's mission and energy masks; BDQ and MA-S have none).
 pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
     let mut plan = plan.clone();
     if let Some(d) = plan.demonstrator {
-        plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed)?);
+        let grouping = match plan.method {
+            LearnerKind::Bdq => None,
+            LearnerKind::MaS | LearnerKind::MaT => Some(plan.multi.grouping(&SUB_ACTIONS)?),
+        };
+        let allows = |levels: &[u8]| {
+            let action: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
+            grouping.as_ref().is_none_or(|g| g.allows(&action))
+        };
+        let allowed: Option<&dyn Fn(&[u8]) -> bool> = grouping.as_ref().map(|_| &allows as _);
+        plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed, allowed)?);
     }
     Ok(plan)
 }

@@ -368,6 +368,15 @@ impl Grouping {
         joint < self.joint_size(g) && self.groups[g].allowed.as_ref().is_none_or(|m| m[joint])
     }
 
+    /// Whether every group's mask allows its joint sub-action of `action` (one index per
+    /// dimension of the environment); false for an action of the wrong length or with an
+    /// index out of range.
+    pub fn allows(&self, action: &[usize]) -> bool {
+        action.len() == self.sub_actions.len()
+            && action.iter().zip(&self.sub_actions).all(|(a, n)| a < n)
+            && (0..self.groups.len()).all(|g| self.is_allowed(g, self.encode(g, action)))
+    }
+
     /// Group `g`'s joint index of `action` (one index per dimension of the environment):
     /// mixed radix over the group's dimensions, the first slowest.
     pub fn encode(&self, g: usize, action: &[usize]) -> usize {
@@ -1205,6 +1214,29 @@ mod tests {
 
     /// The masks: the budget is 6 for the paper's settings and every task set; 159, 42 and
     /// 45 joint sub-actions remain; the paper's example (6, 6, 6) is out; each rule holds.
+    /// `Grouping::allows` under MA-T's masks (budget 6), worked by hand on set 3's tuned
+    /// static rule (2,1,3,4,3,2,2): its mission levels (3, 4, 3) sum to 10 > 6, so MA-T may
+    /// not take it. The nearest allowed action in L1 distance is (2,1,3,6,3,2,2) at distance
+    /// 2 (search kept whole: finite levels 3 + 3 = 6), the only one that close: lowering the
+    /// finite levels to a sum of 6 costs 4, and making exploration or rescue whole leaves 7.
+    #[test]
+    fn allows_reads_every_group_mask() {
+        let gr = Grouping::tuned(&SUB_ACTIONS, Some(6)).unwrap();
+        assert!(!gr.allows(&[2, 1, 3, 4, 3, 2, 2]));
+        assert!(gr.allows(&[2, 1, 3, 6, 3, 2, 2]));
+        assert!(!gr.allows(&[1, 2, 3, 6, 3, 2, 2]), "static above moving");
+        assert!(!gr.allows(&[2, 1, 3, 6, 3, 2]), "wrong length");
+        assert!(!gr.allows(&[2, 1, 3, 6, 7, 2, 2]), "level out of range");
+        assert!(Grouping::tuned(&SUB_ACTIONS, None)
+            .unwrap()
+            .allows(&[2, 1, 3, 4, 3, 2, 2]));
+        let allowed = |p: &[u8]| gr.allows(&p.iter().map(|&l| usize::from(l)).collect::<Vec<_>>());
+        assert_eq!(
+            crate::static_search::nearest_allowed(&SUB_ACTIONS, &[2, 1, 3, 4, 3, 2, 2], allowed),
+            Some(vec![2, 1, 3, 6, 3, 2, 2])
+        );
+    }
+
     #[test]
     fn masks_follow_their_rules() {
         for set in [TaskSet::Set1, TaskSet::Set2, TaskSet::Set3] {
