@@ -193,7 +193,7 @@ fn reset_out<'py>(
 fn step_info<'py>(py: Python<'py>, e: &GymEnv) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     if let Some(ep) = e.episode() {
-        d.set_item("episode", ep.index)?;
+        d.set_item("episode_index", ep.index)?;
         d.set_item("mission_seed", ep.seed)?;
     }
     let (iterations, auctions, min_battery) = e.progress();

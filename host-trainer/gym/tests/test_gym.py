@@ -45,6 +45,17 @@ def test_check_env_passes():
         check_env(gym.make("robocluster/Mission-v0", set=2).unwrapped, skip_render_check=True)
 
 
+def test_gymnasiums_episode_statistics_wrapper_fits():
+    """`info["episode"]` belongs to Gymnasium's RecordEpisodeStatistics (and SB3's Monitor): our
+    own keys must leave it free, or the wrapper refuses the episode's end."""
+    env = gym.wrappers.RecordEpisodeStatistics(MissionEnv(set=1, seed=3))
+    _, info = env.reset(seed=3)
+    assert "episode" not in info and info["episode_index"] == 0
+    trace, info = run_episode(env, MarketPolicy(), seed=3)
+    assert set(info["episode"]) >= {"r", "l"} and info["episode"]["l"] == len(trace) - 1
+    assert info["episode_index"] == 0 and "metrics" in info
+
+
 def test_spaces_are_the_issues():
     env = MissionEnv()
     assert env.observation_space == gym.spaces.Box(0, 1, (43,), np.float32)
@@ -113,7 +124,7 @@ def test_same_seed_same_episode_and_the_stream_goes_on():
     t4, i4 = run_episode(MissionEnv(set=2), random_policy(1), options={"mission_seed": robocluster.derive_seed(42, 1)})
     same_trace(t3, t4)
     assert i3["mission_seed"] == i4["mission_seed"] == robocluster.derive_seed(42, 1)
-    assert (i3["episode"], i4["episode"]) == (1, 0)
+    assert (i3["episode_index"], i4["episode_index"]) == (1, 0)
     other, _ = run_episode(env, random_policy(0), seed=43)
     assert not np.array_equal(other[1][0], t1[1][0])
     # The constructor's seed is the stream's when the first reset has none.
@@ -148,7 +159,7 @@ def test_the_vector_env_is_n_single_envs():
             else:
                 assert "_final_obs" not in infos or not infos["_final_obs"][i]
             assert np.array_equal(obs[i], o)
-            assert infos["episode"][i] == info["episode"]
+            assert infos["episode_index"][i] == info["episode_index"]
     assert ended > n
     made = gym.make_vec("robocluster/Mission-v0", num_envs=2, vectorization_mode="vector_entry_point")
     assert made.reset(seed=[3, 4])[0].shape == (2, 43)

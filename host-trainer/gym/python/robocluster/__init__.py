@@ -88,7 +88,7 @@ class MissionEnv(gym.Env):
     ``reset(options={"mission_seed": M})`` runs the mission seeded M itself.
 
     ``terminated`` is true when the mission succeeds or a battery empties, ``truncated`` when it
-    reaches the iteration cap. ``info`` holds ``episode``, ``mission_seed``, ``iteration``,
+    reaches the iteration cap. ``info`` holds ``episode_index``, ``mission_seed``, ``iteration``,
     ``auctions`` and ``min_battery`` (the fleet's lowest battery fraction) at every step, and
     ``metrics`` at the last: the mission's row exactly as ``robocluster evaluate --out`` writes it.
     """
@@ -158,7 +158,7 @@ class VecMissionEnv(VectorEnv):
     each. Episodes restart in the step that ends them (``AutoresetMode.SAME_STEP``): the
     observation returned is the new episode's first; the ended episode's last observation and
     its row are in ``infos["final_obs"]`` and ``infos["final_info"]["metrics"]`` (with the masks
-    ``infos["_final_obs"]``, ``infos["_final_info"]``). ``infos["episode"]`` and
+    ``infos["_final_obs"]``, ``infos["_final_info"]``). ``infos["episode_index"]`` and
     ``infos["mission_seed"]`` give each environment's episode after the step.
     """
 
@@ -227,7 +227,7 @@ class VecMissionEnv(VectorEnv):
 
     def _infos(self, episode, mission_seed) -> dict:
         every = np.ones(self.num_envs, dtype=bool)
-        return {"episode": episode, "_episode": every, "mission_seed": mission_seed, "_mission_seed": every.copy()}
+        return {"episode_index": episode, "_episode_index": every, "mission_seed": mission_seed, "_mission_seed": every.copy()}
 
 
 class StaticPolicy:
