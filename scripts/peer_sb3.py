@@ -62,16 +62,37 @@ def train(a):
     return model, time.perf_counter() - t0
 
 
-def evaluate(a, decide):
-    env = robocluster.MissionEnv(set=a.set, battery_wh=a.battery)
-    rows = []
-    for k in range(a.eval_missions):
-        obs, _ = env.reset(seed=a.eval_seed) if k == 0 else env.reset()
-        while True:
-            obs, _, terminated, truncated, info = env.step(decide(obs))
+def evaluate(a, decide, width=100):
+    """Mission k of `robocluster evaluate --seed EVAL_SEED` is seeded derive_seed(EVAL_SEED, k);
+    `width` of them run side by side, so that `decide` sees a batch of observations (N, 43) and
+    answers a batch of actions (N, 7): one forward pass of the policy per auction round, not
+    one per mission. The rows come back in mission order."""
+    rows = [None] * a.eval_missions
+    envs = [robocluster.MissionEnv(set=a.set, battery_wh=a.battery)
+            for _ in range(min(width, a.eval_missions))]
+    next_mission = 0
+    live = []  # (env, mission index, observation)
+
+    def start(env):
+        nonlocal next_mission
+        k = next_mission
+        next_mission += 1
+        obs, _ = env.reset(options={"mission_seed": robocluster.derive_seed(a.eval_seed, k)})
+        return env, k, obs
+
+    live = [start(env) for env in envs]
+    while live:
+        actions = decide(np.stack([obs for _, _, obs in live]))
+        still = []
+        for (env, k, _), action in zip(live, actions):
+            obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
-                rows.append(info["metrics"])
-                break
+                rows[k] = info["metrics"]
+                if next_mission < a.eval_missions:
+                    still.append(start(env))
+            else:
+                still.append((env, k, obs))
+        live = still
     return rows
 
 
