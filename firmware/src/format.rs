@@ -806,7 +806,30 @@ fn check_layer(
 
 /// Validates a decoded payload against the capacities and itself.
 pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
-    let t = &w.topology;
+    let topology = wire_topology(&w.topology)?;
+    if w.trunk.len != topology.trunk().len() || w.branches.len != topology.branches() {
+        return Err(FormatError::Inconsistent);
+    }
+    if !is_valid_scale(w.input.scale) {
+        return Err(FormatError::InvalidScale);
+    }
+    let q_scale = w.value.out.output.scale;
+    let mut plan = Plan {
+        topology,
+        input: w.input,
+        q_scale,
+        head_activations: w.head_activations,
+        layers: [LayerPlan::EMPTY; MAX_LAYERS],
+    };
+    let count = plan_layers(w, &topology, q_scale, &mut plan.layers)?;
+    if count != topology.layer_count() {
+        return Err(FormatError::Inconsistent);
+    }
+    Ok(plan)
+}
+
+/// The topology a payload declares, checked against the capacities ([`Topology::new`]).
+fn wire_topology(t: &TopologyWire) -> Result<Topology, FormatError> {
     if t.trunk.len > MAX_TRUNK_LAYERS || t.sub_actions.len > MAX_BRANCHES {
         return Err(FormatError::TooLarge);
     }
@@ -818,28 +841,25 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
     for (d, &s) in subs.iter_mut().zip(t.sub_actions.items.iter()) {
         *d = usize_of(s);
     }
-    let topology = Topology::new(
+    Topology::new(
         usize_of(t.inputs),
         trunk.get(..t.trunk.len).unwrap_or(&[]),
         usize_of(t.value_hidden),
         usize_of(t.branch_hidden),
         subs.get(..t.sub_actions.len).unwrap_or(&[]),
-    )?;
-    if w.trunk.len != topology.trunk().len() || w.branches.len != topology.branches() {
-        return Err(FormatError::Inconsistent);
-    }
-    if !is_valid_scale(w.input.scale) {
-        return Err(FormatError::InvalidScale);
-    }
-    let q_scale = w.value.out.output.scale;
+    )
+}
+
+/// Checks each layer of `w` against its shape in `topology` ([`check_layer`]) and lays it
+/// out in `layers`, in file order: where its weights and channels start, its zero points
+/// and activation widths. Returns how many layers it laid out.
+fn plan_layers(
+    w: &PayloadWire<'_>,
+    topology: &Topology,
+    q_scale: f32,
+    layers: &mut [LayerPlan; MAX_LAYERS],
+) -> Result<usize, FormatError> {
     let heads = w.head_activations;
-    let mut plan = Plan {
-        topology,
-        input: w.input,
-        q_scale,
-        head_activations: w.head_activations,
-        layers: [LayerPlan::EMPTY; MAX_LAYERS],
-    };
     let trunk_layers = topology.trunk().len();
     let mut weights_at = 0usize;
     let mut channels_at = 0usize;
@@ -849,7 +869,7 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
     for (i, ((shape, l), slot)) in topology
         .shapes()
         .zip(w.layers())
-        .zip(plan.layers.iter_mut())
+        .zip(layers.iter_mut())
         .enumerate()
     {
         // A head's hidden layer reads the trunk's output; every other layer the one before.
@@ -888,10 +908,7 @@ pub(crate) fn validate(w: &PayloadWire<'_>) -> Result<Plan, FormatError> {
         }
         count += 1;
     }
-    if count != topology.layer_count() {
-        return Err(FormatError::Inconsistent);
-    }
-    Ok(plan)
+    Ok(count)
 }
 
 /// Runs every check of the loader on a weight file, without a model; returns its topology.

@@ -391,32 +391,12 @@ pub fn sort_key(x: f64) -> i64 {
 /// Never panics; indices that do not point into the book are skipped (a validated book has
 /// none).
 pub fn run_auction(book: &Book, action: &Action) -> Allocation {
-    let mut alloc = Allocation::default();
     // 1. Filter.
-    let mut kept_of_type = [0usize; 5];
-    for t in &book.tasks {
-        let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
-        let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
-            TaskStatus::DisqualifiedBattery
-        } else {
-            let k = &mut kept_of_type[t.kind as usize];
-            match action.keep(t.kind) {
-                Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
-                _ => {
-                    *k += 1;
-                    TaskStatus::Cancelled // until staffed
-                }
-            }
-        };
-        // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
-        let _ = alloc.tasks.push(TaskOutcome {
-            status,
-            workers: Vec::new(),
-        });
-    }
+    let mut alloc = filter_tasks(book, action);
 
-    // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank),
-    //    prices and values compared in millionths ([`sort_key`]).
+    // 2. Sort offers (price desc, then task, then book order) and bids (value desc, then USV,
+    //    rank), prices and values compared in millionths ([`sort_key`]). Both buffers are
+    //    sized by the build's capacity, so they stay here rather than be returned by value.
     let mut offers: Vec<(FleetIndex, f64, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
         let live = alloc
@@ -446,6 +426,51 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     });
 
     // 3. Match.
+    match_offers(book, action, &offers, &bids, &mut alloc);
+    // 4. Cancel what is understaffed.
+    cancel_understaffed(book, &mut alloc);
+    alloc
+}
+
+/// Step 1, the filter: one outcome per task of the book, `DisqualifiedBattery` when its
+/// server's battery is below its listing's threshold, else `DisqualifiedCount` past the
+/// action's count for its type, else `Cancelled` until it is staffed.
+fn filter_tasks(book: &Book, action: &Action) -> Allocation {
+    let mut alloc = Allocation::default();
+    let mut kept_of_type = [0usize; 5];
+    for t in &book.tasks {
+        let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
+        let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
+            TaskStatus::DisqualifiedBattery
+        } else {
+            let k = &mut kept_of_type[t.kind as usize];
+            match action.keep(t.kind) {
+                Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
+                _ => {
+                    *k += 1;
+                    TaskStatus::Cancelled // until staffed
+                }
+            }
+        };
+        // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
+        let _ = alloc.tasks.push(TaskOutcome {
+            status,
+            workers: Vec::new(),
+        });
+    }
+    alloc
+}
+
+/// Step 3, the match: each offer, in `offers`' order, takes the first bid of `bids`' order
+/// that passes the listing's threshold, is not the task's server nor one of its workers, is
+/// not on a path when the job follows one, and still has room for the job.
+fn match_offers(
+    book: &Book,
+    action: &Action,
+    offers: &[(FleetIndex, f64, u16)],
+    bids: &[(f64, FleetIndex, u8, usize)],
+    alloc: &mut Allocation,
+) {
     // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
     // and is skipped (found by fuzzing, shared/tests/fuzz_regressions.rs).
     let fleet = book.usvs.len();
@@ -462,7 +487,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     let free = free_all.get_mut(..fleet).unwrap_or(&mut []);
     let on_path = path_all.get_mut(..fleet).unwrap_or(&mut []);
     let mut used = [false; MAX_BIDS];
-    for &(task, _, _) in &offers {
+    for &(task, _, _) in offers {
         let Some(req) = book.tasks.get(task as usize) else {
             continue;
         };
@@ -505,8 +530,11 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             break;
         }
     }
+}
 
-    // 4. Cancel what is understaffed.
+/// Step 4, the cancel: a task left with fewer than `min_workers` workers (or none) is
+/// cancelled and loses them; the others are staffed.
+fn cancel_understaffed(book: &Book, alloc: &mut Allocation) {
     for t in alloc.tasks.iter_mut() {
         if t.status == TaskStatus::Cancelled {
             if t.workers.len() >= book.min_workers as usize && !t.workers.is_empty() {
@@ -516,7 +544,6 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             }
         }
     }
-    alloc
 }
 
 #[cfg(test)]

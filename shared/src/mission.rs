@@ -541,8 +541,26 @@ impl Mission {
     /// follows a specific path), opens its server job, and publishes its
     /// worker-job offers; every USV publishes its capacity bids. Returns the book.
     pub fn open_auction(&mut self) -> &Book {
-        // Filled in place: a `Book` is sized by the build's capacity (88 KB at 256 USVs), and
-        // moving a new one in at every auction cost more than the auction (issue 23).
+        self.reset_book();
+        if self.is_done() {
+            self.book_open = false;
+            return &self.book;
+        }
+        let order = self.shuffled_fleet();
+        let book_index = self.index_book_fleet();
+        let tentative_path = self.open_tasks(&order, &book_index);
+        self.publish_bids(&book_index, &tentative_path);
+        for t in &self.active {
+            self.book.running[t.kind as usize] += 1;
+        }
+        self.book_open = true;
+        &self.book
+    }
+
+    /// Empties the book for this auction, in place: a `Book` is sized by the build's capacity
+    /// (88 KB at 256 USVs), and moving a new one in at every auction cost more than the
+    /// auction (issue 23).
+    fn reset_book(&mut self) {
         self.book.reset(
             self.area,
             self.iteration,
@@ -551,14 +569,12 @@ impl Mission {
         );
         self.book.workers_follow_path = self.settings.workers_follow_path;
         self.book.relative_thresholds = self.settings.relative_thresholds;
-        if self.is_done() {
-            self.book_open = false;
-            return &self.book;
-        }
-        let order = self.shuffled_fleet();
-        let (scpu, smem) = self.server_milli;
-        // The book lists the USVs still in the fleet; `book_index` maps fleet to book indices
-        // (the identity while no USV has failed).
+    }
+
+    /// The book lists the USVs still in the fleet: fills `fleet_of_book` (book to fleet
+    /// indices) and returns its inverse, fleet to book indices (`FleetIndex::MAX` for a failed
+    /// USV; the identity while no USV has failed).
+    fn index_book_fleet(&mut self) -> [FleetIndex; MAX_USVS] {
         let mut book_index = [FleetIndex::MAX; MAX_USVS];
         self.fleet_of_book.clear();
         for (i, u) in self.usvs.iter().enumerate() {
@@ -569,9 +585,20 @@ impl Mission {
                 let _ = self.fleet_of_book.push(i as FleetIndex);
             }
         }
-        // A USV that opened a moving task is on its path as far as this auction goes.
+        book_index
+    }
+
+    /// In `order`, every USV with room for a server job draws a task (Table III), opens its
+    /// server job and publishes its worker-job offers. Returns which USVs opened a moving
+    /// task: they are on its path as far as this auction goes.
+    fn open_tasks(
+        &mut self,
+        order: &[FleetIndex],
+        book_index: &[FleetIndex; MAX_USVS],
+    ) -> [bool; MAX_USVS] {
+        let (scpu, smem) = self.server_milli;
         let mut tentative_path = [false; MAX_USVS];
-        for &i in &order {
+        for &i in order {
             let Some(u) = self.usvs.get(i as usize).copied() else {
                 continue;
             };
@@ -619,17 +646,29 @@ impl Mission {
             {
                 break;
             }
-            for _ in 0..self.settings.max_workers {
-                if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
-                    self.metrics.offers_lost += 1;
-                    continue;
-                }
-                let _ = self.book.offers.push(Offer {
-                    task,
-                    price: needs.cpu + needs.mem,
-                });
-            }
+            self.publish_offers(task, needs);
         }
+        tentative_path
+    }
+
+    /// The `max_workers` worker-job offers of book task `task`, each lost on the radio with
+    /// the fault stream's draw.
+    fn publish_offers(&mut self, task: FleetIndex, needs: Needs) {
+        for _ in 0..self.settings.max_workers {
+            if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
+                self.metrics.offers_lost += 1;
+                continue;
+            }
+            let _ = self.book.offers.push(Offer {
+                task,
+                price: needs.cpu + needs.mem,
+            });
+        }
+    }
+
+    /// Every USV still in the fleet enters the book with its status and publishes its
+    /// capacity bids, each lost on the radio with the fault stream's draw.
+    fn publish_bids(&mut self, book_index: &[FleetIndex; MAX_USVS], tentative_path: &[bool]) {
         let step = self.settings.task_set.mean_worker_needs();
         let smallest = self.smallest_needs();
         for (i, u) in self.usvs.iter().enumerate() {
@@ -648,11 +687,6 @@ impl Mission {
                 let _ = self.book.bids.push(bid);
             }
         }
-        for t in &self.active {
-            self.book.running[t.kind as usize] += 1;
-        }
-        self.book_open = true;
-        &self.book
     }
 
     /// Close the open auction under `action`: run the matching, start the staffed tasks,
@@ -931,28 +965,10 @@ impl Release {
 impl Mission {
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
     fn iterate(&mut self) {
-        let s = self.settings;
         // Loads during this iteration, for the energy and the metrics.
         let n = self.live().count().max(1) as f64;
         let mut power: Vec<f64, MAX_USVS> = Vec::new();
-        let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
-        for u in &self.usvs {
-            if u.failed {
-                let _ = power.push(0.0);
-                continue;
-            }
-            // Eq. 12's rho: local plus distributed load, in percent (III-A).
-            let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
-            let omega = if self.mode == Mode::Local {
-                0.0
-            } else {
-                u.jobs as f64
-            };
-            let nu = u.path_speed.unwrap_or(s.speed_cruise_kmh);
-            let _ = power.push(power_mw(rho, omega, nu));
-            cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
-            mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
-        }
+        let (cpu_sum, mem_sum) = self.fleet_power(&mut power);
         self.metrics.cpu_load_sum += cpu_sum / n;
         self.metrics.mem_load_sum += mem_sum / n;
 
@@ -974,12 +990,51 @@ impl Mission {
         });
 
         // 2. Robots: energy for the iteration.
+        let empty = self.draw_energy(&power);
+
+        // 3. Area: task effects (Table III), then the needs (eqs. 8, 9).
+        self.apply_completed(&completed);
+
+        self.iteration += 1;
+        self.metrics.iterations = self.iteration;
+        self.digest();
+        self.end_if_over(empty, n);
+    }
+
+    /// Each USV's power in mW during this iteration (eq. 12; 0 for a failed USV) into
+    /// `power`, in fleet order; returns the sums of the live USVs' CPU and memory loads.
+    fn fleet_power(&self, power: &mut Vec<f64, MAX_USVS>) -> (f64, f64) {
+        let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
+        for u in &self.usvs {
+            if u.failed {
+                let _ = power.push(0.0);
+                continue;
+            }
+            // Eq. 12's rho: local plus distributed load, in percent (III-A).
+            let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
+            let omega = if self.mode == Mode::Local {
+                0.0
+            } else {
+                u.jobs as f64
+            };
+            let nu = u.path_speed.unwrap_or(self.settings.speed_cruise_kmh);
+            let _ = power.push(power_mw(rho, omega, nu));
+            cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
+            mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
+        }
+        (cpu_sum, mem_sum)
+    }
+
+    /// Each live USV draws the energy of one iteration at its `power` (eq. 11); returns
+    /// whether a battery emptied (it is left at 0).
+    fn draw_energy(&mut self, power: &[f64]) -> bool {
+        let minutes = self.settings.iteration_minutes;
         let mut empty = false;
         for (u, p) in self.usvs.iter_mut().zip(power.iter()) {
             if u.failed {
                 continue;
             }
-            let e = energy_wh(*p, s.iteration_minutes);
+            let e = energy_wh(*p, minutes);
             u.battery_wh -= e;
             self.metrics.energy_used_wh += e;
             if u.battery_wh <= 0.0 {
@@ -987,11 +1042,16 @@ impl Mission {
                 empty = true;
             }
         }
+        empty
+    }
 
-        // 3. Area: task effects (Table III), then the needs (eqs. 8, 9).
+    /// The effects of the tasks completed in this iteration on the area (Table III), then
+    /// the merge and path needs they and this cycle's moving jobs add (eqs. 8, 9).
+    fn apply_completed(&mut self, completed: &[(TaskType, usize, StartSnapshot)]) {
+        let s = &self.settings;
         let mut mission_done = 0;
-        for (kind, workers, start) in &completed {
-            apply_effect(&s, &mut self.area, *kind, *workers, start);
+        for (kind, workers, start) in completed {
+            apply_effect(s, &mut self.area, *kind, *workers, start);
             self.metrics.tasks_executed[*kind as usize] += 1;
             if kind.is_mission() {
                 mission_done += 1;
@@ -1002,15 +1062,17 @@ impl Mission {
         self.area
             .add_path_need(s.lambda_p, self.moving_jobs_this_cycle, s.path_need_per_job);
         self.moving_jobs_this_cycle = 0;
+    }
 
-        self.iteration += 1;
-        self.metrics.iterations = self.iteration;
-        self.digest();
+    /// Sets the outcome once the mission is over (a battery emptied, the area is complete,
+    /// or the iteration cap is reached), and then the final batteries over the `n` USVs of
+    /// this iteration.
+    fn end_if_over(&mut self, empty: bool, n: f64) {
         self.metrics.outcome = if empty {
             Some(Outcome::BatteryEmpty)
         } else if self.area.is_complete() {
             Some(Outcome::Success)
-        } else if self.iteration >= s.max_iterations {
+        } else if self.iteration >= self.settings.max_iterations {
             Some(Outcome::Timeout)
         } else {
             None
