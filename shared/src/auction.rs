@@ -35,6 +35,13 @@ pub const MAX_BIDS: usize = MAX_USVS * MAX_BIDS_PER_USV;
 /// Tolerance when checking that a job fits in the capacity left (sums of tenths in binary64).
 pub const FIT_EPS: f64 = 1e-9;
 
+// The capacities' arithmetic that the pushes filling a book rely on (`mission`, each push
+// says which): one task per USV, `MAX_WORKERS` offers per task, `MAX_BIDS_PER_USV` bids per
+// USV.
+const _: () = assert!(MAX_TASKS >= MAX_USVS);
+const _: () = assert!(MAX_OFFERS >= MAX_TASKS * MAX_WORKERS);
+const _: () = assert!(MAX_BIDS >= MAX_USVS * MAX_BIDS_PER_USV);
+
 /// What the auctioneer knows of one USV at auction time (Table II, as broadcast with its bids).
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -403,8 +410,10 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             .tasks
             .get(o.task as usize)
             .is_some_and(|t| t.status == TaskStatus::Cancelled);
-        if live {
-            let _ = offers.push((o.task, o.price, i as u16));
+        // Cannot fail: `offers` has the capacity of `book.offers`, MAX_OFFERS, and takes at
+        // most one entry per offer of the book.
+        if live && offers.push((o.task, o.price, i as u16)).is_err() {
+            break;
         }
     }
     offers.sort_unstable_by(|a, b| {
@@ -416,7 +425,10 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     // (value, usv, rank, index in book.bids)
     let mut bids: Vec<(f64, FleetIndex, u8, usize), MAX_BIDS> = Vec::new();
     for (i, b) in book.bids.iter().enumerate() {
-        let _ = bids.push((b.value(), b.usv, b.rank, i));
+        // Cannot fail: `bids` has the capacity of `book.bids`, MAX_BIDS, one entry per bid.
+        if bids.push((b.value(), b.usv, b.rank, i)).is_err() {
+            break;
+        }
     }
     bids.sort_unstable_by(|a, b| {
         sort_key(b.0)
@@ -452,11 +464,15 @@ fn filter_tasks(book: &Book, action: &Action) -> Allocation {
                 }
             }
         };
-        // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
-        let _ = alloc.tasks.push(TaskOutcome {
+        let outcome = TaskOutcome {
             status,
             workers: Vec::new(),
-        });
+        };
+        // Cannot fail: `alloc.tasks` has the capacity of `book.tasks`, MAX_TASKS, one outcome
+        // per task of the book.
+        if alloc.tasks.push(outcome).is_err() {
+            break;
+        }
     }
     alloc
 }
@@ -522,11 +538,16 @@ fn match_offers(
             if room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem {
                 continue;
             }
+            // Cannot fail: `outcome.workers` was not full before this loop (checked above), and
+            // the loop ends at its first push. Were it full, the bid would stay free and the
+            // room untouched.
+            if outcome.workers.push(b.usv).is_err() {
+                break;
+            }
             room.0 -= req.needs.cpu;
             room.1 -= req.needs.mem;
             *path |= moves;
             *taken = true;
-            let _ = outcome.workers.push(b.usv);
             break;
         }
     }

@@ -315,11 +315,17 @@ impl Mission {
         let area = Area::new(hazard, density);
         let mut usvs = Vec::new();
         for _ in 0..settings.usvs {
-            let _ = usvs.push(UsvState {
+            let usv = UsvState {
                 battery_wh: settings.battery_wh,
                 view: area,
                 ..UsvState::default()
-            });
+            };
+            // Cannot fail: `settings.validate()` above refuses more than MAX_USVS USVs, and
+            // this is the error it returns for them.
+            usvs.push(usv).map_err(|_| SettingsError {
+                field: "usvs",
+                problem: crate::settings::Problem::AboveFleetCapacity,
+            })?;
         }
         Ok(Mission {
             settings: *settings,
@@ -579,10 +585,15 @@ impl Mission {
         self.fleet_of_book.clear();
         for (i, u) in self.usvs.iter().enumerate() {
             if !u.failed {
-                if let Some(b) = book_index.get_mut(i) {
-                    *b = self.fleet_of_book.len() as FleetIndex;
+                let b = self.fleet_of_book.len() as FleetIndex;
+                // Cannot fail: `fleet_of_book` has the capacity of `usvs`, MAX_USVS, and takes
+                // at most one entry per USV.
+                if self.fleet_of_book.push(i as FleetIndex).is_err() {
+                    break;
                 }
-                let _ = self.fleet_of_book.push(i as FleetIndex);
+                if let Some(slot) = book_index.get_mut(i) {
+                    *slot = b;
+                }
             }
         }
         book_index
@@ -659,10 +670,17 @@ impl Mission {
                 self.metrics.offers_lost += 1;
                 continue;
             }
-            let _ = self.book.offers.push(Offer {
+            let offer = Offer {
                 task,
                 price: needs.cpu + needs.mem,
-            });
+            };
+            // Cannot fail: the book holds at most MAX_TASKS tasks (`open_tasks` stops at the
+            // first that does not fit), each with at most `max_workers` offers, at most
+            // MAX_WORKERS (`Settings::validate`, in `Mission::with_faults`; the settings never
+            // change after), and MAX_OFFERS >= MAX_TASKS * MAX_WORKERS (auction.rs).
+            if self.book.offers.push(offer).is_err() {
+                break;
+            }
         }
     }
 
@@ -677,14 +695,22 @@ impl Mission {
             }
             let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
             let status = self.status(u, on_path);
-            let _ = self.book.usvs.push(status);
+            // Cannot fail: `book.usvs` has the capacity of `usvs`, MAX_USVS, one entry per USV.
+            if self.book.usvs.push(status).is_err() {
+                break;
+            }
             let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
                     self.metrics.bids_lost += 1;
                     continue;
                 }
-                let _ = self.book.bids.push(bid);
+                // Cannot fail: at most MAX_USVS USVs bid, each at most MAX_BIDS_PER_USV times
+                // (the capacity of what `capacity_bids` returns), and MAX_BIDS >= MAX_USVS *
+                // MAX_BIDS_PER_USV (auction.rs).
+                if self.book.bids.push(bid).is_err() {
+                    break;
+                }
             }
         }
     }
@@ -727,11 +753,16 @@ impl Mission {
                 for &b in &out.workers {
                     let w = self.fleet_index(b);
                     if let Some(u) = self.usvs.get_mut(w as usize) {
+                        // Cannot fail: `workers` has the capacity of `out.workers`,
+                        // MAX_WORKERS, one entry per worker. Were it full, the job would not
+                        // be taken.
+                        if workers.push(w).is_err() {
+                            break;
+                        }
                         u.cpu_milli += needs.0;
                         u.mem_milli += needs.1;
                         u.jobs += 1;
                         u.view = heard;
-                        let _ = workers.push(w);
                     }
                 }
                 self.start_task(req.kind, server, workers, 0, needs);
@@ -761,27 +792,6 @@ impl Mission {
         local_workers: u32,
         needs: (u32, u32),
     ) {
-        let speed = match kind {
-            TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
-            TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
-            _ => None,
-        };
-        if speed.is_some() {
-            // The server job of a moving task follows its specific path, and so do its worker
-            // jobs when the settings say so (Table IV).
-            let movers = if self.settings.workers_follow_path {
-                workers.len()
-            } else {
-                0
-            };
-            for &i in core::iter::once(&server).chain(workers.iter().take(movers)) {
-                if let Some(u) = self.usvs.get_mut(i as usize) {
-                    u.path_speed = speed;
-                    self.moving_jobs_this_cycle += 1;
-                }
-            }
-        }
-        self.metrics.tasks_started[kind as usize] += 1;
         let task = ActiveTask {
             kind,
             server,
@@ -791,7 +801,32 @@ impl Mission {
             remaining: self.settings.task_iterations,
             start: StartSnapshot::of(&self.area),
         };
-        let _ = self.active.push(task);
+        // Cannot fail: both callers (`apply_allocation`, `local_round`) check first that
+        // `active` is not full. Were it full, the task would not start and nothing would change.
+        if self.active.push(task).is_err() {
+            return;
+        }
+        let speed = match kind {
+            TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
+            TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
+            _ => None,
+        };
+        if let (Some(_), Some(t)) = (speed, self.active.last()) {
+            // The server job of a moving task follows its specific path, and so do its worker
+            // jobs when the settings say so (Table IV).
+            let movers = if self.settings.workers_follow_path {
+                t.workers.len()
+            } else {
+                0
+            };
+            for &i in core::iter::once(&t.server).chain(t.workers.iter().take(movers)) {
+                if let Some(u) = self.usvs.get_mut(i as usize) {
+                    u.path_speed = speed;
+                    self.moving_jobs_this_cycle += 1;
+                }
+            }
+        }
+        self.metrics.tasks_started[kind as usize] += 1;
     }
 
     /// The Local method's round (VI-A): each USV draws a task (Table III) and runs it alone, with as many local worker jobs as fit in its resources (at most
@@ -882,8 +917,13 @@ impl Mission {
                 }
             }
             if !lost {
-                let _ = still.push(t);
-                continue;
+                // Cannot fail: `still` has the capacity of `active`, MAX_ACTIVE, and takes each
+                // of its tasks at most once. Were it full, the task would be released as lost,
+                // so that the fleet's loads stay those of the tasks that run.
+                match still.push(t) {
+                    Ok(()) => continue,
+                    Err(back) => t = back,
+                }
             }
             self.metrics.tasks_lost += 1;
             // A lost task was auctioned (fault injection runs distributed missions only).
@@ -984,8 +1024,12 @@ impl Mission {
             if t.remaining > 0 {
                 return true;
             }
+            // Cannot fail: `completed` has the capacity of `active`, MAX_ACTIVE, one entry per
+            // task. Were it full, the task would stay and complete at the next iteration.
+            if completed.push((t.kind, t.worker_count(), t.start)).is_err() {
+                return true;
+            }
             release.apply(usvs, t);
-            let _ = completed.push((t.kind, t.worker_count(), t.start));
             false
         });
 
@@ -1006,21 +1050,25 @@ impl Mission {
     fn fleet_power(&self, power: &mut Vec<f64, MAX_USVS>) -> (f64, f64) {
         let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
         for u in &self.usvs {
-            if u.failed {
-                let _ = power.push(0.0);
-                continue;
-            }
-            // Eq. 12's rho: local plus distributed load, in percent (III-A).
-            let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
-            let omega = if self.mode == Mode::Local {
+            let p = if u.failed {
                 0.0
             } else {
-                u.jobs as f64
+                // Eq. 12's rho: local plus distributed load, in percent (III-A).
+                let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
+                let omega = if self.mode == Mode::Local {
+                    0.0
+                } else {
+                    u.jobs as f64
+                };
+                let nu = u.path_speed.unwrap_or(self.settings.speed_cruise_kmh);
+                cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
+                mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
+                power_mw(rho, omega, nu)
             };
-            let nu = u.path_speed.unwrap_or(self.settings.speed_cruise_kmh);
-            let _ = power.push(power_mw(rho, omega, nu));
-            cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
-            mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
+            // Cannot fail: `power` has the capacity of `usvs`, MAX_USVS, one entry per USV.
+            if power.push(p).is_err() {
+                break;
+            }
         }
         (cpu_sum, mem_sum)
     }
