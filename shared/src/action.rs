@@ -66,6 +66,9 @@ pub const REGULAR_TASK_DIMS: [usize; 2] = [dim::PATH_PLANNING, dim::MERGING];
 pub const ENERGY_DIMS: [usize; 2] = [dim::MOVING_THRESHOLD, dim::STATIC_THRESHOLD];
 
 /// Number of joint actions: the product of [`SUB_ACTIONS`] (1 166 886).
+// Evaluated at compile time, with `i < DIMS`, the length of `SUB_ACTIONS`: an index out of
+// range would fail the build, not panic.
+#[allow(clippy::indexing_slicing)]
 pub const JOINT_ACTIONS: usize = {
     let mut p = 1;
     let mut i = 0;
@@ -146,14 +149,18 @@ impl Action {
                 level: indices.len() as u8,
             });
         }
-        for (d, &i) in indices.iter().enumerate() {
-            if i >= SUB_ACTIONS[d] {
+        let dims = indices
+            .iter()
+            .zip(SUB_ACTIONS.iter())
+            .zip(levels.iter_mut());
+        for (d, ((&i, &n), level)) in dims.enumerate() {
+            if i >= n {
                 return Err(ActionOutOfRange {
                     dim: d as u8,
                     level: i.min(255) as u8,
                 });
             }
-            levels[d] = i as u8;
+            *level = i as u8;
         }
         Ok(Action { levels })
     }
@@ -167,14 +174,20 @@ impl Action {
     /// default (IV-B), of the fleet's mean battery with `relative_thresholds`
     /// ([`crate::auction::Book::threshold`] applies it).
     pub fn battery_threshold(&self, listing: Listing) -> f64 {
-        self.levels[listing as usize] as f64 * THRESHOLD_STEP
+        let level = match listing {
+            Listing::Moving => self.levels[dim::MOVING_THRESHOLD],
+            Listing::Static => self.levels[dim::STATIC_THRESHOLD],
+        };
+        level as f64 * THRESHOLD_STEP
     }
 
     /// How many tasks of type `t` the auction keeps; `None` means all of them.
     pub fn keep(&self, t: TaskType) -> Option<usize> {
-        let d = 2 + t as usize;
-        let level = self.levels[d] as usize;
-        if level + 1 == SUB_ACTIONS[d] {
+        // The counts' dimensions are the last five, in task-type order (`dim`).
+        let [_, _, counts @ ..] = self.levels;
+        let [_, _, sizes @ ..] = SUB_ACTIONS;
+        let level = *t.entry(&counts) as usize;
+        if level + 1 == *t.entry(&sizes) {
             None
         } else {
             Some(level)

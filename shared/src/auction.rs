@@ -455,7 +455,7 @@ fn filter_tasks(book: &Book, action: &Action) -> Allocation {
         let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
             TaskStatus::DisqualifiedBattery
         } else {
-            let k = &mut kept_of_type[t.kind as usize];
+            let k = t.kind.entry_mut(&mut kept_of_type);
             match action.keep(t.kind) {
                 Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
                 _ => {

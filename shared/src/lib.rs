@@ -24,6 +24,17 @@
 #![no_std]
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
+// Nothing outside the tests may panic on an input: each exception below carries a comment
+// proving it cannot fire (as in the firmware).
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
 
 pub mod action;
 pub mod area;

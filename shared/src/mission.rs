@@ -557,7 +557,7 @@ impl Mission {
         let tentative_path = self.open_tasks(&order, &book_index);
         self.publish_bids(&book_index, &tentative_path);
         for t in &self.active {
-            self.book.running[t.kind as usize] += 1;
+            *t.kind.entry_mut(&mut self.book.running) += 1;
         }
         self.book_open = true;
         &self.book
@@ -826,7 +826,7 @@ impl Mission {
                 }
             }
         }
-        self.metrics.tasks_started[kind as usize] += 1;
+        *kind.entry_mut(&mut self.metrics.tasks_started) += 1;
     }
 
     /// The Local method's round (VI-A): each USV draws a task (Table III) and runs it alone, with as many local worker jobs as fit in its resources (at most
@@ -1100,7 +1100,7 @@ impl Mission {
         let mut mission_done = 0;
         for (kind, workers, start) in completed {
             apply_effect(s, &mut self.area, *kind, *workers, start);
-            self.metrics.tasks_executed[*kind as usize] += 1;
+            *kind.entry_mut(&mut self.metrics.tasks_executed) += 1;
             if kind.is_mission() {
                 mission_done += 1;
             }

@@ -89,21 +89,23 @@ pub fn encode(book: &Book, out: &mut [f32]) -> Result<(), WrongLength> {
         let mut battery_sum = [0.0f64; 5];
         let mut offered = [0.0f64; 5];
         for t in &book.tasks {
-            let k = t.kind as usize;
-            offered[k] += 1.0;
-            battery_sum[k] += book
+            *t.kind.entry_mut(&mut offered) += 1.0;
+            *t.kind.entry_mut(&mut battery_sum) += book
                 .usvs
                 .get(t.server as usize)
                 .map_or(0.0, |u| clamp01(u.battery));
         }
-        for k in 0..5 {
-            v[28 + k] = offered[k] / nf;
-            v[33 + k] = book.running[k] as f64 / nf;
-            v[38 + k] = if offered[k] > 0.0 {
-                battery_sum[k] / offered[k]
-            } else {
-                0.0
-            };
+        for (x, &o) in v[28..33].iter_mut().zip(offered.iter()) {
+            *x = o / nf;
+        }
+        for (x, &r) in v[33..38].iter_mut().zip(book.running.iter()) {
+            *x = r as f64 / nf;
+        }
+        for (x, (&b, &o)) in v[38..43]
+            .iter_mut()
+            .zip(battery_sum.iter().zip(offered.iter()))
+        {
+            *x = if o > 0.0 { b / o } else { 0.0 };
         }
     }
     for (o, x) in out.iter_mut().zip(v.iter()) {

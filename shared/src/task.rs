@@ -29,6 +29,31 @@ impl TaskType {
         TaskType::Merging,
     ];
 
+    /// This type's entry of a table with one entry per type in index order (`table[self as
+    /// usize]`, with no index to check).
+    pub(crate) fn entry<T>(self, table: &[T; Self::COUNT]) -> &T {
+        let [exploration, search, rescue, path_planning, merging] = table;
+        match self {
+            TaskType::Exploration => exploration,
+            TaskType::Search => search,
+            TaskType::Rescue => rescue,
+            TaskType::PathPlanning => path_planning,
+            TaskType::Merging => merging,
+        }
+    }
+
+    /// This type's entry of a table with one entry per type in index order, to change.
+    pub(crate) fn entry_mut<T>(self, table: &mut [T; Self::COUNT]) -> &mut T {
+        let [exploration, search, rescue, path_planning, merging] = table;
+        match self {
+            TaskType::Exploration => exploration,
+            TaskType::Search => search,
+            TaskType::Rescue => rescue,
+            TaskType::PathPlanning => path_planning,
+            TaskType::Merging => merging,
+        }
+    }
+
     /// The snake_case name used in CSV and JSON output.
     pub const fn name(self) -> &'static str {
         match self {
