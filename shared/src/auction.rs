@@ -35,6 +35,13 @@ pub const MAX_BIDS: usize = MAX_USVS * MAX_BIDS_PER_USV;
 /// Tolerance when checking that a job fits in the capacity left (sums of tenths in binary64).
 pub const FIT_EPS: f64 = 1e-9;
 
+// The capacities' arithmetic that the pushes filling a book rely on (`mission`, each push
+// says which): one task per USV, `MAX_WORKERS` offers per task, `MAX_BIDS_PER_USV` bids per
+// USV.
+const _: () = assert!(MAX_TASKS >= MAX_USVS);
+const _: () = assert!(MAX_OFFERS >= MAX_TASKS * MAX_WORKERS);
+const _: () = assert!(MAX_BIDS >= MAX_USVS * MAX_BIDS_PER_USV);
+
 /// What the auctioneer knows of one USV at auction time (Table II, as broadcast with its bids).
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -391,40 +398,22 @@ pub fn sort_key(x: f64) -> i64 {
 /// Never panics; indices that do not point into the book are skipped (a validated book has
 /// none).
 pub fn run_auction(book: &Book, action: &Action) -> Allocation {
-    let mut alloc = Allocation::default();
     // 1. Filter.
-    let mut kept_of_type = [0usize; 5];
-    for t in &book.tasks {
-        let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
-        let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
-            TaskStatus::DisqualifiedBattery
-        } else {
-            let k = &mut kept_of_type[t.kind as usize];
-            match action.keep(t.kind) {
-                Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
-                _ => {
-                    *k += 1;
-                    TaskStatus::Cancelled // until staffed
-                }
-            }
-        };
-        // MAX_TASKS bounds both vectors: push cannot fail for a book's tasks.
-        let _ = alloc.tasks.push(TaskOutcome {
-            status,
-            workers: Vec::new(),
-        });
-    }
+    let mut alloc = filter_tasks(book, action);
 
-    // 2. Sort offers (price desc, then book order) and bids (value desc, then USV, rank),
-    //    prices and values compared in millionths ([`sort_key`]).
+    // 2. Sort offers (price desc, then task, then book order) and bids (value desc, then USV,
+    //    rank), prices and values compared in millionths ([`sort_key`]). Both buffers are
+    //    sized by the build's capacity, so they stay here rather than be returned by value.
     let mut offers: Vec<(FleetIndex, f64, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
         let live = alloc
             .tasks
             .get(o.task as usize)
             .is_some_and(|t| t.status == TaskStatus::Cancelled);
-        if live {
-            let _ = offers.push((o.task, o.price, i as u16));
+        // Cannot fail: `offers` has the capacity of `book.offers`, MAX_OFFERS, and takes at
+        // most one entry per offer of the book.
+        if live && offers.push((o.task, o.price, i as u16)).is_err() {
+            break;
         }
     }
     offers.sort_unstable_by(|a, b| {
@@ -436,7 +425,10 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     // (value, usv, rank, index in book.bids)
     let mut bids: Vec<(f64, FleetIndex, u8, usize), MAX_BIDS> = Vec::new();
     for (i, b) in book.bids.iter().enumerate() {
-        let _ = bids.push((b.value(), b.usv, b.rank, i));
+        // Cannot fail: `bids` has the capacity of `book.bids`, MAX_BIDS, one entry per bid.
+        if bids.push((b.value(), b.usv, b.rank, i)).is_err() {
+            break;
+        }
     }
     bids.sort_unstable_by(|a, b| {
         sort_key(b.0)
@@ -446,6 +438,55 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     });
 
     // 3. Match.
+    match_offers(book, action, &offers, &bids, &mut alloc);
+    // 4. Cancel what is understaffed.
+    cancel_understaffed(book, &mut alloc);
+    alloc
+}
+
+/// Step 1, the filter: one outcome per task of the book, `DisqualifiedBattery` when its
+/// server's battery is below its listing's threshold, else `DisqualifiedCount` past the
+/// action's count for its type, else `Cancelled` until it is staffed.
+fn filter_tasks(book: &Book, action: &Action) -> Allocation {
+    let mut alloc = Allocation::default();
+    let mut kept_of_type = [0usize; 5];
+    for t in &book.tasks {
+        let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
+        let status = if server_battery + FIT_EPS < book.threshold(action, t.listing()) {
+            TaskStatus::DisqualifiedBattery
+        } else {
+            let k = t.kind.entry_mut(&mut kept_of_type);
+            match action.keep(t.kind) {
+                Some(limit) if *k >= limit => TaskStatus::DisqualifiedCount,
+                _ => {
+                    *k += 1;
+                    TaskStatus::Cancelled // until staffed
+                }
+            }
+        };
+        let outcome = TaskOutcome {
+            status,
+            workers: Vec::new(),
+        };
+        // Cannot fail: `alloc.tasks` has the capacity of `book.tasks`, MAX_TASKS, one outcome
+        // per task of the book.
+        if alloc.tasks.push(outcome).is_err() {
+            break;
+        }
+    }
+    alloc
+}
+
+/// Step 3, the match: each offer, in `offers`' order, takes the first bid of `bids`' order
+/// that passes the listing's threshold, is not the task's server nor one of its workers, is
+/// not on a path when the job follows one, and still has room for the job.
+fn match_offers(
+    book: &Book,
+    action: &Action,
+    offers: &[(FleetIndex, f64, u16)],
+    bids: &[(f64, FleetIndex, u8, usize)],
+    alloc: &mut Allocation,
+) {
     // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
     // and is skipped (found by fuzzing, shared/tests/fuzz_regressions.rs).
     let fleet = book.usvs.len();
@@ -462,7 +503,7 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
     let free = free_all.get_mut(..fleet).unwrap_or(&mut []);
     let on_path = path_all.get_mut(..fleet).unwrap_or(&mut []);
     let mut used = [false; MAX_BIDS];
-    for &(task, _, _) in &offers {
+    for &(task, _, _) in offers {
         let Some(req) = book.tasks.get(task as usize) else {
             continue;
         };
@@ -497,16 +538,24 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             if room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem {
                 continue;
             }
+            // Cannot fail: `outcome.workers` was not full before this loop (checked above), and
+            // the loop ends at its first push. Were it full, the bid would stay free and the
+            // room untouched.
+            if outcome.workers.push(b.usv).is_err() {
+                break;
+            }
             room.0 -= req.needs.cpu;
             room.1 -= req.needs.mem;
             *path |= moves;
             *taken = true;
-            let _ = outcome.workers.push(b.usv);
             break;
         }
     }
+}
 
-    // 4. Cancel what is understaffed.
+/// Step 4, the cancel: a task left with fewer than `min_workers` workers (or none) is
+/// cancelled and loses them; the others are staffed.
+fn cancel_understaffed(book: &Book, alloc: &mut Allocation) {
     for t in alloc.tasks.iter_mut() {
         if t.status == TaskStatus::Cancelled {
             if t.workers.len() >= book.min_workers as usize && !t.workers.is_empty() {
@@ -516,7 +565,6 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             }
         }
     }
-    alloc
 }
 
 #[cfg(test)]

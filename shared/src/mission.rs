@@ -315,11 +315,17 @@ impl Mission {
         let area = Area::new(hazard, density);
         let mut usvs = Vec::new();
         for _ in 0..settings.usvs {
-            let _ = usvs.push(UsvState {
+            let usv = UsvState {
                 battery_wh: settings.battery_wh,
                 view: area,
                 ..UsvState::default()
-            });
+            };
+            // Cannot fail: `settings.validate()` above refuses more than MAX_USVS USVs, and
+            // this is the error it returns for them.
+            usvs.push(usv).map_err(|_| SettingsError {
+                field: "usvs",
+                problem: crate::settings::Problem::AboveFleetCapacity,
+            })?;
         }
         Ok(Mission {
             settings: *settings,
@@ -541,8 +547,26 @@ impl Mission {
     /// follows a specific path), opens its server job, and publishes its
     /// worker-job offers; every USV publishes its capacity bids. Returns the book.
     pub fn open_auction(&mut self) -> &Book {
-        // Filled in place: a `Book` is sized by the build's capacity (88 KB at 256 USVs), and
-        // moving a new one in at every auction cost more than the auction (issue 23).
+        self.reset_book();
+        if self.is_done() {
+            self.book_open = false;
+            return &self.book;
+        }
+        let order = self.shuffled_fleet();
+        let book_index = self.index_book_fleet();
+        let tentative_path = self.open_tasks(&order, &book_index);
+        self.publish_bids(&book_index, &tentative_path);
+        for t in &self.active {
+            *t.kind.entry_mut(&mut self.book.running) += 1;
+        }
+        self.book_open = true;
+        &self.book
+    }
+
+    /// Empties the book for this auction, in place: a `Book` is sized by the build's capacity
+    /// (88 KB at 256 USVs), and moving a new one in at every auction cost more than the
+    /// auction (issue 23).
+    fn reset_book(&mut self) {
         self.book.reset(
             self.area,
             self.iteration,
@@ -551,27 +575,41 @@ impl Mission {
         );
         self.book.workers_follow_path = self.settings.workers_follow_path;
         self.book.relative_thresholds = self.settings.relative_thresholds;
-        if self.is_done() {
-            self.book_open = false;
-            return &self.book;
-        }
-        let order = self.shuffled_fleet();
-        let (scpu, smem) = self.server_milli;
-        // The book lists the USVs still in the fleet; `book_index` maps fleet to book indices
-        // (the identity while no USV has failed).
+    }
+
+    /// The book lists the USVs still in the fleet: fills `fleet_of_book` (book to fleet
+    /// indices) and returns its inverse, fleet to book indices (`FleetIndex::MAX` for a failed
+    /// USV; the identity while no USV has failed).
+    fn index_book_fleet(&mut self) -> [FleetIndex; MAX_USVS] {
         let mut book_index = [FleetIndex::MAX; MAX_USVS];
         self.fleet_of_book.clear();
         for (i, u) in self.usvs.iter().enumerate() {
             if !u.failed {
-                if let Some(b) = book_index.get_mut(i) {
-                    *b = self.fleet_of_book.len() as FleetIndex;
+                let b = self.fleet_of_book.len() as FleetIndex;
+                // Cannot fail: `fleet_of_book` has the capacity of `usvs`, MAX_USVS, and takes
+                // at most one entry per USV.
+                if self.fleet_of_book.push(i as FleetIndex).is_err() {
+                    break;
                 }
-                let _ = self.fleet_of_book.push(i as FleetIndex);
+                if let Some(slot) = book_index.get_mut(i) {
+                    *slot = b;
+                }
             }
         }
-        // A USV that opened a moving task is on its path as far as this auction goes.
+        book_index
+    }
+
+    /// In `order`, every USV with room for a server job draws a task (Table III), opens its
+    /// server job and publishes its worker-job offers. Returns which USVs opened a moving
+    /// task: they are on its path as far as this auction goes.
+    fn open_tasks(
+        &mut self,
+        order: &[FleetIndex],
+        book_index: &[FleetIndex; MAX_USVS],
+    ) -> [bool; MAX_USVS] {
+        let (scpu, smem) = self.server_milli;
         let mut tentative_path = [false; MAX_USVS];
-        for &i in &order {
+        for &i in order {
             let Some(u) = self.usvs.get(i as usize).copied() else {
                 continue;
             };
@@ -619,17 +657,36 @@ impl Mission {
             {
                 break;
             }
-            for _ in 0..self.settings.max_workers {
-                if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
-                    self.metrics.offers_lost += 1;
-                    continue;
-                }
-                let _ = self.book.offers.push(Offer {
-                    task,
-                    price: needs.cpu + needs.mem,
-                });
+            self.publish_offers(task, needs);
+        }
+        tentative_path
+    }
+
+    /// The `max_workers` worker-job offers of book task `task`, each lost on the radio with
+    /// the fault stream's draw.
+    fn publish_offers(&mut self, task: FleetIndex, needs: Needs) {
+        for _ in 0..self.settings.max_workers {
+            if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
+                self.metrics.offers_lost += 1;
+                continue;
+            }
+            let offer = Offer {
+                task,
+                price: needs.cpu + needs.mem,
+            };
+            // Cannot fail: the book holds at most MAX_TASKS tasks (`open_tasks` stops at the
+            // first that does not fit), each with at most `max_workers` offers, at most
+            // MAX_WORKERS (`Settings::validate`, in `Mission::with_faults`; the settings never
+            // change after), and MAX_OFFERS >= MAX_TASKS * MAX_WORKERS (auction.rs).
+            if self.book.offers.push(offer).is_err() {
+                break;
             }
         }
+    }
+
+    /// Every USV still in the fleet enters the book with its status and publishes its
+    /// capacity bids, each lost on the radio with the fault stream's draw.
+    fn publish_bids(&mut self, book_index: &[FleetIndex; MAX_USVS], tentative_path: &[bool]) {
         let step = self.settings.task_set.mean_worker_needs();
         let smallest = self.smallest_needs();
         for (i, u) in self.usvs.iter().enumerate() {
@@ -638,21 +695,24 @@ impl Mission {
             }
             let on_path = u.path_speed.is_some() || tentative_path.get(i).copied().unwrap_or(false);
             let status = self.status(u, on_path);
-            let _ = self.book.usvs.push(status);
+            // Cannot fail: `book.usvs` has the capacity of `usvs`, MAX_USVS, one entry per USV.
+            if self.book.usvs.push(status).is_err() {
+                break;
+            }
             let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
                     self.metrics.bids_lost += 1;
                     continue;
                 }
-                let _ = self.book.bids.push(bid);
+                // Cannot fail: at most MAX_USVS USVs bid, each at most MAX_BIDS_PER_USV times
+                // (the capacity of what `capacity_bids` returns), and MAX_BIDS >= MAX_USVS *
+                // MAX_BIDS_PER_USV (auction.rs).
+                if self.book.bids.push(bid).is_err() {
+                    break;
+                }
             }
         }
-        for t in &self.active {
-            self.book.running[t.kind as usize] += 1;
-        }
-        self.book_open = true;
-        &self.book
     }
 
     /// Close the open auction under `action`: run the matching, start the staffed tasks,
@@ -693,11 +753,16 @@ impl Mission {
                 for &b in &out.workers {
                     let w = self.fleet_index(b);
                     if let Some(u) = self.usvs.get_mut(w as usize) {
+                        // Cannot fail: `workers` has the capacity of `out.workers`,
+                        // MAX_WORKERS, one entry per worker. Were it full, the job would not
+                        // be taken.
+                        if workers.push(w).is_err() {
+                            break;
+                        }
                         u.cpu_milli += needs.0;
                         u.mem_milli += needs.1;
                         u.jobs += 1;
                         u.view = heard;
-                        let _ = workers.push(w);
                     }
                 }
                 self.start_task(req.kind, server, workers, 0, needs);
@@ -727,27 +792,6 @@ impl Mission {
         local_workers: u32,
         needs: (u32, u32),
     ) {
-        let speed = match kind {
-            TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
-            TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
-            _ => None,
-        };
-        if speed.is_some() {
-            // The server job of a moving task follows its specific path, and so do its worker
-            // jobs when the settings say so (Table IV).
-            let movers = if self.settings.workers_follow_path {
-                workers.len()
-            } else {
-                0
-            };
-            for &i in core::iter::once(&server).chain(workers.iter().take(movers)) {
-                if let Some(u) = self.usvs.get_mut(i as usize) {
-                    u.path_speed = speed;
-                    self.moving_jobs_this_cycle += 1;
-                }
-            }
-        }
-        self.metrics.tasks_started[kind as usize] += 1;
         let task = ActiveTask {
             kind,
             server,
@@ -757,7 +801,32 @@ impl Mission {
             remaining: self.settings.task_iterations,
             start: StartSnapshot::of(&self.area),
         };
-        let _ = self.active.push(task);
+        // Cannot fail: both callers (`apply_allocation`, `local_round`) check first that
+        // `active` is not full. Were it full, the task would not start and nothing would change.
+        if self.active.push(task).is_err() {
+            return;
+        }
+        let speed = match kind {
+            TaskType::Exploration => Some(self.settings.speed_exploration_kmh),
+            TaskType::Rescue => Some(self.settings.speed_rescue_kmh),
+            _ => None,
+        };
+        if let (Some(_), Some(t)) = (speed, self.active.last()) {
+            // The server job of a moving task follows its specific path, and so do its worker
+            // jobs when the settings say so (Table IV).
+            let movers = if self.settings.workers_follow_path {
+                t.workers.len()
+            } else {
+                0
+            };
+            for &i in core::iter::once(&t.server).chain(t.workers.iter().take(movers)) {
+                if let Some(u) = self.usvs.get_mut(i as usize) {
+                    u.path_speed = speed;
+                    self.moving_jobs_this_cycle += 1;
+                }
+            }
+        }
+        *kind.entry_mut(&mut self.metrics.tasks_started) += 1;
     }
 
     /// The Local method's round (VI-A): each USV draws a task (Table III) and runs it alone, with as many local worker jobs as fit in its resources (at most
@@ -848,8 +917,13 @@ impl Mission {
                 }
             }
             if !lost {
-                let _ = still.push(t);
-                continue;
+                // Cannot fail: `still` has the capacity of `active`, MAX_ACTIVE, and takes each
+                // of its tasks at most once. Were it full, the task would be released as lost,
+                // so that the fleet's loads stay those of the tasks that run.
+                match still.push(t) {
+                    Ok(()) => continue,
+                    Err(back) => t = back,
+                }
             }
             self.metrics.tasks_lost += 1;
             // A lost task was auctioned (fault injection runs distributed missions only).
@@ -931,28 +1005,10 @@ impl Release {
 impl Mission {
     /// One iteration; at its end tasks, then robots, then the area are updated (III-A-3).
     fn iterate(&mut self) {
-        let s = self.settings;
         // Loads during this iteration, for the energy and the metrics.
         let n = self.live().count().max(1) as f64;
         let mut power: Vec<f64, MAX_USVS> = Vec::new();
-        let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
-        for u in &self.usvs {
-            if u.failed {
-                let _ = power.push(0.0);
-                continue;
-            }
-            // Eq. 12's rho: local plus distributed load, in percent (III-A).
-            let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
-            let omega = if self.mode == Mode::Local {
-                0.0
-            } else {
-                u.jobs as f64
-            };
-            let nu = u.path_speed.unwrap_or(s.speed_cruise_kmh);
-            let _ = power.push(power_mw(rho, omega, nu));
-            cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
-            mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
-        }
+        let (cpu_sum, mem_sum) = self.fleet_power(&mut power);
         self.metrics.cpu_load_sum += cpu_sum / n;
         self.metrics.mem_load_sum += mem_sum / n;
 
@@ -968,18 +1024,65 @@ impl Mission {
             if t.remaining > 0 {
                 return true;
             }
+            // Cannot fail: `completed` has the capacity of `active`, MAX_ACTIVE, one entry per
+            // task. Were it full, the task would stay and complete at the next iteration.
+            if completed.push((t.kind, t.worker_count(), t.start)).is_err() {
+                return true;
+            }
             release.apply(usvs, t);
-            let _ = completed.push((t.kind, t.worker_count(), t.start));
             false
         });
 
         // 2. Robots: energy for the iteration.
+        let empty = self.draw_energy(&power);
+
+        // 3. Area: task effects (Table III), then the needs (eqs. 8, 9).
+        self.apply_completed(&completed);
+
+        self.iteration += 1;
+        self.metrics.iterations = self.iteration;
+        self.digest();
+        self.end_if_over(empty, n);
+    }
+
+    /// Each USV's power in mW during this iteration (eq. 12; 0 for a failed USV) into
+    /// `power`, in fleet order; returns the sums of the live USVs' CPU and memory loads.
+    fn fleet_power(&self, power: &mut Vec<f64, MAX_USVS>) -> (f64, f64) {
+        let (mut cpu_sum, mut mem_sum) = (0.0, 0.0);
+        for u in &self.usvs {
+            let p = if u.failed {
+                0.0
+            } else {
+                // Eq. 12's rho: local plus distributed load, in percent (III-A).
+                let rho = (self.cpu_total_milli(u, u.path_speed.is_some()).min(1000) as f64) / 10.0;
+                let omega = if self.mode == Mode::Local {
+                    0.0
+                } else {
+                    u.jobs as f64
+                };
+                let nu = u.path_speed.unwrap_or(self.settings.speed_cruise_kmh);
+                cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
+                mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
+                power_mw(rho, omega, nu)
+            };
+            // Cannot fail: `power` has the capacity of `usvs`, MAX_USVS, one entry per USV.
+            if power.push(p).is_err() {
+                break;
+            }
+        }
+        (cpu_sum, mem_sum)
+    }
+
+    /// Each live USV draws the energy of one iteration at its `power` (eq. 11); returns
+    /// whether a battery emptied (it is left at 0).
+    fn draw_energy(&mut self, power: &[f64]) -> bool {
+        let minutes = self.settings.iteration_minutes;
         let mut empty = false;
         for (u, p) in self.usvs.iter_mut().zip(power.iter()) {
             if u.failed {
                 continue;
             }
-            let e = energy_wh(*p, s.iteration_minutes);
+            let e = energy_wh(*p, minutes);
             u.battery_wh -= e;
             self.metrics.energy_used_wh += e;
             if u.battery_wh <= 0.0 {
@@ -987,12 +1090,17 @@ impl Mission {
                 empty = true;
             }
         }
+        empty
+    }
 
-        // 3. Area: task effects (Table III), then the needs (eqs. 8, 9).
+    /// The effects of the tasks completed in this iteration on the area (Table III), then
+    /// the merge and path needs they and this cycle's moving jobs add (eqs. 8, 9).
+    fn apply_completed(&mut self, completed: &[(TaskType, usize, StartSnapshot)]) {
+        let s = &self.settings;
         let mut mission_done = 0;
-        for (kind, workers, start) in &completed {
-            apply_effect(&s, &mut self.area, *kind, *workers, start);
-            self.metrics.tasks_executed[*kind as usize] += 1;
+        for (kind, workers, start) in completed {
+            apply_effect(s, &mut self.area, *kind, *workers, start);
+            *kind.entry_mut(&mut self.metrics.tasks_executed) += 1;
             if kind.is_mission() {
                 mission_done += 1;
             }
@@ -1002,15 +1110,17 @@ impl Mission {
         self.area
             .add_path_need(s.lambda_p, self.moving_jobs_this_cycle, s.path_need_per_job);
         self.moving_jobs_this_cycle = 0;
+    }
 
-        self.iteration += 1;
-        self.metrics.iterations = self.iteration;
-        self.digest();
+    /// Sets the outcome once the mission is over (a battery emptied, the area is complete,
+    /// or the iteration cap is reached), and then the final batteries over the `n` USVs of
+    /// this iteration.
+    fn end_if_over(&mut self, empty: bool, n: f64) {
         self.metrics.outcome = if empty {
             Some(Outcome::BatteryEmpty)
         } else if self.area.is_complete() {
             Some(Outcome::Success)
-        } else if self.iteration >= s.max_iterations {
+        } else if self.iteration >= self.settings.max_iterations {
             Some(Outcome::Timeout)
         } else {
             None
