@@ -2,7 +2,7 @@
 //! targets from the target network, the backward pass, Adam) on the reference network (43
 //! inputs, trunk 512-256, value and branches 128, outputs 9, 9, 7, 7, 7, 7, 6), with the
 //! Table VII settings (`BdqConfig::default`), the replay memory filled with 256 random
-//! transitions; and one greedy action at batch 1 (`Bdq::act_greedy`).
+//! transitions; and one greedy action at batch 1 (`Learner::act_greedy` of `Bdq`).
 //!
 //! - `learner/bdq_replay_step_batch32`
 //! - `learner/bdq_act_greedy`
@@ -22,6 +22,8 @@ use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::Rng;
 use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
+use robocluster_trainer::rl::learner::Learner;
+use robocluster_trainer::rl::replay::Transition;
 
 fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let device = burn::tensor::Device::flex();
@@ -37,7 +39,13 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
         for (ai, &n) in a.iter_mut().zip(SUB_ACTIONS.iter()) {
             *ai = rng.below(n as u64) as usize;
         }
-        bdq.observe(&s, &a, rng.next_f64() as f32, &s2, false);
+        bdq.observe(Transition {
+            state: &s,
+            action: &a,
+            reward: rng.next_f64() as f32,
+            next_state: &s2,
+            done: false,
+        });
     }
     let mut g = c.benchmark_group("learner");
     g.sample_size(30);

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::mission_env::MissionEnv;
 use crate::rl::env::Env;
-use crate::rl::replay::ReplayMemory;
+use crate::rl::replay::{ReplayMemory, Transition};
 use crate::static_search::{self, Budget};
 
 /// Label of the demonstration missions' seeds under the run's seed.
@@ -156,7 +156,13 @@ pub fn record(
     }
     let mut memory = ReplayMemory::new(transitions.len().max(1), env.state_len(), DIMS);
     for (s, r, s2, done) in &transitions {
-        memory.push(s, &levels, *r, s2, *done);
+        memory.push(Transition {
+            state: s,
+            action: &levels,
+            reward: *r,
+            next_state: s2,
+            done: *done,
+        });
     }
     Ok((memory, succeeded))
 }

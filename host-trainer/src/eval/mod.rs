@@ -447,22 +447,25 @@ pub fn run_missions_with_faults(
     faults
         .validate(settings)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let run = Missions {
+        settings,
+        faults,
+        missions,
+        seed,
+        pb,
+    };
     if faults.any() {
-        return run_faulty_missions(settings, runner, faults, missions, seed, pb);
+        return run.faulty(runner);
     }
     let one = |policy: Option<&mut Box<dyn Policy + Send>>, i: usize| -> Result<MissionRow> {
-        let s = derive_seed(seed, i as u64);
+        let s = run.seed_of(i);
         let m = match policy {
             None => run_local_mission(settings, s),
             Some(p) => run_mission(settings, s, p.as_mut()),
-        }
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if let Some(pb) = pb {
-            pb.inc(1);
-        }
-        Ok(MissionRow::new(i, s, &m))
+        };
+        run.row(i, s, m)
     };
-    let rows: Result<Vec<MissionRow>> = match runner {
+    match runner {
         Runner::Local => (0..missions)
             .into_par_iter()
             .map(|i| one(None, i))
@@ -479,59 +482,77 @@ pub fn run_missions_with_faults(
                 |p, i| one(Some(p), i),
             )
             .collect(),
-    };
-    rows
+    }
 }
 
-/// [`run_missions_with_faults`] when some fault is injected (`faults.any()`).
-fn run_faulty_missions(
-    settings: &Settings,
-    runner: &Runner<'_>,
-    faults: &Faults,
+/// The run of [`run_missions_with_faults`]: what every mission shares.
+struct Missions<'a> {
+    settings: &'a Settings,
+    faults: &'a Faults,
     missions: usize,
     seed: u64,
-    pb: Option<&ProgressBar>,
-) -> Result<Vec<MissionRow>> {
-    let row = |i: usize,
-               s: u64,
-               m: Result<Metrics, robocluster_shared::mission::MissionError>|
-     -> Result<MissionRow> {
+    pb: Option<&'a ProgressBar>,
+}
+
+impl Missions<'_> {
+    /// Mission `i`'s seed.
+    fn seed_of(&self, i: usize) -> u64 {
+        derive_seed(self.seed, i as u64)
+    }
+
+    /// Mission `i`'s row (with the fault columns when some fault is injected), the progress
+    /// bar moved on.
+    fn row<E: std::fmt::Display>(
+        &self,
+        i: usize,
+        s: u64,
+        m: std::result::Result<Metrics, E>,
+    ) -> Result<MissionRow> {
         let m = m.map_err(|e| anyhow::anyhow!("{e}"))?;
-        if let Some(pb) = pb {
+        if let Some(pb) = self.pb {
             pb.inc(1);
         }
-        Ok(MissionRow::with_faults(i, s, &m))
-    };
-    match runner {
-        Runner::Local => anyhow::bail!(
-            "--faults does not apply to the Local method (no auction, no communication)"
-        ),
-        Runner::Policy(make) => {
-            anyhow::ensure!(
-                faults.auctioneer.is_none(),
-                "this method has no weight file to replicate: the auctioneer's failure is available for market, static, bdq and firmware"
-            );
-            (0..missions)
+        Ok(if self.faults.any() {
+            MissionRow::with_faults(i, s, &m)
+        } else {
+            MissionRow::new(i, s, &m)
+        })
+    }
+
+    /// The missions when some fault is injected (`faults.any()`).
+    fn faulty(&self, runner: &Runner<'_>) -> Result<Vec<MissionRow>> {
+        let (settings, faults) = (self.settings, self.faults);
+        match runner {
+            Runner::Local => anyhow::bail!(
+                "--faults does not apply to the Local method (no auction, no communication)"
+            ),
+            Runner::Policy(make) => {
+                anyhow::ensure!(
+                    faults.auctioneer.is_none(),
+                    "this method has no weight file to replicate: the auctioneer's failure is available for market, static, bdq and firmware"
+                );
+                (0..self.missions)
+                    .into_par_iter()
+                    .map_init(make, |p, i| {
+                        let s = self.seed_of(i);
+                        let mut backup = NoBackup::new(p.as_mut());
+                        self.row(
+                            i,
+                            s,
+                            run_mission_with_faults(settings, s, faults, &mut backup),
+                        )
+                    })
+                    .collect()
+            }
+            Runner::Replicated(make) => (0..self.missions)
                 .into_par_iter()
-                .map_init(make, |p, i| {
-                    let s = derive_seed(seed, i as u64);
-                    let mut backup = NoBackup::new(p.as_mut());
-                    row(
-                        i,
-                        s,
-                        run_mission_with_faults(settings, s, faults, &mut backup),
-                    )
+                .map(|i| {
+                    let s = self.seed_of(i);
+                    let mut f = make();
+                    self.row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
                 })
-                .collect()
+                .collect(),
         }
-        Runner::Replicated(make) => (0..missions)
-            .into_par_iter()
-            .map(|i| {
-                let s = derive_seed(seed, i as u64);
-                let mut f = make();
-                row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
-            })
-            .collect(),
     }
 }
 

@@ -6,7 +6,7 @@
 //! An *iteration* is one environment step, i.e. one auction of the mission simulator. Every
 //! count below (target update period, exploration schedule, learning start) is in iterations.
 //!
-//! 1. **Act** ([`Bdq::act`]): epsilon-greedy *per branch*. Each branch `d` independently
+//! 1. **Act** ([`Learner::act`] of [`Bdq`]): epsilon-greedy *per branch*. Each branch `d` independently
 //!    explores with probability `epsilon` (a uniform sub-action of `0..n_d`) and otherwise
 //!    takes `argmax_a Q_d(s, a)` of the online network (one forward pass at batch 1, skipped
 //!    when every branch explores). `epsilon` decays linearly from `epsilon.start` to
@@ -78,7 +78,7 @@ use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingNetConfig, BranchingQNet, InitScheme, NetError, NetHealth};
 pub use super::net::{dueling_aggregate, scale_gradient};
-use super::replay::{Batch, ReplayMemory};
+use super::replay::{Batch, ReplayMemory, Transition};
 
 /// Linear epsilon decay, in iterations (environment steps) or in finished episodes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -209,8 +209,8 @@ pub struct BdqConfig {
 
 /// Learning from demonstrations, DQfD's way (Hester et al. 2018; issue 15): transitions of
 /// a demonstrator's missions are kept apart from the replay memory for the whole run
-/// ([`Bdq::set_demonstrations`]); [`Bdq::pretrain`] learns on them alone before the first
-/// mission, and every later learning step draws [`batch_share`](Self::batch_share) of its
+/// ([`Bdq::set_demonstrations`]); its [`Learner::pretrain`] learns on them alone before the
+/// first mission, and every later learning step draws [`batch_share`](Self::batch_share) of its
 /// batch from them. On demonstration rows the loss adds `margin_weight` times the
 /// large-margin loss of [`margin_loss`], which pushes the demonstrator's sub-action above
 /// the others by `margin`. The defaults switch all of it off.
@@ -651,16 +651,6 @@ impl Bdq {
         &self.net_config
     }
 
-    /// Iterations (environment steps) observed so far.
-    pub fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    /// Episodes completed by [`train`](Self::train) so far.
-    pub fn episodes(&self) -> u64 {
-        self.episodes
-    }
-
     /// Learning steps taken so far.
     pub fn updates(&self) -> u64 {
         self.updates
@@ -669,11 +659,6 @@ impl Bdq {
     /// The replay memory.
     pub fn memory(&self) -> &ReplayMemory {
         &self.memory
-    }
-
-    /// The current exploration rate.
-    pub fn epsilon(&self) -> f32 {
-        self.config.epsilon.value(self.steps, self.episodes)
     }
 
     /// Restrict every choice to allowed sub-actions (see "Action masks" in the module
@@ -726,77 +711,6 @@ impl Bdq {
     /// ([`BranchingQNet::layers`]). Cached until the next learning step.
     pub fn policy(&mut self) -> &BranchingQNet {
         self.acting.get_or_insert_with(|| self.online.valid())
-    }
-
-    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)` (over the allowed
-    /// sub-actions if there is a mask).
-    pub fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        if self.mask.is_none() {
-            self.policy().greedy(state, action);
-            return;
-        }
-        let q = self.policy().q_values(state, 1);
-        greedy_from_q_masked(
-            &q,
-            &self.net_config.sub_actions,
-            self.mask.as_deref(),
-            action,
-        );
-    }
-
-    /// Epsilon-greedy action for `state` at the current epsilon, each branch exploring
-    /// independently (step 1 of the module documentation).
-    pub fn act(&mut self, state: &[f32], action: &mut [usize]) {
-        assert_eq!(
-            action.len(),
-            self.explore.len(),
-            "one sub-action per branch"
-        );
-        let eps = self.epsilon() as f64;
-        let mut any_greedy = false;
-        for e in self.explore.iter_mut() {
-            *e = self.explore_rng.chance(eps);
-            any_greedy |= !*e;
-        }
-        if any_greedy {
-            let mut greedy = std::mem::take(&mut self.greedy);
-            self.act_greedy(state, &mut greedy);
-            self.greedy = greedy;
-        }
-        let sub_actions = &self.net_config.sub_actions;
-        for d in 0..action.len() {
-            action[d] = if !self.explore[d] {
-                self.greedy[d]
-            } else if self.mask.is_some() {
-                let allowed = &self.allowed[d];
-                allowed[self.explore_rng.below(allowed.len() as u64) as usize]
-            } else {
-                self.explore_rng.below(sub_actions[d] as u64) as usize
-            };
-        }
-    }
-
-    /// Record one iteration's transition (steps 2 to 4 of the module documentation): store
-    /// it, learn if due, copy the target network if due. Returns the loss if a learning step
-    /// ran.
-    pub fn observe(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) -> Option<f32> {
-        self.memory.push(state, action, reward, next_state, done);
-        self.steps += 1;
-        let ready = self.steps >= self.config.learning_starts as u64
-            && self.memory.len() >= self.config.batch_size;
-        let loss =
-            (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
-        if target_update_due(&self.config, self.steps) {
-            self.target = self.online.valid();
-        }
-        loss
     }
 
     /// One learning step on a batch drawn from the replay memory (step 3 of the module
@@ -922,46 +836,6 @@ impl Bdq {
         self.demos.as_ref()
     }
 
-    /// DQfD's pre-training: [`DemoConfig::pretrain_steps`] learning steps on the
-    /// demonstrations alone, the target network copied on the schedule of
-    /// [`target_update_due`] counted in these steps. Environment steps and epsilon do not
-    /// move. Returns the mean loss (`None` without demonstrations or steps). Call it before
-    /// the first mission (while the replay memory is empty).
-    pub fn pretrain(&mut self) -> Option<f32> {
-        let n = self.config.demo.pretrain_steps;
-        if self.demos.is_none() || n == 0 {
-            return None;
-        }
-        let b = self.batch.size();
-        let mut sum = 0.0;
-        for step in 1..=n {
-            if let Some(demos) = &self.demos {
-                demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b);
-            }
-            sum += self.learn_on_batch(b);
-            if target_update_due(&self.config, step) {
-                self.target = self.online.valid();
-            }
-        }
-        self.target = self.online.valid();
-        Some(sum / n as f32)
-    }
-
-    /// Train for `episodes` episodes on `env`, calling `on_episode` after each. Episode `k`
-    /// of the learner's life is reset with seed `derive_seed(derive_seed(seed, 3), k)`.
-    ///
-    /// # Panics
-    ///
-    /// If `env`'s sizes are not the learner's.
-    pub fn train<E: Env + ?Sized>(
-        &mut self,
-        env: &mut E,
-        episodes: usize,
-        on_episode: impl FnMut(&EpisodeStats),
-    ) -> Vec<EpisodeStats> {
-        super::learner::train(self, env, episodes, on_episode)
-    }
-
     /// Save a checkpoint: the online network with burn's recorder (burnpack, f32) at `path`,
     /// the configuration and counters as JSON at `path` with extension `.json`, each written
     /// atomically.
@@ -987,11 +861,7 @@ impl Bdq {
     /// empty and Adam starts afresh.
     pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
         let meta_path = path.with_extension("json");
-        let bytes = std::fs::read(&meta_path).map_err(|source| NetError::Io {
-            path: meta_path.display().to_string(),
-            source,
-        })?;
-        let meta: BdqMeta = serde_json::from_slice(&bytes)?;
+        let meta: BdqMeta = net::read_json(&meta_path)?;
         if meta.format != META_FORMAT {
             return Err(NetError::Invalid(format!(
                 "{}: format {:?}, expected {META_FORMAT:?}",
@@ -1093,10 +963,7 @@ fn write_sealed<T: Serialize>(file: &Path, value: &T) -> Result<(), NetError> {
 /// Reads what [`write_sealed`] wrote, the CRC checked first.
 fn read_sealed<T: serde::de::DeserializeOwned>(file: &Path) -> Result<T, NetError> {
     let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
-    let bytes = std::fs::read(file).map_err(|source| NetError::Io {
-        path: file.display().to_string(),
-        source,
-    })?;
+    let bytes = net::read_file(file)?;
     let Some((payload, crc)) = bytes.split_last_chunk::<4>() else {
         return Err(bad("shorter than its CRC".into()));
     };
@@ -1115,31 +982,85 @@ impl Learner for Bdq {
         &self.net_config.sub_actions
     }
 
+    /// Epsilon-greedy action for `state` at the current epsilon, each branch exploring
+    /// independently (step 1 of the module documentation).
     fn act(&mut self, state: &[f32], action: &mut [usize]) {
-        Bdq::act(self, state, action)
+        assert_eq!(
+            action.len(),
+            self.explore.len(),
+            "one sub-action per branch"
+        );
+        let eps = self.epsilon() as f64;
+        let mut any_greedy = false;
+        for e in self.explore.iter_mut() {
+            *e = self.explore_rng.chance(eps);
+            any_greedy |= !*e;
+        }
+        if any_greedy {
+            let mut greedy = std::mem::take(&mut self.greedy);
+            self.act_greedy(state, &mut greedy);
+            self.greedy = greedy;
+        }
+        let sub_actions = &self.net_config.sub_actions;
+        for d in 0..action.len() {
+            action[d] = if !self.explore[d] {
+                self.greedy[d]
+            } else if self.mask.is_some() {
+                let allowed = &self.allowed[d];
+                allowed[self.explore_rng.below(allowed.len() as u64) as usize]
+            } else {
+                self.explore_rng.below(sub_actions[d] as u64) as usize
+            };
+        }
     }
 
-    fn observe(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) -> Option<f32> {
-        Bdq::observe(self, state, action, reward, next_state, done)
+    /// Record one iteration's transition (steps 2 to 4 of the module documentation): store
+    /// it, learn if due, copy the target network if due. Returns the loss if a learning step
+    /// ran.
+    fn observe(&mut self, t: Transition<'_>) -> Option<f32> {
+        self.memory.push(t);
+        self.steps += 1;
+        let ready = self.steps >= self.config.learning_starts as u64
+            && self.memory.len() >= self.config.batch_size;
+        let loss =
+            (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
+        if target_update_due(&self.config, self.steps) {
+            self.target = self.online.valid();
+        }
+        loss
     }
 
     fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
         Bdq::set_demonstrations(self, demos.clone())
     }
 
+    /// DQfD's pre-training: [`DemoConfig::pretrain_steps`] learning steps on the
+    /// demonstrations alone, the target network copied on the schedule of
+    /// [`target_update_due`] counted in these steps. Environment steps and epsilon do not
+    /// move. Returns the mean loss (`None` without demonstrations or steps). Call it before
+    /// the first mission (while the replay memory is empty).
     fn pretrain(&mut self) -> Option<f32> {
-        Bdq::pretrain(self)
+        let n = self.config.demo.pretrain_steps;
+        if self.demos.is_none() || n == 0 {
+            return None;
+        }
+        let b = self.batch.size();
+        let mut sum = 0.0;
+        for step in 1..=n {
+            if let Some(demos) = &self.demos {
+                demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b);
+            }
+            sum += self.learn_on_batch(b);
+            if target_update_due(&self.config, step) {
+                self.target = self.online.valid();
+            }
+        }
+        self.target = self.online.valid();
+        Some(sum / n as f32)
     }
 
     fn epsilon(&self) -> f32 {
-        Bdq::epsilon(self)
+        self.config.epsilon.value(self.steps, self.episodes)
     }
 
     fn steps(&self) -> u64 {
@@ -1154,6 +1075,8 @@ impl Learner for Bdq {
         self.episodes += 1;
     }
 
+    /// `derive_seed(seed, 3)`: episode `k` of the learner's life is reset with seed
+    /// `derive_seed(derive_seed(seed, 3), k)`.
     fn episode_seed_root(&self) -> u64 {
         derive_seed(self.config.seed, 3)
     }
@@ -1170,8 +1093,20 @@ impl Learner for Bdq {
         self.save_resumable(&dir.join("learner.bpk"))
     }
 
+    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)` (over the allowed
+    /// sub-actions if there is a mask).
     fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        Bdq::act_greedy(self, state, action)
+        if self.mask.is_none() {
+            self.policy().greedy(state, action);
+            return;
+        }
+        let q = self.policy().q_values(state, 1);
+        greedy_from_q_masked(
+            &q,
+            &self.net_config.sub_actions,
+            self.mask.as_deref(),
+            action,
+        );
     }
 
     fn health(&mut self, probe: &[f32]) -> NetHealth {
@@ -1187,6 +1122,7 @@ impl Learner for Bdq {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rl::learner::train;
     use crate::rl::net::tests::tiny;
     use crate::rl::net::{tensor_to_vec, LayerWeights};
     use crate::rl::synthetic::SyntheticBandits;
@@ -1344,7 +1280,7 @@ mod tests {
         let mut bdq = Bdq::new(config, 3, &[2, 3], &Device::flex()).unwrap();
         let s = [0.1, 0.2, 0.3];
         for i in 1..=20 {
-            let loss = bdq.observe(&s, &[1, 2], 1.0, &s, false);
+            let loss = bdq.observe(Transition { state: &s, action: &[1, 2], reward: 1.0, next_state: &s, done: false });
             assert_eq!(loss.is_some(), i == 20, "transition {i}");
         }
         assert_eq!(bdq.epsilon(), 1.0);
@@ -1406,7 +1342,7 @@ mod tests {
         let mut demos = ReplayMemory::new(30, 3, 2);
         for k in 0..30 {
             let (i, j) = (k % 3, (k + 1) % 3);
-            demos.push(&states[i], &demo_action(i), 0.1, &states[j], k % 10 == 9);
+            demos.push(Transition { state: &states[i], action: &demo_action(i), reward: 0.1, next_state: &states[j], done: k % 10 == 9 });
         }
         assert!(
             bdq.set_demonstrations(ReplayMemory::new(4, 3, 2)).is_err(),
@@ -1428,7 +1364,7 @@ mod tests {
         }
         // A later learning step mixes the memory and the demonstrations.
         for _ in 0..40 {
-            bdq.observe(&states[0], &[2, 1], -1.0, &states[1], false);
+            bdq.observe(Transition { state: &states[0], action: &[2, 1], reward: -1.0, next_state: &states[1], done: false });
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("l.bpk");
@@ -1477,7 +1413,7 @@ mod tests {
         let mut env = SyntheticBandits::new(vec![9, 9, 7, 7, 7, 7, 6], 4, 1, 21);
         let mut bdq = Bdq::for_env(small_config(5), &env).unwrap();
         let before = env.accuracy(|s, a| bdq.act_greedy(s, a));
-        let stats = bdq.train(&mut env, 2500, |_| {});
+        let stats = train(&mut bdq, &mut env, 2500, |_| {});
         let after = env.accuracy(|s, a| bdq.act_greedy(s, a));
         let late: f32 = stats[2400..].iter().map(|s| s.episode_return).sum::<f32>() / 100.0;
         assert!(before < 0.5, "accuracy before training {before}");
@@ -1502,7 +1438,7 @@ mod tests {
         let mut action = [0usize; 3];
         for i in 1..=100u64 {
             bdq.act(&s, &mut action);
-            let learned = bdq.observe(&s, &action, 0.5, &s2, true);
+            let learned = bdq.observe(Transition { state: &s, action: &action, reward: 0.5, next_state: &s2, done: true });
             assert_eq!(learned.is_some(), i >= 32, "learning starts with one batch");
             let now = bdq.target().q_values(&states, 2);
             if i % 40 == 0 {
@@ -1561,7 +1497,7 @@ mod tests {
         let run = || {
             let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
             let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
-            let stats = bdq.train(&mut env, 60, |_| {});
+            let stats = train(&mut bdq, &mut env, 60, |_| {});
             (stats, bdq.policy().layers())
         };
         assert_eq!(run(), run());
@@ -1573,7 +1509,7 @@ mod tests {
         let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
         let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
         let mut seen = 0;
-        bdq.train(&mut env, 40, |_| seen += 1);
+        train(&mut bdq, &mut env, 40, |_| seen += 1);
         assert_eq!(seen, 40);
         assert!(bdq.updates() > 0);
         let dir = tempfile::tempdir().unwrap();
@@ -1610,15 +1546,15 @@ mod tests {
         let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
         let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
         // Mid-period: the target network is not the online one at the checkpoint.
-        bdq.train(&mut env, 30, |_| {});
+        train(&mut bdq, &mut env, 30, |_| {});
         assert_ne!(bdq.steps() % 40, 0);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bdq.bpk");
         bdq.save_resumable(&path).unwrap();
         let mut resumed = Bdq::load_resumable(&path, &Device::flex()).unwrap();
         let mut env2 = env.clone();
-        let a = bdq.train(&mut env, 25, |_| {});
-        let b = resumed.train(&mut env2, 25, |_| {});
+        let a = train(&mut bdq, &mut env, 25, |_| {});
+        let b = train(&mut resumed, &mut env2, 25, |_| {});
         assert_eq!(a, b, "episode statistics");
         let states = [
             1.0f32, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.3, -0.2, 0.9, 0.1,
@@ -1635,7 +1571,7 @@ mod tests {
         // memory): the test can tell the difference.
         let mut plain = Bdq::load(&path, &Device::flex()).unwrap();
         let mut env3 = env2.clone();
-        let c = plain.train(&mut env3, 25, |_| {});
+        let c = train(&mut plain, &mut env3, 25, |_| {});
         assert_ne!(c, a);
     }
 
@@ -1644,7 +1580,7 @@ mod tests {
         let env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
         let mut bdq = Bdq::for_env(small_config(9), &env).unwrap();
         let mut env2 = env.clone();
-        bdq.train(&mut env2, 20, |_| {});
+        train(&mut bdq, &mut env2, 20, |_| {});
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bdq.bpk");
         bdq.save_resumable(&path).unwrap();

@@ -10,7 +10,7 @@ use robocluster_shared::rng::derive_seed;
 use super::bdq::{EpisodeStats, LearnStats};
 use super::env::Env;
 use super::net::{NetError, NetHealth};
-use super::replay::ReplayMemory;
+use super::replay::{ReplayMemory, Transition};
 
 /// A learner that trains on an [`Env`] episode by episode and saves its state.
 pub trait Learner {
@@ -25,21 +25,15 @@ pub trait Learner {
 
     /// Records one transition (learning and copying the target network when due); the
     /// loss if a learning step ran.
-    fn observe(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) -> Option<f32>;
+    fn observe(&mut self, t: Transition<'_>) -> Option<f32>;
 
     /// Keep `demos` (transitions of a demonstrator, with the environment's actions) for
     /// learning from demonstrations ([`super::bdq::DemoConfig`]).
     fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError>;
 
-    /// Learn on the demonstrations alone before the first episode
-    /// ([`super::bdq::Bdq::pretrain`]); the mean loss, `None` if nothing was learned.
+    /// Learn on the demonstrations alone before the first episode (DQfD's pre-training,
+    /// [`super::bdq::DemoConfig::pretrain_steps`]); the mean loss, `None` if nothing was
+    /// learned.
     fn pretrain(&mut self) -> Option<f32>;
 
     /// The current exploration rate.
@@ -134,7 +128,14 @@ pub fn train<L: Learner + ?Sized, E: Env + ?Sized>(
         loop {
             learner.act(&state, &mut action);
             let step = env.step(&action, &mut next);
-            if let Some(l) = learner.observe(&state, &action, step.reward, &next, step.done) {
+            let t = Transition {
+                state: &state,
+                action: &action,
+                reward: step.reward,
+                next_state: &next,
+                done: step.done,
+            };
+            if let Some(l) = learner.observe(t) {
                 loss_sum += l as f64;
                 updates += 1;
             }

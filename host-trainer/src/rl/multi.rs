@@ -121,11 +121,11 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
 use serde::{Deserialize, Deserializer, Serialize};
 
-use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, EpisodeStats, LearnStats};
+use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, LearnStats};
 use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError, NetHealth};
-use super::replay::ReplayMemory;
+use super::replay::{ReplayMemory, Transition};
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
@@ -537,11 +537,7 @@ const MULTI_META: &str = "multi.json";
 
 fn read_meta(dir: &Path) -> Result<MultiMeta, NetError> {
     let path = dir.join(MULTI_META);
-    let bytes = std::fs::read(&path).map_err(|source| NetError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
-    let meta: MultiMeta = serde_json::from_slice(&bytes)?;
+    let meta: MultiMeta = net::read_json(&path)?;
     if meta.format != MULTI_FORMAT {
         return Err(NetError::Invalid(format!(
             "{}: format {:?}, expected {MULTI_FORMAT:?}",
@@ -684,131 +680,9 @@ impl MultiAgent {
         &mut self.agents
     }
 
-    /// Length of the state vector.
-    pub fn state_len(&self) -> usize {
-        self.state_len
-    }
-
-    /// Iterations observed so far (the same for every sub-agent).
-    pub fn steps(&self) -> u64 {
-        self.agents[0].steps()
-    }
-
-    /// Episodes completed by [`train`](Self::train) so far.
-    pub fn episodes(&self) -> u64 {
-        self.episodes
-    }
-
     /// Learning steps taken so far, summed over the sub-agents.
     pub fn updates(&self) -> u64 {
         self.agents.iter().map(Bdq::updates).sum()
-    }
-
-    /// The current exploration rate (the same for every sub-agent).
-    pub fn epsilon(&self) -> f32 {
-        self.agents[0].epsilon()
-    }
-
-    /// Greedy action for `state`: every sub-agent's argmax over its allowed joint
-    /// sub-actions, decoded into `action` (one index per dimension).
-    pub fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
-            agent.act_greedy(state, std::slice::from_mut(j));
-        }
-        self.grouping.decode_all(&self.joints, action);
-    }
-
-    /// Epsilon-greedy action for `state`: every sub-agent explores independently (uniformly
-    /// over its allowed joint sub-actions) with probability epsilon, else acts greedily.
-    pub fn act(&mut self, state: &[f32], action: &mut [usize]) {
-        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
-            agent.act(state, std::slice::from_mut(j));
-        }
-        self.grouping.decode_all(&self.joints, action);
-    }
-
-    /// Record one iteration's transition for every sub-agent (its joint index of `action`,
-    /// the team reward, the done flag): each stores it, learns if due and copies its target
-    /// network if due. Returns the sub-agents' mean loss if they learned.
-    ///
-    /// # Panics
-    ///
-    /// If `action` has a masked joint sub-action for some group, or the wrong length.
-    pub fn observe(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) -> Option<f32> {
-        self.grouping.encode_all(action, &mut self.joints);
-        let (mut sum, mut n) = (0.0f64, 0usize);
-        for (g, (agent, &j)) in self.agents.iter_mut().zip(&self.joints).enumerate() {
-            assert!(
-                self.grouping.is_allowed(g, j),
-                "group {g}: joint sub-action {j} is masked"
-            );
-            if let Some(l) = agent.observe(state, &[j], reward, next_state, done) {
-                sum += l as f64;
-                n += 1;
-            }
-        }
-        (n > 0).then(|| (sum / n as f64) as f32)
-    }
-
-    /// Keep `demos` (transitions with the environment's full actions) as every sub-agent's
-    /// demonstrations ([`Bdq::set_demonstrations`]), each action encoded as the group's joint
-    /// sub-action. An action a group's mask disqualifies is an error naming the group.
-    pub fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
-        let mut per_agent: Vec<ReplayMemory> = (0..self.agents.len())
-            .map(|_| ReplayMemory::new(demos.len().max(1), self.state_len, 1))
-            .collect();
-        let mut action = vec![0usize; self.grouping.sub_actions().len()];
-        for i in 0..demos.len() {
-            let (s, a, r, s2, done) = demos.get(i);
-            for (dst, &x) in action.iter_mut().zip(a) {
-                *dst = x as usize;
-            }
-            self.grouping.encode_all(&action, &mut self.joints);
-            for (g, (memory, &j)) in per_agent.iter_mut().zip(&self.joints).enumerate() {
-                if !self.grouping.is_allowed(g, j) {
-                    return Err(NetError::Invalid(format!(
-                        "demonstrations: action {action:?} is disqualified by the mask of group \
-                         `{}`",
-                        self.grouping.groups()[g].name
-                    )));
-                }
-                memory.push(s, &[j], r, s2, done);
-            }
-        }
-        for (agent, memory) in self.agents.iter_mut().zip(per_agent) {
-            agent.set_demonstrations(memory)?;
-        }
-        Ok(())
-    }
-
-    /// Every sub-agent's pre-training ([`Bdq::pretrain`]); the mean of their mean losses.
-    pub fn pretrain(&mut self) -> Option<f32> {
-        let losses: Vec<f32> = self.agents.iter_mut().filter_map(Bdq::pretrain).collect();
-        (!losses.is_empty()).then(|| losses.iter().sum::<f32>() / losses.len() as f32)
-    }
-
-    /// Train for `episodes` episodes on `env`, calling `on_episode` after each; the same loop
-    /// as [`Bdq::train`] (episode `k` reset with `derive_seed(derive_seed(agent.seed, 3), k)`,
-    /// episodes cut after `agent.max_episode_steps`). `mean_loss` is over the learning steps
-    /// of the episode of the sub-agents' mean loss; `updates` counts iterations that learned.
-    ///
-    /// # Panics
-    ///
-    /// If `env`'s sizes are not the learner's.
-    pub fn train<E: Env + ?Sized>(
-        &mut self,
-        env: &mut E,
-        episodes: usize,
-        on_episode: impl FnMut(&EpisodeStats),
-    ) -> Vec<EpisodeStats> {
-        super::learner::train(self, env, episodes, on_episode)
     }
 
     /// A frozen greedy policy: a copy of every sub-agent's online network (no autodiff).
@@ -1016,35 +890,96 @@ impl Learner for MultiAgent {
         self.grouping.sub_actions()
     }
 
+    /// Epsilon-greedy action for `state`: every sub-agent explores independently (uniformly
+    /// over its allowed joint sub-actions) with probability epsilon, else acts greedily.
     fn act(&mut self, state: &[f32], action: &mut [usize]) {
-        MultiAgent::act(self, state, action)
+        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
+            agent.act(state, std::slice::from_mut(j));
+        }
+        self.grouping.decode_all(&self.joints, action);
     }
 
-    fn observe(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) -> Option<f32> {
-        MultiAgent::observe(self, state, action, reward, next_state, done)
+    /// Record one iteration's transition for every sub-agent (its joint index of `action`,
+    /// the team reward, the done flag): each stores it, learns if due and copies its target
+    /// network if due. Returns the sub-agents' mean loss if they learned (so the
+    /// `mean_loss` of [`super::learner::train`]'s episodes is over the learning steps of the
+    /// episode of that mean, and its `updates` counts iterations that learned).
+    ///
+    /// # Panics
+    ///
+    /// If `action` has a masked joint sub-action for some group, or the wrong length.
+    fn observe(&mut self, t: Transition<'_>) -> Option<f32> {
+        self.grouping.encode_all(t.action, &mut self.joints);
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for (g, (agent, &j)) in self.agents.iter_mut().zip(&self.joints).enumerate() {
+            assert!(
+                self.grouping.is_allowed(g, j),
+                "group {g}: joint sub-action {j} is masked"
+            );
+            if let Some(l) = agent.observe(Transition { action: &[j], ..t }) {
+                sum += l as f64;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| (sum / n as f64) as f32)
     }
 
+    /// Keep `demos` (transitions with the environment's full actions) as every sub-agent's
+    /// demonstrations ([`Bdq::set_demonstrations`]), each action encoded as the group's joint
+    /// sub-action. An action a group's mask disqualifies is an error naming the group.
     fn set_demonstrations(&mut self, demos: &ReplayMemory) -> Result<(), NetError> {
-        MultiAgent::set_demonstrations(self, demos)
+        let mut per_agent: Vec<ReplayMemory> = (0..self.agents.len())
+            .map(|_| ReplayMemory::new(demos.len().max(1), self.state_len, 1))
+            .collect();
+        let mut action = vec![0usize; self.grouping.sub_actions().len()];
+        for i in 0..demos.len() {
+            let (s, a, r, s2, done) = demos.get(i);
+            for (dst, &x) in action.iter_mut().zip(a) {
+                *dst = x as usize;
+            }
+            self.grouping.encode_all(&action, &mut self.joints);
+            for (g, (memory, &j)) in per_agent.iter_mut().zip(&self.joints).enumerate() {
+                if !self.grouping.is_allowed(g, j) {
+                    return Err(NetError::Invalid(format!(
+                        "demonstrations: action {action:?} is disqualified by the mask of group \
+                         `{}`",
+                        self.grouping.groups()[g].name
+                    )));
+                }
+                memory.push(Transition {
+                    state: s,
+                    action: &[j],
+                    reward: r,
+                    next_state: s2,
+                    done,
+                });
+            }
+        }
+        for (agent, memory) in self.agents.iter_mut().zip(per_agent) {
+            agent.set_demonstrations(memory)?;
+        }
+        Ok(())
     }
 
+    /// Every sub-agent's pre-training (the [`Learner::pretrain`] of each [`Bdq`]); the mean
+    /// of their mean losses.
     fn pretrain(&mut self) -> Option<f32> {
-        MultiAgent::pretrain(self)
+        let losses: Vec<f32> = self
+            .agents
+            .iter_mut()
+            .filter_map(Learner::pretrain)
+            .collect();
+        (!losses.is_empty()).then(|| losses.iter().sum::<f32>() / losses.len() as f32)
     }
 
+    /// The same for every sub-agent.
     fn epsilon(&self) -> f32 {
-        MultiAgent::epsilon(self)
+        self.agents[0].epsilon()
     }
 
+    /// The same for every sub-agent.
     fn steps(&self) -> u64 {
-        MultiAgent::steps(self)
+        self.agents[0].steps()
     }
 
     fn episodes(&self) -> u64 {
@@ -1059,6 +994,7 @@ impl Learner for MultiAgent {
         }
     }
 
+    /// `derive_seed(agent.seed, 3)`, as a [`Bdq`] of the agents' settings.
     fn episode_seed_root(&self) -> u64 {
         derive_seed(self.config.agent.seed, 3)
     }
@@ -1075,8 +1011,13 @@ impl Learner for MultiAgent {
         self.save_resumable(&dir.join("learner"))
     }
 
+    /// Greedy action for `state`: every sub-agent's argmax over its allowed joint
+    /// sub-actions, decoded into `action` (one index per dimension).
     fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        MultiAgent::act_greedy(self, state, action)
+        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
+            agent.act_greedy(state, std::slice::from_mut(j));
+        }
+        self.grouping.decode_all(&self.joints, action);
     }
 
     /// The mean over the sub-agents of their networks' health.
@@ -1101,6 +1042,7 @@ impl Learner for MultiAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rl::learner::train;
     use crate::rl::bdq::{mask_q, mean_td_target, EpsilonSchedule};
     use crate::rl::net::tensor_to_vec;
     use crate::rl::synthetic::SyntheticBandits;
@@ -1260,14 +1202,14 @@ mod tests {
         let gr = ma.grouping().clone();
         let (s, s2) = ([0.1f32; 5], [0.2f32; 5]);
         let mut bad = ReplayMemory::new(2, 5, 7);
-        bad.push(&s, &[2, 1, 6, 6, 6, 1, 2], 1.0, &s2, false);
+        bad.push(Transition { state: &s, action: &[2, 1, 6, 6, 6, 1, 2], reward: 1.0, next_state: &s2, done: false });
         let e = ma.set_demonstrations(&bad).unwrap_err().to_string();
         assert!(e.contains("`mission`"), "{e}");
         assert!(ma.agents().iter().all(|a| a.demonstrations().is_none()));
         let action = [2usize, 1, 2, 1, 2, 1, 2];
         let mut good = ReplayMemory::new(3, 5, 7);
-        good.push(&s, &action, 1.0, &s2, false);
-        good.push(&s2, &action, -1.0, &s, true);
+        good.push(Transition { state: &s, action: &action, reward: 1.0, next_state: &s2, done: false });
+        good.push(Transition { state: &s2, action: &action, reward: -1.0, next_state: &s, done: true });
         ma.set_demonstrations(&good).unwrap();
         for (g, agent) in ma.agents().iter().enumerate() {
             let d = agent.demonstrations().unwrap();
@@ -1332,13 +1274,7 @@ mod tests {
             ma.act(&state, &mut action);
             gr.encode_all(&action, &mut joints);
             assert!((0..3).all(|g| gr.is_allowed(g, joints[g])));
-            ma.observe(
-                &state,
-                &action,
-                rng.uniform(0.0, 1.0) as f32,
-                &next,
-                i % 7 == 0,
-            );
+            ma.observe(Transition { state: &state, action: &action, reward: rng.uniform(0.0, 1.0) as f32, next_state: &next, done: i % 7 == 0 });
         }
         assert!(ma.updates() > 0);
         let trained = greedy_respects_mask(&mut ma, &mut rng);
@@ -1456,7 +1392,7 @@ mod tests {
         let mut env = bandits_allowed_by_ma_t(4, 21);
         let mut ma = MultiAgent::for_env(small(MultiKind::MaT, 0, 3000), &env).unwrap();
         let before = env.accuracy(|s, a| ma.act_greedy(s, a));
-        let stats = ma.train(&mut env, 4000, |_| {});
+        let stats = train(&mut ma, &mut env, 4000, |_| {});
         let after = env.accuracy(|s, a| ma.act_greedy(s, a));
         let late: f32 = stats[3900..].iter().map(|s| s.episode_return).sum::<f32>() / 100.0;
         println!("MA-T: accuracy {before} -> {after}, late return {late}");
@@ -1479,7 +1415,7 @@ mod tests {
     fn ma_s_on_contextual_bandits() {
         let mut env = bandits_allowed_by_ma_t(4, 21);
         let mut ma = MultiAgent::for_env(small(MultiKind::MaS, 5, 1500), &env).unwrap();
-        ma.train(&mut env, 2500, |_| {});
+        train(&mut ma, &mut env, 2500, |_| {});
         let after = env.accuracy(|s, a| ma.act_greedy(s, a));
         println!("MA-S: accuracy {after}");
         assert!(after > 0.3, "greedy accuracy after training {after}");
@@ -1491,14 +1427,14 @@ mod tests {
         for kind in [MultiKind::MaS, MultiKind::MaT] {
             let mut env = bandits_allowed_by_ma_t(3, 0);
             let mut ma = MultiAgent::for_env(small(kind.clone(), 9, 100), &env).unwrap();
-            ma.train(&mut env, 45, |_| {});
+            train(&mut ma, &mut env, 45, |_| {});
             let dir = tempfile::tempdir().unwrap();
             let path = dir.path().join("ma");
             ma.save_resumable(&path).unwrap();
             let mut resumed = MultiAgent::load_resumable(&path, &Device::flex()).unwrap();
             let mut env2 = env.clone();
-            let a = ma.train(&mut env, 30, |_| {});
-            let b = resumed.train(&mut env2, 30, |_| {});
+            let a = train(&mut ma, &mut env, 30, |_| {});
+            let b = train(&mut resumed, &mut env2, 30, |_| {});
             assert_eq!(a, b, "{kind:?}");
             let mut rng = Rng::new(1);
             let states: Vec<f32> = (0..8 * 4).map(|_| rng.uniform(-2.0, 2.0) as f32).collect();
@@ -1516,7 +1452,7 @@ mod tests {
     fn checkpoint_round_trip() {
         let mut env = bandits_allowed_by_ma_t(3, 0);
         let mut ma = MultiAgent::for_env(small(MultiKind::MaT, 9, 100), &env).unwrap();
-        ma.train(&mut env, 60, |_| {});
+        train(&mut ma, &mut env, 60, |_| {});
         assert!(ma.updates() > 0);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ma_t");
@@ -1568,7 +1504,7 @@ mod tests {
             assert_eq!((a0, a0), (a1, a2));
         }
         // Training goes on from the loaded learner.
-        loaded.train(&mut env, 40, |_| {});
+        train(&mut loaded, &mut env, 40, |_| {});
         assert_eq!(loaded.steps(), ma.steps() + 40);
     }
 
@@ -1622,7 +1558,7 @@ mod tests {
         let run = || {
             let mut env = SyntheticBandits::new(vec![3, 4, 2, 3, 2, 2, 3], 3, 2, 8);
             let mut ma = MultiAgent::for_env(small(MultiKind::MaTUnmasked, 9, 50), &env).unwrap();
-            let stats = ma.train(&mut env, 40, |_| {});
+            let stats = train(&mut ma, &mut env, 40, |_| {});
             let layers: Vec<_> = ma
                 .agents_mut()
                 .iter_mut()

@@ -648,12 +648,7 @@ impl BranchingQNet {
 
     /// Load a network saved by [`save`](Self::save) (or a BDQ checkpoint) onto `device`.
     pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
-        let meta_path = path.with_extension("json");
-        let meta = std::fs::read(&meta_path).map_err(|source| NetError::Io {
-            path: meta_path.display().to_string(),
-            source,
-        })?;
-        let meta: NetMeta = serde_json::from_slice(&meta)?;
+        let meta: NetMeta = read_json(&path.with_extension("json"))?;
         let net = meta.net.init(0, device)?;
         load_record(net, path)
     }
@@ -675,6 +670,19 @@ pub fn greedy_from_q(q: &[f32], sub_actions: &[usize], out: &mut [usize]) {
         out[d] = best;
         offset += n;
     }
+}
+
+/// Read the whole of `path`, an error naming it.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, NetError> {
+    std::fs::read(path).map_err(|source| NetError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Read `path` as JSON.
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, NetError> {
+    Ok(serde_json::from_slice(&read_file(path)?)?)
 }
 
 /// Write `bytes` to `path` atomically: to a temporary file in the same directory, synced,

@@ -12,6 +12,22 @@ use super::StateMismatch;
 use robocluster_shared::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+/// One iteration's transition `(s, a, r, s', done)`, borrowed: what a learner observes
+/// (`Learner::observe` in `rl::learner`) and a [`ReplayMemory`] stores.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Transition<'a> {
+    /// The state the action was chosen in.
+    pub state: &'a [f32],
+    /// The action taken, one sub-action index per dimension.
+    pub action: &'a [usize],
+    /// The reward received.
+    pub reward: f32,
+    /// The state reached.
+    pub next_state: &'a [f32],
+    /// Whether the episode ended with this transition.
+    pub done: bool,
+}
+
 /// A fixed-capacity ring of transitions. Serializable, for resumable checkpoints; a
 /// deserialized memory is checked with [`ReplayMemory::validate`] before use.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,29 +122,22 @@ impl ReplayMemory {
     }
 
     /// Store a transition, overwriting the oldest one when full.
-    pub fn push(
-        &mut self,
-        state: &[f32],
-        action: &[usize],
-        reward: f32,
-        next_state: &[f32],
-        done: bool,
-    ) {
-        assert_eq!(state.len(), self.state_len, "state length");
-        assert_eq!(next_state.len(), self.state_len, "next state length");
-        assert_eq!(action.len(), self.dims, "action dimensions");
+    pub fn push(&mut self, t: Transition<'_>) {
+        assert_eq!(t.state.len(), self.state_len, "state length");
+        assert_eq!(t.next_state.len(), self.state_len, "next state length");
+        assert_eq!(t.action.len(), self.dims, "action dimensions");
         let i = self.next;
         let s = i * self.state_len..(i + 1) * self.state_len;
-        self.states[s.clone()].copy_from_slice(state);
-        self.next_states[s].copy_from_slice(next_state);
+        self.states[s.clone()].copy_from_slice(t.state);
+        self.next_states[s].copy_from_slice(t.next_state);
         for (dst, &a) in self.actions[i * self.dims..(i + 1) * self.dims]
             .iter_mut()
-            .zip(action)
+            .zip(t.action)
         {
             *dst = a as u32;
         }
-        self.rewards[i] = reward;
-        self.dones[i] = done;
+        self.rewards[i] = t.reward;
+        self.dones[i] = t.done;
         self.next = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -246,7 +255,13 @@ mod tests {
         for k in 0..6 {
             let s = [k as f32, 0.0];
             let s2 = [k as f32 + 0.5, 0.0];
-            m.push(&s, &[k], k as f32, &s2, k % 2 == 1);
+            m.push(Transition {
+                state: &s,
+                action: &[k],
+                reward: k as f32,
+                next_state: &s2,
+                done: k % 2 == 1,
+            });
         }
         assert_eq!(m.len(), 4);
         // slots 0 and 1 were overwritten by transitions 4 and 5
@@ -278,7 +293,13 @@ mod tests {
     fn validate_accepts_real_memories_and_names_bad_ones() {
         let mut m = ReplayMemory::new(4, 2, 2);
         assert_eq!(m.validate(4, 2, &[3, 2]), Ok(()));
-        m.push(&[0.0, 1.0], &[2, 1], 1.0, &[1.0, 0.0], false);
+        m.push(Transition {
+            state: &[0.0, 1.0],
+            action: &[2, 1],
+            reward: 1.0,
+            next_state: &[1.0, 0.0],
+            done: false,
+        });
         assert_eq!(m.validate(4, 2, &[3, 2]), Ok(()));
         let bytes = postcard::to_allocvec(&m).unwrap();
         let back: ReplayMemory = postcard::from_bytes(&bytes).unwrap();
