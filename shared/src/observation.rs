@@ -33,6 +33,14 @@ pub struct WrongLength {
     pub got: usize,
 }
 
+impl core::fmt::Display for WrongLength {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "a state of {} values, expected {STATE_LEN}", self.got)
+    }
+}
+
+impl core::error::Error for WrongLength {}
+
 /// Encode `book` into `out` (length [`STATE_LEN`]). Any book gives finite values in `[0, 1]`.
 pub fn encode(book: &Book, out: &mut [f32]) -> Result<(), WrongLength> {
     if out.len() != STATE_LEN {
