@@ -43,6 +43,7 @@
 //! same line for every auction, followed by `| staffed <k>/<tasks>`, then the outcome and a
 //! digest that also covers the allocations and the mission's trace.
 
+use std::error::Error;
 use std::process::ExitCode;
 
 use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
@@ -61,8 +62,7 @@ fn main() -> ExitCode {
         [flag, w, seed] if flag == "--mission" => mission(w, seed),
         [w, s] => run(w, s),
         _ => Err(
-            "usage: robocluster-harness [--demo] WEIGHTS STATES | --mission WEIGHTS SEED"
-                .to_string(),
+            "usage: robocluster-harness [--demo] WEIGHTS STATES | --mission WEIGHTS SEED".into(),
         ),
     };
     match result {
@@ -74,7 +74,10 @@ fn main() -> ExitCode {
     }
 }
 
-fn read_states(path: &str, inputs: usize) -> Result<Vec<Vec<f32>>, String> {
+/// What a harness command returns: its error is printed after the program's name.
+type Outcome<T = ()> = Result<T, Box<dyn Error>>;
+
+fn read_states(path: &str, inputs: usize) -> Outcome<Vec<Vec<f32>>> {
     let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
     let err = |e: StateFileError| format!("{path}: {e}");
     if statefile::is_binary_name(path) {
@@ -84,13 +87,13 @@ fn read_states(path: &str, inputs: usize) -> Result<Vec<Vec<f32>>, String> {
             .collect());
     }
     let text = std::str::from_utf8(&bytes).map_err(|_| format!("{path}: not UTF-8 text"))?;
-    TextStates::new(text, inputs)
+    Ok(TextStates::new(text, inputs)
         .map_err(err)?
         .map(|s| s.map(|s| s.as_slice().to_vec()).map_err(err))
-        .collect()
+        .collect::<Result<_, _>>()?)
 }
 
-fn load(weights: &str) -> Result<Box<Model>, String> {
+fn load(weights: &str) -> Outcome<Box<Model>> {
     let bytes = std::fs::read(weights).map_err(|e| format!("{weights}: {e}"))?;
     let mut model = Box::new(Model::new());
     model
@@ -99,7 +102,7 @@ fn load(weights: &str) -> Result<Box<Model>, String> {
     Ok(model)
 }
 
-fn run(weights: &str, states: &str) -> Result<(), String> {
+fn run(weights: &str, states: &str) -> Outcome {
     let model = load(weights)?;
     let states = read_states(states, model.topology().inputs())?;
     let mut out = String::new();
@@ -110,25 +113,27 @@ fn run(weights: &str, states: &str) -> Result<(), String> {
         |x, scratch| model.forward(x, scratch),
     );
     print!("{out}");
-    result.map(|_| ()).map_err(|e| e.to_string())
+    result?;
+    Ok(())
 }
 
 /// A whole mission of task set 1 (paper settings) seeded `seed`, every auction decided by the
 /// firmware's auctioneer: one line per auction, then the outcome and a digest.
-fn mission(weights: &str, seed: &str) -> Result<(), String> {
+fn mission(weights: &str, seed: &str) -> Outcome {
     let seed: u64 = seed
         .parse()
         .map_err(|_| format!("bad seed {seed:?} (an unsigned integer)"))?;
     let model = load(weights)?;
     let mut auctioneer = Auctioneer::new(&model).map_err(|e| format!("{weights}: {e}"))?;
     let settings = Settings::paper(TaskSet::Set1);
-    let mut m = Mission::new(&settings, seed, Mode::Distributed).map_err(|e| e.to_string())?;
+    let mut m = Mission::new(&settings, seed, Mode::Distributed)?;
     let mut out = String::new();
     let result = report::write_mission(&mut out, &mut m, &mut auctioneer, seed, |a, book| {
         a.run(book)
     });
     print!("{out}");
-    result.map(|_| ()).map_err(|e| e.to_string())
+    result?;
+    Ok(())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -144,7 +149,7 @@ struct OwnedLayer {
 }
 
 impl OwnedLayer {
-    fn random(g: &mut Rng, rows: usize, cols: usize, output: QuantParams) -> Result<Self, String> {
+    fn random(g: &mut Rng, rows: usize, cols: usize, output: QuantParams) -> Outcome<Self> {
         let real = 48.0 / ((cols as f64).sqrt() * 5476.0);
         let (m, s) = quant::quantize_multiplier(real).map_err(|e| format!("{e:?}"))?;
         Ok(OwnedLayer {
@@ -166,7 +171,7 @@ impl OwnedLayer {
     }
 }
 
-fn demo(weights: &str, states: &str) -> Result<(), String> {
+fn demo(weights: &str, states: &str) -> Outcome {
     let (inputs, trunk, hidden) = (64usize, [512usize, 256], 128usize);
     let subs = robocluster_shared::action::SUB_ACTIONS;
     let mut g = Rng::new(2022);
@@ -223,9 +228,9 @@ fn demo(weights: &str, states: &str) -> Result<(), String> {
         branches: &head_refs,
         head_activations: ActivationWidth::I8,
     };
-    let mut out = vec![0u8; format::encoded_len(&net).map_err(|e| e.to_string())?];
-    let n = format::encode(&net, &mut out).map_err(|e| e.to_string())?;
-    format::check(&out[..n]).map_err(|e| e.to_string())?;
+    let mut out = vec![0u8; format::encoded_len(&net)?];
+    let n = format::encode(&net, &mut out)?;
+    format::check(&out[..n])?;
     std::fs::write(weights, &out[..n]).map_err(|e| format!("{weights}: {e}"))?;
     let mut text = String::from("# 16 demo states of 64 inputs\n");
     for _ in 0..16 {
