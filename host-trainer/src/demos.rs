@@ -76,9 +76,8 @@ impl Demonstrator {
             self.missions
         );
         if let DemoPolicy::Static(levels) = self.policy {
-            Action::new(levels).map_err(|e| {
-                anyhow::anyhow!("`demonstrator.policy`: {levels:?} is not an action ({e:?})")
-            })?;
+            Action::new(levels)
+                .with_context(|| format!("`demonstrator.policy`: {levels:?} is not an action"))?;
         }
         Ok(())
     }
@@ -115,8 +114,9 @@ pub fn resolve(
 fn action_of(policy: DemoPolicy) -> Result<Action> {
     match policy {
         DemoPolicy::Market => Ok(Action::KEEP_ALL),
-        DemoPolicy::Static(levels) => Action::new(levels)
-            .map_err(|e| anyhow::anyhow!("demonstrator action {levels:?}: {e:?}")),
+        DemoPolicy::Static(levels) => {
+            Action::new(levels).with_context(|| format!("demonstrator action {levels:?}"))
+        }
         DemoPolicy::TunedStatic => {
             anyhow::bail!("internal: the tuned demonstrator was not resolved before recording")
         }

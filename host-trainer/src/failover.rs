@@ -165,7 +165,7 @@ pub fn restore_market(bytes: &[u8]) -> Result<Box<dyn ReplicaPolicy>> {
             bytes.len()
         )
     })?;
-    let action = Action::new(levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let action = Action::new(levels)?;
     Ok(Box::new(Market { action }))
 }
 

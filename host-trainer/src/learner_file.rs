@@ -130,8 +130,7 @@ fn protocol_value(v: &toml::Value) -> Result<Protocol> {
     let s = v
         .as_str()
         .context("`protocol` must be a string: \"paper\" or \"robocluster\"")?;
-    s.parse::<Protocol>()
-        .map_err(|e| anyhow::anyhow!("`protocol`: {e}"))
+    s.parse::<Protocol>().context("`protocol`")
 }
 
 /// Refuses the [`DERIVED`] keys in table `t` (named `prefix`).
@@ -370,9 +369,7 @@ pub fn check(plan: &TrainPlan) -> Result<()> {
         0,
         SUB_ACTIONS[2..5].iter().map(|&n| n as u64 - 1).sum(),
     )?;
-    plan.multi
-        .grouping(&SUB_ACTIONS)
-        .map_err(|e| anyhow::anyhow!("`multi.kind`: {e}"))?;
+    plan.multi.grouping(&SUB_ACTIONS).context("`multi.kind`")?;
     let m = f64::from(MAX_REWARD_WEIGHT);
     for (name, w) in toml::Table::try_from(plan.reward)? {
         let w = w.as_float().unwrap_or(f64::NAN);

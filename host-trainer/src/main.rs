@@ -164,14 +164,14 @@ impl MissionArgs {
         if let Some(n) = self.set {
             let file = s;
             s = Settings {
-                task_set: TaskSet::from_number(n).map_err(|e| anyhow::anyhow!("{e}"))?,
+                task_set: TaskSet::from_number(n)?,
                 ..file
             };
         }
         if let Some(b) = self.battery {
             s.battery_wh = b;
         }
-        s.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        s.validate()?;
         settings_io::check_host_limits(&s).context("--battery")?;
         Ok(s)
     }
@@ -326,7 +326,7 @@ struct ReproduceArgs {
     /// stage, waiting for the other workers' records between stages. Without `--stage` it
     /// runs every stage; the report is then rendered by a plain `reproduce` on the directory,
     /// which computes nothing that is done. See docs/scale.md.
-    #[arg(long, value_parser = parse_worker)]
+    #[arg(long, value_parser = robocluster_trainer::reproduce::Worker::parse)]
     worker: Option<robocluster_trainer::reproduce::Worker>,
     /// Only this stage (1: baselines, searches, trainings; 2: evaluations and exports; 3:
     /// firmware evaluations): one Slurm job array per stage.
@@ -335,10 +335,6 @@ struct ReproduceArgs {
     /// How long a worker waits for a phase another worker computes, seconds.
     #[arg(long, default_value_t = 86_400, value_parser = clap::value_parser!(u64).range(1..))]
     wait: u64,
-}
-
-fn parse_worker(s: &str) -> Result<robocluster_trainer::reproduce::Worker, String> {
-    robocluster_trainer::reproduce::Worker::parse(s)
 }
 
 #[derive(Args, Debug)]
@@ -355,9 +351,7 @@ struct ConfigArgs {
 /// sets up the thread pool. Returns the faults to inject.
 fn evaluate_checks(args: &EvaluateArgs, settings: &Settings) -> Result<Faults> {
     let faults = args.faults.unwrap_or(Faults::NONE);
-    faults
-        .validate(settings)
-        .map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    faults.validate(settings).context("--faults")?;
     anyhow::ensure!(
         !(faults.any() && args.method == Method::Local),
         "--faults does not apply to --method local (no auction, no communication)"
@@ -767,7 +761,7 @@ fn run() -> Result<()> {
                 a.default,
                 "config: say --default to print the built-in settings"
             );
-            let set = TaskSet::from_number(a.set).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let set = TaskSet::from_number(a.set)?;
             say(&settings_io::to_toml(&Settings::paper(set))?)
         }
         Command::Reproduce(a) => reproduce_cmd(&a),

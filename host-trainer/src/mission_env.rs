@@ -63,7 +63,7 @@ pub struct MissionEnv {
 impl MissionEnv {
     /// An environment running missions with `settings`.
     pub fn new(settings: Settings, weights: RewardWeights) -> anyhow::Result<Self> {
-        settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        settings.validate()?;
         Ok(MissionEnv {
             settings,
             weights,

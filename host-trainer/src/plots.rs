@@ -138,14 +138,12 @@ where
             ))
         } else {
             area.draw(&Rectangle::new([(8, y - 6), (22, y + 6)], color.filled()))
-        }
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }?;
         area.draw(&Text::new(
             name.clone(),
             (32, y - 8),
             ("sans-serif", 14).into_font(),
-        ))
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        ))?;
     }
     Ok(())
 }
@@ -154,7 +152,7 @@ fn draw_bars<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, c: &BarChart) ->
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.fill(&WHITE)?;
     let (plot, legend) = split_legend(root);
     let top = y_max(c.bars.iter().flatten().flatten(), 1.1, c.rate);
     let n_groups = c.groups.len().max(1);
@@ -164,8 +162,7 @@ where
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..n_groups as f64, 0.0..top)
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        .build_cartesian_2d(0.0..n_groups as f64, 0.0..top)?;
     let groups = c.groups.clone();
     chart
         .configure_mesh()
@@ -181,8 +178,7 @@ where
         })
         .y_desc(&c.y_label)
         .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        .draw()?;
     let width = 0.8 / n_series as f64;
     for s in 0..c.series.len() {
         let color = COLORS[s % COLORS.len()];
@@ -209,15 +205,11 @@ where
                 }
             }
         }
-        chart
-            .draw_series(rects)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        chart
-            .draw_series(whiskers)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        chart.draw_series(rects)?;
+        chart.draw_series(whiskers)?;
     }
     draw_legend(&legend, &c.series, false)?;
-    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.present()?;
     Ok(())
 }
 
@@ -225,7 +217,7 @@ fn draw_lines<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, c: &LineChart) 
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.fill(&WHITE)?;
     let (plot, legend) = split_legend(root);
     let top = y_max(c.ys.iter().flatten(), 1.1, c.rate);
     let (x0, x1) = match (c.xs.first(), c.xs.last()) {
@@ -238,15 +230,13 @@ where
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(x0..x1, 0.0..top)
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        .build_cartesian_2d(x0..x1, 0.0..top)?;
     chart
         .configure_mesh()
         .x_desc(&c.x_label)
         .y_desc(&c.y_label)
         .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        .draw()?;
     for s in 0..c.series.len() {
         let color = COLORS[s % COLORS.len()];
         let pts: Vec<(f64, f64)> =
@@ -255,12 +245,8 @@ where
                 .zip(c.ys.get(s).into_iter().flatten().map(|b| b.value))
                 .filter(|(_, y)| y.is_finite())
                 .collect();
-        chart
-            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?;
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
         let whiskers = c
             .xs
             .iter()
@@ -269,12 +255,10 @@ where
                 b.whisker
                     .map(|(lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], color.stroke_width(1)))
             });
-        chart
-            .draw_series(whiskers)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        chart.draw_series(whiskers)?;
     }
     draw_legend(&legend, &c.series, true)?;
-    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.present()?;
     Ok(())
 }
 

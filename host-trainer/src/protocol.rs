@@ -148,14 +148,19 @@ impl Protocol {
     }
 }
 
-impl std::str::FromStr for Protocol {
-    type Err = String;
+/// A protocol name that is neither `paper` nor `robocluster` (the name given).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("unknown protocol `{0}` (paper or robocluster)")]
+pub struct UnknownProtocol(pub String);
 
-    fn from_str(s: &str) -> Result<Self, String> {
+impl std::str::FromStr for Protocol {
+    type Err = UnknownProtocol;
+
+    fn from_str(s: &str) -> Result<Self, UnknownProtocol> {
         Protocol::ALL
             .into_iter()
             .find(|p| p.name() == s)
-            .ok_or_else(|| format!("unknown protocol `{s}` (paper or robocluster)"))
+            .ok_or_else(|| UnknownProtocol(s.to_string()))
     }
 }
 
@@ -207,7 +212,7 @@ mod tests {
         for p in Protocol::ALL {
             assert_eq!(p.name().parse::<Protocol>(), Ok(p));
         }
-        let e = "table-vii".parse::<Protocol>().unwrap_err();
+        let e = "table-vii".parse::<Protocol>().unwrap_err().to_string();
         assert!(e.contains("table-vii") && e.contains("robocluster"), "{e}");
     }
 }

@@ -246,10 +246,7 @@ pub fn network_shape(plan: &TrainPlan) -> Result<serde_json::Value> {
     Ok(match plan.method {
         LearnerKind::Bdq => serde_json::to_value(plan.bdq.net_config(STATE_LEN, &SUB_ACTIONS))?,
         LearnerKind::MaS | LearnerKind::MaT => {
-            let g = plan
-                .multi
-                .grouping(&SUB_ACTIONS)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let g = plan.multi.grouping(&SUB_ACTIONS)?;
             let groups: Vec<serde_json::Value> = g
                 .groups()
                 .iter()

@@ -64,13 +64,13 @@ pub struct ScalingPoint {
 }
 
 fn settings_for(plan: &ScalingPlan, set: u8, usvs: usize) -> Result<Settings> {
-    let task_set = TaskSet::from_number(set).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let task_set = TaskSet::from_number(set)?;
     let s = Settings {
         usvs,
         battery_wh: plan.battery_wh,
         ..Settings::paper(task_set)
     };
-    s.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    s.validate()?;
     Ok(s)
 }
 
@@ -137,7 +137,7 @@ pub fn run(
             let settings = settings_for(plan, set, usvs)?;
             let tuned = search_with_budget(&settings, plan.seed, &plan.tune, |_| {})?;
             let action = Action::from_indices(&tuned.best.levels.map(usize::from))
-                .map_err(|e| anyhow::anyhow!("internal: tuned action {e:?}"))?;
+                .context("internal: tuned action")?;
             let mut sources = vec![
                 (Method::Market, Source::default()),
                 (
@@ -202,7 +202,7 @@ pub fn to_csv(points: &[ScalingPoint]) -> Result<Vec<u8>> {
             format!("{}", p.iterations.max),
         ])?;
     }
-    w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))
+    Ok(w.into_inner()?)
 }
 
 /// One line per (method, set), x the fleet size: failure rate in percent with its 95 %

@@ -14,6 +14,13 @@ pub fn load(path: &Path) -> Result<Settings> {
     parse(&text).with_context(|| format!("in settings file {}", path.display()))
 }
 
+/// A settings table that does not deserialize, as its one-line message: toml's `Display` is
+/// a multi-line report ending in a newline, made for parse errors that point into a text;
+/// this table has no text to point into.
+fn toml_message(e: toml::de::Error) -> anyhow::Error {
+    anyhow::Error::msg(e.message().to_owned())
+}
+
 /// Parse settings from TOML text (see [`load`]).
 pub fn parse(text: &str) -> Result<Settings> {
     let table: toml::Table = text.parse().context("not valid TOML")?;
@@ -23,8 +30,8 @@ pub fn parse(text: &str) -> Result<Settings> {
             let n = v
                 .as_integer()
                 .filter(|n| (1..=3).contains(n))
-                .ok_or_else(|| anyhow::anyhow!("setting `task_set` must be 1, 2 or 3 (got {v})"))?;
-            TaskSet::from_number(n as u8).map_err(|e| anyhow::anyhow!("{e}"))?
+                .with_context(|| format!("setting `task_set` must be 1, 2 or 3 (got {v})"))?;
+            TaskSet::from_number(n as u8)?
         }
     };
     // Start from the paper's values for that set and overlay the file.
@@ -41,8 +48,8 @@ pub fn parse(text: &str) -> Result<Settings> {
     }
     let settings: Settings = toml::Value::Table(merged)
         .try_into()
-        .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
-    settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        .map_err(toml_message)?;
+    settings.validate()?;
     check_host_limits(&settings)?;
     Ok(settings)
 }

@@ -10,7 +10,7 @@
 //! failure rate over the search missions, ties broken by fewer mean iterations, then by the
 //! incumbent.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::rng::derive_seed;
@@ -156,7 +156,7 @@ pub fn coordinate_descent(
             best = Some((point, current));
         }
     }
-    let best = best.ok_or_else(|| anyhow::anyhow!("the search budget allows no trial"))?;
+    let best = best.context("the search budget allows no trial")?;
     Ok(Descent {
         best,
         scored,
@@ -198,8 +198,7 @@ pub fn search_with_budget(
         budget,
         derive_seed(search_seed, 1),
         |p| {
-            let action = Action::from_indices(&p.iter().map(|&l| l as usize).collect::<Vec<_>>())
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let action = Action::from_indices(&p.iter().map(|&l| l as usize).collect::<Vec<_>>())?;
             let t = score(settings, action, budget.missions, search_seed)?;
             on_trial(&t);
             Ok((t.failure_rate, t.mean_iterations))
@@ -210,7 +209,7 @@ pub fn search_with_budget(
             levels: p
                 .as_slice()
                 .try_into()
-                .map_err(|_| anyhow::anyhow!("internal: a point of {} levels", p.len()))?,
+                .with_context(|| format!("internal: a point of {} levels", p.len()))?,
             failure_rate: *f,
             mean_iterations: *m,
         })
@@ -228,13 +227,11 @@ pub fn parse_action(text: &str) -> Result<Action> {
         .split(',')
         .map(|x| x.trim().parse::<usize>())
         .collect::<Result<_, _>>()
-        .map_err(|_| {
-            anyhow::anyhow!(
-                "action {text:?}: expected {DIMS} comma-separated levels like 2,0,6,6,6,6,5"
-            )
+        .with_context(|| {
+            format!("action {text:?}: expected {DIMS} comma-separated levels like 2,0,6,6,6,6,5")
         })?;
-    Action::from_indices(&levels).map_err(|e| {
-        anyhow::anyhow!("action {text:?}: level {} of dimension {} is out of range (levels per dimension: {SUB_ACTIONS:?})", e.level, e.dim)
+    Action::from_indices(&levels).with_context(|| {
+        format!("action {text:?}: a level is out of range (levels per dimension: {SUB_ACTIONS:?})")
     })
 }
 

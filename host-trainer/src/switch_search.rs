@@ -10,7 +10,7 @@
 //! When the best switching policy fails no less than the best static one, state dependence
 //! is worth nothing in the model: that is a finding, reported as measured.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use robocluster_shared::action::{Action, SUB_ACTIONS};
 use robocluster_shared::auction::Book;
 use robocluster_shared::mission::{Market, Policy};
@@ -98,13 +98,12 @@ impl SwitchPolicy {
     fn from_point(p: &[u8]) -> Result<Self> {
         let action = |levels: &[u8]| {
             Action::from_indices(&levels.iter().map(|&l| l as usize).collect::<Vec<_>>())
-                .map_err(|e| anyhow::anyhow!("{e:?}"))
         };
         anyhow::ensure!(p.len() == 2 + 2 * SUB_ACTIONS.len(), "internal: bad point");
         Ok(SwitchPolicy {
             feature: *Feature::ALL
                 .get(p[0] as usize)
-                .ok_or_else(|| anyhow::anyhow!("internal: feature {}", p[0]))?,
+                .with_context(|| format!("internal: feature {}", p[0]))?,
             level_tenths: p[1] + 1,
             below: action(&p[2..9])?,
             above: action(&p[9..16])?,
@@ -178,7 +177,7 @@ pub fn state_value(
     let st = static_search::search_with_budget(settings, seed, budget, |t| {
         progress("static", t.failure_rate)
     })?;
-    let action = Action::new(st.best.levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let action = Action::new(st.best.levels)?;
     let make = move || Box::new(Market { action }) as Box<dyn Policy + Send>;
     let static_best = Found {
         feature: None,

@@ -559,9 +559,7 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
 /// The checks a plan passes before a run starts: valid settings within the host's limits, at
 /// least one mission, a checkpoint period of at least one mission, learner values in range.
 fn check_plan(plan: &TrainPlan) -> Result<()> {
-    plan.settings
-        .validate()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    plan.settings.validate()?;
     anyhow::ensure!(plan.missions >= 1, "--missions must be at least 1");
     anyhow::ensure!(
         plan.checkpoint_every >= 1,

@@ -443,10 +443,8 @@ pub fn run_missions_with_faults(
     seed: u64,
     pb: Option<&ProgressBar>,
 ) -> Result<Vec<MissionRow>> {
-    settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    faults
-        .validate(settings)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    settings.validate()?;
+    faults.validate(settings)?;
     let run = Missions {
         settings,
         faults,
@@ -502,13 +500,13 @@ impl Missions<'_> {
 
     /// Mission `i`'s row (with the fault columns when some fault is injected), the progress
     /// bar moved on.
-    fn row<E: std::fmt::Display>(
+    fn row<E: std::error::Error + Send + Sync + 'static>(
         &self,
         i: usize,
         s: u64,
         m: std::result::Result<Metrics, E>,
     ) -> Result<MissionRow> {
-        let m = m.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let m = m?;
         if let Some(pb) = self.pb {
             pb.inc(1);
         }

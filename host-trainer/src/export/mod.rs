@@ -79,7 +79,7 @@ pub fn training_settings(model_dir: &Path) -> Result<Settings> {
         serde_json::from_value(s).with_context(|| format!("{}: settings", path.display()))?;
     settings
         .validate()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        .with_context(|| path.display().to_string())?;
     Ok(settings)
 }
 
@@ -164,8 +164,7 @@ pub fn export_weights_with(
     firmware_topology(net.config())?;
     let states = calibration_states(&net, settings, calibration_missions, seed)?;
     let bytes = quantize_net(&net, &states, scheme)?.encode()?;
-    let model = load_firmware_model(&bytes)
-        .map_err(|e| anyhow::anyhow!("the firmware rejects the exported file: {e}"))?;
+    let model = load_firmware_model(&bytes).context("the firmware rejects the exported file")?;
     let agreement = agreement(&net, &model, &states);
     let layers = net.layers();
     let weights: usize = layers.iter().map(|l| l.weight.len()).sum();

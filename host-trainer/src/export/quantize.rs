@@ -173,12 +173,11 @@ impl QuantNet {
             branches,
             head_activations: self.head_activations,
         };
-        let fe = |e: format::FormatError| anyhow::anyhow!("weight file: {e}");
-        let n = format::encoded_len(&net).map_err(fe)?;
+        let n = format::encoded_len(&net).context("weight file")?;
         let mut out = vec![0u8; n];
-        let written = format::encode(&net, &mut out).map_err(fe)?;
+        let written = format::encode(&net, &mut out).context("weight file")?;
         out.truncate(written);
-        format::check(&out).map_err(fe)?;
+        format::check(&out).context("weight file")?;
         Ok(out)
     }
 }
@@ -191,15 +190,11 @@ pub(super) fn firmware_topology(c: &BranchingNetConfig) -> Result<Topology> {
         c.branch_hidden,
         &c.sub_actions,
     )
-    .map_err(|e| {
-        anyhow::anyhow!(
+    .with_context(|| {
+        format!(
             "the firmware cannot hold this network (inputs {}, trunk {:?}, heads {}/{}, \
-             branches {:?}): {e}",
-            c.inputs,
-            c.trunk,
-            c.value_hidden,
-            c.branch_hidden,
-            c.sub_actions
+             branches {:?})",
+            c.inputs, c.trunk, c.value_hidden, c.branch_hidden, c.sub_actions
         )
     })
 }
@@ -225,7 +220,7 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
     let stats = needs_stats.then(|| input_stats(&f, &sample, scheme.gptq));
     let plan = cal
         .plan(&topology, scheme.head_activations)
-        .map_err(|e| anyhow::anyhow!("calibration: {e:?}"))?;
+        .context("calibration")?;
     anyhow::ensure!(
         plan.layers().len() == f.layers.len(),
         "{} layers, the topology has {}",
@@ -236,7 +231,7 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
     let mut layers = Vec::with_capacity(f.layers.len());
     for (k, (l, lq)) in f.layers.iter().zip(plan.layers()).enumerate() {
         let src = f.input_of(k);
-        let qe = |e: robocluster_firmware::QuantError| anyhow::anyhow!("layer {k}: {e:?}");
+        let at = || format!("layer {k}");
         let mut q = round_layer(k, l, lq)?;
         if let (true, Some(st)) = (scheme.gptq, &stats) {
             if !factors.iter().any(|(s, _)| *s == src) {
@@ -255,7 +250,7 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
                 correct_bias(&mut bias, l, &q, sum, st.n);
             }
         }
-        ptq::finish_layer(lq, &bias, q.buffers()).map_err(qe)?;
+        ptq::finish_layer(lq, &bias, q.buffers()).with_context(at)?;
         layers.push(q);
     }
     Ok(QuantNet {
@@ -292,7 +287,7 @@ fn round_layer(k: usize, l: &LayerWeights, lq: &ptq::LayerQuant) -> Result<Quant
         &mut q.weights,
         &mut q.weight_scales,
     )
-    .map_err(|e| anyhow::anyhow!("layer {k}: {e:?}"))?;
+    .with_context(|| format!("layer {k}"))?;
     Ok(q)
 }
 

@@ -25,7 +25,7 @@ pub fn calibration_states(
     missions: usize,
     seed: u64,
 ) -> Result<Vec<State>> {
-    settings.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    settings.validate()?;
     let policy = BdqPolicy::new(net.clone())?;
     let per_mission: Result<Vec<Vec<State>>> = (0..missions)
         .into_par_iter()
@@ -43,13 +43,12 @@ pub fn mission_states<P: Policy + ?Sized>(
     seed: u64,
     policy: &mut P,
 ) -> Result<Vec<State>> {
-    let mut m =
-        Mission::new(settings, seed, Mode::Distributed).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut m = Mission::new(settings, seed, Mode::Distributed)?;
     let mut states = Vec::new();
     while !m.is_done() {
         let book = m.open_auction();
         let mut s = [0f32; STATE_LEN];
-        encode(book, &mut s).map_err(|e| anyhow::anyhow!("state of {} values", e.got))?;
+        encode(book, &mut s)?;
         states.push(s);
         let action = policy.decide(book);
         m.close_auction(&action);
@@ -68,7 +67,7 @@ pub fn write_calibration_states(path: &Path, states: &[State]) -> Result<()> {
     let bytes = if binary {
         let mut out = vec![0u8; states.len() * STATE_LEN * 4];
         for (row, s) in out.chunks_exact_mut(STATE_LEN * 4).zip(states) {
-            statefile::write_binary_state(s, row).map_err(|e| anyhow::anyhow!("{e}"))?;
+            statefile::write_binary_state(s, row)?;
         }
         out
     } else {
@@ -91,21 +90,21 @@ pub fn read_states(path: &Path) -> Result<Vec<State>> {
     let to_state = |s: &statefile::State| -> Result<State> {
         s.as_slice()
             .try_into()
-            .map_err(|_| anyhow::anyhow!("a state of {} values", s.as_slice().len()))
+            .with_context(|| format!("a state of {} values", s.as_slice().len()))
     };
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-    let err = |e: statefile::StateFileError| anyhow::anyhow!("{}: {e}", path.display());
+    let at = || path.display().to_string();
     if statefile::is_binary_name(name) {
         statefile::BinaryStates::new(&bytes, STATE_LEN)
-            .map_err(err)?
+            .with_context(at)?
             .map(|s| to_state(&s))
             .collect()
     } else {
         let text = std::str::from_utf8(&bytes)
             .with_context(|| format!("{}: not UTF-8 text", path.display()))?;
         statefile::TextStates::new(text, STATE_LEN)
-            .map_err(err)?
-            .map(|s| to_state(&s.map_err(err)?))
+            .with_context(at)?
+            .map(|s| to_state(&s.with_context(at)?))
             .collect()
     }
 }

@@ -35,10 +35,13 @@ impl FirmwarePolicy {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let mut model = Arc::new(Model::new());
         let m = Arc::get_mut(&mut model).context("a new Arc is unique")?;
-        m.load_into(bytes)
-            .map_err(|e| anyhow::anyhow!("the firmware rejects the weight file: {e} ({e:?})"))?;
-        Auctioneer::new(m)
-            .map_err(|e| anyhow::anyhow!("the firmware cannot auction with it: {e} ({e:?})"))?;
+        // The errors are `Copy`: their variant names the context too.
+        if let Err(e) = m.load_into(bytes) {
+            return Err(e).context(format!("the firmware rejects the weight file ({e:?})"));
+        }
+        if let Err(e) = Auctioneer::new(m) {
+            return Err(e).context(format!("the firmware cannot auction with it ({e:?})"));
+        }
         Ok(FirmwarePolicy {
             model,
             file: Arc::from(bytes),

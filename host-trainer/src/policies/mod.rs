@@ -120,14 +120,14 @@ impl BdqPolicy {
 
     /// A policy rebuilt from a weight file of [`weight_file_bytes`](Self::weight_file_bytes).
     pub fn from_weight_file(bytes: &[u8]) -> anyhow::Result<Self> {
-        let f: FloatWeightFile = postcard::from_bytes(bytes)
-            .map_err(|e| anyhow::anyhow!("not a float BDQ weight file: {e}"))?;
+        let f: FloatWeightFile =
+            postcard::from_bytes(bytes).context("not a float BDQ weight file")?;
         anyhow::ensure!(
             f.magic == FLOAT_MAGIC,
             "not a float BDQ weight file (bad magic)"
         );
         let net = BranchingQNet::from_layers(f.config, &f.layers, &Device::flex())
-            .map_err(|e| anyhow::anyhow!("float BDQ weight file: {e}"))?;
+            .context("float BDQ weight file")?;
         Self::new(net)
     }
 

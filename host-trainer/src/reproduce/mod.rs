@@ -175,13 +175,13 @@ fn settings_for(set: u8, battery_wh: f64) -> Result<Settings> {
         ..paper_settings(set)?
     };
     s.validate()
-        .map_err(|e| anyhow::anyhow!("settings of set {set} at {battery_wh} Wh: {e}"))?;
+        .with_context(|| format!("settings of set {set} at {battery_wh} Wh"))?;
     Ok(s)
 }
 
 /// The paper's settings of task set `set` (Table VI, VIII and docs/model.md's choices).
 fn paper_settings(set: u8) -> Result<Settings> {
-    let set = TaskSet::from_number(set).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let set = TaskSet::from_number(set)?;
     Ok(Settings::paper(set))
 }
 
@@ -557,7 +557,7 @@ impl<'a> Run<'a> {
             Output::Search(levels) => levels,
             _ => anyhow::bail!("phase {}: not a search", search.name()),
         };
-        let action = Action::new(levels).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let action = Action::new(levels)?;
         let battery = paper_settings(set)?.battery_wh;
         let job = EvalJob::new(spec, Method::Static, set, battery, None);
         let key = EvalKey {

@@ -196,8 +196,8 @@ impl Worker {
     pub const ALL: Worker = Worker { index: 0, count: 1 };
 
     /// Parses `K/N` (worker K of N, `0 <= K < N`).
-    pub fn parse(s: &str) -> Result<Worker, String> {
-        let bad = || format!("--worker {s:?}: expected K/N with 0 <= K < N, e.g. 0/4");
+    pub fn parse(s: &str) -> Result<Worker, BadWorker> {
+        let bad = || BadWorker(s.to_string());
         let (k, n) = s.split_once('/').ok_or_else(bad)?;
         let (index, count): (usize, usize) = (
             k.trim().parse().map_err(|_| bad())?,
@@ -220,6 +220,11 @@ impl Worker {
             .collect()
     }
 }
+
+/// A `--worker` value that is not `K/N` with `0 <= K < N` (the value given).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("--worker {0:?}: expected K/N with 0 <= K < N, e.g. 0/4")]
+pub struct BadWorker(pub String);
 
 /// One line of `reproduce --plan`.
 #[derive(Serialize)]
@@ -287,7 +292,7 @@ mod tests {
     fn worker_flags_parse_or_say_why_not() {
         assert_eq!(Worker::parse("1/4"), Ok(Worker { index: 1, count: 4 }));
         for bad in ["4/4", "1", "a/2", "0/0", "-1/2", "1/2/3"] {
-            let e = Worker::parse(bad).unwrap_err();
+            let e = Worker::parse(bad).unwrap_err().to_string();
             assert!(e.contains("K/N"), "{bad}: {e}");
         }
     }

@@ -1280,7 +1280,13 @@ mod tests {
         let mut bdq = Bdq::new(config, 3, &[2, 3], &Device::flex()).unwrap();
         let s = [0.1, 0.2, 0.3];
         for i in 1..=20 {
-            let loss = bdq.observe(Transition { state: &s, action: &[1, 2], reward: 1.0, next_state: &s, done: false });
+            let loss = bdq.observe(Transition {
+                state: &s,
+                action: &[1, 2],
+                reward: 1.0,
+                next_state: &s,
+                done: false,
+            });
             assert_eq!(loss.is_some(), i == 20, "transition {i}");
         }
         assert_eq!(bdq.epsilon(), 1.0);
@@ -1342,7 +1348,13 @@ mod tests {
         let mut demos = ReplayMemory::new(30, 3, 2);
         for k in 0..30 {
             let (i, j) = (k % 3, (k + 1) % 3);
-            demos.push(Transition { state: &states[i], action: &demo_action(i), reward: 0.1, next_state: &states[j], done: k % 10 == 9 });
+            demos.push(Transition {
+                state: &states[i],
+                action: &demo_action(i),
+                reward: 0.1,
+                next_state: &states[j],
+                done: k % 10 == 9,
+            });
         }
         assert!(
             bdq.set_demonstrations(ReplayMemory::new(4, 3, 2)).is_err(),
@@ -1364,7 +1376,13 @@ mod tests {
         }
         // A later learning step mixes the memory and the demonstrations.
         for _ in 0..40 {
-            bdq.observe(Transition { state: &states[0], action: &[2, 1], reward: -1.0, next_state: &states[1], done: false });
+            bdq.observe(Transition {
+                state: &states[0],
+                action: &[2, 1],
+                reward: -1.0,
+                next_state: &states[1],
+                done: false,
+            });
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("l.bpk");
@@ -1438,7 +1456,13 @@ mod tests {
         let mut action = [0usize; 3];
         for i in 1..=100u64 {
             bdq.act(&s, &mut action);
-            let learned = bdq.observe(Transition { state: &s, action: &action, reward: 0.5, next_state: &s2, done: true });
+            let learned = bdq.observe(Transition {
+                state: &s,
+                action: &action,
+                reward: 0.5,
+                next_state: &s2,
+                done: true,
+            });
             assert_eq!(learned.is_some(), i >= 32, "learning starts with one batch");
             let now = bdq.target().q_values(&states, 2);
             if i % 40 == 0 {

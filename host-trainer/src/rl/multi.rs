@@ -1042,8 +1042,8 @@ impl Learner for MultiAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rl::learner::train;
     use crate::rl::bdq::{mask_q, mean_td_target, EpsilonSchedule};
+    use crate::rl::learner::train;
     use crate::rl::net::tensor_to_vec;
     use crate::rl::synthetic::SyntheticBandits;
     use burn::tensor::{Tensor, TensorData};
@@ -1202,14 +1202,32 @@ mod tests {
         let gr = ma.grouping().clone();
         let (s, s2) = ([0.1f32; 5], [0.2f32; 5]);
         let mut bad = ReplayMemory::new(2, 5, 7);
-        bad.push(Transition { state: &s, action: &[2, 1, 6, 6, 6, 1, 2], reward: 1.0, next_state: &s2, done: false });
+        bad.push(Transition {
+            state: &s,
+            action: &[2, 1, 6, 6, 6, 1, 2],
+            reward: 1.0,
+            next_state: &s2,
+            done: false,
+        });
         let e = ma.set_demonstrations(&bad).unwrap_err().to_string();
         assert!(e.contains("`mission`"), "{e}");
         assert!(ma.agents().iter().all(|a| a.demonstrations().is_none()));
         let action = [2usize, 1, 2, 1, 2, 1, 2];
         let mut good = ReplayMemory::new(3, 5, 7);
-        good.push(Transition { state: &s, action: &action, reward: 1.0, next_state: &s2, done: false });
-        good.push(Transition { state: &s2, action: &action, reward: -1.0, next_state: &s, done: true });
+        good.push(Transition {
+            state: &s,
+            action: &action,
+            reward: 1.0,
+            next_state: &s2,
+            done: false,
+        });
+        good.push(Transition {
+            state: &s2,
+            action: &action,
+            reward: -1.0,
+            next_state: &s,
+            done: true,
+        });
         ma.set_demonstrations(&good).unwrap();
         for (g, agent) in ma.agents().iter().enumerate() {
             let d = agent.demonstrations().unwrap();
@@ -1274,7 +1292,13 @@ mod tests {
             ma.act(&state, &mut action);
             gr.encode_all(&action, &mut joints);
             assert!((0..3).all(|g| gr.is_allowed(g, joints[g])));
-            ma.observe(Transition { state: &state, action: &action, reward: rng.uniform(0.0, 1.0) as f32, next_state: &next, done: i % 7 == 0 });
+            ma.observe(Transition {
+                state: &state,
+                action: &action,
+                reward: rng.uniform(0.0, 1.0) as f32,
+                next_state: &next,
+                done: i % 7 == 0,
+            });
         }
         assert!(ma.updates() > 0);
         let trained = greedy_respects_mask(&mut ma, &mut rng);
