@@ -7,14 +7,15 @@
 //! (`missions = 0`: none).
 //!
 //! One top-level key is allowed besides the tables: `protocol = "paper" | "robocluster"`, the
-//! protocol the plan is built from ([`crate::protocol`]; `train` reads it with
-//! [`protocol_of`] before building the plan); [`apply`] refuses a file whose protocol is not
-//! the plan's.
+//! protocol the plan is built from ([`crate::protocol`]; `train` reads the file once as a
+//! [`LearnerFile`], takes its [`protocol`](LearnerFile::protocol) to build the plan, then
+//! [`applies`](LearnerFile::apply_to) it); [`apply`] refuses a file whose protocol is not the
+//! plan's.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use robocluster_shared::action::SUB_ACTIONS;
+use robocluster_shared::action::{MISSION_TASK_DIMS, SUB_ACTIONS};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
@@ -45,12 +46,55 @@ const DERIVED: [&str; 2] = ["seed", "iterations_per_step"];
 /// The largest `learning_starts` accepted: transitions before the first learning step.
 pub const MAX_LEARNING_STARTS: u64 = 100_000_000;
 
+/// A learner file's text, read once: its protocol ([`protocol`](Self::protocol)) chooses the
+/// plan, which it is then applied to ([`apply_to`](Self::apply_to)).
+#[derive(Clone, Debug)]
+pub struct LearnerFile {
+    path: PathBuf,
+    text: String,
+}
+
+impl LearnerFile {
+    /// Reads the file at `path`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read learner settings {}", path.display()))?;
+        Ok(LearnerFile {
+            path: path.to_path_buf(),
+            text,
+        })
+    }
+
+    /// The path it was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Its `protocol` key, if any (the rest of the file is not checked here).
+    pub fn protocol(&self) -> Result<Option<Protocol>> {
+        let at = self.path.display();
+        let table: toml::Table = self
+            .text
+            .parse()
+            .with_context(|| format!("in learner settings {at}: not valid TOML"))?;
+        table
+            .get(PROTOCOL_KEY)
+            .map(protocol_value)
+            .transpose()
+            .with_context(|| format!("in learner settings {at}"))
+    }
+
+    /// Applies it to `plan` ([`apply`]); the error names the file and the key.
+    pub fn apply_to(&self, plan: &mut TrainPlan) -> Result<()> {
+        apply(plan, &self.text)
+            .with_context(|| format!("in learner settings {}", self.path.display()))
+    }
+}
+
 /// Reads a learner file and applies it to `plan` (see the module documentation); the error
 /// names the file and the key.
 pub fn load(plan: &mut TrainPlan, path: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
-    apply(plan, &text).with_context(|| format!("in learner settings {}", path.display()))
+    LearnerFile::read(path)?.apply_to(plan)
 }
 
 /// Applies learner-file text to `plan`: keys given replace the plan's, keys left out keep
@@ -114,16 +158,7 @@ pub const PROTOCOL_KEY: &str = "protocol";
 /// The protocol a learner file names (`protocol = "..."`), if it names one; the error names
 /// the file and the value.
 pub fn protocol_of(path: &Path) -> Result<Option<Protocol>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read learner settings {}", path.display()))?;
-    let table: toml::Table = text
-        .parse()
-        .with_context(|| format!("in learner settings {}: not valid TOML", path.display()))?;
-    table
-        .get(PROTOCOL_KEY)
-        .map(protocol_value)
-        .transpose()
-        .with_context(|| format!("in learner settings {}", path.display()))
+    LearnerFile::read(path)?.protocol()
 }
 
 fn protocol_value(v: &toml::Value) -> Result<Protocol> {
@@ -367,7 +402,10 @@ pub fn check(plan: &TrainPlan) -> Result<()> {
         "multi.mission_budget",
         plan.multi.mission_budget as u64,
         0,
-        SUB_ACTIONS[2..5].iter().map(|&n| n as u64 - 1).sum(),
+        MISSION_TASK_DIMS
+            .iter()
+            .map(|&d| SUB_ACTIONS[d] as u64 - 1)
+            .sum(),
     )?;
     plan.multi.grouping(&SUB_ACTIONS).context("`multi.kind`")?;
     let m = f64::from(MAX_REWARD_WEIGHT);

@@ -6,6 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval;
+use robocluster_trainer::learner_file::LearnerFile;
 use robocluster_trainer::method::{Decider, Method, Source};
 use robocluster_trainer::protocol::Protocol;
 use robocluster_trainer::train::{self, LearnerKind, Pick, TrainPlan};
@@ -478,9 +479,9 @@ fn say(text: &str) -> Result<()> {
 
 /// The protocol of a `train` run: `--protocol`, else the learner file's `protocol` key, else
 /// `paper`; the two given and different is an error naming both.
-fn train_protocol(args: &TrainArgs) -> Result<Protocol> {
-    let in_file = match &args.learner {
-        Some(path) => robocluster_trainer::learner_file::protocol_of(path)?,
+fn train_protocol(args: &TrainArgs, learner: Option<&LearnerFile>) -> Result<Protocol> {
+    let in_file = match learner {
+        Some(file) => file.protocol()?,
         None => None,
     };
     match (args.protocol, in_file) {
@@ -488,9 +489,7 @@ fn train_protocol(args: &TrainArgs) -> Result<Protocol> {
             "--protocol {} disagrees with `protocol = \"{}\"` in the learner file {}",
             a.name(),
             b.name(),
-            args.learner
-                .as_deref()
-                .map_or(String::new(), |p| p.display().to_string())
+            learner.map_or(String::new(), |f| f.path().display().to_string())
         ),
         (a, b) => Ok(a.or(b).unwrap_or_default()),
     }
@@ -505,7 +504,8 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         }
         (None, Some(method), Some(out)) => {
             let settings = args.mission.settings()?;
-            let protocol = train_protocol(args)?;
+            let learner = args.learner.as_deref().map(LearnerFile::read).transpose()?;
+            let protocol = train_protocol(args, learner.as_ref())?;
             let mut plan = TrainPlan::with_protocol(method, settings, protocol, args.seed);
             if let Some(m) = args.missions {
                 plan.set_missions(m as usize);
@@ -519,8 +519,8 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
                     .map_or(defaults.missions, |n| n as usize),
                 model: args.pick,
             };
-            if let Some(path) = &args.learner {
-                train::apply_learner_file(&mut plan, path)?;
+            if let Some(file) = &learner {
+                file.apply_to(&mut plan)?;
             }
             let rows = train::train_with(&plan, out, true, args.force)?;
             (plan, rows, out.clone())
