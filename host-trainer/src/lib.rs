@@ -6,12 +6,13 @@
 //!
 //! Feature `learn` (default) holds everything that needs burn, plots or the CLI: the learners
 //! ([`rl`]'s networks), training, export, the reproduction. Without it the crate is the
-//! simulation-and-evaluation core: [`mission_env`], [`eval`], [`static_search`],
-//! [`switch_search`], [`settings_io`], [`failover`], [`fault_spec`] and [`rl::env`],
-//! [`rl::replay`] (the Gymnasium package's dependency, built without burn).
+//! simulation-and-evaluation core: [`mission_env`] (with MA-T's [`action_groups`]), [`eval`],
+//! [`static_search`], [`switch_search`], [`settings_io`], [`failover`], [`fault_spec`] and
+//! [`rl::env`], [`rl::replay`] (the Gymnasium package's dependency, built without burn).
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod action_groups;
 #[cfg(feature = "learn")]
 pub mod curves;
 #[cfg(feature = "learn")]

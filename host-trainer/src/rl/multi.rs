@@ -48,51 +48,8 @@
 //!   [`MultiKind::MaTUnmasked`] is the same grouping without masks (for environments other
 //!   than the mission, e.g. the synthetic bandits, or as an ablation).
 //!
-//! ## The mission mask ("irrelevant sub-combinations", IV-B-2-b)
-//!
-//! The paper disqualifies combinations such as "simultaneously trying to maximize the
-//! exploration, search and rescue tasks [...] since the MRS does not have sufficient
-//! resources", without giving the rule. Ours ([`mission_allowed`]) bounds what one auction
-//! may keep by what the whole fleet could staff:
-//!
-//! * **Budget** ([`mission_budget`]): a task runs `task_iterations` (4) iterations and
-//!   auctions come every `auction_every` (2), so the tasks of `ceil(4 / 2) = 2` auctions run
-//!   side by side and one auction's new tasks can count on `usvs / 2 = 10` USVs' worth of
-//!   computing resources. A fully staffed task needs a server job (0.1) and `max_workers`
-//!   (5) worker jobs of the mean Table VIII needs (0.3 CPU and 0.3 RAM in every set), 1.6
-//!   USVs' worth of the binding resource. The budget is `floor(10 / 1.6) = 6` fully staffed
-//!   tasks per auction, for the paper's settings and each of the three task sets; that is
-//!   the whole fleet, before any regular task takes a share.
-//! * **Rule**: a mission triple `(e, s, r)` of levels (level `k < 6` keeps at most `k` tasks,
-//!   level 6 keeps all) is allowed iff *at most one* of the three types is at "keep all" and
-//!   the finite counts sum to *at most the budget*. "Keep all" is unbounded: leaving one type
-//!   unfiltered is how the auctioneer promotes the type the mission needs now (the dependency
-//!   chain of Table III makes one type dominate the offer at a time: exploration first, then
-//!   search, then rescue), but leaving two or three unfiltered at once is the paper's example
-//!   of maximizing them simultaneously, and keeping more finite tasks than the fleet can
-//!   staff only leads to cancellations (IV-A).
-//! * **Count**: no type at "keep all" and `e + s + r <= 6` with each `<= 5`: 81 triples;
-//!   exactly one at "keep all" and the other two summing to at most 6: `3 * 26 = 78`;
-//!   159 of 343 allowed, 184 disqualified. Every single-type promotion `(6, 0, 0)`,
-//!   `(0, 6, 0)`, `(0, 0, 6)` and "keep nothing" `(0, 0, 0)` are allowed.
-//!
-//! ## The energy mask
-//!
-//! [`energy_allowed`]: the static listing's threshold may not exceed the moving listing's
-//! (`level(dim 1) <= level(dim 0)`). The moving listing (exploration, rescue) holds the jobs
-//! whose server follows a specific path, whose engine draws 20 W to 61 W against at most
-//! 12.5 W of computing (eqs. 11-12): every job of the moving listing costs at least as much
-//! energy as one of the static listing. A threshold is the least battery a USV needs to take
-//! a job of the listing; demanding more battery for the cheaper listing than for the dearer
-//! one keeps weak USVs out of cheap jobs while letting them take expensive ones, the opposite
-//! of energy balancing. 45 of 81 pairs allowed (the diagonal and below), including `(0, 0)`,
-//! the Market's "no threshold".
-//!
-//! ## The regular group
-//!
-//! Unmasked (42 of 42): path planning and merging lower two independent needs (eqs. 8-10),
-//! both are cheap static jobs, and the budget argument does not bind on two types whose
-//! numbers follow `Np` and `Nm`.
+//! The mission and energy masks, their rule and their counts are stated beside the mission
+//! environment, in [`crate::action_groups`].
 //!
 //! ## Market's action
 //!
@@ -116,10 +73,12 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 pub use robocluster_shared::action::DIM_NAMES;
-use robocluster_shared::action::{ENERGY_DIMS, MISSION_TASK_DIMS, REGULAR_TASK_DIMS, SUB_ACTIONS};
+use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::{Settings, TaskSet};
 use serde::{Deserialize, Deserializer, Serialize};
+
+use crate::action_groups::{ma_t_mask, mission_budget, MA_T_GROUPS};
 
 use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, LearnStats};
 use super::env::Env;
@@ -129,80 +88,6 @@ use super::replay::{ReplayMemory, Transition};
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
-
-/// MA-T's groups (Fig. 8), in order: mission tasks, regular tasks, energy (their dimensions
-/// are stated with the action, in [`robocluster_shared::action`]).
-pub const MA_T_GROUPS: [(&str, &[usize]); 3] = [
-    ("mission", &MISSION_TASK_DIMS),
-    ("regular", &REGULAR_TASK_DIMS),
-    ("energy", &ENERGY_DIMS),
-];
-
-/// The mission budget of the paper's settings: 6 fully staffed tasks per auction (see the
-/// module documentation and [`mission_budget`]).
-pub const PAPER_MISSION_BUDGET: usize = 6;
-
-/// How many fully staffed tasks one auction can count on, the whole fleet considered (module
-/// documentation, "The mission mask"): `floor((usvs / ceil(task_iterations / auction_every))
-/// / (server + max_workers * mean worker job))`, where a job's size is its larger share (CPU
-/// or RAM) and the worker job is the mean of Table VIII over the five types. 6 for the paper's
-/// settings with each task set.
-pub fn mission_budget(settings: &Settings) -> usize {
-    let every = settings.auction_every.max(1);
-    let concurrent = settings.task_iterations.div_ceil(every).max(1);
-    let per_auction = settings.usvs as f64 / concurrent as f64;
-    let mean = settings.task_set.mean_worker_needs();
-    let per_task = settings.server_cpu.max(settings.server_mem)
-        + settings.max_workers as f64 * mean.cpu.max(mean.mem);
-    if per_task <= 0.0 {
-        return usize::MAX;
-    }
-    (per_auction / per_task + 1e-9).floor() as usize
-}
-
-/// The mission rule: levels `(e, s, r)` of dims 2, 3, 4, each in `0..7` (6 = keep all), are
-/// allowed iff at most one of them is 6 and the others sum to at most `budget`.
-pub fn mission_allowed(levels: [usize; 3], budget: usize) -> bool {
-    let tops = MISSION_TASK_DIMS.map(|d| SUB_ACTIONS[d] - 1);
-    let unbounded = levels.iter().zip(&tops).filter(|(l, t)| l == t).count();
-    let finite: usize = levels
-        .iter()
-        .zip(&tops)
-        .filter(|(l, t)| l != t)
-        .map(|(l, _)| *l)
-        .sum();
-    unbounded <= 1 && finite <= budget
-}
-
-/// The energy rule: levels `(moving, static)` of dims 0, 1 are allowed iff
-/// `static <= moving`.
-pub fn energy_allowed(moving: usize, static_: usize) -> bool {
-    static_ <= moving
-}
-
-/// The mission group's mask (343 flags, mixed radix over dims 2, 3, 4, exploration slowest):
-/// [`mission_allowed`] with `budget`.
-pub fn mission_mask(budget: usize) -> Vec<bool> {
-    let [ne, ns, nr] = MISSION_TASK_DIMS.map(|d| SUB_ACTIONS[d]);
-    let mut mask = Vec::with_capacity(ne * ns * nr);
-    for e in 0..ne {
-        for s in 0..ns {
-            for r in 0..nr {
-                mask.push(mission_allowed([e, s, r], budget));
-            }
-        }
-    }
-    mask
-}
-
-/// The energy group's mask (81 flags, mixed radix over dims 0, 1, moving slowest):
-/// [`energy_allowed`].
-pub fn energy_mask() -> Vec<bool> {
-    let [nm, ns] = ENERGY_DIMS.map(|d| SUB_ACTIONS[d]);
-    (0..nm * ns)
-        .map(|j| energy_allowed(j / ns, j % ns))
-        .collect()
-}
 
 /// One sub-agent's share of the action: a group of dimensions and the joint sub-actions it
 /// may take.
@@ -309,8 +194,9 @@ impl Grouping {
         Grouping::new(sub_actions, groups)
     }
 
-    /// MA-T (Fig. 8): [`MA_T_GROUPS`]. With `mission_budget = Some(b)` the mission group is
-    /// masked by [`mission_mask`]`(b)` and the energy group by [`energy_mask`]; this needs the
+    /// MA-T (Fig. 8): [`MA_T_GROUPS`]. With `mission_budget = Some(b)` each group is masked by
+    /// [`ma_t_mask`]`(g, b)` (the mission group by its budget rule, the energy group by its
+    /// threshold rule, the regular group not at all); this needs the
     /// mission's action grid ([`SUB_ACTIONS`]). With `None` there is no mask and any
     /// 7-dimension action will do.
     pub fn tuned(sub_actions: &[usize], mission_budget: Option<usize>) -> Result<Self, NetError> {
@@ -325,14 +211,17 @@ impl Grouping {
                 "MA-T's masks are for the action grid {SUB_ACTIONS:?}, not {sub_actions:?}"
             )));
         }
-        let mut groups: Vec<Group> = MA_T_GROUPS
+        let groups = MA_T_GROUPS
             .iter()
-            .map(|(name, dims)| Group::new(*name, dims.to_vec()))
+            .enumerate()
+            .map(|(g, (name, dims))| {
+                let group = Group::new(*name, dims.to_vec());
+                match mission_budget.and_then(|b| ma_t_mask(g, b)) {
+                    Some(mask) => group.with_mask(mask),
+                    None => group,
+                }
+            })
             .collect();
-        if let Some(b) = mission_budget {
-            groups[0].allowed = Some(mission_mask(b));
-            groups[2].allowed = Some(energy_mask());
-        }
         Grouping::new(sub_actions, groups)
     }
 
@@ -1042,6 +931,7 @@ impl Learner for MultiAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::action_groups::{mission_mask, PAPER_MISSION_BUDGET};
     use crate::rl::bdq::{mask_q, mean_td_target, EpsilonSchedule};
     use crate::rl::learner::train;
     use crate::rl::net::tensor_to_vec;
