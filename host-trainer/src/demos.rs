@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::mission_env::MissionEnv;
 use crate::rl::env::Env;
-use crate::rl::replay::ReplayMemory;
+use crate::rl::replay::{ReplayMemory, Transition};
 use crate::static_search::{self, Budget};
 
 /// Label of the demonstration missions' seeds under the run's seed.
@@ -76,9 +76,8 @@ impl Demonstrator {
             self.missions
         );
         if let DemoPolicy::Static(levels) = self.policy {
-            Action::new(levels).map_err(|e| {
-                anyhow::anyhow!("`demonstrator.policy`: {levels:?} is not an action ({e:?})")
-            })?;
+            Action::new(levels)
+                .with_context(|| format!("`demonstrator.policy`: {levels:?} is not an action"))?;
         }
         Ok(())
     }
@@ -149,8 +148,9 @@ pub fn resolve(
 fn action_of(policy: DemoPolicy) -> Result<Action> {
     match policy {
         DemoPolicy::Market => Ok(Action::KEEP_ALL),
-        DemoPolicy::Static(levels) => Action::new(levels)
-            .map_err(|e| anyhow::anyhow!("demonstrator action {levels:?}: {e:?}")),
+        DemoPolicy::Static(levels) => {
+            Action::new(levels).with_context(|| format!("demonstrator action {levels:?}"))
+        }
         DemoPolicy::TunedStatic => {
             anyhow::bail!("internal: the tuned demonstrator was not resolved before recording")
         }
@@ -190,7 +190,13 @@ pub fn record(
     }
     let mut memory = ReplayMemory::new(transitions.len().max(1), env.state_len(), DIMS);
     for (s, r, s2, done) in &transitions {
-        memory.push(s, &levels, *r, s2, *done);
+        memory.push(Transition {
+            state: s,
+            action: &levels,
+            reward: *r,
+            next_state: s2,
+            done: *done,
+        });
     }
     Ok((memory, succeeded))
 }

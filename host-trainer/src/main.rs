@@ -6,6 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::eval;
+use robocluster_trainer::learner_file::LearnerFile;
 use robocluster_trainer::method::{Decider, Method, Source};
 use robocluster_trainer::protocol::Protocol;
 use robocluster_trainer::train::{self, LearnerKind, Pick, TrainPlan};
@@ -164,14 +165,14 @@ impl MissionArgs {
         if let Some(n) = self.set {
             let file = s;
             s = Settings {
-                task_set: TaskSet::from_number(n).map_err(|e| anyhow::anyhow!("{e}"))?,
+                task_set: TaskSet::from_number(n)?,
                 ..file
             };
         }
         if let Some(b) = self.battery {
             s.battery_wh = b;
         }
-        s.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        s.validate()?;
         settings_io::check_host_limits(&s).context("--battery")?;
         Ok(s)
     }
@@ -326,7 +327,7 @@ struct ReproduceArgs {
     /// stage, waiting for the other workers' records between stages. Without `--stage` it
     /// runs every stage; the report is then rendered by a plain `reproduce` on the directory,
     /// which computes nothing that is done. See docs/scale.md.
-    #[arg(long, value_parser = parse_worker)]
+    #[arg(long, value_parser = robocluster_trainer::reproduce::Worker::parse)]
     worker: Option<robocluster_trainer::reproduce::Worker>,
     /// Only this stage (1: baselines, searches, trainings; 2: evaluations and exports; 3:
     /// firmware evaluations): one Slurm job array per stage.
@@ -335,10 +336,6 @@ struct ReproduceArgs {
     /// How long a worker waits for a phase another worker computes, seconds.
     #[arg(long, default_value_t = 86_400, value_parser = clap::value_parser!(u64).range(1..))]
     wait: u64,
-}
-
-fn parse_worker(s: &str) -> Result<robocluster_trainer::reproduce::Worker, String> {
-    robocluster_trainer::reproduce::Worker::parse(s)
 }
 
 #[derive(Args, Debug)]
@@ -355,9 +352,7 @@ struct ConfigArgs {
 /// sets up the thread pool. Returns the faults to inject.
 fn evaluate_checks(args: &EvaluateArgs, settings: &Settings) -> Result<Faults> {
     let faults = args.faults.unwrap_or(Faults::NONE);
-    faults
-        .validate(settings)
-        .map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    faults.validate(settings).context("--faults")?;
     anyhow::ensure!(
         !(faults.any() && args.method == Method::Local),
         "--faults does not apply to --method local (no auction, no communication)"
@@ -484,9 +479,9 @@ fn say(text: &str) -> Result<()> {
 
 /// The protocol of a `train` run: `--protocol`, else the learner file's `protocol` key, else
 /// `paper`; the two given and different is an error naming both.
-fn train_protocol(args: &TrainArgs) -> Result<Protocol> {
-    let in_file = match &args.learner {
-        Some(path) => robocluster_trainer::learner_file::protocol_of(path)?,
+fn train_protocol(args: &TrainArgs, learner: Option<&LearnerFile>) -> Result<Protocol> {
+    let in_file = match learner {
+        Some(file) => file.protocol()?,
         None => None,
     };
     match (args.protocol, in_file) {
@@ -494,9 +489,7 @@ fn train_protocol(args: &TrainArgs) -> Result<Protocol> {
             "--protocol {} disagrees with `protocol = \"{}\"` in the learner file {}",
             a.name(),
             b.name(),
-            args.learner
-                .as_deref()
-                .map_or(String::new(), |p| p.display().to_string())
+            learner.map_or(String::new(), |f| f.path().display().to_string())
         ),
         (a, b) => Ok(a.or(b).unwrap_or_default()),
     }
@@ -511,7 +504,8 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
         }
         (None, Some(method), Some(out)) => {
             let settings = args.mission.settings()?;
-            let protocol = train_protocol(args)?;
+            let learner = args.learner.as_deref().map(LearnerFile::read).transpose()?;
+            let protocol = train_protocol(args, learner.as_ref())?;
             let mut plan = TrainPlan::with_protocol(method, settings, protocol, args.seed);
             if let Some(m) = args.missions {
                 plan.set_missions(m as usize);
@@ -525,8 +519,8 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
                     .map_or(defaults.missions, |n| n as usize),
                 model: args.pick,
             };
-            if let Some(path) = &args.learner {
-                train::apply_learner_file(&mut plan, path)?;
+            if let Some(file) = &learner {
+                file.apply_to(&mut plan)?;
             }
             let rows = train::train_with(&plan, out, true, args.force)?;
             (plan, rows, out.clone())
@@ -767,7 +761,7 @@ fn run() -> Result<()> {
                 a.default,
                 "config: say --default to print the built-in settings"
             );
-            let set = TaskSet::from_number(a.set).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let set = TaskSet::from_number(a.set)?;
             say(&settings_io::to_toml(&Settings::paper(set))?)
         }
         Command::Reproduce(a) => reproduce_cmd(&a),
