@@ -117,8 +117,7 @@ pub fn resolve(
         let start = static_search::nearest_allowed(&SUB_ACTIONS, &levels, allowed)
             .and_then(|p| <[u8; DIMS]>::try_from(p).ok())
             .context("the learner's mask allows no action")?;
-        let start = Action::new(start)
-            .map_err(|e| anyhow::anyhow!("internal: nearest allowed action: {e:?}"))?;
+        let start = Action::new(start).context("internal: the nearest allowed action")?;
         let inside = static_search::search_within(
             settings,
             search_seed,
