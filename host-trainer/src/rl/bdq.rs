@@ -400,20 +400,29 @@ pub fn loss_of_errors(errors: &[Tensor<2>], loss: TdLoss) -> Tensor<1> {
     let n = errors.len();
     let total = errors
         .iter()
-        .map(|e| {
-            let per_sample = match loss {
-                TdLoss::Squared => e.clone().square(),
-                TdLoss::Huber(delta) => {
-                    let abs = e.clone().abs();
-                    let quad = abs.clone().clamp_max(delta);
-                    quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
-                }
-            };
-            per_sample.mean()
-        })
+        .map(|e| per_sample_loss(e.clone(), loss).mean())
         .reduce(|a, b| a + b)
         .expect("at least one branch");
     total.div_scalar(n as f32)
+}
+
+/// The BDQ loss of a matrix of TD errors `[N, B]` (or `[B, N]`): the mean of `l(e)` over every
+/// entry, which, every branch having the same `B` errors, is [`loss_of_errors`]'s
+/// `(1/N) sum_d mean_b l(e_{b,d})`. A one-element tensor.
+pub fn loss_of_error_matrix(errors: Tensor<2>, loss: TdLoss) -> Tensor<1> {
+    per_sample_loss(errors, loss).mean()
+}
+
+/// `l(e)` elementwise: the squared error or Huber.
+fn per_sample_loss(e: Tensor<2>, loss: TdLoss) -> Tensor<2> {
+    match loss {
+        TdLoss::Squared => e.square(),
+        TdLoss::Huber(delta) => {
+            let abs = e.abs();
+            let quad = abs.clone().clamp_max(delta);
+            quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+        }
+    }
 }
 
 /// DQfD's large-margin loss (Hester et al. 2018, eq. 2) on rows of demonstrations, per
@@ -827,6 +836,30 @@ impl Bdq {
     /// Steps 3.2 to 3.5 on the batch in `self.batch`, whose last `demo_rows` rows are
     /// demonstrations (the large-margin loss of [`margin_loss`] is added on them).
     fn learn_on_batch(&mut self, demo_rows: usize) -> f32 {
+        let (loss, abs_td) = self.batch_loss(demo_rows);
+
+        // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`). The loss's value
+        // is read and its graph dropped, and so is the acting snapshot, before the step: both
+        // share the parameters' buffers, which Adam then updates in place instead of copying.
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.online);
+        let loss = loss.into_scalar::<f32>();
+        self.acting = None;
+        let online = std::mem::replace(&mut self.online, self.target.clone());
+        self.online = self
+            .optim
+            .step(self.config.learning_rate, online, &mut grads);
+        self.updates += 1;
+        self.stats = self.stats.plus(LearnStats {
+            updates: 1,
+            td_abs_sum: abs_td.into_scalar::<f32>() as f64,
+            grad_norm_sum: self.optim.last_grad_norm() as f64,
+        });
+        loss
+    }
+
+    /// Steps 3.2 to 3.4 on the batch in `self.batch`: the loss (on the autodiff device, the
+    /// online network's graph attached) and the mean `|TD error|` (detached).
+    fn batch_loss(&mut self, demo_rows: usize) -> (Tensor<1>, Tensor<1>) {
         let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
         let plain = self.plain.clone();
         let host = |v: &[f32], shape: [usize; 2], device: &Device| {
@@ -834,70 +867,61 @@ impl Bdq {
         };
 
         // 3.2 eq. 14: online argmax (over allowed sub-actions), target evaluation, mean over
-        // branches (no gradient).
+        // branches (no gradient). Both networks in the padded form, Q-values `[N, B, W]`
+        // (`BranchingQNet::q_padded`): the padding and the masked sub-actions are excluded
+        // from the argmax by one mask.
         let next = host(&self.batch.next_states, [b, sl], &plain);
-        let mut online_next = self.policy().forward(next.clone());
-        if let Some(mask) = &self.mask {
-            online_next = online_next
-                .into_iter()
-                .zip(mask)
-                .map(|(q, m)| mask_q(q, m))
-                .collect();
-        }
-        let target_next = self.target.forward(next);
+        let width = self.online.padded_width();
+        let excluded = self
+            .online
+            .padding_mask(self.mask.as_deref(), &plain)
+            .expand([dims, b, width]);
+        let best = self
+            .policy()
+            .q_padded(next.clone(), 1.0)
+            .mask_fill(excluded, f32::NEG_INFINITY)
+            .argmax(2);
+        let next_value = self
+            .target
+            .q_padded(next, 1.0)
+            .gather(2, best)
+            .sum_dim(0)
+            .reshape([b, 1]);
         let reward = host(&self.batch.rewards, [b, 1], &plain);
         let not_done = host(&self.batch.not_done, [b, 1], &plain);
-        let y = mean_td_target(
-            reward,
-            not_done,
-            self.config.gamma,
-            &online_next,
-            &target_next,
-        );
+        let y = reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32);
 
-        // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1).
+        // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1), padded form.
         let scale = if self.config.scale_trunk_gradient {
             1.0 / (dims as f32 + 1.0)
         } else {
             1.0
         };
         let states = host(&self.batch.states, [b, sl], &self.device);
-        let q = self.online.forward_scaled(states, scale);
+        let q = self.online.q_padded(states, scale);
 
-        // 3.4 the loss of the sub-actions taken, mean over the batch then over branches.
-        let actions = Tensor::<2, Int>::from_data(
-            TensorData::new(self.batch.actions.clone(), [b, dims]),
-            &self.device,
-        );
-        let errors = td_errors(&q, actions, y);
-        let abs_td = Tensor::cat(errors.clone(), 1).detach().abs().mean();
-        let mut loss = loss_of_errors(&errors, self.config.loss);
+        // 3.4 the loss of the sub-actions taken, mean over the batch then over branches (one
+        // mean over the `[N, B]` errors: every branch has B of them).
+        let mut taken = vec![0i64; dims * b];
+        for (row, a) in self.batch.actions.chunks_exact(dims).enumerate() {
+            for (d, &a_d) in a.iter().enumerate() {
+                taken[d * b + row] = a_d;
+            }
+        }
+        let taken = Tensor::<3, Int>::from_data(TensorData::new(taken, [dims, b, 1]), &self.device);
+        let errors = q.clone().gather(2, taken).reshape([dims, b]) - y.reshape([1, b]);
+        let abs_td = errors.clone().detach().abs().mean();
+        let mut loss = loss_of_error_matrix(errors, self.config.loss);
         let demo = &self.config.demo;
         if demo_rows > 0 && demo.margin_weight > 0.0 {
             let k = demo_rows;
-            let rows: Vec<Tensor<2>> = q
-                .iter()
-                .map(|q_d| q_d.clone().narrow(0, b - k, k))
-                .collect();
+            let rows = self.online.unpad(q.narrow(1, b - k, k));
             let a_e = &self.batch.actions[(b - k) * dims..];
             let j_e = margin_loss(&rows, a_e, demo.margin, self.mask.as_deref());
             loss = loss + j_e.mul_scalar(demo.margin_weight);
         }
 
-        // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`).
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.online);
-        let online = std::mem::replace(&mut self.online, self.target.clone());
-        self.online = self
-            .optim
-            .step(self.config.learning_rate, online, &mut grads);
-        self.acting = None;
-        self.updates += 1;
-        self.stats = self.stats.plus(LearnStats {
-            updates: 1,
-            td_abs_sum: abs_td.into_scalar::<f32>() as f64,
-            grad_norm_sum: self.optim.last_grad_norm() as f64,
-        });
-        loss.into_scalar::<f32>()
+        (loss, abs_td)
     }
 
     /// Keep `demos` as the run's demonstrations ([`DemoConfig`]); they must be transitions of
@@ -1256,6 +1280,97 @@ mod tests {
         assert!((l - 80.882_81).abs() < 1e-4, "{l}");
         let l = branch_loss(&q, actions, y, TdLoss::Huber(2.0)).into_scalar::<f32>();
         assert!((l - 12.673_828).abs() < 1e-5, "{l}");
+    }
+
+    /// The padded learning step (issue 15: both networks on `s'` in the padded form, one mask
+    /// for the padding and the action mask, the loss as one mean over the `[N, B]` TD errors)
+    /// gives the loss and the gradient of every parameter of the per-branch step it replaced
+    /// (eq. 14 by [`mean_td_target`] with [`mask_q`], eq. 13 branch by branch, [`td_errors`]
+    /// and [`loss_of_errors`]), within 1e-5: the reference BDQ with and without an action
+    /// mask, squared and Huber losses, and a masked single-branch sub-agent of MA-T's size.
+    /// The online and target networks differ (the target is the copy of iteration 40, the
+    /// online network has learned 24 steps since).
+    #[test]
+    fn padded_learning_step_equals_per_branch() {
+        use crate::rl::net::tests::{
+            assert_gradients_close, gradients_of, per_branch_forward, random_states,
+        };
+        let reference_dims = vec![9, 9, 7, 7, 7, 7, 6];
+        let mut mask: Vec<Vec<bool>> = reference_dims.iter().map(|&n| vec![true; n]).collect();
+        mask[0][0] = false;
+        mask[2]
+            .iter_mut()
+            .skip(1)
+            .step_by(2)
+            .for_each(|a| *a = false);
+        mask[6][5] = false;
+        let joint: Vec<bool> = (0..343).map(|j| j % 3 != 1).collect();
+        let cases = [
+            (reference_dims.clone(), None, TdLoss::Squared),
+            (reference_dims, Some(mask), TdLoss::Huber(0.5)),
+            (vec![343], Some(vec![joint]), TdLoss::Squared),
+        ];
+        for (case, (sub_actions, mask, loss)) in cases.into_iter().enumerate() {
+            let config = BdqConfig {
+                seed: 3 + case as u64,
+                loss,
+                ..BdqConfig::default()
+            };
+            let sl = 43;
+            let mut bdq = Bdq::new(config.clone(), sl, &sub_actions, &Device::flex()).unwrap();
+            bdq.set_action_mask(mask.clone()).unwrap();
+            let mut rng = Rng::new(9 + case as u64);
+            let mut a = vec![0usize; sub_actions.len()];
+            for i in 0..64 {
+                let s = random_states(1, sl, 1000 + i);
+                let s2 = random_states(1, sl, 2000 + i);
+                bdq.act(&s, &mut a);
+                let r = rng.uniform(-1.0, 1.0) as f32;
+                bdq.observe(&s, &a, r, &s2, i % 7 == 6);
+            }
+            bdq.memory.sample_into(&mut bdq.replay_rng, &mut bdq.batch);
+            let (padded, _) = bdq.batch_loss(0);
+
+            let (b, dims) = (bdq.batch.size(), sub_actions.len());
+            let (plain, ad) = (bdq.plain.clone(), bdq.device.clone());
+            let next = t2(&bdq.batch.next_states, [b, sl], &plain);
+            let policy = bdq.online.valid();
+            let mut on = per_branch_forward(&policy, next.clone(), 1.0);
+            if let Some(m) = &mask {
+                on = on.into_iter().zip(m).map(|(q, m)| mask_q(q, m)).collect();
+            }
+            let tg = per_branch_forward(&bdq.target, next, 1.0);
+            let r = t2(&bdq.batch.rewards, [b, 1], &plain);
+            let nd = t2(&bdq.batch.not_done, [b, 1], &plain);
+            let y = mean_td_target(r, nd, config.gamma, &on, &tg);
+            let q = per_branch_forward(
+                &bdq.online,
+                t2(&bdq.batch.states, [b, sl], &ad),
+                1.0 / (dims as f32 + 1.0),
+            );
+            let actions = Tensor::<2, Int>::from_data(
+                TensorData::new(bdq.batch.actions.clone(), [b, dims]),
+                &ad,
+            );
+            let reference = loss_of_errors(&td_errors(&q, actions, y), loss);
+
+            let (lf, lr) = (
+                padded.clone().into_scalar::<f32>(),
+                reference.clone().into_scalar::<f32>(),
+            );
+            assert!(lr > 1e-3, "case {case}: a non-trivial loss {lr}");
+            assert!(
+                (lf - lr).abs() <= 1e-5 * lr.max(1.0),
+                "case {case}: {lf} vs {lr}"
+            );
+            let gf = GradientsParams::from_grads(padded.backward(), &bdq.online);
+            let gr = GradientsParams::from_grads(reference.backward(), &bdq.online);
+            assert_gradients_close(
+                &gradients_of(&bdq.online, &gf),
+                &gradients_of(&bdq.online, &gr),
+                1e-5,
+            );
+        }
     }
 
     /// The trunk's gradient is scaled by the given factor; the heads' are not.

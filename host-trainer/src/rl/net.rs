@@ -21,6 +21,25 @@
 //! would otherwise race for it. Each weight and bias is drawn from `U(-k, k)` with
 //! `k = 1/sqrt(fan_in)` (burn's and PyTorch's default for linear layers).
 //!
+//! # The padded form of the heads
+//!
+//! The forward pass runs each stream's layers on their own, then puts the N branches'
+//! advantages side by side in one branch-major tensor `[N, B, W]`, `W = max_d n_d`, each
+//! branch padded with zero columns (issue 15). Eq. 13 is then taken once on that tensor, the
+//! mean over a branch's `n_d` sub-actions being the padded row's sum divided by `n_d`
+//! ([`BranchingQNet::q_padded`]); the padding is masked before any argmax
+//! ([`BranchingQNet::padding_mask`]) and never gathered, so the learner's target, argmax and
+//! loss are a handful of tensor operations instead of a handful per branch. It is the same
+//! function as eq. 13 branch by branch; only the order of float summation may differ (the
+//! tests compare the values and gradients with the per-branch form).
+//!
+//! Fusing the layers themselves was measured and is not done (docs/PERFORMANCE.md, "The
+//! replay step"): the value and branch hidden layers as one `[256, 1024]` matmul, their
+//! weights concatenated along the output axis at forward time, made the replay step 1.3 ms
+//! slower (the 1 MB concatenation, three times per step, and its page faults cost more than
+//! the seven matmul calls it saves), and the branch output layers as one batched matmul of
+//! padded, stacked weights were slower than seven small matmuls.
+//!
 //! [`BranchingQNet::layers`] exports every layer as `f32` vectors (weights row-major
 //! `[out][in]`) in a fixed order, for the int8 exporter; [`BranchingQNet::from_layers`] is its
 //! inverse.
@@ -31,7 +50,8 @@ use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::ops::PadMode;
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 use robocluster_shared::rng::{derive_seed, Rng};
 use serde::{Deserialize, Serialize};
 
@@ -312,8 +332,9 @@ pub fn q_spread(q: &[f32], sub_actions: &[usize]) -> (f32, f32) {
     (abs as f32, (gaps / count.max(1) as f64) as f32)
 }
 
-/// A forward pass with every hidden activation kept (what [`BranchingQNet::heads`] and
-/// [`BranchingQNet::health`] read).
+/// A forward pass with every hidden activation kept (what [`BranchingQNet::q_padded`] and
+/// [`BranchingQNet::health`] read), the advantages in the padded form of the module
+/// documentation.
 struct Streams {
     /// The trunk layers' outputs, after ReLU.
     trunk: Vec<Tensor<2>>,
@@ -321,10 +342,11 @@ struct Streams {
     value_hidden: Tensor<2>,
     /// Each branch's hidden layer, after ReLU.
     branch_hidden: Vec<Tensor<2>>,
-    /// `V(s)`.
+    /// `V(s)`, `[B, 1]`.
     value: Tensor<2>,
-    /// `A_d(s, ·)` per branch.
-    advantages: Vec<Tensor<2>>,
+    /// `A_d(s, ·)` of every branch, branch-major and padded: `[N, B, W]` with
+    /// `W = max_d n_d`; entries `a >= n_d` are exactly 0.
+    advantages: Tensor<3>,
 }
 
 /// One linear layer as plain `f32` vectors: `y = W x + b` with `weight` row-major
@@ -502,7 +524,8 @@ impl BranchingQNet {
     }
 
     /// The forward pass with its hidden activations, the trunk's gradient scaled by
-    /// `trunk_grad_scale`.
+    /// `trunk_grad_scale`, the advantages padded and stacked (module documentation, "The
+    /// padded form of the heads").
     fn streams(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Streams {
         let mut trunk = Vec::with_capacity(self.trunk.len());
         let mut h = x;
@@ -511,32 +534,114 @@ impl BranchingQNet {
             trunk.push(h.clone());
         }
         let h = scale_gradient(h, trunk_grad_scale);
+        let width = self.padded_width();
+        // Each stream's hidden and output layers on their own (fusing them cost more than it
+        // saved on this backend: module documentation); the branch outputs padded with zero
+        // columns to `W` and stacked into one `[N, B, W]` tensor.
         let value_hidden = relu(self.value_hidden.forward(h.clone()));
         let value = self.value_out.forward(value_hidden.clone());
         let branch_hidden: Vec<Tensor<2>> = self
             .branch_hidden
             .iter()
-            .map(|hid| relu(hid.forward(h.clone())))
+            .map(|layer| relu(layer.forward(h.clone())))
             .collect();
         let advantages = branch_hidden
             .iter()
             .zip(&self.branch_out)
-            .map(|(b, out)| out.forward(b.clone()))
+            .map(|(x, layer)| {
+                let a = layer.forward(x.clone());
+                match width - a.dims()[1] {
+                    0 => a,
+                    pad => a.pad([(0, 0), (0, pad)], PadMode::Constant(0.0)),
+                }
+            })
             .collect();
         Streams {
             trunk,
             value_hidden,
             branch_hidden,
             value,
-            advantages,
+            advantages: Tensor::stack(advantages, 0),
         }
+    }
+
+    /// `W = max_d n_d`, the width of the padded Q-values of [`q_padded`](Self::q_padded).
+    pub fn padded_width(&self) -> usize {
+        self.config.sub_actions.iter().copied().max().unwrap_or(0)
+    }
+
+    /// Eq. 13 for every branch at once, in the padded form: `Q_d(s, a)` as one
+    /// branch-major tensor `[N, B, W]` (`W` = [`padded_width`](Self::padded_width)), entry
+    /// `[d, b, a]` for `a < n_d`; the entries `a >= n_d` are padding (`V(s) - mean_a A_d`),
+    /// to be masked before an argmax ([`padding_mask`](Self::padding_mask)) and never
+    /// gathered. The trunk's gradient is scaled by `trunk_grad_scale` (1.0: unscaled).
+    pub fn q_padded(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Tensor<3> {
+        let s = self.streams(x, trunk_grad_scale);
+        self.aggregate_padded(s.value, s.advantages)
+    }
+
+    /// Eq. 13 on the padded advantages `[N, B, W]` (zero beyond `n_d`) and `V(s)` `[B, 1]`:
+    /// the mean over a branch's `n_d` sub-actions is the sum over the padded row divided by
+    /// `n_d`.
+    fn aggregate_padded(&self, value: Tensor<2>, advantages: Tensor<3>) -> Tensor<3> {
+        let [n, b, _] = advantages.dims();
+        let counts: Vec<f32> = self.config.sub_actions.iter().map(|&k| k as f32).collect();
+        let counts = Tensor::<3>::from_data(TensorData::new(counts, [n, 1, 1]), &value.device());
+        let mean = advantages.clone().sum_dim(2) / counts;
+        advantages - mean + value.reshape([1, b, 1])
+    }
+
+    /// `true` where the padded Q-values of [`q_padded`](Self::q_padded) are padding, `[N, 1,
+    /// W]` (to expand over the batch), so that a masked argmax only picks real sub-actions.
+    /// With `allowed` (per branch, `allowed[d][a]`), disallowed sub-actions are masked too. On
+    /// `device`.
+    pub fn padding_mask(&self, allowed: Option<&[Vec<bool>]>, device: &Device) -> Tensor<3, Bool> {
+        let width = self.padded_width();
+        let n = self.config.sub_actions.len();
+        let mut masked = vec![true; n * width];
+        for (d, &k) in self.config.sub_actions.iter().enumerate() {
+            for a in 0..k {
+                masked[d * width + a] = allowed.is_some_and(|m| !m[d][a]);
+            }
+        }
+        Tensor::<3, Bool>::from_data(TensorData::new(masked, [n, 1, width]), device)
+    }
+
+    /// Per-branch Q-values (`[B, n_d]` each) cut out of padded ones (`[N, B, W]`).
+    pub fn unpad(&self, q: Tensor<3>) -> Vec<Tensor<2>> {
+        let [_, b, _] = q.dims();
+        self.config
+            .sub_actions
+            .iter()
+            .enumerate()
+            .map(|(d, &k)| q.clone().narrow(0, d, 1).narrow(2, 0, k).reshape([b, k]))
+            .collect()
+    }
+
+    /// Padded Q-values `[N, B, W]` read back to the host as rows `[B][sum_d n_d]`, the
+    /// branches side by side in order.
+    fn padded_to_rows(&self, q: Tensor<3>) -> Vec<f32> {
+        let [n, b, width] = q.dims();
+        let flat = tensor_to_vec(q.into_data());
+        let total = self.config.total_sub_actions();
+        let mut rows = vec![0.0f32; b * total];
+        for r in 0..b {
+            let mut offset = r * total;
+            for (d, &k) in self.config.sub_actions.iter().enumerate().take(n) {
+                let start = (d * b + r) * width;
+                rows[offset..offset + k].copy_from_slice(&flat[start..start + k]);
+                offset += k;
+            }
+        }
+        rows
     }
 
     /// The streams before aggregation: `V(s)` (`[B, 1]`) and one `A_d(s, ·)` (`[B, n_d]`) per
     /// branch, with the trunk's gradient scaled by `trunk_grad_scale` (1.0: unscaled).
     pub fn heads(&self, x: Tensor<2>, trunk_grad_scale: f32) -> (Tensor<2>, Vec<Tensor<2>>) {
         let s = self.streams(x, trunk_grad_scale);
-        (s.value, s.advantages)
+        let advantages = self.unpad(s.advantages);
+        (s.value, advantages)
     }
 
     /// The network's health on `batch` states (`states` row-major `[batch][inputs]`): dead
@@ -563,12 +668,7 @@ impl BranchingQNet {
             0 => 0.0,
             _ => dead(Tensor::cat(s.branch_hidden, 1)),
         };
-        let q: Vec<Tensor<2>> = s
-            .advantages
-            .into_iter()
-            .map(|a| dueling_aggregate(s.value.clone(), a))
-            .collect();
-        let q = tensor_to_vec(Tensor::cat(q, 1).into_data());
+        let q = self.padded_to_rows(self.aggregate_padded(s.value, s.advantages));
         let (mean_abs_q, mean_gap) = q_spread(&q, &self.config.sub_actions);
         NetHealth {
             dead_trunk,
@@ -582,11 +682,7 @@ impl BranchingQNet {
     /// Per-branch Q-values `Q_d(s, ·)` (`[B, n_d]` each), aggregated by eq. 13, with the
     /// trunk's gradient scaled by `trunk_grad_scale` (1.0: unscaled).
     pub fn forward_scaled(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Vec<Tensor<2>> {
-        let (value, advantages) = self.heads(x, trunk_grad_scale);
-        advantages
-            .into_iter()
-            .map(|a| dueling_aggregate(value.clone(), a))
-            .collect()
+        self.unpad(self.q_padded(x, trunk_grad_scale))
     }
 
     /// Per-branch Q-values `Q_d(s, ·)` (`[B, n_d]` each), aggregated by eq. 13.
@@ -624,8 +720,7 @@ impl BranchingQNet {
             TensorData::new(states.to_vec(), [batch, self.config.inputs]),
             &device,
         );
-        let q = Tensor::cat(self.forward(x), 1);
-        tensor_to_vec(q.into_data())
+        self.padded_to_rows(self.q_padded(x, 1.0))
     }
 
     /// The greedy sub-action of each branch for one state: `out[d] = argmax_a Q_d(state, a)`
@@ -709,6 +804,154 @@ pub(crate) mod tests {
 
     fn device() -> Device {
         Device::flex()
+    }
+
+    /// The forward pass as it was before the padded form (issue 15): eq. 13 branch by branch.
+    /// The reference of the padded form.
+    pub(crate) fn per_branch_forward(
+        net: &BranchingQNet,
+        x: Tensor<2>,
+        trunk_grad_scale: f32,
+    ) -> Vec<Tensor<2>> {
+        let h = scale_gradient(net.trunk(x), trunk_grad_scale);
+        let value = net
+            .value_out
+            .forward(relu(net.value_hidden.forward(h.clone())));
+        net.branch_hidden
+            .iter()
+            .zip(&net.branch_out)
+            .map(|(hid, out)| {
+                let a = out.forward(relu(hid.forward(h.clone())));
+                dueling_aggregate(value.clone(), a)
+            })
+            .collect()
+    }
+
+    /// `rows x cols` values uniform in `[-1, 1)` from `seed`.
+    pub(crate) fn random_states(rows: usize, cols: usize, seed: u64) -> Vec<f32> {
+        let mut rng = Rng::new(seed);
+        (0..rows * cols)
+            .map(|_| rng.uniform(-1.0, 1.0) as f32)
+            .collect()
+    }
+
+    /// Largest `|a - b|` of two equally long vectors.
+    pub(crate) fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len(), "lengths");
+        a.iter()
+            .zip(b)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+    }
+
+    /// The padded forward pass (the advantages stacked into `[N, B, W]`, eq. 13 on the padded
+    /// tensor) equals the per-branch one within 1e-5 on
+    /// random states and random parameters: the reference BDQ, a single-branch network of
+    /// MA-T's mission sub-agent (343 joint sub-actions), and unequal value and branch widths,
+    /// through `q_values` and the per-branch `forward`. The padded entries of the advantages
+    /// are exactly zero.
+    #[test]
+    fn padded_forward_equals_per_branch() {
+        let d = device();
+        let configs = [
+            BranchingNetConfig::new(43, vec![9, 9, 7, 7, 7, 7, 6]),
+            BranchingNetConfig::new(43, vec![343]),
+            BranchingNetConfig::new(11, vec![3, 1, 5])
+                .with_trunk(vec![16, 12])
+                .with_value_hidden(6)
+                .with_branch_hidden(9),
+        ];
+        for (k, config) in configs.into_iter().enumerate() {
+            let net = config.init(11 + k as u64, &d).unwrap();
+            for batch in [1, 32] {
+                let states = random_states(batch, config.inputs, 100 + k as u64);
+                let x = Tensor::<2>::from_data(
+                    TensorData::new(states.clone(), [batch, config.inputs]),
+                    &d,
+                );
+                let reference: Vec<Tensor<2>> = per_branch_forward(&net, x.clone(), 1.0);
+                let reference = tensor_to_vec(Tensor::cat(reference, 1).into_data());
+                let padded = net.q_values(&states, batch);
+                let diff = max_abs_diff(&padded, &reference);
+                assert!(diff <= 1e-5, "config {k}, batch {batch}: {diff}");
+                assert!(
+                    reference.iter().any(|&q| q.abs() > 1e-2),
+                    "non-trivial values"
+                );
+                let per_branch = tensor_to_vec(Tensor::cat(net.forward(x.clone()), 1).into_data());
+                assert_eq!(per_branch, padded);
+                let s = net.streams(x, 1.0);
+                let adv = tensor_to_vec(s.advantages.into_data());
+                let width = net.padded_width();
+                for (i, a) in adv.iter().enumerate() {
+                    let branch = i / (batch * width);
+                    if i % width >= config.sub_actions[branch] {
+                        assert_eq!(*a, 0.0, "padding of branch {branch}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every parameter's gradient, in the module's visiting order (empty for a parameter
+    /// without one).
+    pub(crate) fn gradients_of<M: Module>(
+        module: &M,
+        grads: &burn::optim::GradientsParams,
+    ) -> Vec<Vec<f32>> {
+        struct Collect<'a>(&'a burn::optim::GradientsParams, Vec<Vec<f32>>);
+        impl burn::module::ModuleVisitor for Collect<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let g = self.0.get::<D>(param.id);
+                self.1
+                    .push(g.map(|g| tensor_to_vec(g.into_data())).unwrap_or_default());
+            }
+        }
+        let mut c = Collect(grads, Vec::new());
+        module.visit(&mut c);
+        c.1
+    }
+
+    /// Two gradient lists agree: same shapes, every parameter's gradient non-empty, and
+    /// within `tol` times the largest `|g|` of that parameter (at least `tol`).
+    pub(crate) fn assert_gradients_close(a: &[Vec<f32>], b: &[Vec<f32>], tol: f32) {
+        assert_eq!(a.len(), b.len(), "parameter count");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(!x.is_empty() && x.len() == y.len(), "parameter {i}");
+            let scale = y.iter().fold(1.0f32, |m, g| m.max(g.abs()));
+            let diff = max_abs_diff(x, y);
+            assert!(diff <= tol * scale, "parameter {i}: {diff} (scale {scale})");
+        }
+    }
+
+    /// The gradients through the padded form equal those through the per-branch form, for
+    /// every parameter (trunk, hidden and output layers, the branch outputs behind the padding
+    /// and the stack), with the trunk's gradient
+    /// scaled as BDQ scales it; the loss is a random weighting of every Q-value.
+    #[test]
+    fn padded_gradients_equal_per_branch() {
+        let d = device().autodiff();
+        let config = BranchingNetConfig::new(43, vec![9, 9, 7, 7, 7, 7, 6]);
+        let net = config.init(5, &d).unwrap();
+        let batch = 32;
+        let states = random_states(batch, 43, 6);
+        let x = Tensor::<2>::from_data(TensorData::new(states, [batch, 43]), &d);
+        let weights = random_states(batch, config.total_sub_actions(), 7);
+        let weights = Tensor::<2>::from_data(
+            TensorData::new(weights, [batch, config.total_sub_actions()]),
+            &d,
+        );
+        let loss = |q: Vec<Tensor<2>>| (Tensor::cat(q, 1).square() * weights.clone()).sum();
+        let scale = 1.0 / 8.0;
+        let padded = loss(net.forward_scaled(x.clone(), scale));
+        let reference = loss(per_branch_forward(&net, x, scale));
+        let (lf, lr) = (
+            padded.clone().into_scalar::<f32>(),
+            reference.clone().into_scalar::<f32>(),
+        );
+        assert!((lf - lr).abs() <= 1e-5 * lr.abs().max(1.0), "{lf} vs {lr}");
+        let gf = burn::optim::GradientsParams::from_grads(padded.backward(), &net);
+        let gr = burn::optim::GradientsParams::from_grads(reference.backward(), &net);
+        assert_gradients_close(&gradients_of(&net, &gf), &gradients_of(&net, &gr), 1e-5);
     }
 
     /// A tiny network with hand-set weights: 2 inputs, trunk [2], value hidden 1, branch
