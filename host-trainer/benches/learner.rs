@@ -2,10 +2,16 @@
 //! targets from the target network, the backward pass, Adam) on the reference network (43
 //! inputs, trunk 512-256, value and branches 128, outputs 9, 9, 7, 7, 7, 7, 6), with the
 //! Table VII settings (`BdqConfig::default`), the replay memory filled with 256 random
-//! transitions; and one greedy action at batch 1 (`Bdq::act_greedy`).
+//! transitions; one greedy action at batch 1 (`Bdq::act_greedy`); and MA-T's replay step,
+//! one learning step of each of its three sub-agents (single-branch networks of 159, 42 and
+//! 45 allowed joint sub-actions out of 343, 42 and 81), memories filled the same way.
 //!
 //! - `learner/bdq_replay_step_batch32`
 //! - `learner/bdq_act_greedy`
+//! - `learner/ma_t_replay_step_batch32`
+//!
+//! The unfused network's figures (issue 15) come from this same file built on the commit
+//! before the fusion, run in the same session (docs/PERFORMANCE.md).
 //!
 //! `cargo bench -p robocluster-trainer --bench learner` (wall clock; `BENCH_CPU_TIME=1` for
 //! the thread's CPU time, which for burn's multi-threaded kernels counts this thread only);
@@ -22,6 +28,7 @@ use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::Rng;
 use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
+use robocluster_trainer::rl::multi::{MultiAgent, MultiConfig};
 
 fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let device = burn::tensor::Device::flex();
@@ -39,6 +46,14 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
         }
         bdq.observe(&s, &a, rng.next_f64() as f32, &s2, false);
     }
+    let mut ma_t = MultiAgent::new(MultiConfig::ma_t(), STATE_LEN, &SUB_ACTIONS, &device)
+        .expect("MA-T learner");
+    for _ in 0..256 {
+        s.iter_mut().for_each(|x| *x = rng.next_f64() as f32);
+        s2.iter_mut().for_each(|x| *x = rng.next_f64() as f32);
+        ma_t.act(&s, &mut a);
+        ma_t.observe(&s, &a, rng.next_f64() as f32, &s2, false);
+    }
     let mut g = c.benchmark_group("learner");
     g.sample_size(30);
     g.bench_function("bdq_replay_step_batch32", |b| b.iter(|| bdq.learn_step()));
@@ -46,6 +61,14 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
         b.iter(|| {
             bdq.act_greedy(&s, &mut a);
             a[0]
+        })
+    });
+    g.bench_function("ma_t_replay_step_batch32", |b| {
+        b.iter(|| {
+            ma_t.agents_mut()
+                .iter_mut()
+                .map(Bdq::learn_step)
+                .sum::<f32>()
         })
     });
     g.finish();

@@ -1,0 +1,89 @@
+//! Training throughput (issue 15): missions of training per second for BDQ and MA-T, each a
+//! fresh learner of the paper's plan ([`TrainPlan::new`]: Table VII, the exploration schedule
+//! of `--missions`) trained on the mission of one task set by the one episode loop the
+//! trainer runs ([`learner::train`]), on the calling thread, without checkpoints or model
+//! selection (those are separate costs: docs/files.md, docs/model.md).
+//!
+//! ```text
+//! RUSTFLAGS="-C target-cpu=native" cargo run --release -p robocluster-trainer --example train_speed -- --missions 40
+//! ```
+//!
+//! Options: `--missions N` (default 40), `--set K` (1 to 3, default 1), `--seed S` (default
+//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted). Prints one line per
+//! learner: wall time and the thread's CPU time, missions per second by each, auctions
+//! (learner iterations) and learning steps, and the CPU time per learning step (everything
+//! included: acting, the simulator). On a machine shared with other work the CPU-time
+//! figure is what one free core would give.
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_trainer::mission_env::MissionEnv;
+use robocluster_trainer::rl::bdq::Bdq;
+use robocluster_trainer::rl::learner;
+use robocluster_trainer::rl::multi::MultiAgent;
+use robocluster_trainer::train::{LearnerKind, TrainPlan};
+
+fn main() -> Result<()> {
+    let (mut missions, mut set, mut seed) = (40usize, 1u8, 1u64);
+    let mut methods = vec![LearnerKind::Bdq, LearnerKind::MaT];
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = || args.next().with_context(|| format!("{a} needs a value"));
+        match a.as_str() {
+            "--missions" => missions = value()?.parse()?,
+            "--set" => set = value()?.parse()?,
+            "--seed" => seed = value()?.parse()?,
+            "--methods" => {
+                methods = value()?
+                    .split(',')
+                    .map(|m| match m {
+                        "bdq" => Ok(LearnerKind::Bdq),
+                        "ma-t" => Ok(LearnerKind::MaT),
+                        "ma-s" => Ok(LearnerKind::MaS),
+                        other => bail!("unknown method {other}"),
+                    })
+                    .collect::<Result<_>>()?
+            }
+            other => bail!("unknown option {other}"),
+        }
+    }
+    let task_set = TaskSet::try_from(set).map_err(|e| anyhow::anyhow!("--set {set}: {e:?}"))?;
+    println!(
+        "training throughput: set {set}, seed {seed}, {missions} missions per learner, one thread"
+    );
+    for method in methods {
+        let plan = TrainPlan::new(method, Settings::paper(task_set), missions, seed);
+        let mut env = MissionEnv::new(plan.settings, plan.reward)?;
+        let (t, cpu) = (Instant::now(), thread_cpu_seconds());
+        let (auctions, updates) = match method {
+            LearnerKind::Bdq => {
+                let mut l = Bdq::for_env(plan.bdq.clone(), &env)?;
+                learner::train(&mut l, &mut env, missions, |_| ());
+                (l.steps(), l.updates())
+            }
+            LearnerKind::MaT | LearnerKind::MaS => {
+                let mut l = MultiAgent::for_env(plan.multi.clone(), &env)?;
+                learner::train(&mut l, &mut env, missions, |_| ());
+                (l.steps(), l.updates())
+            }
+        };
+        let (secs, cpu) = (t.elapsed().as_secs_f64(), thread_cpu_seconds() - cpu);
+        println!(
+            "{:<4} {missions} missions: wall {secs:.2} s ({:.2} missions/s), CPU {cpu:.2} s \
+             ({:.2} missions/s); {auctions} auctions, {updates} learning steps ({:.3} ms of CPU \
+             per learning step, all included)",
+            method.name(),
+            missions as f64 / secs,
+            missions as f64 / cpu,
+            cpu * 1e3 / updates.max(1) as f64
+        );
+    }
+    Ok(())
+}
+
+/// The calling thread's CPU time, in seconds.
+fn thread_cpu_seconds() -> f64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
