@@ -600,8 +600,10 @@ impl BranchingQNet {
         let n = self.config.sub_actions.len();
         let mut masked = vec![true; n * width];
         for (d, &k) in self.config.sub_actions.iter().enumerate() {
-            for a in 0..k {
-                masked[d * width + a] = allowed.is_some_and(|m| !m[d][a]);
+            let row = &mut masked[d * width..d * width + k];
+            match allowed {
+                Some(m) => row.iter_mut().zip(&m[d]).for_each(|(x, &ok)| *x = !ok),
+                None => row.fill(false),
             }
         }
         Tensor::<3, Bool>::from_data(TensorData::new(masked, [n, 1, width]), device)
