@@ -20,7 +20,7 @@ use anyhow::{bail, Context, Result};
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::mission_env::MissionEnv;
 use robocluster_trainer::rl::bdq::Bdq;
-use robocluster_trainer::rl::learner;
+use robocluster_trainer::rl::learner::{self, Learner};
 use robocluster_trainer::rl::multi::MultiAgent;
 use robocluster_trainer::train::{LearnerKind, TrainPlan};
 

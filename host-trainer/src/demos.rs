@@ -97,7 +97,7 @@ pub fn resolve(
     demo: Demonstrator,
     settings: &robocluster_shared::settings::Settings,
     seed: u64,
-    allowed: Option<&dyn Fn(&[u8]) -> bool>,
+    allowed: Option<static_search::Allowed<'_>>,
 ) -> Result<Demonstrator> {
     if demo.policy != DemoPolicy::TunedStatic {
         return Ok(demo);

@@ -234,6 +234,9 @@ pub fn nearest_allowed(
     }
 }
 
+/// Which actions a search may use, by their levels (a learner's action mask).
+pub type Allowed<'a> = &'a dyn Fn(&[u8]) -> bool;
+
 /// Search the best static action with `missions` missions per trial, on seeds derived from
 /// `seed` and [`SEARCH_SEED_TAG`], by coordinate descent from Market's action (no restart,
 /// at most `max_passes` passes). `on_trial` is called after each trial (progress).

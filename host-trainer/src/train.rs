@@ -380,7 +380,8 @@ pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
             let action: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
             grouping.as_ref().is_none_or(|g| g.allows(&action))
         };
-        let allowed: Option<&dyn Fn(&[u8]) -> bool> = grouping.as_ref().map(|_| &allows as _);
+        let allowed: Option<crate::static_search::Allowed<'_>> =
+            grouping.as_ref().map(|_| &allows as _);
         plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed, allowed)?);
     }
     Ok(plan)

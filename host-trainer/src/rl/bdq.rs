@@ -1262,7 +1262,13 @@ mod tests {
                 let s2 = random_states(1, sl, 2000 + i);
                 bdq.act(&s, &mut a);
                 let r = rng.uniform(-1.0, 1.0) as f32;
-                bdq.observe(&s, &a, r, &s2, i % 7 == 6);
+                bdq.observe(Transition {
+                    state: &s,
+                    action: &a,
+                    reward: r,
+                    next_state: &s2,
+                    done: i % 7 == 6,
+                });
             }
             bdq.memory.sample_into(&mut bdq.replay_rng, &mut bdq.batch);
             let (padded, _) = bdq.batch_loss(0);
