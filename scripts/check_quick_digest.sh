@@ -9,6 +9,12 @@
 #   scripts/check_quick_digest.sh --dir D    # compare an existing run's D/summary.json
 #
 # Environment: CARGO_TARGET_DIR (default target/), QUICK_OUT (default a fresh temp dir).
+#
+# The digest is of one kind of machine: the trainings in `reproduce --quick` run gemm's kernels,
+# which gemm picks at run time (AVX-512 where the CPU has it, since burn's `x86-v4` feature;
+# AVX2/FMA otherwise), and kernels of different widths sum in different orders. The committed
+# digest was taken on an x86-64 machine with AVX-512; on one without, compare two runs of
+# the same machine (`--dir`) before and after a refactor instead.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 digest_file=scripts/quick_digest.sha256
