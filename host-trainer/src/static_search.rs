@@ -143,14 +143,9 @@ pub fn coordinate_descent_within(
     let mut best: Option<(Vec<u8>, (f64, f64))> = None;
     let mut passes = 0;
     for r in 0..=budget.restarts {
-        let point = if r == 0 {
-            Some(start.to_vec())
-        } else {
-            (0..RESTART_DRAWS)
-                .map(|_| -> Vec<u8> { sizes.iter().map(|&n| rng.below(n as u64) as u8).collect() })
-                .find(|p| allowed(p))
-        };
-        let Some(mut point) = point else {
+        // The first start is `start`, each restart a random allowed point.
+        let point = (r == 0).then(|| start.to_vec());
+        let Some(mut point) = point.or_else(|| draw_allowed(&mut rng, sizes, &allowed)) else {
             log::warn!("restart {r}: no allowed point in {RESTART_DRAWS} random draws");
             continue;
         };
@@ -194,6 +189,18 @@ pub fn coordinate_descent_within(
         scored,
         passes,
     })
+}
+
+/// A random point of the grid that `allowed` admits, drawn level by level from `rng`, at
+/// most [`RESTART_DRAWS`] draws (`None` then).
+fn draw_allowed(
+    rng: &mut robocluster_shared::rng::Rng,
+    sizes: &[usize],
+    allowed: &impl Fn(&[u8]) -> bool,
+) -> Option<Vec<u8>> {
+    (0..RESTART_DRAWS)
+        .map(|_| -> Vec<u8> { sizes.iter().map(|&n| rng.below(n as u64) as u8).collect() })
+        .find(|p| allowed(p))
 }
 
 /// The point of the grid (`sizes[d]` levels in dimension `d`) nearest to `point` in L1

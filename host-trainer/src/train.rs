@@ -376,12 +376,8 @@ pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
             LearnerKind::Bdq => None,
             LearnerKind::MaS | LearnerKind::MaT => Some(plan.multi.grouping(&SUB_ACTIONS)?),
         };
-        let allows = |levels: &[u8]| {
-            let action: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
-            grouping.as_ref().is_none_or(|g| g.allows(&action))
-        };
-        let allowed: Option<crate::static_search::Allowed<'_>> =
-            grouping.as_ref().map(|_| &allows as _);
+        let allows = grouping.as_ref().map(|g| |levels: &[u8]| g.allows(levels));
+        let allowed: Option<crate::static_search::Allowed<'_>> = allows.as_ref().map(|f| f as _);
         plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed, allowed)?);
     }
     Ok(plan)

@@ -257,13 +257,14 @@ impl Grouping {
         joint < self.joint_size(g) && self.groups[g].allowed.as_ref().is_none_or(|m| m[joint])
     }
 
-    /// Whether every group's mask allows its joint sub-action of `action` (one index per
-    /// dimension of the environment); false for an action of the wrong length or with an
-    /// index out of range.
-    pub fn allows(&self, action: &[usize]) -> bool {
+    /// Whether every group's mask allows its joint sub-action of the action with these
+    /// `levels` (one per dimension of the environment, as `Action::levels` gives them); false
+    /// for the wrong number of levels or a level out of range.
+    pub fn allows(&self, levels: &[u8]) -> bool {
+        let action: Vec<usize> = levels.iter().map(|&l| usize::from(l)).collect();
         action.len() == self.sub_actions.len()
             && action.iter().zip(&self.sub_actions).all(|(a, n)| a < n)
-            && (0..self.groups.len()).all(|g| self.is_allowed(g, self.encode(g, action)))
+            && (0..self.groups.len()).all(|g| self.is_allowed(g, self.encode(g, &action)))
     }
 
     /// Group `g`'s joint index of `action` (one index per dimension of the environment):
@@ -1062,9 +1063,10 @@ mod tests {
         assert!(Grouping::tuned(&SUB_ACTIONS, None)
             .unwrap()
             .allows(&[2, 1, 3, 4, 3, 2, 2]));
-        let allowed = |p: &[u8]| gr.allows(&p.iter().map(|&l| usize::from(l)).collect::<Vec<_>>());
         assert_eq!(
-            crate::static_search::nearest_allowed(&SUB_ACTIONS, &[2, 1, 3, 4, 3, 2, 2], allowed),
+            crate::static_search::nearest_allowed(&SUB_ACTIONS, &[2, 1, 3, 4, 3, 2, 2], |p| {
+                gr.allows(p)
+            }),
             Some(vec![2, 1, 3, 6, 3, 2, 2])
         );
     }
