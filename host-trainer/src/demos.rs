@@ -34,10 +34,14 @@ pub const DEMO_SEARCH_LABEL: u64 = 0xDE30_7E5E;
 /// Most demonstration missions accepted.
 pub const MAX_DEMO_MISSIONS: usize = 100_000;
 
-/// The search behind [`DemoPolicy::TunedStatic`]: `tune-static`'s defaults (200 missions
-/// per trial, at most 3 coordinate-descent passes from Market's action, no restart).
+/// The search behind [`DemoPolicy::TunedStatic`]: 1000 missions per trial, at most 3
+/// coordinate-descent passes from Market's action, no restart. `tune-static`'s default trial
+/// is 200 missions, at which many candidates fail none and the search cannot tell a rule
+/// failing 0.1 % from one failing 2 %: on set 3 (MA-T's mask, training seeds 1-5) the
+/// demonstrators found at 200 missions fail 0.4 / 0.1 / 2.1 / 0.3 / 0.1 % of the evaluation
+/// missions, those at 1000 fail 0.0-0.1 % (docs/results.md, "The demonstrator search").
 pub const TUNED_BUDGET: Budget = Budget {
-    missions: 200,
+    missions: 1000,
     passes: 3,
     restarts: 0,
     max_trials: usize::MAX,
@@ -99,17 +103,29 @@ pub fn resolve(
     seed: u64,
     allowed: Option<static_search::Allowed<'_>>,
 ) -> Result<Demonstrator> {
+    resolve_with_budget(demo, settings, seed, allowed, &TUNED_BUDGET)
+}
+
+/// [`resolve`] with another search budget than [`TUNED_BUDGET`] (the demonstrator search's
+/// ablation, `examples/demo_search.rs`).
+pub fn resolve_with_budget(
+    demo: Demonstrator,
+    settings: &robocluster_shared::settings::Settings,
+    seed: u64,
+    allowed: Option<static_search::Allowed<'_>>,
+    budget: &Budget,
+) -> Result<Demonstrator> {
     if demo.policy != DemoPolicy::TunedStatic {
         return Ok(demo);
     }
     let search_seed = derive_seed(seed, DEMO_SEARCH_LABEL);
-    let r = static_search::search_with_budget(settings, search_seed, &TUNED_BUDGET, |_| {})
+    let r = static_search::search_with_budget(settings, search_seed, budget, |_| {})
         .context("the demonstrator's static search")?;
     log::info!(
         "demonstrator: tuned static action {:?} ({} trials of {} missions; {:.1} % failed)",
         r.best.levels,
         r.trials.len(),
-        TUNED_BUDGET.missions,
+        budget.missions,
         100.0 * r.best.failure_rate
     );
     let mut levels = r.best.levels;
@@ -118,15 +134,9 @@ pub fn resolve(
             .and_then(|p| <[u8; DIMS]>::try_from(p).ok())
             .context("the learner's mask allows no action")?;
         let start = Action::new(start).context("internal: the nearest allowed action")?;
-        let inside = static_search::search_within(
-            settings,
-            search_seed,
-            &TUNED_BUDGET,
-            start,
-            allowed,
-            |_| {},
-        )
-        .context("the demonstrator's static search inside the learner's mask")?;
+        let inside =
+            static_search::search_within(settings, search_seed, budget, start, allowed, |_| {})
+                .context("the demonstrator's static search inside the learner's mask")?;
         log::info!(
             "demonstrator: {levels:?} is outside the learner's mask; from the nearest allowed \
              action {:?}, the best inside it is {:?} ({} trials; {:.1} % failed)",

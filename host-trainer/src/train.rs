@@ -370,6 +370,15 @@ fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
 /// `plan` with its demonstrator resolved ([`demos::resolve`]), inside the action mask of
 /// the plan's learner (MA-T's mission and energy masks; BDQ and MA-S have none).
 pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
+    resolve_demonstrator_with(plan, &demos::TUNED_BUDGET)
+}
+
+/// [`resolve_demonstrator`] with another search budget (the demonstrator search's ablation,
+/// `examples/demo_search.rs`).
+pub fn resolve_demonstrator_with(
+    plan: &TrainPlan,
+    budget: &crate::static_search::Budget,
+) -> Result<TrainPlan> {
     let mut plan = plan.clone();
     if let Some(d) = plan.demonstrator {
         let grouping = match plan.method {
@@ -378,7 +387,13 @@ pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
         };
         let allows = grouping.as_ref().map(|g| |levels: &[u8]| g.allows(levels));
         let allowed: Option<crate::static_search::Allowed<'_>> = allows.as_ref().map(|f| f as _);
-        plan.demonstrator = Some(demos::resolve(d, &plan.settings, plan.seed, allowed)?);
+        plan.demonstrator = Some(demos::resolve_with_budget(
+            d,
+            &plan.settings,
+            plan.seed,
+            allowed,
+            budget,
+        )?);
     }
     Ok(plan)
 }
