@@ -336,46 +336,64 @@ impl Topology {
     /// The layers' shapes in file order: trunk, value hidden, value out, then hidden and out
     /// of each branch.
     pub(crate) fn shapes(&self) -> impl Iterator<Item = LayerShape> + '_ {
-        let mut cols = self.inputs;
-        let trunk = self.trunk().iter().map(move |&rows| {
-            let s = LayerShape {
-                rows,
-                cols,
-                kind: LayerKind::Hidden,
-            };
-            cols = rows;
-            s
-        });
-        let f = self.trunk_out();
-        let value = [
+        layer_shapes(
+            self.inputs,
+            self.trunk(),
+            self.value_hidden,
+            self.branch_hidden,
+            self.sub_actions(),
+        )
+    }
+}
+
+/// The layers' shapes in file order of a network of these dimensions (trunk, value hidden,
+/// value out, then hidden and out of each branch), whether checked ([`Topology::shapes`]) or
+/// not (the owned networks' `Shape`).
+pub(crate) fn layer_shapes<'a>(
+    inputs: usize,
+    trunk: &'a [usize],
+    value_hidden: usize,
+    branch_hidden: usize,
+    sub_actions: &'a [usize],
+) -> impl Iterator<Item = LayerShape> + 'a {
+    let mut cols = inputs;
+    let trunk_layers = trunk.iter().map(move |&rows| {
+        let s = LayerShape {
+            rows,
+            cols,
+            kind: LayerKind::Hidden,
+        };
+        cols = rows;
+        s
+    });
+    let f = trunk.last().copied().unwrap_or(inputs);
+    let value = [
+        LayerShape {
+            rows: value_hidden,
+            cols: f,
+            kind: LayerKind::Hidden,
+        },
+        LayerShape {
+            rows: 1,
+            cols: value_hidden,
+            kind: LayerKind::Output,
+        },
+    ];
+    let branches = sub_actions.iter().flat_map(move |&n| {
+        [
             LayerShape {
-                rows: self.value_hidden,
+                rows: branch_hidden,
                 cols: f,
                 kind: LayerKind::Hidden,
             },
             LayerShape {
-                rows: 1,
-                cols: self.value_hidden,
+                rows: n,
+                cols: branch_hidden,
                 kind: LayerKind::Output,
             },
-        ];
-        let bh = self.branch_hidden;
-        let branches = self.sub_actions().iter().flat_map(move |&n| {
-            [
-                LayerShape {
-                    rows: bh,
-                    cols: f,
-                    kind: LayerKind::Hidden,
-                },
-                LayerShape {
-                    rows: n,
-                    cols: bh,
-                    kind: LayerKind::Output,
-                },
-            ]
-        });
-        trunk.chain(value).chain(branches)
-    }
+        ]
+    });
+    trunk_layers.chain(value).chain(branches)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -916,6 +934,9 @@ pub fn check(bytes: &[u8]) -> Result<Topology, FormatError> {
     let wire = decode(bytes)?;
     validate(&wire).map(|p| p.topology)
 }
+
+#[cfg(feature = "alloc")]
+pub mod owned;
 
 #[cfg(test)]
 mod tests {

@@ -14,7 +14,7 @@
 //! | [`kernel`] | the `i8 x i8` and `i16 x i8` dot products (auto-vectorized) and the fully connected layer kinds |
 //! | `simd` | x86-64 with AVX-VNNI only (`-C target-cpu=native`): the same layers on a tiled layout with `VPDPBUSD` (the `i16` inputs split into two bytes), bit-exact; `unsafe`, as `neon` |
 //! | `neon` | aarch64 only: the `i8 x i8` layers as `SMULL` + `SMLAL2` + `SADALP` on weights laid out at load time in panels of 16 rows, bit-exact; `unsafe`, as `simd` |
-//! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader |
+//! | [`format`] | the weight file: header, postcard payload, CRC-32; the host's encoder and the checks of the loader; with the cargo feature `alloc` (off by default), `format::owned`: the owned network, its builder, encoder and decoder (the host, the tests, the fuzz targets and the harness) |
 //! | [`config`] | the capacities: the largest network a [`Model`] holds |
 //! | [`model`] | the capacities (re-exported), the [`Model`] in fixed buffers, its [`Scratch`] and the [`Decision`] of a forward pass |
 //! | [`auctioneer`] | the learned [`Auctioneer`]: a book in, validated, encoded, decided by the int8 model, matched; the action and the allocation out |
@@ -39,7 +39,8 @@
 //!
 //! [`Model::forward`] runs the network alone on a state vector.
 //!
-//! Nothing here allocates, nothing panics on any input (files, states, buffers), and there is
+//! Nothing here allocates (but `format::owned`, behind the feature `alloc` that the firmware's
+//! own builds leave off), nothing panics on any input (files, states, buffers), and there is
 //! no `unsafe` outside the x86-64 `simd` module (compiled only when the build enables
 //! AVX-VNNI) and the aarch64 `neon` module; `docs/firmware.md` gives the measured need of
 //! each. The integer forward pass gives the same bits on x86-64 and aarch64; the tests
@@ -60,6 +61,9 @@
         clippy::indexing_slicing
     )
 )]
+
+#[cfg(feature = "alloc")]
+extern crate alloc;
 
 pub mod auctioneer;
 pub mod config;

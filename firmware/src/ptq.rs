@@ -22,7 +22,8 @@
 //!    weights, `i32` biases at `s_in s_w[c]`, and the Q31 multipliers of
 //!    `s_in s_w[c] / s_out` ([`crate::quant`]).
 //! 4. **Encode** borrowed [`crate::format::NetworkRef`] views of the buffers with
-//!    [`crate::format::encode`] and [`crate::format::check`] the result.
+//!    [`crate::format::encode`] (or, with the feature `alloc`, the owned network of
+//!    `format::owned` and its `encode`) and [`crate::format::check`] the result.
 //!
 //! The input of the firmware is quantized with one scale for the whole vector, so the
 //! features should share a range: the auction's observation
@@ -335,9 +336,44 @@ pub fn finish_layer(
     )
 }
 
+/// The float layer `y = W x + b` on `x`, then ReLU if `relu` (`weights` row-major
+/// `[rows][cols]`, `bias` of `rows`): the float reference the recipe calibrates on, each
+/// output summed in `f32` in input order, then the bias added. One output per row of `cols`
+/// weights (`cols` 0 is taken as 1); a row longer than `x` stops at the end of `x`.
+pub fn dense_f32<'a>(
+    weights: &'a [f32],
+    bias: &'a [f32],
+    cols: usize,
+    x: &'a [f32],
+    relu: bool,
+) -> impl Iterator<Item = f32> + 'a {
+    weights
+        .chunks_exact(cols.max(1))
+        .zip(bias)
+        .map(move |(row, &b)| {
+            let y = row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + b;
+            if relu {
+                y.max(0.0)
+            } else {
+                y
+            }
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dense_f32_is_w_x_plus_b_then_relu() {
+        // W = [[1, 2], [-3, 0.5]], b = [0.5, -1], x = [2, -1]:
+        // y = [2 - 2 + 0.5, -6 - 0.5 - 1] = [0.5, -7.5].
+        let (w, b, x) = ([1.0, 2.0, -3.0, 0.5], [0.5, -1.0], [2.0, -1.0]);
+        let y: heapless::Vec<f32, 2> = dense_f32(&w, &b, 2, &x, false).collect();
+        assert_eq!(y.as_slice(), &[0.5, -7.5]);
+        let y: heapless::Vec<f32, 2> = dense_f32(&w, &b, 2, &x, true).collect();
+        assert_eq!(y.as_slice(), &[0.5, 0.0]);
+    }
 
     #[test]
     fn plan_chains_scales_through_the_network() {

@@ -264,15 +264,27 @@ fn a_model_that_cannot_auction_is_refused() {
     let empty = Box::new(Model::new());
     assert_eq!(Auctioneer::new(&empty).err(), Some(AuctionError::NotLoaded));
     let mut m = Box::new(Model::new());
-    m.load_into(&random_int8_net(1, 40, &[32], 16, 16, &SUB_ACTIONS).encode())
-        .unwrap();
+    m.load_into(
+        &random_int8_net(1, 40, &[32], 16, 16, &SUB_ACTIONS)
+            .encode()
+            .unwrap(),
+    )
+    .unwrap();
     assert_eq!(Auctioneer::new(&m).err(), Some(AuctionError::WrongTopology));
-    m.load_into(&random_int8_net(2, STATE_LEN, &[32], 16, 16, &[3, 2]).encode())
-        .unwrap();
+    m.load_into(
+        &random_int8_net(2, STATE_LEN, &[32], 16, 16, &[3, 2])
+            .encode()
+            .unwrap(),
+    )
+    .unwrap();
     assert_eq!(Auctioneer::new(&m).err(), Some(AuctionError::WrongTopology));
     // Any network of the right shape can auction.
-    m.load_into(&random_int8_net(3, STATE_LEN, &[], 8, 8, &SUB_ACTIONS).encode())
-        .unwrap();
+    m.load_into(
+        &random_int8_net(3, STATE_LEN, &[], 8, 8, &SUB_ACTIONS)
+            .encode()
+            .unwrap(),
+    )
+    .unwrap();
     let mut a = Auctioneer::new(&m).unwrap();
     let books = mission_books(&mut a, 6, &mut Digest::new());
     assert!(!books.is_empty());

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{load, payload, random_int8_net, seal, tiny, Net, Rng};
+use common::{load, payload, random_int8_net, seal, tiny, with_i16_heads, Net, Rng};
 use robocluster_firmware::format::{self, FormatError, HEADER_LEN, MIN_VERSION, VERSION};
 use robocluster_firmware::model::{
     MAX_BRANCHES, MAX_HIDDEN, MAX_INPUTS, MAX_SUB_ACTIONS, MAX_TRUNK_LAYERS, MAX_WIDTH,
@@ -21,12 +21,12 @@ fn load_err(bytes: &[u8]) -> FormatError {
 }
 
 fn rejected(net: &Net) -> FormatError {
-    load_err(&net.encode())
+    load_err(&net.encode().unwrap())
 }
 
 #[test]
 fn every_truncation_is_truncated() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     assert!(
         file.len() < 400,
         "keep the exhaustive tests small: {}",
@@ -46,7 +46,7 @@ fn every_truncation_is_truncated() {
 
 #[test]
 fn every_single_bit_flip_is_rejected_with_its_error() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let len = u32::from_le_bytes(file[6..10].try_into().unwrap());
     let mut m = Box::new(Model::new());
     m.load_into(&file).unwrap();
@@ -80,7 +80,7 @@ fn every_single_bit_flip_is_rejected_with_its_error() {
 
 #[test]
 fn wrong_magic_and_newer_version() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let mut f = file.clone();
     f[..4].copy_from_slice(b"RCQ4");
     assert_eq!(load_err(&f), FormatError::BadMagic);
@@ -141,14 +141,14 @@ fn lengths_that_disagree_with_the_topology_are_inconsistent() {
         e
     );
     assert_eq!(edit(&|n| n.trunk[0].weights.push(0)), e);
-    assert_eq!(edit(&|n| n.value.1.bias.push(0)), e);
+    assert_eq!(edit(&|n| n.value.out.bias.push(0)), e);
     assert_eq!(
         edit(&|n| {
-            n.branches[1].1.multiplier.pop();
+            n.branches[1].out.multiplier.pop();
         }),
         e
     );
-    assert_eq!(edit(&|n| n.branches[0].0.shift.push(0)), e);
+    assert_eq!(edit(&|n| n.branches[0].hidden.shift.push(0)), e);
     // The topology says a trunk of one layer, the file carries none / two.
     assert_eq!(edit(&|n| n.trunk.clear()), e);
     assert_eq!(edit(&|n| n.trunk.push(n.trunk[0].clone())), e);
@@ -156,7 +156,7 @@ fn lengths_that_disagree_with_the_topology_are_inconsistent() {
     assert_eq!(edit(&|n| drop(n.branches.pop())), e);
     assert_eq!(edit(&|n| n.branches.push(n.branches[0].clone())), e);
     // A layer of the wrong shape for its place (branch 1's output is 2 x 2, not 3 x 2).
-    assert_eq!(edit(&|n| n.branches[1].1 = n.branches[0].1.clone()), e);
+    assert_eq!(edit(&|n| n.branches[1].out = n.branches[0].out.clone()), e);
 }
 
 #[test]
@@ -174,25 +174,29 @@ fn bad_scales_multipliers_and_biases() {
             s,
             "hidden scale {bad}"
         );
-        assert_eq!(edit(&|n| n.value.1.output.scale = bad), s, "q scale {bad}");
+        assert_eq!(
+            edit(&|n| n.value.out.output.scale = bad),
+            s,
+            "q scale {bad}"
+        );
     }
     // Heads on different Q scales, or with a zero point.
-    assert_eq!(edit(&|n| n.branches[1].1.output.scale = 0.5), s);
+    assert_eq!(edit(&|n| n.branches[1].out.output.scale = 0.5), s);
     assert_eq!(
-        edit(&|n| n.value.1.output = QuantParams {
+        edit(&|n| n.value.out.output = QuantParams {
             scale: 0.5,
             zero_point: 0
         }),
         s
     );
-    assert_eq!(edit(&|n| n.branches[0].1.output.zero_point = 1), s);
+    assert_eq!(edit(&|n| n.branches[0].out.output.zero_point = 1), s);
 
     let m = FormatError::InvalidMultiplier;
     assert_eq!(edit(&|n| n.trunk[0].multiplier[2] = 5), m);
     assert_eq!(edit(&|n| n.trunk[0].multiplier[2] = (1 << 30) - 1), m);
-    assert_eq!(edit(&|n| n.value.0.multiplier[0] = -(1 << 30)), m);
-    assert_eq!(edit(&|n| n.branches[1].0.shift[1] = 31), m);
-    assert_eq!(edit(&|n| n.branches[1].1.shift[0] = -32), m);
+    assert_eq!(edit(&|n| n.value.hidden.multiplier[0] = -(1 << 30)), m);
+    assert_eq!(edit(&|n| n.branches[1].hidden.shift[1] = 31), m);
+    assert_eq!(edit(&|n| n.branches[1].out.shift[0] = -32), m);
     // Zero multipliers and the extreme shifts are valid.
     for f in [
         &(|n: &mut Net| n.trunk[0].multiplier[2] = 0) as &dyn Fn(&mut Net),
@@ -201,7 +205,7 @@ fn bad_scales_multipliers_and_biases() {
     ] {
         let mut n = tiny();
         f(&mut n);
-        assert!(format::check(&n.encode()).is_ok());
+        assert!(format::check(&n.encode().unwrap()).is_ok());
     }
 
     // Input zero point 1 and a row sum of 6: i32::MIN - 6 overflows when folded.
@@ -212,14 +216,14 @@ fn bad_scales_multipliers_and_biases() {
     assert!(format::check(&{
         let mut n = tiny();
         n.trunk[0].bias[0] = i32::MIN + 6;
-        n.encode()
+        n.encode().unwrap()
     })
     .is_ok());
 }
 
 #[test]
 fn payload_framing_errors() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let p = payload(&file);
     // Valid CRC, but a byte after the network inside the payload.
     let mut longer = p.to_vec();
@@ -241,61 +245,37 @@ fn payload_framing_errors() {
     );
     // The encoder refuses every buffer that is too small.
     let net = tiny();
-    let full = net.encode();
+    let full = net.encode().unwrap();
     assert_eq!(full.len(), HEADER_LEN + p.len() + 4);
-    let trunk: Vec<_> = net.trunk.iter().map(|l| l.view()).collect();
-    let branches: Vec<_> = net
-        .branches
-        .iter()
-        .map(|(h, o)| format::HeadRef {
-            hidden: h.view(),
-            out: o.view(),
-        })
-        .collect();
-    let view = format::NetworkRef {
-        topology: format::TopologyRef {
-            inputs: net.inputs,
-            trunk: &net.trunk_widths,
-            value_hidden: net.value_hidden,
-            branch_hidden: net.branch_hidden,
-            sub_actions: &net.sub_actions,
-        },
-        input: net.input,
-        trunk: &trunk,
-        value: format::HeadRef {
-            hidden: net.value.0.view(),
-            out: net.value.1.view(),
-        },
-        branches: &branches,
-        head_activations: net.head_activations,
-    };
     let mut buf = vec![0u8; full.len()];
-    for n in 0..full.len() {
-        assert_eq!(
-            format::encode(&view, &mut buf[..n]),
-            Err(FormatError::BufferTooSmall)
-        );
-    }
-    assert_eq!(format::encode(&view, &mut buf), Ok(full.len()));
+    net.with_view(|view| {
+        for n in 0..full.len() {
+            assert_eq!(
+                format::encode(view, &mut buf[..n]),
+                Err(FormatError::BufferTooSmall)
+            );
+        }
+        assert_eq!(format::encode(view, &mut buf), Ok(full.len()));
+    });
     assert_eq!(buf, full);
 }
 
 #[test]
 fn a_rejected_file_leaves_the_loaded_model_unchanged() {
-    let good = tiny().encode();
+    let good = tiny().encode().unwrap();
     let mut m = Box::new(Model::new());
     m.load_into(&good).unwrap();
     let mut s = Scratch::new();
     let before = m.forward(&[1.0, -2.0, 3.0], &mut s).unwrap();
     let mut other = tiny();
-    other.branches[0].1.bias[0] = 1000;
-    let mut bad = other.encode();
+    other.branches[0].out.bias[0] = 1000;
+    let mut bad = other.encode().unwrap();
     let last = bad.len() - 1;
     bad[last] ^= 1;
     assert_eq!(m.load_into(&bad), Err(FormatError::CrcMismatch));
     other.trunk[0].multiplier[0] = 3;
     assert_eq!(
-        m.load_into(&other.encode()),
+        m.load_into(&other.encode().unwrap()),
         Err(FormatError::InvalidMultiplier)
     );
     assert_eq!(m.forward(&[1.0, -2.0, 3.0], &mut s), Ok(before));
@@ -307,7 +287,7 @@ fn a_rejected_file_leaves_the_loaded_model_unchanged() {
 /// either rejected or loads into a model whose forward pass runs; none panics.
 #[test]
 fn corrupted_payloads_with_valid_crc_never_panic() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let p = payload(&file).to_vec();
     let mut g = Rng::new(99);
     let mut m = Box::new(Model::new());
@@ -337,13 +317,13 @@ fn corrupted_payloads_with_valid_crc_never_panic() {
 
 /// `tiny()` with 16x8 heads.
 fn tiny_16x8() -> Net {
-    tiny().with_i16_heads()
+    with_i16_heads(tiny())
 }
 
 #[test]
 fn version_1_files_still_load_as_int8_heads() {
     // A version 1 payload is the version 2 payload of int8 heads without its last byte.
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let p = payload(&file);
     assert_eq!(p.last(), Some(&8));
     let v1 = seal(&p[..p.len() - 1], MIN_VERSION);
@@ -359,7 +339,7 @@ fn version_1_files_still_load_as_int8_heads() {
 
 #[test]
 fn head_activations_are_checked() {
-    let file = tiny_16x8().encode();
+    let file = tiny_16x8().encode().unwrap();
     assert_eq!(payload(&file).last(), Some(&16));
     assert!(load(&file).is_loaded());
     // A width that is neither 8 nor 16, behind a valid CRC.
@@ -373,12 +353,12 @@ fn head_activations_are_checked() {
     }
     // i16 activations are symmetric: a head's hidden zero point must be 0.
     let mut n = tiny_16x8();
-    n.branches[1].0.output.zero_point = -128;
+    n.branches[1].hidden.output.zero_point = -128;
     assert_eq!(rejected(&n), FormatError::InvalidScale);
     // The trunk stays int8 with its own zero point: valid.
     let mut n = tiny_16x8();
     n.trunk[0].output.zero_point = -100;
-    assert!(format::check(&n.encode()).is_ok());
+    assert!(format::check(&n.encode().unwrap()).is_ok());
     // The i32 accumulator of an i16-input row: |bias| + 32767 * sum |W| <= i32::MAX.
     // Branch 0's output row 0 is [1, 1]: the bound is i32::MAX - 65 534.
     let limit = i32::MAX - 2 * 32767;
@@ -389,8 +369,8 @@ fn head_activations_are_checked() {
         (-limit - 1, false),
     ] {
         let mut n = tiny_16x8();
-        n.branches[0].1.bias[0] = bias;
-        let r = format::check(&n.encode()).map(|_| ());
+        n.branches[0].out.bias[0] = bias;
+        let r = format::check(&n.encode().unwrap()).map(|_| ());
         let want = if ok {
             Ok(())
         } else {
@@ -400,6 +380,6 @@ fn head_activations_are_checked() {
     }
     // The same bias with int8 heads has no such bound (its accumulator reads i8).
     let mut n = tiny();
-    n.branches[0].1.bias[0] = limit + 1;
-    assert!(format::check(&n.encode()).is_ok());
+    n.branches[0].out.bias[0] = limit + 1;
+    assert!(format::check(&n.encode().unwrap()).is_ok());
 }

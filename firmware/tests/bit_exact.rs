@@ -40,7 +40,7 @@ fn run(model: &Model, seed: u64, states: usize) -> (u64, Vec<[usize; 7]>) {
 fn medium_network_digest_is_target_independent() {
     // 40 inputs (a tail of 8 after two 16-lane chunks), trunk 96-64, heads of 32.
     let net = random_int8_net(0x5eed_0001, 40, &[96, 64], 32, 32, &SUB_ACTIONS);
-    let file = net.encode();
+    let file = net.encode().unwrap();
     let model = load(&file);
     assert!(model.topology().fits_action_grid());
     // The file itself is the same bytes everywhere.
@@ -64,7 +64,7 @@ fn reference_network_fits_and_is_target_independent() {
     // The paper's reference sizes: trunk 512-256, heads of 128, the 7 branches of the action
     // grid; 64 inputs.
     let net = random_int8_net(0x5eed_0002, 64, &[512, 256], 128, 128, &SUB_ACTIONS);
-    let file = net.encode();
+    let file = net.encode().unwrap();
     // 432 768 weights + 1 845 x (4 + 4 + 1) channel bytes + 260 bytes of header, topology,
     // quantization parameters, length prefixes, the head width and CRC.
     assert_eq!(file.len(), 449_633);
@@ -95,7 +95,7 @@ fn network_with_16x8_heads_is_target_independent() {
         (40, &[96, 64], 32, 32, &SUB_ACTIONS),
         ActivationWidth::I16,
     );
-    let model = load(&net.encode());
+    let model = load(&net.encode().unwrap());
     assert_eq!(model.head_activations(), ActivationWidth::I16);
     let (digest, decisions) = run(&model, 44, 64);
     for b in 0..7 {

@@ -42,7 +42,7 @@ fn measure(heads: ActivationWidth) -> Faithfulness {
     let inputs = 32;
     let f = FNet::random(0xf10a7, inputs, &[128, 64], 32, &SUB_ACTIONS);
     let net = quantize_fnet(&f, &states(1, 512, inputs), heads);
-    let model = load(&net.encode());
+    let model = load(&net.encode().unwrap());
     assert_eq!(model.head_activations(), heads);
     let mut s = Scratch::new();
 

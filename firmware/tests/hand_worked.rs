@@ -7,14 +7,14 @@
 
 mod common;
 
-use common::{load, tiny, Layer, HALF, ONE, Q, RELU};
+use common::{layer, load, tiny, with_i16_heads, Head, HALF, ONE, Q, RELU};
 use robocluster_firmware::format;
 use robocluster_firmware::quant::ActivationWidth;
 use robocluster_firmware::{ForwardError, Scratch, Topology};
 
 #[test]
 fn tiny_network_by_hand() {
-    let file = tiny().encode();
+    let file = tiny().encode().unwrap();
     let t = format::check(&file).unwrap();
     assert_eq!(t, Topology::new(3, &[4], 2, 2, &[3, 2]).unwrap());
     let model = load(&file);
@@ -74,10 +74,10 @@ fn tiny_16x8_network_by_hand() {
     // The value head's first bias raised from 0 to 300, so that its hidden unit leaves the
     // int8 range: features - z = [11, 2, 4, 0] as above, value hidden 11 + 4 + 300 = 315.
     let mut net = tiny();
-    net.value.0.bias[0] = 300;
+    net.value.hidden.bias[0] = 300;
     // int8 heads: the code clamps at 127, i.e. 255 above the zero point -128:
     //   V = 3 + 2 * 255 - 7 = 506; Q_0 = 506 + [8, 7, 5] - 7; Q_1 = 506 + [-2, 1] + 1.
-    let d8 = load(&net.encode())
+    let d8 = load(&net.encode().unwrap())
         .forward(&[1.0, -2.0, 3.0], &mut Scratch::new())
         .unwrap();
     assert_eq!(d8.value(), 506);
@@ -90,8 +90,8 @@ fn tiny_16x8_network_by_hand() {
     //   value hidden [315, 7]; V = 3 + 2 * 315 - 7 = 626.
     //   branch 0 hidden [3, 5]: A_0 = [8, 7, 5], mean 7, Q_0 = 626 + A_0 - 7 = [627, 626, 624].
     //   branch 1 hidden [5, 0]: A_1 = [-2, 1], mean -1, Q_1 = 626 + A_1 + 1 = [625, 628].
-    let mut net = net.with_i16_heads();
-    let model = load(&net.encode());
+    let mut net = with_i16_heads(net);
+    let model = load(&net.encode().unwrap());
     assert_eq!(model.head_activations(), ActivationWidth::I16);
     let mut s = Scratch::new();
     let d = model.forward(&[1.0, -2.0, 3.0], &mut s).unwrap();
@@ -102,8 +102,8 @@ fn tiny_16x8_network_by_hand() {
     assert_eq!(model.forward_quantized_portable(&[3, -3, 7], &mut s), Ok(d));
     // A hidden value past 32767 clamps there: 33 000 + 15 = 33 015 -> 32 767;
     // V = 3 + 2 * 32 767 - 7 = 65 530.
-    net.value.0.bias[0] = 33_000;
-    let d = load(&net.encode())
+    net.value.hidden.bias[0] = 33_000;
+    let d = load(&net.encode().unwrap())
         .forward(&[1.0, -2.0, 3.0], &mut s)
         .unwrap();
     assert_eq!(d.value(), 65_530);
@@ -111,7 +111,7 @@ fn tiny_16x8_network_by_hand() {
 
 #[test]
 fn input_quantization_rounds_and_clamps() {
-    let model = load(&tiny().encode());
+    let model = load(&tiny().encode().unwrap());
     let mut s = Scratch::new();
     // 0.25 / 0.5 = 0.5 -> 1 (away from zero) + 1 = 2; -0.25 -> -1 + 1 = 0; 1e6 -> 127.
     let a = model.forward(&[0.25, -0.25, 1e6], &mut s).unwrap();
@@ -149,8 +149,8 @@ fn input_quantization_rounds_and_clamps() {
 fn ties_go_to_the_lowest_index() {
     let mut net = tiny();
     // Branch 1's two rows identical: A_1 = [-2, -2], Q_1 = 26 - 2 + 2 = [26, 26].
-    net.branches[1].1 = Layer::new(2, 2, &[1, 0, 1, 0], &[-9, -9], HALF, Q);
-    let model = load(&net.encode());
+    net.branches[1].out = layer(2, 2, &[1, 0, 1, 0], &[-9, -9], HALF, Q);
+    let model = load(&net.encode().unwrap());
     let d = model
         .forward(&[1.0, -2.0, 3.0], &mut Scratch::new())
         .unwrap();
@@ -161,16 +161,16 @@ fn ties_go_to_the_lowest_index() {
 #[test]
 fn a_network_without_trunk_reads_the_input() {
     let mut net = tiny();
-    net.trunk_widths.clear();
+    net.shape.trunk.clear();
     net.trunk.clear();
     // Heads now read the 3 inputs directly (zero point 1 folded into their biases).
-    net.value.0 = Layer::new(2, 3, &[1, 0, 1, 0, 1, 0], &[0, 0], ONE, RELU);
-    net.branches = vec![(
-        Layer::new(2, 3, &[1, 1, 1, 0, 0, 1], &[0, 0], ONE, RELU),
-        Layer::new(3, 2, &[1, 0, 0, 1, 1, 1], &[0, 0, 0], ONE, Q),
-    )];
-    net.sub_actions = vec![3];
-    let model = load(&net.encode());
+    net.value.hidden = layer(2, 3, &[1, 0, 1, 0, 1, 0], &[0, 0], ONE, RELU);
+    net.branches = vec![Head {
+        hidden: layer(2, 3, &[1, 1, 1, 0, 0, 1], &[0, 0], ONE, RELU),
+        out: layer(3, 2, &[1, 0, 0, 1, 1, 1], &[0, 0, 0], ONE, Q),
+    }];
+    net.shape.sub_actions = vec![3];
+    let model = load(&net.encode().unwrap());
     // x - z = [2, -4, 6]: value hidden [8, -4 -> 0]; V = 2 * 8 - 0 + 3 = 19.
     // Branch hidden [4, 6]; A = [4, 6, 10]; mean 20/3 -> 7; Q = 19 + A - 7 = [16, 18, 22].
     let d = model

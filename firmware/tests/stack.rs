@@ -10,7 +10,9 @@ use robocluster_shared::action::SUB_ACTIONS;
 
 #[test]
 fn load_and_forward_fit_in_a_32_kib_stack() {
-    let file = common::random_int8_net(5, 64, &[512, 256], 128, 128, &SUB_ACTIONS).encode();
+    let file = common::random_int8_net(5, 64, &[512, 256], 128, 128, &SUB_ACTIONS)
+        .encode()
+        .unwrap();
     let mut model = Box::new(Model::new());
     let mut scratch = Box::new(Scratch::new());
     let state = vec![0.5f32; 64];

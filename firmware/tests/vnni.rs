@@ -29,11 +29,11 @@ fn the_reference_network_gives_the_portable_bits() {
     let mut g = Rng::new(8);
     for seed in 0..3 {
         let net = random_int8_net(seed, 43, &[512, 256], 128, 128, &SUB_ACTIONS);
-        same_decisions(&net.encode(), 43, 300, &mut g);
+        same_decisions(&net.encode().unwrap(), 43, 300, &mut g);
         // With 16x8 heads: the VNNI heads' hidden layers write i16.
         let shape = (43, &[512, 256][..], 128, 128, &SUB_ACTIONS[..]);
         let net = random_net(seed, shape, ActivationWidth::I16);
-        same_decisions(&net.encode(), 43, 300, &mut g);
+        same_decisions(&net.encode().unwrap(), 43, 300, &mut g);
     }
 }
 
@@ -52,6 +52,6 @@ fn random_shapes_give_the_portable_bits() {
             ActivationWidth::I16
         };
         let net = random_net(100 + seed, (inputs, &trunk, vh, bh, &subs), heads);
-        same_decisions(&net.encode(), inputs, 40, &mut g);
+        same_decisions(&net.encode().unwrap(), inputs, 40, &mut g);
     }
 }

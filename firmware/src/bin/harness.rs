@@ -46,7 +46,10 @@
 use std::error::Error;
 use std::process::ExitCode;
 
-use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+use robocluster_firmware::format::{
+    self,
+    owned::{Layer, Network, Role, Shape},
+};
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
 use robocluster_firmware::report;
 use robocluster_firmware::statefile::{self, BinaryStates, StateFileError, TextStates};
@@ -140,35 +143,14 @@ fn mission(weights: &str, seed: &str) -> Outcome {
 // --demo: a seeded network of the reference size and a few states
 // ---------------------------------------------------------------------------------------------
 
-struct OwnedLayer {
-    weights: Vec<i8>,
-    bias: Vec<i32>,
-    multiplier: Vec<i32>,
-    shift: Vec<i8>,
-    output: QuantParams,
-}
-
-impl OwnedLayer {
-    fn random(g: &mut Rng, rows: usize, cols: usize, output: QuantParams) -> Outcome<Self> {
-        let real = 48.0 / ((cols as f64).sqrt() * 5476.0);
-        let (m, s) = quant::quantize_multiplier(real).map_err(|e| format!("{e:?}"))?;
-        Ok(OwnedLayer {
-            weights: (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect(),
-            bias: (0..rows).map(|_| g.int(-1500, 1500) as i32).collect(),
-            multiplier: vec![m; rows],
-            shift: vec![s as i8; rows],
-            output,
-        })
-    }
-    fn view(&self) -> LayerRef<'_> {
-        LayerRef {
-            weights: &self.weights,
-            bias: &self.bias,
-            multiplier: &self.multiplier,
-            shift: &self.shift,
-            output: self.output,
-        }
-    }
+/// A random layer of the demo network: int8 weights, biases of a few thousand, one
+/// multiplier aimed at outputs of some tens of units.
+fn random_layer(g: &mut Rng, rows: usize, cols: usize, output: QuantParams) -> Outcome<Layer> {
+    let real = 48.0 / ((cols as f64).sqrt() * 5476.0);
+    let (m, s) = quant::quantize_multiplier(real).map_err(|e| format!("{e:?}"))?;
+    let weights = (0..rows * cols).map(|_| g.int(-127, 127) as i8).collect();
+    let bias = (0..rows).map(|_| g.int(-1500, 1500) as i32).collect();
+    Ok(Layer::uniform(weights, bias, (m, s as i8), output))
 }
 
 fn demo(weights: &str, states: &str) -> Outcome {
@@ -183,55 +165,18 @@ fn demo(weights: &str, states: &str) -> Outcome {
         scale: 1.0 / 512.0,
         zero_point: 0,
     };
-    let mut cols = inputs;
-    let mut layers = Vec::new();
-    for &w in &trunk {
-        layers.push(OwnedLayer::random(&mut g, w, cols, relu)?);
-        cols = w;
-    }
-    let value = [
-        OwnedLayer::random(&mut g, hidden, cols, relu)?,
-        OwnedLayer::random(&mut g, 1, hidden, q)?,
-    ];
-    let mut heads = Vec::new();
-    for &n in &subs {
-        heads.push([
-            OwnedLayer::random(&mut g, hidden, cols, relu)?,
-            OwnedLayer::random(&mut g, n, hidden, q)?,
-        ]);
-    }
-    let trunk_refs: Vec<LayerRef<'_>> = layers.iter().map(OwnedLayer::view).collect();
-    let head_refs: Vec<HeadRef<'_>> = heads
-        .iter()
-        .map(|[h, o]| HeadRef {
-            hidden: h.view(),
-            out: o.view(),
-        })
-        .collect();
-    let net = NetworkRef {
-        topology: TopologyRef {
-            inputs,
-            trunk: &trunk,
-            value_hidden: hidden,
-            branch_hidden: hidden,
-            sub_actions: &subs,
-        },
-        input: QuantParams {
-            scale: 1.0 / 64.0,
-            zero_point: 0,
-        },
-        trunk: &trunk_refs,
-        value: HeadRef {
-            hidden: value[0].view(),
-            out: value[1].view(),
-        },
-        branches: &head_refs,
-        head_activations: ActivationWidth::I8,
+    let input = QuantParams {
+        scale: 1.0 / 64.0,
+        zero_point: 0,
     };
-    let mut out = vec![0u8; format::encoded_len(&net)?];
-    let n = format::encode(&net, &mut out)?;
-    format::check(&out[..n])?;
-    std::fs::write(weights, &out[..n]).map_err(|e| format!("{weights}: {e}"))?;
+    let shape = Shape::new(inputs, &trunk, hidden, hidden, &subs);
+    let net = Network::build(shape, input, ActivationWidth::I8, |l| {
+        let output = if l.role == Role::HeadOut { q } else { relu };
+        random_layer(&mut g, l.rows, l.cols, output)
+    })?;
+    let out = net.encode()?;
+    format::check(&out)?;
+    std::fs::write(weights, &out).map_err(|e| format!("{weights}: {e}"))?;
     let mut text = String::from("# 16 demo states of 64 inputs\n");
     for _ in 0..16 {
         let row: Vec<String> = (0..inputs)
@@ -241,6 +186,6 @@ fn demo(weights: &str, states: &str) -> Outcome {
         text.push('\n');
     }
     std::fs::write(states, text).map_err(|e| format!("{states}: {e}"))?;
-    eprintln!("wrote {weights} ({n} bytes) and {states}");
+    eprintln!("wrote {weights} ({} bytes) and {states}", out.len());
     Ok(())
 }

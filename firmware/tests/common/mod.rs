@@ -1,133 +1,40 @@
-//! Helpers of the firmware's integration tests: owned networks (what the host trainer holds)
-//! and their borrowed views, the seeded generator (shared's `rng::Rng`, re-exported), a float BDQ with its reference forward pass
-//! and a post-training quantizer built on `robocluster_firmware::quant` (a worked example of
+//! Helpers of the firmware's integration tests: owned networks (the firmware's
+//! `format::owned`, what the host trainer holds) built from seeds, the seeded generator
+//! (shared's `rng::Rng`, re-exported), a float BDQ with its reference forward pass and a
+//! post-training quantizer built on `robocluster_firmware::quant` (a worked example of
 //! the exporter).
 #![allow(dead_code)]
 
-use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
+pub use owned::{Head, Layer, Network as Net, Role, Shape};
+use robocluster_firmware::format::{self, owned};
 use robocluster_firmware::ptq;
 use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
-use robocluster_firmware::{Decision, Model, Topology};
+use robocluster_firmware::{Decision, Model};
 pub use robocluster_shared::rng::Rng;
 
-/// A quantized layer in owned buffers.
-#[derive(Clone, Debug)]
-pub struct Layer {
-    pub rows: usize,
-    pub cols: usize,
-    pub weights: Vec<i8>,
-    pub bias: Vec<i32>,
-    pub multiplier: Vec<i32>,
-    pub shift: Vec<i8>,
-    pub output: QuantParams,
+/// A `rows x cols` layer whose channels all have the multiplier and shift `(m, s)`.
+pub fn layer(
+    rows: usize,
+    cols: usize,
+    weights: &[i8],
+    bias: &[i32],
+    requant: (i32, i8),
+    output: QuantParams,
+) -> Layer {
+    assert_eq!(weights.len(), rows * cols);
+    assert_eq!(bias.len(), rows);
+    Layer::uniform(weights.to_vec(), bias.to_vec(), requant, output)
 }
 
-impl Layer {
-    pub fn view(&self) -> LayerRef<'_> {
-        LayerRef {
-            weights: &self.weights,
-            bias: &self.bias,
-            multiplier: &self.multiplier,
-            shift: &self.shift,
-            output: self.output,
-        }
+/// The same tensors declared as 16x8 heads: i16 hidden activations, whose zero points are 0
+/// (the scales unchanged).
+pub fn with_i16_heads(mut net: Net) -> Net {
+    net.head_activations = ActivationWidth::I16;
+    net.value.hidden.output.zero_point = 0;
+    for h in net.branches.iter_mut() {
+        h.hidden.output.zero_point = 0;
     }
-
-    /// All channels with the same multiplier and shift.
-    pub fn new(
-        rows: usize,
-        cols: usize,
-        weights: &[i8],
-        bias: &[i32],
-        (m, s): (i32, i8),
-        output: QuantParams,
-    ) -> Layer {
-        assert_eq!(weights.len(), rows * cols);
-        assert_eq!(bias.len(), rows);
-        Layer {
-            rows,
-            cols,
-            weights: weights.to_vec(),
-            bias: bias.to_vec(),
-            multiplier: vec![m; rows],
-            shift: vec![s; rows],
-            output,
-        }
-    }
-}
-
-/// A quantized network in owned buffers, as the host trainer holds it.
-#[derive(Clone, Debug)]
-pub struct Net {
-    pub inputs: usize,
-    pub trunk_widths: Vec<usize>,
-    pub value_hidden: usize,
-    pub branch_hidden: usize,
-    pub sub_actions: Vec<usize>,
-    pub input: QuantParams,
-    pub trunk: Vec<Layer>,
-    pub value: (Layer, Layer),
-    pub branches: Vec<(Layer, Layer)>,
-    pub head_activations: ActivationWidth,
-}
-
-impl Net {
-    /// Encodes through the borrowed views, as the trainer will.
-    pub fn encode(&self) -> Vec<u8> {
-        let trunk: Vec<LayerRef<'_>> = self.trunk.iter().map(Layer::view).collect();
-        let branches: Vec<HeadRef<'_>> = self
-            .branches
-            .iter()
-            .map(|(h, o)| HeadRef {
-                hidden: h.view(),
-                out: o.view(),
-            })
-            .collect();
-        let net = NetworkRef {
-            topology: TopologyRef {
-                inputs: self.inputs,
-                trunk: &self.trunk_widths,
-                value_hidden: self.value_hidden,
-                branch_hidden: self.branch_hidden,
-                sub_actions: &self.sub_actions,
-            },
-            input: self.input,
-            trunk: &trunk,
-            value: HeadRef {
-                hidden: self.value.0.view(),
-                out: self.value.1.view(),
-            },
-            branches: &branches,
-            head_activations: self.head_activations,
-        };
-        let n = format::encoded_len(&net).unwrap();
-        let mut out = vec![0u8; n];
-        assert_eq!(format::encode(&net, &mut out), Ok(n));
-        out
-    }
-
-    /// The same tensors declared as 16x8 heads: i16 hidden activations, whose zero points
-    /// are 0 (the scales unchanged).
-    pub fn with_i16_heads(mut self) -> Net {
-        self.head_activations = ActivationWidth::I16;
-        self.value.0.output.zero_point = 0;
-        for (h, _) in self.branches.iter_mut() {
-            h.output.zero_point = 0;
-        }
-        self
-    }
-
-    /// Every layer, in file order.
-    pub fn layers_mut(&mut self) -> Vec<&mut Layer> {
-        let mut v: Vec<&mut Layer> = self.trunk.iter_mut().collect();
-        v.push(&mut self.value.0);
-        v.push(&mut self.value.1);
-        for (h, o) in self.branches.iter_mut() {
-            v.push(h);
-            v.push(o);
-        }
-        v
-    }
+    net
 }
 
 /// A model on the heap, loaded.
@@ -171,8 +78,6 @@ fn random_layer(g: &mut Rng, rows: usize, cols: usize, output: QuantParams, gain
         shift.push(s as i8);
     }
     Layer {
-        rows,
-        cols,
         weights,
         bias,
         multiplier,
@@ -240,44 +145,26 @@ pub fn random_net(
         scale: 1.0 / 64.0,
         zero_point: g.int(-5, 5) as i8,
     };
-    let mut cols = inputs;
-    let mut layers = Vec::new();
-    for &w in trunk {
-        let out = act(&mut g);
-        layers.push(random_layer(&mut g, w, cols, out, 1.0));
-        cols = w;
-    }
     let out = QuantParams {
         scale: q_scale,
         zero_point: 0,
     };
-    let vh = head_act(&mut g);
-    let value = (
-        random_layer(&mut g, value_hidden, cols, vh, up),
-        random_layer(&mut g, 1, value_hidden, out, down),
-    );
-    let branches = sub_actions
-        .iter()
-        .map(|&n| {
-            let bh = head_act(&mut g);
-            (
-                random_layer(&mut g, branch_hidden, cols, bh, up),
-                random_layer(&mut g, n, branch_hidden, out, down),
-            )
-        })
-        .collect();
-    Net {
-        inputs,
-        trunk_widths: trunk.to_vec(),
-        value_hidden,
-        branch_hidden,
-        sub_actions: sub_actions.to_vec(),
-        input,
-        trunk: layers,
-        value,
-        branches,
-        head_activations: heads,
-    }
+    let shape = Shape::new(inputs, trunk, value_hidden, branch_hidden, sub_actions);
+    let built = Net::build(shape, input, heads, |s| {
+        let layer = match s.role {
+            Role::Trunk => {
+                let a = act(&mut g);
+                random_layer(&mut g, s.rows, s.cols, a, 1.0)
+            }
+            Role::HeadHidden => {
+                let a = head_act(&mut g);
+                random_layer(&mut g, s.rows, s.cols, a, up)
+            }
+            Role::HeadOut => random_layer(&mut g, s.rows, s.cols, out, down),
+        };
+        Ok::<_, ()>(layer)
+    });
+    built.unwrap()
 }
 
 // ------------------------------------------------------------------------------------------
@@ -306,18 +193,7 @@ impl FLayer {
     }
 
     pub fn apply(&self, x: &[f32], relu: bool) -> Vec<f32> {
-        self.w
-            .chunks_exact(self.cols)
-            .zip(&self.b)
-            .map(|(row, &b)| {
-                let y = row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + b;
-                if relu {
-                    y.max(0.0)
-                } else {
-                    y
-                }
-            })
-            .collect()
+        ptq::dense_f32(&self.w, &self.b, self.cols, x, relu).collect()
     }
 }
 
@@ -420,29 +296,9 @@ pub fn argmax<T: PartialOrd + Copy>(v: &[T]) -> usize {
 }
 
 fn quantize_layer(l: &FLayer, lq: &ptq::LayerQuant) -> Layer {
-    let mut q = Layer {
-        rows: l.rows,
-        cols: l.cols,
-        weights: vec![0i8; l.rows * l.cols],
-        bias: vec![0i32; l.rows],
-        multiplier: vec![0i32; l.rows],
-        shift: vec![0i8; l.rows],
-        output: lq.output,
-    };
+    let mut q = Layer::zeroed(l.rows, l.cols, lq.output);
     let mut scales = vec![0f32; l.rows];
-    ptq::quantize_layer(
-        lq,
-        &l.w,
-        &l.b,
-        ptq::LayerBuffers {
-            weights: &mut q.weights,
-            bias: &mut q.bias,
-            multiplier: &mut q.multiplier,
-            shift: &mut q.shift,
-            weight_scales: &mut scales,
-        },
-    )
-    .unwrap();
+    ptq::quantize_layer(lq, &l.w, &l.b, q.buffers(&mut scales)).unwrap();
     q
 }
 
@@ -470,32 +326,22 @@ pub fn quantize_fnet(f: &FNet, states: &[Vec<f32>], heads: ActivationWidth) -> N
     }
     let trunk_widths: Vec<usize> = f.trunk.iter().map(|l| l.rows).collect();
     let sub_actions: Vec<usize> = f.branches.iter().map(|(_, o)| o.rows).collect();
-    let topology = Topology::new(
-        f.inputs,
-        &trunk_widths,
-        f.value.0.rows,
-        f.branches[0].0.rows,
-        &sub_actions,
-    )
-    .unwrap();
-    let plan = cal.plan(&topology, heads).unwrap();
+    let (vh, bh) = (f.value.0.rows, f.branches[0].0.rows);
+    let shape = Shape::new(f.inputs, &trunk_widths, vh, bh, &sub_actions);
+    let plan = cal.plan(&shape.topology().unwrap(), heads).unwrap();
+    let mut floats = f
+        .trunk
+        .iter()
+        .chain([&f.value.0, &f.value.1])
+        .chain(f.branches.iter().flat_map(|(h, o)| [h, o]));
     let mut lq = plan.layers().iter();
-    let mut next = |l: &FLayer| quantize_layer(l, lq.next().unwrap());
-    let trunk = f.trunk.iter().map(&mut next).collect();
-    let value = (next(&f.value.0), next(&f.value.1));
-    let branches = f.branches.iter().map(|(h, o)| (next(h), next(o))).collect();
-    Net {
-        inputs: f.inputs,
-        trunk_widths,
-        value_hidden: f.value.0.rows,
-        branch_hidden: f.branches[0].0.rows,
-        sub_actions,
-        input: plan.input(),
-        trunk,
-        value,
-        branches,
-        head_activations: heads,
-    }
+    Net::build(shape, plan.input(), heads, |_| {
+        Ok::<_, ()>(quantize_layer(
+            floats.next().ok_or(())?,
+            lq.next().ok_or(())?,
+        ))
+    })
+    .unwrap()
 }
 
 // ------------------------------------------------------------------------------------------
@@ -517,16 +363,12 @@ pub const Q: QuantParams = QuantParams {
 /// The hand-worked network of `tests/hand_worked.rs` (the expected values are there). Biases are the raw file biases; the input zero point is 1.
 pub fn tiny() -> Net {
     Net {
-        inputs: 3,
-        trunk_widths: vec![4],
-        value_hidden: 2,
-        branch_hidden: 2,
-        sub_actions: vec![3, 2],
+        shape: Shape::new(3, &[4], 2, 2, &[3, 2]),
         input: QuantParams {
             scale: 0.5,
             zero_point: 1,
         },
-        trunk: vec![Layer::new(
+        trunk: vec![layer(
             4,
             3,
             &[1, 2, 3, -1, 0, 1, 2, -2, 0, 0, 1, -1],
@@ -534,19 +376,19 @@ pub fn tiny() -> Net {
             HALF,
             RELU,
         )],
-        value: (
-            Layer::new(2, 4, &[1, 0, 1, 0, 0, 1, 0, -1], &[0, 5], ONE, RELU),
-            Layer::new(1, 2, &[2, -1], &[3], ONE, Q),
-        ),
+        value: Head {
+            hidden: layer(2, 4, &[1, 0, 1, 0, 0, 1, 0, -1], &[0, 5], ONE, RELU),
+            out: layer(1, 2, &[2, -1], &[3], ONE, Q),
+        },
         branches: vec![
-            (
-                Layer::new(2, 4, &[0, 1, 1, 1, 1, -1, 0, 0], &[0, 0], HALF, RELU),
-                Layer::new(3, 2, &[1, 1, 2, 0, 0, -1], &[0, 1, 10], ONE, Q),
-            ),
-            (
-                Layer::new(2, 4, &[1, 1, 1, 1, -1, -1, -1, -1], &[0, 0], QUARTER, RELU),
-                Layer::new(2, 2, &[1, 0, 2, 5], &[-9, -8], HALF, Q),
-            ),
+            Head {
+                hidden: layer(2, 4, &[0, 1, 1, 1, 1, -1, 0, 0], &[0, 0], HALF, RELU),
+                out: layer(3, 2, &[1, 1, 2, 0, 0, -1], &[0, 1, 10], ONE, Q),
+            },
+            Head {
+                hidden: layer(2, 4, &[1, 1, 1, 1, -1, -1, -1, -1], &[0, 0], QUARTER, RELU),
+                out: layer(2, 2, &[1, 0, 2, 5], &[-9, -8], HALF, Q),
+            },
         ],
         head_activations: ActivationWidth::I8,
     }

@@ -2,6 +2,7 @@
 //! function-preserving transformations (advantage centring, cross-layer equalization).
 
 use rayon::prelude::*;
+use robocluster_firmware::ptq;
 
 use super::State;
 use crate::rl::net::{BranchingNetConfig, BranchingQNet, LayerWeights};
@@ -67,18 +68,7 @@ impl FloatNet {
     }
 
     fn apply(l: &LayerWeights, x: &[f32], relu: bool) -> Vec<f32> {
-        l.weight
-            .chunks_exact(l.inputs.max(1))
-            .zip(&l.bias)
-            .map(|(row, &b)| {
-                let y = row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + b;
-                if relu {
-                    y.max(0.0)
-                } else {
-                    y
-                }
-            })
-            .collect()
+        ptq::dense_f32(&l.weight, &l.bias, l.inputs, x, relu).collect()
     }
 
     /// Every layer's output for `state`, in file order: trunk layers, value hidden, `[V]`,

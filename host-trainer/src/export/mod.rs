@@ -40,7 +40,7 @@ pub use agreement::{agreement, int8_decisions, Agreement};
 pub use calibration::calibrate;
 pub use float::{Activations, FloatNet};
 use quantize::firmware_topology;
-pub use quantize::{quantize, quantize_net, QuantLayer, QuantNet, Scheme};
+pub use quantize::{quantize, quantize_net, QuantNet, Scheme};
 pub use states::{calibration_states, mission_states, read_states, write_calibration_states};
 
 use std::path::{Path, PathBuf};

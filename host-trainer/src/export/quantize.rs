@@ -1,10 +1,12 @@
 //! Quantization of a float BDQ with a [`Scheme`] (the firmware's recipe plus the
-//! exporter's choices) into a [`QuantNet`], and its RCQ8 encoding.
+//! exporter's choices) into a [`QuantNet`] (the firmware's owned network, `format::owned`),
+//! and its RCQ8 encoding.
 
 use anyhow::{Context, Result};
-use robocluster_firmware::format::{self, HeadRef, LayerRef, NetworkRef, TopologyRef};
-use robocluster_firmware::ptq::{self, LayerBuffers};
-use robocluster_firmware::quant::{self, ActivationWidth, QuantParams};
+use robocluster_firmware::format;
+use robocluster_firmware::format::owned::{Layer, Network, Shape};
+use robocluster_firmware::ptq;
+use robocluster_firmware::quant::{self, ActivationWidth};
 use robocluster_firmware::Topology;
 use serde::{Deserialize, Serialize};
 
@@ -89,108 +91,37 @@ impl Default for Scheme {
     }
 }
 
-/// One quantized layer in owned buffers.
-#[derive(Clone, Debug, PartialEq)]
-pub struct QuantLayer {
-    /// `rows * cols` int8 weights, row-major.
-    pub weights: Vec<i8>,
-    /// Per-channel int32 biases.
-    pub bias: Vec<i32>,
-    /// Per-channel Q31 multipliers.
-    pub multiplier: Vec<i32>,
-    /// Per-channel shifts.
-    pub shift: Vec<i8>,
-    /// Per-channel weight scales (not stored in the file).
-    pub weight_scales: Vec<f32>,
-    /// The layer's output parameters.
-    pub output: QuantParams,
-}
-
-impl QuantLayer {
-    fn view(&self) -> LayerRef<'_> {
-        LayerRef {
-            weights: &self.weights,
-            bias: &self.bias,
-            multiplier: &self.multiplier,
-            shift: &self.shift,
-            output: self.output,
-        }
-    }
-
-    fn buffers(&mut self) -> LayerBuffers<'_> {
-        LayerBuffers {
-            weights: &mut self.weights,
-            bias: &mut self.bias,
-            multiplier: &mut self.multiplier,
-            shift: &mut self.shift,
-            weight_scales: &mut self.weight_scales,
-        }
-    }
-}
-
-/// A quantized BDQ in owned buffers: what [`quantize`] encodes.
+/// A quantized BDQ in owned buffers (the firmware's [`Network`]): what [`quantize`] encodes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct QuantNet {
-    /// The network's sizes.
-    pub config: BranchingNetConfig,
-    /// Quantization of the input vector.
-    pub input: QuantParams,
-    /// Every layer, in file order.
-    pub layers: Vec<QuantLayer>,
-    /// Width of the heads' hidden activations.
-    pub head_activations: ActivationWidth,
+    /// The int8 network, as the weight file holds it.
+    pub network: Network,
+    /// Every layer's per-channel weight scales, in file order (not stored in the file).
+    pub weight_scales: Vec<Vec<f32>>,
 }
 
 impl QuantNet {
     /// The RCQ8 weight file, checked by the firmware's loader.
     pub fn encode(&self) -> Result<Vec<u8>> {
-        let c = &self.config;
-        let trunk = c.trunk.len();
-        let views: Vec<LayerRef<'_>> = self.layers.iter().map(QuantLayer::view).collect();
-        let heads: Vec<HeadRef<'_>> = views
-            .get(trunk..)
-            .unwrap_or(&[])
-            .chunks_exact(2)
-            .map(|p| HeadRef {
-                hidden: p[0],
-                out: p[1],
-            })
-            .collect();
-        let (value, branches) = heads
-            .split_first()
-            .context("the network has no value head")?;
-        let net = NetworkRef {
-            topology: TopologyRef {
-                inputs: c.inputs,
-                trunk: &c.trunk,
-                value_hidden: c.value_hidden,
-                branch_hidden: c.branch_hidden,
-                sub_actions: &c.sub_actions,
-            },
-            input: self.input,
-            trunk: views.get(..trunk).unwrap_or(&[]),
-            value: *value,
-            branches,
-            head_activations: self.head_activations,
-        };
-        let n = format::encoded_len(&net).context("weight file")?;
-        let mut out = vec![0u8; n];
-        let written = format::encode(&net, &mut out).context("weight file")?;
-        out.truncate(written);
+        let out = self.network.encode().context("weight file")?;
         format::check(&out).context("weight file")?;
         Ok(out)
     }
 }
 
-pub(super) fn firmware_topology(c: &BranchingNetConfig) -> Result<Topology> {
-    Topology::new(
+/// The firmware's shape of a network of sizes `c`.
+fn shape_of(c: &BranchingNetConfig) -> Shape {
+    Shape::new(
         c.inputs,
         &c.trunk,
         c.value_hidden,
         c.branch_hidden,
         &c.sub_actions,
     )
-    .with_context(|| {
+}
+
+pub(super) fn firmware_topology(c: &BranchingNetConfig) -> Result<Topology> {
+    shape_of(c).topology().with_context(|| {
         format!(
             "the firmware cannot hold this network (inputs {}, trunk {:?}, heads {}/{}, \
              branches {:?})",
@@ -229,10 +160,11 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
     );
     let mut factors: Vec<(Option<usize>, Option<GptqFactor>)> = Vec::new();
     let mut layers = Vec::with_capacity(f.layers.len());
+    let mut weight_scales = Vec::with_capacity(f.layers.len());
     for (k, (l, lq)) in f.layers.iter().zip(plan.layers()).enumerate() {
         let src = f.input_of(k);
         let at = || format!("layer {k}");
-        let mut q = round_layer(k, l, lq)?;
+        let (mut q, mut scales) = round_layer(k, l, lq)?;
         if let (true, Some(st)) = (scheme.gptq, &stats) {
             if !factors.iter().any(|(s, _)| *s == src) {
                 let u = st
@@ -241,29 +173,32 @@ pub fn quantize_net(net: &BranchingQNet, states: &[State], scheme: &Scheme) -> R
                 factors.push((src, u));
             }
             if let Some((_, Some(u))) = factors.iter().find(|(s, _)| *s == src) {
-                q.weights = gptq_round(&l.weight, l.inputs, &q.weight_scales, u);
+                q.weights = gptq_round(&l.weight, l.inputs, &scales, u);
             }
         }
         let mut bias = l.bias.clone();
         if let (true, Some(st)) = (scheme.bias_correction, &stats) {
             if let Some((_, sum)) = st.of(src) {
-                correct_bias(&mut bias, l, &q, sum, st.n);
+                correct_bias(&mut bias, l, (&q.weights, &scales), sum, st.n);
             }
         }
-        ptq::finish_layer(lq, &bias, q.buffers()).with_context(at)?;
+        ptq::finish_layer(lq, &bias, q.buffers(&mut scales)).with_context(at)?;
         layers.push(q);
+        weight_scales.push(scales);
     }
+    let shape = shape_of(&f.config);
+    let network = Network::from_layers(shape, plan.input(), plan.head_activations(), layers)
+        .context("quantized layers")?;
     Ok(QuantNet {
-        config: f.config.clone(),
-        input: plan.input(),
-        layers,
-        head_activations: plan.head_activations(),
+        network,
+        weight_scales,
     })
 }
 
-/// Layer `k`'s weights rounded to nearest on their per-channel scales, in buffers of the
-/// shape the plan's layer `lq` says (an error if the float layer's is another).
-fn round_layer(k: usize, l: &LayerWeights, lq: &ptq::LayerQuant) -> Result<QuantLayer> {
+/// Layer `k`'s weights rounded to nearest on their per-channel scales (returned beside the
+/// layer), in buffers of the shape the plan's layer `lq` says (an error if the float layer's
+/// is another).
+fn round_layer(k: usize, l: &LayerWeights, lq: &ptq::LayerQuant) -> Result<(Layer, Vec<f32>)> {
     anyhow::ensure!(
         l.outputs == lq.rows && l.inputs == lq.cols && l.weight.len() == l.inputs * l.outputs,
         "layer {k}: {} -> {} where the topology says {} -> {}",
@@ -272,37 +207,37 @@ fn round_layer(k: usize, l: &LayerWeights, lq: &ptq::LayerQuant) -> Result<Quant
         lq.cols,
         lq.rows
     );
-    let mut q = QuantLayer {
-        weights: vec![0; l.weight.len()],
-        bias: vec![0; l.outputs],
-        multiplier: vec![0; l.outputs],
-        shift: vec![0; l.outputs],
-        weight_scales: vec![0.0; l.outputs],
-        output: lq.output,
-    };
+    let mut q = Layer::zeroed(l.outputs, l.inputs, lq.output);
+    let mut scales = vec![0.0; l.outputs];
     quant::quantize_weights_per_channel(
         &l.weight,
         l.outputs,
         l.inputs,
         &mut q.weights,
-        &mut q.weight_scales,
+        &mut scales,
     )
     .with_context(|| format!("layer {k}"))?;
-    Ok(q)
+    Ok((q, scales))
 }
 
-/// Bias correction: removes from `bias` the mean error the int8 weights of `q` make on the
-/// inputs of layer `l`, whose sum over `n` states is `sum`.
-fn correct_bias(bias: &mut [f32], l: &LayerWeights, q: &QuantLayer, sum: &[f64], n: usize) {
+/// Bias correction: removes from `bias` the mean error the int8 weights `codes` (on their
+/// per-channel `scales`) make on the inputs of layer `l`, whose sum over `n` states is `sum`.
+fn correct_bias(
+    bias: &mut [f32],
+    l: &LayerWeights,
+    (codes, scales): (&[i8], &[f32]),
+    sum: &[f64],
+    n: usize,
+) {
     let n = n.max(1) as f64;
     for ((b, (wq, w)), &s) in bias
         .iter_mut()
         .zip(
-            q.weights
+            codes
                 .chunks_exact(l.inputs)
                 .zip(l.weight.chunks_exact(l.inputs)),
         )
-        .zip(&q.weight_scales)
+        .zip(scales)
     {
         let err: f64 = wq
             .iter()
