@@ -124,3 +124,71 @@ pub(super) fn gptq_round(
         });
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `H^-1 = U^T U` with `U = [[2, 1, 0], [0, 1, 1], [0, 0, 1]]`, so
+    /// `H^-1 = [[4, 2, 0], [2, 2, 1], [0, 1, 2]]` (determinant 4) and, by its cofactors,
+    /// `H = [[3, -4, 2], [-4, 8, -4], [2, -4, 4]] / 4`.
+    const H: [f64; 9] = [0.75, -1.0, 0.5, -1.0, 2.0, -1.0, 0.5, -1.0, 1.0];
+
+    fn assert_close(got: &[f64], want: &[f64]) {
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-12, "{got:?} != {want:?}");
+        }
+    }
+
+    #[test]
+    fn factor_of_a_3x3_matrix_worked_by_hand() {
+        // In the inputs' order, undamped: U itself.
+        let (perm, u) = gptq_factor(&H, 3, false, 0.0).unwrap();
+        assert_eq!(perm, [0, 1, 2]);
+        assert_close(&u, &[2.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0]);
+        // Act order: by decreasing diagonal 2, 1, 0.75, so inputs 1, 2, 0. The permuted
+        // inverse is [[2, 1, 2], [1, 2, 0], [2, 0, 4]]; its Cholesky factor L has the columns
+        // (sqrt 2, 1/sqrt 2, sqrt 2), (0, sqrt 1.5, -1/sqrt 1.5), (0, 0, sqrt(4/3)), U = L^T.
+        let (perm, u) = gptq_factor(&H, 3, true, 0.0).unwrap();
+        assert_eq!(perm, [1, 2, 0]);
+        let (r2, r15) = (2f64.sqrt(), 1.5f64.sqrt());
+        let want = [
+            r2,
+            1.0 / r2,
+            r2,
+            0.0,
+            r15,
+            -1.0 / r15,
+            0.0,
+            0.0,
+            (4.0f64 / 3.0).sqrt(),
+        ];
+        assert_close(&u, &want);
+        // Damping adds `damp` times the mean diagonal (1.25) to the diagonal: with 0.8, the
+        // identity is added, H + I = [[1.75, -1, 0.5], [-1, 3, -1], [0.5, -1, 2]], whose
+        // factor satisfies U^T U (H + I) = I.
+        let (_, u) = gptq_factor(&H, 3, false, 0.8).unwrap();
+        let hd = [1.75, -1.0, 0.5, -1.0, 3.0, -1.0, 0.5, -1.0, 2.0];
+        let mut utu = [0f64; 9];
+        for i in 0..3 {
+            for j in 0..3 {
+                utu[i * 3 + j] = (0..3).map(|k| u[k * 3 + i] * u[k * 3 + j]).sum();
+            }
+        }
+        let mut prod = [0f64; 9];
+        for i in 0..3 {
+            for j in 0..3 {
+                prod[i * 3 + j] = (0..3).map(|k| utu[i * 3 + k] * hd[k * 3 + j]).sum();
+            }
+        }
+        assert_close(&prod, &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn no_factor_of_a_matrix_that_is_not_positive_definite() {
+        // Eigenvalues 3 and -1.
+        assert!(gptq_factor(&[1.0, 2.0, 2.0, 1.0], 2, false, 0.0).is_none());
+        assert!(gptq_factor(&[f64::NAN, 0.0, 0.0, 1.0], 2, false, 0.0).is_none());
+    }
+}
