@@ -1,36 +1,9 @@
 //! GPTQ (Frantar et al., ICLR 2023): error-compensating rounding of a layer's weights on the
 //! inverse of its inputs' second moments.
 
+use nalgebra::{Cholesky, DMatrix};
 use rayon::prelude::*;
 use robocluster_firmware::quant::{self};
-
-/// In-place Cholesky factorisation `A = L L^T` of a symmetric positive definite `n x n`
-/// matrix (row-major; the lower triangle receives `L`, the upper is zeroed). `false` if `A`
-/// is not positive definite.
-fn cholesky(a: &mut [f64], n: usize) -> bool {
-    for j in 0..n {
-        let mut d = a[j * n + j];
-        for k in 0..j {
-            d -= a[j * n + k] * a[j * n + k];
-        }
-        if d <= 0.0 || !d.is_finite() {
-            return false;
-        }
-        let d = d.sqrt();
-        a[j * n + j] = d;
-        for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for k in 0..j {
-                s -= a[i * n + k] * a[j * n + k];
-            }
-            a[i * n + j] = s / d;
-        }
-        for k in j + 1..n {
-            a[j * n + k] = 0.0;
-        }
-    }
-    true
-}
 
 /// The order in which GPTQ rounds a layer's inputs, and the upper Cholesky factor of the
 /// inverse of their (permuted, damped) second moments.
@@ -39,58 +12,30 @@ pub(super) type GptqFactor = (Vec<usize>, Vec<f64>);
 /// The GPTQ factor of the second moments `h` (`n x n`): the columns in the order they are
 /// rounded (`perm`, by decreasing `h_jj`: the most active inputs first, "act order") and the
 /// upper Cholesky factor `U` of the permuted, damped `H^-1 = U^T U` (damping: `damp` times
-/// the mean diagonal).
+/// the mean diagonal), row-major. `None` if the damped `H` or its inverse is not positive
+/// definite (or holds a non-finite value). nalgebra's Cholesky factorisation and its inverse
+/// (docs/PERFORMANCE.md, "GPTQ's factor").
 pub(super) fn gptq_factor(h: &[f64], n: usize, act_order: bool, damp: f64) -> Option<GptqFactor> {
+    if h.len() != n * n || h.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
     let mut perm: Vec<usize> = (0..n).collect();
     if act_order {
         perm.sort_by(|&a, &b| h[b * n + b].total_cmp(&h[a * n + a]).then(a.cmp(&b)));
     }
-    let mut a = vec![0f64; n * n];
-    for (i, &pi) in perm.iter().enumerate() {
-        for (j, &pj) in perm.iter().enumerate() {
-            a[i * n + j] = h[pi * n + pj];
-        }
-    }
-    let mean_diag = (0..n).map(|i| a[i * n + i]).sum::<f64>() / n.max(1) as f64;
+    let mut a = DMatrix::from_fn(n, n, |i, j| h[perm[i] * n + perm[j]]);
+    let mean_diag = a.diagonal().iter().sum::<f64>() / n.max(1) as f64;
     let damp = damp * mean_diag.max(1e-12);
     for i in 0..n {
-        a[i * n + i] += damp;
+        a[(i, i)] += damp;
     }
-    if !cholesky(&mut a, n) {
-        return None;
-    }
-    // L^-1 (lower), column by column.
-    let mut li = vec![0f64; n * n];
-    for j in 0..n {
-        li[j * n + j] = 1.0 / a[j * n + j];
-        for i in j + 1..n {
-            let mut s = 0.0;
-            for k in j..i {
-                s += a[i * n + k] * li[k * n + j];
-            }
-            li[i * n + j] = -s / a[i * n + i];
-        }
-    }
-    // H^-1 = L^-T L^-1.
-    let mut hi = vec![0f64; n * n];
-    for i in 0..n {
-        for j in 0..=i {
-            let mut s = 0.0;
-            for k in i..n {
-                s += li[k * n + i] * li[k * n + j];
-            }
-            hi[i * n + j] = s;
-            hi[j * n + i] = s;
-        }
-    }
-    if !cholesky(&mut hi, n) {
-        return None;
-    }
-    // U = L_h^T.
+    let h_inv = Cholesky::new(a)?.inverse();
+    // U = L^T of H^-1 = L L^T, row-major: U[j][i] = L[i][j].
+    let l = Cholesky::new(h_inv)?.unpack();
     let mut u = vec![0f64; n * n];
     for i in 0..n {
         for j in 0..=i {
-            u[j * n + i] = hi[i * n + j];
+            u[j * n + i] = l[(i, j)];
         }
     }
     Some((perm, u))
