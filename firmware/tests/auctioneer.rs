@@ -45,8 +45,8 @@ fn tiny() -> Box<Model> {
 /// The books of a whole mission decided by `auctioneer`, and a digest of every decision,
 /// allocation and of the mission's trace.
 fn mission_books(auctioneer: &mut Auctioneer<'_>, seed: u64, digest: &mut Digest) -> Vec<Book> {
-    let settings = Settings::paper(TaskSet::Set1);
-    let mut m = Mission::new(&settings, seed, Mode::Distributed).unwrap();
+    let settings = Settings::paper(TaskSet::Set1).validate().unwrap();
+    let mut m = Mission::new(&settings, seed, Mode::Distributed);
     let mut books = Vec::new();
     while !m.is_done() {
         let book = m.open_auction().clone();

@@ -28,7 +28,7 @@ fn main() {
         "mission_settings" => {
             let mut r = Reader::new(&data);
             let s = read_settings(&mut r);
-            println!("{s:#?}\nvalidate: {:?}", s.validate());
+            println!("{s:#?}\nvalidate: {:?}", s.validate().map(|_| ()));
             println!("seed {}, driver byte {}", r.u64(), r.u8());
         }
         "weight_file" => {

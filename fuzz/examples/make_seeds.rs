@@ -40,7 +40,8 @@ fn book_bytes(book: &Book, action: &Action) -> Vec<u8> {
 
 /// The book a mission opens at its `auction`-th auction (Market before it).
 fn mission_book(settings: &Settings, seed: u64, auction: u32) -> Book {
-    let mut m = Mission::new(settings, seed, Mode::Distributed).expect("valid settings");
+    let settings = settings.validate().expect("valid settings");
+    let mut m = Mission::new(&settings, seed, Mode::Distributed);
     let mut market = Market::default();
     for _ in 1..auction {
         let a = market.decide(m.open_auction());

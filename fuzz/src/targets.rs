@@ -10,6 +10,7 @@ use robocluster_shared::action::DIMS;
 use robocluster_shared::auction::run_auction;
 use robocluster_shared::mission::{Mission, Mode};
 use robocluster_shared::rng::Rng;
+use robocluster_shared::settings::ValidSettings;
 
 use crate::book::{action_from, check_allocation, check_observation, read_book};
 use crate::bytes::Reader;
@@ -283,7 +284,7 @@ enum Driver {
 /// Runs the mission, checking every round if `check`; returns (iterations, outcome, trace
 /// digest).
 fn run_mission(
-    settings: &robocluster_shared::settings::Settings,
+    settings: &ValidSettings,
     seed: u64,
     driver: Driver,
     actions: &[u8],
@@ -294,7 +295,7 @@ fn run_mission(
     } else {
         Mode::Distributed
     };
-    let mut m = Mission::new(settings, seed, mode).expect("validated settings");
+    let mut m = Mission::new(settings, seed, mode);
     let mut r = Reader::new(actions);
     // Each round runs at least one iteration: the cap bounds the rounds.
     let mut rounds = 0u32;
@@ -339,9 +340,10 @@ fn run_mission(
 /// Target `mission_settings`: any bytes as mission [`Settings`](robocluster_shared::settings::Settings)
 /// ([`crate::settings`] gives the layout), a seed and a driver.
 ///
-/// [`Settings::validate`](robocluster_shared::settings::Settings::validate) runs and
-/// [`Mission::new`] rejects exactly what it rejects. Valid settings, with `max_iterations`
-/// capped at [`MISSION_ITERATIONS`], run a whole mission driven by the Market, by actions
+/// [`Settings::validate`](robocluster_shared::settings::Settings::validate) runs, and
+/// `ValidSettings::try_from` gives the same verdict; valid settings come back unchanged. Valid
+/// settings, with `max_iterations` capped at [`MISSION_ITERATIONS`] (still valid), make a
+/// [`Mission::new`] and run a whole mission driven by the Market, by actions
 /// from the input, or by the Local method; every book the mission opens validates and keeps
 /// the auction invariants, progress stays in `[0, 1]` and `R <= S <= E`, mean loads in
 /// `[0, 1]`, and the same seed and actions give the same trace twice.
@@ -356,15 +358,15 @@ pub fn mission_settings(data: &[u8]) {
     };
     let actions = r.rest();
     let valid = settings.validate();
-    match Mission::new(&settings, seed, Mode::Distributed) {
-        Ok(_) => assert_eq!(valid, Ok(())),
-        Err(e) => {
-            assert_eq!(valid, Err(e));
-            return;
-        }
+    assert_eq!(ValidSettings::try_from(settings), valid);
+    match valid {
+        Ok(v) => assert_eq!(*v, settings, "validation changed the settings"),
+        Err(_) => return,
     }
     settings.max_iterations = settings.max_iterations.min(MISSION_ITERATIONS);
-    assert_eq!(settings.validate(), Ok(()));
+    let settings = settings
+        .validate()
+        .expect("a smaller max_iterations keeps valid settings valid");
     let first = run_mission(&settings, seed, driver, actions, true);
     let again = run_mission(&settings, seed, driver, actions, false);
     assert_eq!(first, again, "the same mission twice gave two traces");
@@ -382,7 +384,14 @@ pub fn learner_file(data: &[u8]) {
     use robocluster_trainer::train::{LearnerKind, TrainPlan};
     let text = String::from_utf8_lossy(data);
     for kind in [LearnerKind::Bdq, LearnerKind::MaT] {
-        let mut plan = TrainPlan::new(kind, Settings::paper(TaskSet::Set1), 40, u64::MAX);
+        let mut plan = TrainPlan::new(
+            kind,
+            Settings::paper(TaskSet::Set1)
+                .validate()
+                .expect("the paper's settings"),
+            40,
+            u64::MAX,
+        );
         let before = serde_json::to_string(&plan).expect("a plan serializes");
         match apply(&mut plan, &text) {
             Ok(()) => {

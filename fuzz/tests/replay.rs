@@ -82,7 +82,7 @@ fn mission_settings_seeds_and_regressions() {
     );
     for (name, bytes) in inputs("seeds", "mission_settings") {
         let s = read_settings(&mut Reader::new(&bytes));
-        assert_eq!(s.validate(), Ok(()), "seed {name}");
+        assert!(s.validate().is_ok(), "seed {name}");
     }
 }
 
@@ -96,7 +96,12 @@ fn learner_file_seeds_and_regressions() {
     use robocluster_shared::settings::{Settings, TaskSet};
     use robocluster_trainer::train::{LearnerKind, TrainPlan};
     for (name, bytes) in inputs("seeds", "learner_file") {
-        let mut plan = TrainPlan::new(LearnerKind::Bdq, Settings::paper(TaskSet::Set1), 4, 0);
+        let mut plan = TrainPlan::new(
+            LearnerKind::Bdq,
+            Settings::paper(TaskSet::Set1).validate().unwrap(),
+            4,
+            0,
+        );
         let text = String::from_utf8(bytes).expect("a text seed");
         let ok = robocluster_trainer::learner_file::apply(&mut plan, &text).is_ok();
         let bad = name.starts_with("typo") || name.starts_with("non_finite");

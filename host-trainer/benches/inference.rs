@@ -51,7 +51,9 @@ impl Policy for Recorder {
 
 fn inference<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let device = Device::flex();
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1)
+        .validate()
+        .expect("the paper's settings");
     let config = BranchingNetConfig::new(STATE_LEN, SUB_ACTIONS.to_vec());
     let net = config.init(7, &device).expect("network");
     let states = calibration_states(&net, &settings, 8, 11).expect("calibration states");
@@ -138,7 +140,7 @@ fn inference<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M)
 
     let mut rec = Recorder(Vec::new());
     for i in 0..4 {
-        run_mission(&settings, derive_seed(5, i), &mut rec).expect("mission");
+        run_mission(&settings, derive_seed(5, i), &mut rec);
     }
     let books = rec.0;
     let mut auctioneer = Auctioneer::new(&model).expect("auctioneer");

@@ -26,7 +26,7 @@ const ROUNDS: usize = 60;
 
 fn main() -> anyhow::Result<()> {
     let device = Device::flex();
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1).validate()?;
     let config = BranchingNetConfig::new(STATE_LEN, SUB_ACTIONS.to_vec());
     let net = config.init(7, &device)?;
     let states = calibration_states(&net, &settings, 8, 11)?;

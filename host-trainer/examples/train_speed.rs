@@ -53,8 +53,13 @@ fn main() -> Result<()> {
         "training throughput: set {set}, seed {seed}, {missions} missions per learner, one thread"
     );
     for method in methods {
-        let plan = TrainPlan::new(method, Settings::paper(task_set), missions, seed);
-        let mut env = MissionEnv::new(plan.settings, plan.reward)?;
+        let plan = TrainPlan::new(
+            method,
+            Settings::paper(task_set).validate()?,
+            missions,
+            seed,
+        );
+        let mut env = MissionEnv::new(plan.settings, plan.reward);
         let (t, cpu) = (Instant::now(), thread_cpu_seconds());
         let (auctions, updates) = match method {
             LearnerKind::Bdq => {

@@ -95,7 +95,7 @@ impl Demonstrator {
 /// same budget and seeds ([`static_search::search_within`]).
 pub fn resolve(
     demo: Demonstrator,
-    settings: &robocluster_shared::settings::Settings,
+    settings: &robocluster_shared::settings::ValidSettings,
     seed: u64,
     allowed: Option<static_search::Allowed<'_>>,
 ) -> Result<Demonstrator> {

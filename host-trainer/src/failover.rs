@@ -266,7 +266,7 @@ mod tests {
     /// the network the auctioneer was using when it failed would have decided otherwise.
     #[test]
     fn backup_decides_as_the_old_auctioneer_with_that_copy() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let (primary, versions, sent) = drifting(5);
         let mut rec = record(primary);
         let faults = Faults {
@@ -310,7 +310,7 @@ mod tests {
     /// A static action completes its mission with the backup deciding after the failure.
     #[test]
     fn a_mission_completes_with_the_backup_deciding() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         // The best static action of set 1 on the defaults of issue 14 (absolute thresholds;
         // docs/results.md, "State dependence").
         let action = Action::new([2, 0, 1, 2, 2, 1, 2]).unwrap();
@@ -337,13 +337,12 @@ mod tests {
         }));
         // The policy moves on (one decision), then a corrupted copy of its new version.
         let book = {
-            let s = Settings::paper(TaskSet::Set1);
+            let s = Settings::paper(TaskSet::Set1).validate().unwrap();
             let mut m = robocluster_shared::mission::Mission::new(
                 &s,
                 2,
                 robocluster_shared::mission::Mode::Distributed,
-            )
-            .unwrap();
+            );
             m.open_auction().clone()
         };
         f.decide(&book);
@@ -379,7 +378,7 @@ mod tests {
     /// checked before the failure.
     #[test]
     fn takeover_uses_the_last_good_transfer() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let (primary, _, _) = drifting(2);
         let mut rec = record(primary);
         let faults = Faults {

@@ -424,7 +424,12 @@ mod tests {
     use crate::train::LearnerKind;
 
     fn plan() -> TrainPlan {
-        TrainPlan::new(LearnerKind::MaT, Settings::paper(TaskSet::Set1), 40, 7)
+        TrainPlan::new(
+            LearnerKind::MaT,
+            Settings::paper(TaskSet::Set1).validate().unwrap(),
+            40,
+            7,
+        )
     }
 
     fn err(text: &str) -> String {
@@ -596,7 +601,13 @@ mod tests {
     #[test]
     fn the_default_plans_pass_the_checks() {
         for k in [LearnerKind::Bdq, LearnerKind::MaS, LearnerKind::MaT] {
-            check(&TrainPlan::new(k, Settings::paper(TaskSet::Set3), 1, 0)).unwrap();
+            check(&TrainPlan::new(
+                k,
+                Settings::paper(TaskSet::Set3).validate().unwrap(),
+                1,
+                0,
+            ))
+            .unwrap();
         }
     }
 }

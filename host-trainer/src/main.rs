@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 use robocluster_trainer::eval;
 use robocluster_trainer::learner_file::LearnerFile;
 use robocluster_trainer::method::{Decider, Method, Source};
@@ -157,9 +157,11 @@ struct MissionArgs {
 }
 
 impl MissionArgs {
-    fn settings(&self) -> Result<Settings> {
+    /// The settings of `--config` (or the paper's), then `--set` and `--battery`, validated
+    /// once they are all applied.
+    fn settings(&self) -> Result<ValidSettings> {
         let mut s = match &self.config {
-            Some(p) => settings_io::load(p)?,
+            Some(p) => settings_io::load(p)?.into_inner(),
             None => Settings::paper(TaskSet::Set1),
         };
         if let Some(n) = self.set {
@@ -172,7 +174,7 @@ impl MissionArgs {
         if let Some(b) = self.battery {
             s.battery_wh = b;
         }
-        s.validate()?;
+        let s = s.validate()?;
         settings_io::check_host_limits(&s).context("--battery")?;
         Ok(s)
     }

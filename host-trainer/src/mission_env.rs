@@ -7,7 +7,7 @@
 use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 use robocluster_shared::mission::{Mission, Mode, Outcome, StepReport};
 use robocluster_shared::observation::{encode, STATE_LEN};
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 
 use crate::rl::env::{Env, Step};
 
@@ -55,20 +55,19 @@ pub fn reward(w: &RewardWeights, r: &StepReport) -> f32 {
 
 /// The mission as an [`Env`] for the learners.
 pub struct MissionEnv {
-    settings: Settings,
+    settings: ValidSettings,
     weights: RewardWeights,
     mission: Option<Mission>,
 }
 
 impl MissionEnv {
     /// An environment running missions with `settings`.
-    pub fn new(settings: Settings, weights: RewardWeights) -> anyhow::Result<Self> {
-        settings.validate()?;
-        Ok(MissionEnv {
+    pub fn new(settings: ValidSettings, weights: RewardWeights) -> Self {
+        MissionEnv {
             settings,
             weights,
             mission: None,
-        })
+        }
     }
 
     /// The mission in progress (after [`Env::reset`]).
@@ -96,8 +95,7 @@ impl Env for MissionEnv {
     }
 
     fn reset(&mut self, seed: u64, state: &mut Vec<f32>) {
-        // Settings were validated in `new`, so this cannot fail.
-        self.mission = Mission::new(&self.settings, seed, Mode::Distributed).ok();
+        self.mission = Some(Mission::new(&self.settings, seed, Mode::Distributed));
         self.observe(state);
     }
 
@@ -124,7 +122,7 @@ const _: () = assert!(DIMS == 7);
 #[cfg(test)]
 mod tests {
     use super::*;
-    use robocluster_shared::settings::TaskSet;
+    use robocluster_shared::settings::{Settings, TaskSet};
 
     #[test]
     fn reward_by_hand() {
@@ -149,8 +147,8 @@ mod tests {
 
     #[test]
     fn episodes_run_to_the_end_and_match_the_simulator() {
-        let s = Settings::paper(TaskSet::Set1);
-        let mut env = MissionEnv::new(s, RewardWeights::default()).unwrap();
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let mut env = MissionEnv::new(s, RewardWeights::default());
         let (mut st, mut next) = (Vec::new(), Vec::new());
         env.reset(9, &mut st);
         assert_eq!(st.len(), STATE_LEN);
@@ -169,8 +167,7 @@ mod tests {
             &s,
             9,
             &mut robocluster_shared::mission::Market::default(),
-        )
-        .unwrap();
+        );
         assert_eq!(m, direct, "the env is the simulator");
         assert_eq!(steps as u32, m.auctions);
     }

@@ -172,7 +172,12 @@ mod tests {
 
     #[test]
     fn paper_protocol_is_what_new_builds() {
-        let base = TrainPlan::new(LearnerKind::Bdq, Settings::default(), 40, 3);
+        let base = TrainPlan::new(
+            LearnerKind::Bdq,
+            Settings::default().validate().unwrap(),
+            40,
+            3,
+        );
         let mut p = base.clone();
         Protocol::Paper.apply(&mut p);
         assert_eq!(
@@ -185,7 +190,7 @@ mod tests {
     #[test]
     fn robocluster_protocol_changes_every_learner_and_the_schedule() {
         for kind in [LearnerKind::Bdq, LearnerKind::MaS, LearnerKind::MaT] {
-            let mut p = TrainPlan::new(kind, Settings::default(), 40, 3);
+            let mut p = TrainPlan::new(kind, Settings::default().validate().unwrap(), 40, 3);
             Protocol::Robocluster.apply(&mut p);
             assert_eq!(p.missions, 200);
             assert_eq!(

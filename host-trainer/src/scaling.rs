@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use robocluster_shared::action::{Action, DIMS};
 use robocluster_shared::mission::Market;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{run_missions, summarize, MinMeanMax};
@@ -63,15 +63,14 @@ pub struct ScalingPoint {
     pub missions: usize,
 }
 
-fn settings_for(plan: &ScalingPlan, set: u8, usvs: usize) -> Result<Settings> {
+fn settings_for(plan: &ScalingPlan, set: u8, usvs: usize) -> Result<ValidSettings> {
     let task_set = TaskSet::from_number(set)?;
     let s = Settings {
         usvs,
         battery_wh: plan.battery_wh,
         ..Settings::paper(task_set)
     };
-    s.validate()?;
-    Ok(s)
+    Ok(s.validate()?)
 }
 
 /// Checks every setting of `plan` (sizes against the built capacity, sets, battery, the BDQ
@@ -97,7 +96,7 @@ pub fn check(plan: &ScalingPlan) -> Result<()> {
 }
 
 fn point(
-    settings: &Settings,
+    settings: &ValidSettings,
     plan: &ScalingPlan,
     method: Method,
     source: Source<'_>,
@@ -335,7 +334,9 @@ mod tests {
         let s = Settings {
             usvs: 40,
             ..Settings::paper(TaskSet::Set1)
-        };
+        }
+        .validate()
+        .unwrap();
         let decider = Method::Market.build(Source::default()).unwrap();
         let rows = run_missions(&s, &decider.runner(false).unwrap(), 4, 3, None).unwrap();
         assert_eq!(market.unwrap().failure_rate, summarize(&rows).failure_rate);

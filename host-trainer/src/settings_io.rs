@@ -4,11 +4,12 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 
 /// Load settings from a TOML file. Keys left out keep the paper's value
-/// ([`Settings::paper`] for the file's `task_set`, set 1 when absent).
-pub fn load(path: &Path) -> Result<Settings> {
+/// ([`Settings::paper`] for the file's `task_set`, set 1 when absent). The settings are
+/// validated here, once, as they are parsed.
+pub fn load(path: &Path) -> Result<ValidSettings> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read settings file {}", path.display()))?;
     parse(&text).with_context(|| format!("in settings file {}", path.display()))
@@ -22,7 +23,7 @@ fn toml_message(e: toml::de::Error) -> anyhow::Error {
 }
 
 /// Parse settings from TOML text (see [`load`]).
-pub fn parse(text: &str) -> Result<Settings> {
+pub fn parse(text: &str) -> Result<ValidSettings> {
     let table: toml::Table = text.parse().context("not valid TOML")?;
     let set = match table.get("task_set") {
         None => TaskSet::Set1,
@@ -46,10 +47,11 @@ pub fn parse(text: &str) -> Result<Settings> {
         }
         merged.insert(k, v);
     }
-    let settings: Settings = toml::Value::Table(merged)
+    // Deserialized into `ValidSettings`: a value out of range is refused here, with
+    // `SettingsError`'s message.
+    let settings: ValidSettings = toml::Value::Table(merged)
         .try_into()
         .map_err(toml_message)?;
-    settings.validate()?;
     check_host_limits(&settings)?;
     Ok(settings)
 }
@@ -84,12 +86,14 @@ mod tests {
         let s = Settings::paper(TaskSet::Set2);
         let text = to_toml(&s).unwrap();
         assert!(text.contains("task_set = 2"), "{text}");
-        assert_eq!(parse(&text).unwrap(), s);
+        assert_eq!(*parse(&text).unwrap(), s);
     }
 
     #[test]
     fn partial_file_overlays_the_paper() {
-        let s = parse("task_set = 3\nbattery_wh = 300.0\n").unwrap();
+        let s = parse("task_set = 3\nbattery_wh = 300.0\n")
+            .unwrap()
+            .into_inner();
         assert_eq!(
             s,
             Settings {
@@ -103,10 +107,12 @@ mod tests {
     fn errors_name_the_key() {
         let e = parse("batery_wh = 3.0").unwrap_err().to_string();
         assert!(e.contains("unknown setting `batery_wh`"), "{e}");
+        // Refused while the table deserializes (into `ValidSettings`), in `SettingsError`'s
+        // words.
         let e = format!("{:#}", parse("battery_wh = -3.0").unwrap_err());
-        assert!(
-            e.contains("`battery_wh`") && e.contains("greater than 0"),
-            "{e}"
+        assert_eq!(
+            e,
+            "setting `battery_wh` must be a finite number greater than 0"
         );
         let e = format!("{:#}", parse("task_set = 4").unwrap_err());
         assert!(e.contains("`task_set` must be 1, 2 or 3"), "{e}");
@@ -122,7 +128,7 @@ mod tests {
         use robocluster_shared::settings::MAX_USVS;
         const { assert!(MAX_USVS >= 256) };
         let s = parse("usvs = 256\n").unwrap();
-        let m = run_mission(&s, 1, &mut Market::default()).unwrap();
+        let m = run_mission(&s, 1, &mut Market::default());
         assert!(m.outcome.is_some() && m.iterations > 0);
         let e = format!(
             "{:#}",

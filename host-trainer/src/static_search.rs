@@ -14,7 +14,7 @@ use anyhow::{Context, Result};
 use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{run_missions, summarize, Runner};
@@ -45,7 +45,7 @@ pub struct SearchResult {
     pub passes: usize,
 }
 
-fn score(settings: &Settings, action: Action, missions: usize, seed: u64) -> Result<Trial> {
+fn score(settings: &ValidSettings, action: Action, missions: usize, seed: u64) -> Result<Trial> {
     let make = move || Box::new(Market { action }) as Box<dyn Policy + Send>;
     let rows = run_missions(settings, &Runner::Policy(&make), missions, seed, None)?;
     let s = summarize(&rows);
@@ -248,7 +248,7 @@ pub type Allowed<'a> = &'a dyn Fn(&[u8]) -> bool;
 /// `seed` and [`SEARCH_SEED_TAG`], by coordinate descent from Market's action (no restart,
 /// at most `max_passes` passes). `on_trial` is called after each trial (progress).
 pub fn search(
-    settings: &Settings,
+    settings: &ValidSettings,
     missions: usize,
     seed: u64,
     max_passes: usize,
@@ -266,7 +266,7 @@ pub fn search(
 /// [`search`] under `budget`: coordinate descent from Market's action, then from
 /// `budget.restarts` random actions, at most `budget.max_trials` trials.
 pub fn search_with_budget(
-    settings: &Settings,
+    settings: &ValidSettings,
     seed: u64,
     budget: &Budget,
     on_trial: impl FnMut(&Trial),
@@ -277,7 +277,7 @@ pub fn search_with_budget(
 /// [`search_with_budget`] from `start`, over the actions `allowed` admits (its argument: the
 /// action's levels), as [`coordinate_descent_within`] does.
 pub fn search_within(
-    settings: &Settings,
+    settings: &ValidSettings,
     seed: u64,
     budget: &Budget,
     start: Action,
@@ -332,7 +332,7 @@ pub fn parse_action(text: &str) -> Result<Action> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use robocluster_shared::settings::TaskSet;
+    use robocluster_shared::settings::{Settings, TaskSet};
 
     fn better(a: &Trial, b: &Trial) -> bool {
         (a.failure_rate, a.mean_iterations) < (b.failure_rate, b.mean_iterations)
@@ -416,7 +416,9 @@ mod tests {
         let s = Settings {
             max_iterations: 200,
             ..Settings::paper(TaskSet::Set1)
-        };
+        }
+        .validate()
+        .unwrap();
         let r = search(&s, 12, 3, 1, |_| {}).unwrap();
         let start = &r.trials[0];
         assert_eq!(start.levels, Action::KEEP_ALL.levels());

@@ -15,7 +15,7 @@ use robocluster_shared::action::{Action, SUB_ACTIONS};
 use robocluster_shared::auction::Book;
 use robocluster_shared::mission::{Market, Policy};
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{run_missions, summarize, Runner, Summary};
@@ -150,7 +150,7 @@ pub struct StateValue {
 }
 
 fn summary_of(
-    settings: &Settings,
+    settings: &ValidSettings,
     make: &(dyn Fn() -> Box<dyn Policy + Send> + Sync),
     missions: usize,
     seed: u64,
@@ -168,7 +168,7 @@ fn summary_of(
 /// seeds, then evaluate both on `eval_missions` evaluation missions from `seed`. `progress`
 /// is called after each trial of either search.
 pub fn state_value(
-    settings: &Settings,
+    settings: &ValidSettings,
     budget: &Budget,
     seed: u64,
     eval_missions: usize,
@@ -278,7 +278,7 @@ mod tests {
     use super::*;
     use robocluster_shared::area::Area;
     use robocluster_shared::auction::UsvStatus;
-    use robocluster_shared::settings::TaskSet;
+    use robocluster_shared::settings::{Settings, TaskSet};
 
     fn book(batteries: &[f64], e: f64, iteration: u32) -> Book {
         let mut b = Book::new(
@@ -335,7 +335,9 @@ mod tests {
         let s = Settings {
             max_iterations: 150,
             ..Settings::paper(TaskSet::Set1)
-        };
+        }
+        .validate()
+        .unwrap();
         let budget = Budget {
             missions: 6,
             passes: 1,

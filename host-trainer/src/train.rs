@@ -54,7 +54,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use robocluster_shared::action::SUB_ACTIONS;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
 use crate::demos::{self, Demonstrator};
@@ -196,8 +196,8 @@ pub struct SelectionRow {
 pub struct TrainPlan {
     /// Which learner.
     pub method: LearnerKind,
-    /// Mission settings.
-    pub settings: Settings,
+    /// Mission settings (a `train.json` with settings out of range does not parse).
+    pub settings: ValidSettings,
     /// Training missions (the paper's protocol: 40).
     pub missions: usize,
     /// Seed of the run.
@@ -229,13 +229,13 @@ impl TrainPlan {
     /// A BDQ plan with the paper's settings: epsilon decays linearly from 1 to 0.05 over the
     /// first 80 % of the training missions ([`exploration_episodes`]), stepping down as each
     /// mission ends.
-    pub fn bdq(settings: Settings, missions: usize, seed: u64) -> Self {
+    pub fn bdq(settings: ValidSettings, missions: usize, seed: u64) -> Self {
         Self::new(LearnerKind::Bdq, settings, missions, seed)
     }
 
     /// A plan for `method` with the paper's settings (Table VII: gamma 0.95 for BDQ, 0.90 for
     /// the multi-agent learners) and the exploration schedule of [`TrainPlan::bdq`].
-    pub fn new(method: LearnerKind, settings: Settings, missions: usize, seed: u64) -> Self {
+    pub fn new(method: LearnerKind, settings: ValidSettings, missions: usize, seed: u64) -> Self {
         let iterations_per_step = u64::from(settings.auction_every);
         let bdq = BdqConfig {
             seed,
@@ -269,7 +269,7 @@ impl TrainPlan {
     /// A plan for `method` under `protocol` (see [`crate::protocol`]).
     pub fn with_protocol(
         method: LearnerKind,
-        settings: Settings,
+        settings: ValidSettings,
         protocol: Protocol,
         seed: u64,
     ) -> Self {
@@ -352,7 +352,7 @@ fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
         }
     };
     if let Some(demo) = &plan.demonstrator {
-        let mut demo_env = MissionEnv::new(plan.settings, plan.reward)?;
+        let mut demo_env = MissionEnv::new(plan.settings, plan.reward);
         let (memory, succeeded) = demos::record(demo, &mut demo_env, plan.seed)?;
         learner.set_demonstrations(&memory)?;
         let loss = learner.pretrain();
@@ -564,10 +564,10 @@ pub fn train_bdq(plan: &TrainPlan, dir: &Path, show_progress: bool) -> Result<Ve
     train(plan, dir, show_progress)
 }
 
-/// The checks a plan passes before a run starts: valid settings within the host's limits, at
-/// least one mission, a checkpoint period of at least one mission, learner values in range.
+/// The checks a plan passes before a run starts: settings within the host's limits (valid by
+/// their type), at least one mission, a checkpoint period of at least one mission, learner
+/// values in range.
 fn check_plan(plan: &TrainPlan) -> Result<()> {
-    plan.settings.validate()?;
     anyhow::ensure!(plan.missions >= 1, "--missions must be at least 1");
     anyhow::ensure!(
         plan.checkpoint_every >= 1,
@@ -593,7 +593,7 @@ pub fn train_with(
     force: bool,
 ) -> Result<Vec<LogRow>> {
     check_plan(plan)?;
-    let env = MissionEnv::new(plan.settings, plan.reward)?;
+    let env = MissionEnv::new(plan.settings, plan.reward);
     let _lock = crate::run_dir::claim_fresh(dir, force)?;
     let plan = &resolve_demonstrator(plan)?;
     let learner = new_learner(plan, &env)?;
@@ -624,7 +624,7 @@ pub fn resume(dir: &Path, show_progress: bool) -> Result<(TrainPlan, Vec<LogRow>
     check_plan(&plan).with_context(|| format!("{}", plan_path.display()))?;
     let _lock = crate::run_dir::lock(dir)?;
     crate::run_dir::check_plan_binding(dir, &plan, &bytes)?;
-    let env = MissionEnv::new(plan.settings, plan.reward)?;
+    let env = MissionEnv::new(plan.settings, plan.reward);
     let resumed = match latest_checkpoint(&plan, dir) {
         Some(found) => found,
         None => {
@@ -771,7 +771,7 @@ fn select(
     done: usize,
     selections: &mut Vec<SelectionRow>,
 ) -> Result<()> {
-    let mut env = MissionEnv::new(plan.settings, plan.reward)?;
+    let mut env = MissionEnv::new(plan.settings, plan.reward);
     let (mut failed, mut iterations) = (0usize, 0u64);
     for i in 0..plan.selection.missions {
         learner::run_greedy(learner, &mut env, selection_seed(plan, i));
@@ -992,7 +992,7 @@ pub fn apply_learner_file(plan: &mut TrainPlan, path: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use robocluster_shared::settings::TaskSet;
+    use robocluster_shared::settings::{Settings, TaskSet};
 
     /// Exploration ends after 80 % of the plan's missions whatever their length: with 65
     /// auctions per mission (set 1's missions hold about that many) epsilon is still above its
@@ -1002,7 +1002,12 @@ mod tests {
     #[test]
     fn exploration_decays_over_four_fifths_of_the_missions_actually_run() {
         for method in [LearnerKind::Bdq, LearnerKind::MaT, LearnerKind::MaS] {
-            let plan = TrainPlan::new(method, Settings::paper(TaskSet::Set1), 40, 3);
+            let plan = TrainPlan::new(
+                method,
+                Settings::paper(TaskSet::Set1).validate().unwrap(),
+                40,
+                3,
+            );
             let eps = match method {
                 LearnerKind::Bdq => plan.bdq.epsilon,
                 _ => plan.multi.agent.epsilon,
@@ -1034,7 +1039,7 @@ mod tests {
     #[test]
     fn train_writes_best_and_last_with_the_selections() {
         let tmp = tempfile::tempdir().unwrap();
-        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), 3, 4);
+        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1).validate().unwrap(), 3, 4);
         plan.bdq.trunk = vec![16];
         plan.bdq.value_hidden = 8;
         plan.bdq.branch_hidden = 8;
@@ -1081,7 +1086,7 @@ mod tests {
     fn train_with_demonstrations_starts_the_curve_at_the_pretrained_model() {
         use crate::demos::{DemoPolicy, Demonstrator};
         let tmp = tempfile::tempdir().unwrap();
-        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), 2, 4);
+        let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1).validate().unwrap(), 2, 4);
         plan.bdq.trunk = vec![32];
         plan.bdq.value_hidden = 16;
         plan.bdq.branch_hidden = 16;
@@ -1115,9 +1120,8 @@ mod tests {
         assert_eq!(record["demonstrator"]["policy"]["static"][0], 2);
         // The pre-trained model imitates: its greedy action in the first demonstration
         // mission's first state is the demonstrator's.
-        let mut learner =
-            new_learner(&plan, &MissionEnv::new(plan.settings, plan.reward).unwrap()).unwrap();
-        let mut env = MissionEnv::new(plan.settings, plan.reward).unwrap();
+        let mut learner = new_learner(&plan, &MissionEnv::new(plan.settings, plan.reward)).unwrap();
+        let mut env = MissionEnv::new(plan.settings, plan.reward);
         let mut state = Vec::new();
         let seed = derive_seed(derive_seed(plan.seed, crate::demos::DEMO_SEED_LABEL), 0);
         env.reset(seed, &mut state);

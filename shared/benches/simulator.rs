@@ -12,16 +12,18 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rayon::prelude::*;
 use robocluster_shared::mission::{run_mission, Market};
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 
-fn mission(settings: &Settings, i: u64) -> u32 {
-    let m = run_mission(settings, derive_seed(1, i), &mut Market::default()).expect("mission");
+fn mission(settings: &ValidSettings, i: u64) -> u32 {
+    let m = run_mission(settings, derive_seed(1, i), &mut Market::default());
     std::hint::black_box(&m);
     1
 }
 
 fn simulator(c: &mut Criterion) {
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1)
+        .validate()
+        .expect("the paper's settings");
     let mut g = c.benchmark_group("simulator");
     g.throughput(Throughput::Elements(1));
     let mut i = 0u64;

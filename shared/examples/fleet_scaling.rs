@@ -24,12 +24,12 @@ use rayon::prelude::*;
 use robocluster_shared::auction::Book;
 use robocluster_shared::mission::{run_mission, Market, Metrics, Mission, Outcome};
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::{Settings, TaskSet, MAX_USVS, MAX_USVS_SOURCE};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings, MAX_USVS, MAX_USVS_SOURCE};
 
 const FLEETS: [usize; 7] = [5, 10, 20, 40, 80, 160, 256];
 
-fn mission(settings: &Settings, i: u64) -> Metrics {
-    run_mission(settings, derive_seed(1, i), &mut Market::default()).expect("valid settings")
+fn mission(settings: &ValidSettings, i: u64) -> Metrics {
+    run_mission(settings, derive_seed(1, i), &mut Market::default())
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -52,7 +52,9 @@ fn measure(usvs: usize, batches: usize, pool: &rayon::ThreadPool) -> [f64; 7] {
     let settings = Settings {
         usvs,
         ..Settings::paper(TaskSet::Set1)
-    };
+    }
+    .validate()
+    .expect("a fleet within the build's capacity");
     // About the same work per batch at every size.
     let n = (4000 / usvs).clamp(16, 400) as u64;
     let (mut one, mut all, mut per_iter) = (Vec::new(), Vec::new(), Vec::new());

@@ -25,12 +25,12 @@ fn main() {
         }
     };
     for set in [TaskSet::Set1, TaskSet::Set2, TaskSet::Set3] {
-        let settings = Settings::paper(set);
+        let settings = Settings::paper(set).validate().expect("paper settings");
         // busiest server's moving tasks -> (missions, failed)
         let mut by_max = BTreeMap::<usize, (u32, u32)>::new();
         let (mut moving, mut energy) = (0usize, 0.0);
         for seed in 0..missions {
-            let mut m = Mission::new(&settings, seed, Mode::Distributed).expect("paper settings");
+            let mut m = Mission::new(&settings, seed, Mode::Distributed);
             let mut served = [0usize; MAX_USVS];
             while !m.is_done() {
                 let book = m.open_auction().clone();

@@ -23,9 +23,7 @@ use crate::auction::{
 use crate::energy::{energy_wh, power_mw};
 use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
 use crate::rng::Rng;
-use crate::settings::{
-    AreaView, FleetIndex, Needs, Settings, SettingsError, MAX_USVS, MAX_WORKERS,
-};
+use crate::settings::{AreaView, FleetIndex, Needs, ValidSettings, MAX_USVS, MAX_WORKERS};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
 
 /// Compile-time capacity: tasks running at once. A running task holds at least one server
@@ -201,39 +199,6 @@ fn milli(x: f64) -> u32 {
     }
 }
 
-/// Why a mission cannot be set up.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MissionError {
-    /// A setting is out of range.
-    Settings(SettingsError),
-    /// A fault specification is out of range or does not apply.
-    Faults(FaultError),
-}
-
-impl core::fmt::Display for MissionError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        match self {
-            MissionError::Settings(e) => e.fmt(f),
-            MissionError::Faults(e) => e.fmt(f),
-        }
-    }
-}
-
-impl core::error::Error for MissionError {
-    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
-        match self {
-            MissionError::Settings(e) => Some(e),
-            MissionError::Faults(e) => Some(e),
-        }
-    }
-}
-
-impl From<SettingsError> for MissionError {
-    fn from(e: SettingsError) -> Self {
-        MissionError::Settings(e)
-    }
-}
-
 /// The fault state of a mission: what is injected, its own stream, who is auctioneer.
 #[derive(Clone, Debug)]
 struct FaultState {
@@ -253,7 +218,7 @@ struct FaultState {
 /// A mission in progress.
 #[derive(Clone, Debug)]
 pub struct Mission {
-    settings: Settings,
+    settings: ValidSettings,
     mode: Mode,
     rng: Rng,
     area: Area,
@@ -274,15 +239,9 @@ pub struct Mission {
 
 impl Mission {
     /// A new mission with `settings`, every random draw from `seed`. H and D are drawn first.
-    pub fn new(settings: &Settings, seed: u64, mode: Mode) -> Result<Self, SettingsError> {
-        Self::with_faults(settings, seed, mode, &Faults::NONE).map_err(|e| match e {
-            MissionError::Settings(s) => s,
-            // Faults::NONE is always valid; keep the type total anyway.
-            MissionError::Faults(_) => SettingsError {
-                field: "faults",
-                problem: crate::settings::Problem::TooLarge,
-            },
-        })
+    /// The settings were checked once, when they became a [`ValidSettings`].
+    pub fn new(settings: &ValidSettings, seed: u64, mode: Mode) -> Self {
+        Self::build(settings, seed, mode, &Faults::NONE)
     }
 
     /// A new mission suffering `faults`, drawn from the mission's own fault stream
@@ -290,19 +249,23 @@ impl Mission {
     /// bit. The USV of index 0 is the auctioneer, index 1 its backup. Faults do not apply to
     /// the Local method (no auction, no communication).
     pub fn with_faults(
-        settings: &Settings,
+        settings: &ValidSettings,
         seed: u64,
         mode: Mode,
         faults: &Faults,
-    ) -> Result<Self, MissionError> {
-        settings.validate()?;
-        faults.validate(settings).map_err(MissionError::Faults)?;
+    ) -> Result<Self, FaultError> {
+        faults.validate(settings)?;
         if mode == Mode::Local && faults.any() {
-            return Err(MissionError::Faults(FaultError {
+            return Err(FaultError {
                 key: "faults",
                 problem: "do not apply to the Local method (no auction, no communication)",
-            }));
+            });
         }
+        Ok(Self::build(settings, seed, mode, faults))
+    }
+
+    /// [`Mission::with_faults`] once `faults` are checked against `settings` and `mode`.
+    fn build(settings: &ValidSettings, seed: u64, mode: Mode, faults: &Faults) -> Self {
         let mut frng = fault_rng(seed);
         let fail_at = match faults.auctioneer {
             Some(FailureTime::Uniform { last }) => Some(1 + frng.below(last as u64) as u32),
@@ -320,14 +283,13 @@ impl Mission {
                 view: area,
                 ..UsvState::default()
             };
-            // Cannot fail: `settings.validate()` above refuses more than MAX_USVS USVs, and
-            // this is the error it returns for them.
-            usvs.push(usv).map_err(|_| SettingsError {
-                field: "usvs",
-                problem: crate::settings::Problem::AboveFleetCapacity,
-            })?;
+            // Cannot fail: `Settings::validate`, the only way to a `ValidSettings`, refuses
+            // more than MAX_USVS USVs, the capacity of `usvs`.
+            if usvs.push(usv).is_err() {
+                break;
+            }
         }
-        Ok(Mission {
+        Mission {
             settings: *settings,
             mode,
             rng,
@@ -354,11 +316,11 @@ impl Mission {
                 failover_pending: false,
                 backup_acting: false,
             },
-        })
+        }
     }
 
     /// The settings in force.
-    pub fn settings(&self) -> &Settings {
+    pub fn settings(&self) -> &ValidSettings {
         &self.settings
     }
     /// The distribution mode.
@@ -676,8 +638,8 @@ impl Mission {
             };
             // Cannot fail: the book holds at most MAX_TASKS tasks (`open_tasks` stops at the
             // first that does not fit), each with at most `max_workers` offers, at most
-            // MAX_WORKERS (`Settings::validate`, in `Mission::with_faults`; the settings never
-            // change after), and MAX_OFFERS >= MAX_TASKS * MAX_WORKERS (auction.rs).
+            // MAX_WORKERS (`Settings::validate`, the only way to the mission's `ValidSettings`;
+            // the settings never change after), and MAX_OFFERS >= MAX_TASKS * MAX_WORKERS (auction.rs).
             if self.book.offers.push(offer).is_err() {
                 break;
             }
@@ -1184,16 +1146,16 @@ impl Policy for Market {
 
 /// Run a whole distributed mission with `policy` deciding every auction.
 pub fn run_mission<P: Policy + ?Sized>(
-    settings: &Settings,
+    settings: &ValidSettings,
     seed: u64,
     policy: &mut P,
-) -> Result<Metrics, SettingsError> {
-    let mut m = Mission::new(settings, seed, Mode::Distributed)?;
+) -> Metrics {
+    let mut m = Mission::new(settings, seed, Mode::Distributed);
     while !m.is_done() {
         let action = policy.decide(m.open_auction());
         m.close_auction(&action);
     }
-    Ok(*m.metrics())
+    *m.metrics()
 }
 
 /// Run a whole distributed mission suffering `faults` (docs/model.md, "Faults"): at each
@@ -1201,11 +1163,11 @@ pub fn run_mission<P: Policy + ?Sized>(
 /// transfer is due, and after the auctioneer's USV fails the backup takes over at the next
 /// auction. With [`Faults::NONE`] this is [`run_mission`], bit for bit.
 pub fn run_mission_with_faults<R: Replicated + ?Sized>(
-    settings: &Settings,
+    settings: &ValidSettings,
     seed: u64,
     faults: &Faults,
     r: &mut R,
-) -> Result<Metrics, MissionError> {
+) -> Result<Metrics, FaultError> {
     let mut m = Mission::with_faults(settings, seed, Mode::Distributed, faults)?;
     while !m.is_done() {
         m.open_auction();
@@ -1259,26 +1221,26 @@ impl<P: Policy + ?Sized> Replicated for NoBackup<'_, P> {
 }
 
 /// Run a whole mission with the Local method.
-pub fn run_local_mission(settings: &Settings, seed: u64) -> Result<Metrics, SettingsError> {
-    let mut m = Mission::new(settings, seed, Mode::Local)?;
+pub fn run_local_mission(settings: &ValidSettings, seed: u64) -> Metrics {
+    let mut m = Mission::new(settings, seed, Mode::Local);
     while !m.is_done() {
         m.local_round();
     }
-    Ok(*m.metrics())
+    *m.metrics()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::settings::TaskSet;
+    use crate::settings::{Settings, TaskSet};
 
     /// The same seed gives the same mission, bit for bit. The literal was computed on x86-64;
     /// this test runs on aarch64 under qemu too and must give the same value.
     #[test]
     fn market_trace_digest_is_fixed() {
-        let s = Settings::paper(TaskSet::Set1);
-        let m = run_mission(&s, 7, &mut Market::default()).unwrap();
-        let again = run_mission(&s, 7, &mut Market::default()).unwrap();
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let m = run_mission(&s, 7, &mut Market::default());
+        let again = run_mission(&s, 7, &mut Market::default());
         assert_eq!(m, again);
         assert_eq!(
             (m.trace_digest, m.iterations, m.outcome),
@@ -1295,8 +1257,10 @@ mod tests {
         let s = Settings {
             usvs: MAX_USVS,
             ..Settings::paper(TaskSet::Set1)
-        };
-        let mut m = Mission::new(&s, 3, Mode::Distributed).unwrap();
+        }
+        .validate()
+        .unwrap();
+        let mut m = Mission::new(&s, 3, Mode::Distributed);
         let mut market = Market::default();
         let mut auctions = 0;
         let mut largest_server = 0usize;
@@ -1331,8 +1295,10 @@ mod tests {
         let s = Settings {
             battery_wh: 3250.0,
             ..Settings::paper(TaskSet::Set2)
-        };
-        let m = run_local_mission(&s, 11).unwrap();
+        }
+        .validate()
+        .unwrap();
+        let m = run_local_mission(&s, 11);
         assert_eq!(
             (m.trace_digest, m.iterations, m.outcome),
             (DIGEST_LOCAL, ITERS_LOCAL, Some(Outcome::Success))
@@ -1351,8 +1317,10 @@ mod tests {
         let s = Settings {
             p_none: 1.0,
             ..Settings::paper(TaskSet::Set1)
-        };
-        let mut m = Mission::new(&s, 1, Mode::Distributed).unwrap();
+        }
+        .validate()
+        .unwrap();
+        let mut m = Mission::new(&s, 1, Mode::Distributed);
         let book = m.open_auction().clone();
         assert!(book.tasks.is_empty());
         for u in &book.usvs {
@@ -1373,8 +1341,8 @@ mod tests {
     /// hears only when an auction gives it a job (server of a staffed task, or worker).
     #[test]
     fn a_usv_knows_the_area_it_last_heard() {
-        let s = Settings::paper(TaskSet::Set1);
-        let mut m = Mission::new(&s, 4, Mode::Distributed).unwrap();
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let mut m = Mission::new(&s, 4, Mode::Distributed);
         let mut stale = 0;
         for _ in 0..30 {
             let book = m.open_auction().clone();
@@ -1407,28 +1375,16 @@ mod tests {
 
     #[test]
     fn different_seeds_differ() {
-        let s = Settings::paper(TaskSet::Set1);
-        let a = run_mission(&s, 1, &mut Market::default()).unwrap();
-        let b = run_mission(&s, 2, &mut Market::default()).unwrap();
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let a = run_mission(&s, 1, &mut Market::default());
+        let b = run_mission(&s, 2, &mut Market::default());
         assert_ne!(a.trace_digest, b.trace_digest);
     }
 
     #[test]
-    fn bad_settings_are_rejected() {
-        let s = Settings {
-            battery_wh: -5.0,
-            ..Settings::default()
-        };
-        assert_eq!(
-            Mission::new(&s, 0, Mode::Distributed).unwrap_err().field,
-            "battery_wh"
-        );
-    }
-
-    #[test]
     fn a_mission_ends_and_accounts_for_its_tasks() {
-        let s = Settings::paper(TaskSet::Set1);
-        let mut m = Mission::new(&s, 3, Mode::Distributed).unwrap();
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let mut m = Mission::new(&s, 3, Mode::Distributed);
         let mut rounds = 0;
         while !m.is_done() {
             let book = m.open_auction().clone();
@@ -1468,9 +1424,9 @@ mod tests {
     /// end), give the fault-free mission bit for bit.
     #[test]
     fn inactive_faults_are_bit_identical() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         for seed in [1, 7, 9] {
-            let plain = run_mission(&s, seed, &mut Market::default()).unwrap();
+            let plain = run_mission(&s, seed, &mut Market::default());
             let mut p = Market::default();
             let none = run_mission_with_faults(&s, seed, &Faults::NONE, &mut NoBackup::new(&mut p))
                 .unwrap();
@@ -1503,13 +1459,13 @@ mod tests {
 
     #[test]
     fn message_loss_changes_the_mission_and_is_deterministic() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let f = Faults {
             message_loss: 0.1,
             ..Faults::NONE
         };
         let mut p = Market::default();
-        let plain = run_mission(&s, 7, &mut p).unwrap();
+        let plain = run_mission(&s, 7, &mut p);
         let a = run_mission_with_faults(&s, 7, &f, &mut NoBackup::new(&mut p)).unwrap();
         let b = run_mission_with_faults(&s, 7, &f, &mut NoBackup::new(&mut p)).unwrap();
         assert_eq!(a, b);
@@ -1534,7 +1490,7 @@ mod tests {
     /// of the book, its jobs are gone, the backup (USV 1) decides and USV 2 is the new backup.
     #[test]
     fn auctioneer_failure_removes_the_usv_and_hands_over() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let mut m = Mission::with_faults(&s, 3, Mode::Distributed, &failure_at(10)).unwrap();
         assert_eq!((m.auctioneer(), m.backup()), (0, 1));
         let mut failovers = 0;
@@ -1581,7 +1537,7 @@ mod tests {
 
     #[test]
     fn random_failure_time_comes_from_the_fault_stream() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let f = Faults {
             auctioneer: Some(FailureTime::Uniform { last: 40 }),
             ..Faults::NONE
@@ -1599,7 +1555,7 @@ mod tests {
 
     #[test]
     fn transfers_every_k_auctions_with_drawn_corruption() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let f = Faults {
             auctioneer: Some(FailureTime::At(s.max_iterations)),
             transfer_corruption: 1.0,
@@ -1627,9 +1583,9 @@ mod tests {
 
     #[test]
     fn faults_do_not_apply_to_local() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let e = Mission::with_faults(&s, 0, Mode::Local, &failure_at(3)).unwrap_err();
-        assert!(matches!(e, MissionError::Faults(f) if f.key == "faults"));
+        assert_eq!(e.key, "faults");
         assert!(Mission::with_faults(&s, 0, Mode::Local, &Faults::NONE).is_ok());
     }
 }

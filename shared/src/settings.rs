@@ -366,11 +366,14 @@ impl Settings {
         }
     }
 
-    /// Check every field; the error names the first field that is out of range.
-    pub fn validate(&self) -> Result<(), SettingsError> {
+    /// Check every field, once: the settings come back as a [`ValidSettings`], the type every
+    /// function that needs them valid ([`Mission::new`](crate::mission::Mission::new) and the
+    /// rest of the mission loop) takes. The error names the first field out of range.
+    pub fn validate(self) -> Result<ValidSettings, SettingsError> {
         self.validate_fleet()?;
         self.validate_loads()?;
-        self.validate_environment()
+        self.validate_environment()?;
+        Ok(ValidSettings(self))
     }
 
     /// [`Settings::validate`]'s fleet, battery, worker, task and auction checks, in order.
@@ -461,12 +464,59 @@ impl Settings {
     }
 }
 
+/// [`Settings`] that passed [`Settings::validate`], and the proof of it: the field is private
+/// and [`Settings::validate`] (or [`TryFrom<Settings>`], the same check) is the only way to
+/// make one, so a function taking `&ValidSettings` (as
+/// [`Mission::new`](crate::mission::Mission::new)) never checks again and cannot fail on them.
+///
+/// Read the fields through [`Deref`](core::ops::Deref) (`valid.usvs`); to change one, take the
+/// settings out with [`ValidSettings::into_inner`], change them and validate again. With the
+/// `serde` feature it serializes as the inner [`Settings`] (the same bytes) and deserializes
+/// through [`TryFrom<Settings>`]: a file with a value out of range is refused while it is
+/// parsed, with [`SettingsError`]'s message.
+///
+/// There is no infallible `ValidSettings::paper`: the paper's 20 USVs are above the fleet
+/// capacity of a build with `ROBOCLUSTER_MAX_USVS` below 20, so even they are checked by the
+/// caller, `Settings::paper(set).validate()?` (a test proves them valid in the default build).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(try_from = "Settings", into = "Settings"))]
+pub struct ValidSettings(Settings);
+
+impl ValidSettings {
+    /// The settings, to change (they must then be validated again).
+    pub const fn into_inner(self) -> Settings {
+        self.0
+    }
+}
+
+impl core::ops::Deref for ValidSettings {
+    type Target = Settings;
+    fn deref(&self) -> &Settings {
+        &self.0
+    }
+}
+
+impl TryFrom<Settings> for ValidSettings {
+    type Error = SettingsError;
+    /// [`Settings::validate`].
+    fn try_from(s: Settings) -> Result<Self, SettingsError> {
+        s.validate()
+    }
+}
+
+impl From<ValidSettings> for Settings {
+    fn from(v: ValidSettings) -> Settings {
+        v.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     /// The error's message, without an allocator.
-    fn alloc_free_text(e: &SettingsError) -> heapless::String<512> {
+    fn alloc_free_text(e: &dyn core::fmt::Display) -> heapless::String<512> {
         use core::fmt::Write;
         let mut s = heapless::String::new();
         write!(s, "{e}").unwrap();
@@ -487,7 +537,73 @@ mod tests {
             (0.01, 0.025, 1.0, 1.0)
         );
         assert_eq!((s.server_cpu, s.server_mem, s.p_none), (0.1, 0.1, 0.1));
-        assert!(s.validate().is_ok());
+        assert_eq!(s.validate().map(ValidSettings::into_inner), Ok(s));
+    }
+
+    /// The paper's settings of every set are valid in this build (the default capacity, 32
+    /// USVs, holds their 20).
+    #[test]
+    fn the_paper_settings_are_valid() {
+        for set in [TaskSet::Set1, TaskSet::Set2, TaskSet::Set3] {
+            let s = Settings::paper(set);
+            let v = s.validate().unwrap();
+            assert_eq!(*v, s);
+            assert_eq!(ValidSettings::try_from(s), Ok(v));
+            assert_eq!(Settings::from(v), s);
+        }
+    }
+
+    /// No constructor makes a `ValidSettings` of bad settings: each refuses them with the
+    /// error `Settings::validate` names.
+    #[test]
+    fn no_valid_settings_from_bad_ones() {
+        let bad = Settings {
+            p_none: 1.5,
+            ..Settings::paper(TaskSet::Set2)
+        };
+        let e = SettingsError {
+            field: "p_none",
+            problem: Problem::NotAFraction,
+        };
+        assert_eq!(bad.validate(), Err(e));
+        assert_eq!(ValidSettings::try_from(bad), Err(e));
+        assert_eq!(
+            alloc_free_text(&e).as_str(),
+            "setting `p_none` must lie in [0, 1]"
+        );
+    }
+
+    /// Through serde a `ValidSettings` is its inner `Settings`: the same JSON, read back
+    /// equal; and bad settings are refused while they are parsed, with `SettingsError`'s
+    /// message.
+    #[cfg(feature = "serde")]
+    #[test]
+    fn valid_settings_through_serde() {
+        let s = Settings {
+            usvs: 12,
+            ..Settings::paper(TaskSet::Set3)
+        };
+        let v = s.validate().unwrap();
+        let json = serde_json::to_string(&v).unwrap();
+        assert_eq!(json, serde_json::to_string(&s).unwrap());
+        assert_eq!(serde_json::from_str::<ValidSettings>(&json).unwrap(), v);
+
+        let bad = serde_json::to_string(&Settings {
+            battery_wh: -1.0,
+            ..s
+        })
+        .unwrap();
+        assert!(serde_json::from_str::<Settings>(&bad).is_ok());
+        let e = serde_json::from_str::<ValidSettings>(&bad).unwrap_err();
+        assert_eq!(
+            alloc_free_text(&e).as_str(),
+            "setting `battery_wh` must be a finite number greater than 0"
+        );
+        let e = serde_json::from_str::<ValidSettings>(r#"{"usvs": 4}"#).unwrap_err();
+        assert_eq!(
+            alloc_free_text(&e).as_str(),
+            "setting `max_workers` asks for more workers than the fleet has USVs"
+        );
     }
 
     #[test]

@@ -3,7 +3,7 @@ use proptest::prelude::*;
 use robocluster_shared::action::{Action, Listing, SUB_ACTIONS};
 use robocluster_shared::auction::{run_auction, TaskStatus};
 use robocluster_shared::mission::{Mission, Mode};
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 
 fn action_strategy() -> impl Strategy<Value = Action> {
     (
@@ -18,7 +18,7 @@ fn action_strategy() -> impl Strategy<Value = Action> {
         .prop_map(|(a, b, c, d, e, f, g)| Action::new([a, b, c, d, e, f, g]).unwrap())
 }
 
-fn settings_strategy() -> impl Strategy<Value = Settings> {
+fn settings_strategy() -> impl Strategy<Value = ValidSettings> {
     (
         1u8..=3,
         200.0..400.0f64,
@@ -35,7 +35,7 @@ fn settings_strategy() -> impl Strategy<Value = Settings> {
             s.workers_follow_path = follow;
             s.relative_thresholds = !follow || usvs % 2 == 0;
             s.max_iterations = 120;
-            s
+            s.validate().unwrap()
         })
 }
 
@@ -51,7 +51,7 @@ proptest! {
         seed in any::<u64>(),
         actions in prop::collection::vec(action_strategy(), 1..8),
     ) {
-        let mut m = Mission::new(&settings, seed, Mode::Distributed).unwrap();
+        let mut m = Mission::new(&settings, seed, Mode::Distributed);
         let mut last: Vec<f64> = m.batteries_wh().collect();
         let mut k = 0;
         while !m.is_done() {
@@ -107,7 +107,7 @@ proptest! {
     /// Local missions keep the same invariants.
     #[test]
     fn local_missions_stay_in_range(settings in settings_strategy(), seed in any::<u64>()) {
-        let mut m = Mission::new(&settings, seed, Mode::Local).unwrap();
+        let mut m = Mission::new(&settings, seed, Mode::Local);
         while !m.is_done() {
             m.local_round();
             let a = m.area();

@@ -28,7 +28,11 @@ const HELD_OUT_SEED: u64 = 0x0004_E1D0;
 
 /// Trains a BDQ of the given sizes for `missions` missions of task set 1 into `dir`.
 fn train_small(dir: &Path, trunk: &[usize], hidden: usize, missions: usize, seed: u64) {
-    let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), missions, seed);
+    let mut plan = TrainPlan::bdq(
+        Settings::paper(TaskSet::Set1).validate().unwrap(),
+        missions,
+        seed,
+    );
     plan.bdq.trunk = trunk.to_vec();
     plan.bdq.value_hidden = hidden;
     plan.bdq.branch_hidden = hidden;
@@ -44,7 +48,7 @@ fn a_tiny_trained_bdq_exports_and_the_firmware_decides_as_the_exporter() {
     let model = dir.path().join("run");
     train_small(&model, &[32], 16, 2, 7);
     let settings = export::training_settings(&model).unwrap();
-    assert_eq!(settings, Settings::paper(TaskSet::Set1));
+    assert_eq!(*settings, Settings::paper(TaskSet::Set1));
     let file = dir.path().join("tiny.rcq8");
     let r = export::export_weights(&model, &file, 4, 11, &settings).unwrap();
     println!("{}", r.text());
@@ -74,7 +78,7 @@ fn a_tiny_trained_bdq_exports_and_the_firmware_decides_as_the_exporter() {
     // what the model gives on the encoded state, and the policy what the auctioneer gives.
     let mut auctioneer = Auctioneer::new(policy.model()).unwrap();
     let mut scratch = Scratch::new();
-    let mut m = Mission::new(&settings, 5, Mode::Distributed).unwrap();
+    let mut m = Mission::new(&settings, 5, Mode::Distributed);
     let mut p = policy.clone();
     let mut auctions = 0;
     while !m.is_done() {
@@ -108,7 +112,7 @@ fn closed_loop_float_and_int8_on_the_same_missions() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("run");
     train_small(&model, &[64], 32, 6, 3);
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1).validate().unwrap();
     let file = dir.path().join("w.rcq8");
     export::export_weights(&model, &file, 20, 1, &settings).unwrap();
     let c = compare_closed_loop(&model, &file, &settings, 8, 0).unwrap();
@@ -133,7 +137,7 @@ fn int8_agrees_with_the_float_bdq_on_99_percent_of_real_branch_decisions() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("run");
     train_small(&model, &[64], 32, 20, 3);
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1).validate().unwrap();
     let file = dir.path().join("w.rcq8");
     let r = export::export_weights(
         &model,
@@ -180,7 +184,7 @@ fn regenerate_firmware_fixture() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("run");
     train_small(&model, &[32], 16, 3, 2022);
-    let settings = Settings::paper(TaskSet::Set1);
+    let settings = Settings::paper(TaskSet::Set1).validate().unwrap();
     // `tiny.rcq8` was written by this test with format version 1 (int8 heads) and is kept as
     // the firmware's compatibility fixture; the current exporter writes `tiny16.rcq8`.
     let r = export::export_weights(&model, &data.join("tiny16.rcq8"), 8, 2022, &settings).unwrap();

@@ -15,7 +15,7 @@ use robocluster_trainer::train::{train_bdq, TrainPlan};
 fn a_bdq_trained_on_20_usvs_decides_fleets_of_40_and_80() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("run");
-    let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1), 2, 5);
+    let mut plan = TrainPlan::bdq(Settings::paper(TaskSet::Set1).validate().unwrap(), 2, 5);
     assert_eq!(plan.settings.usvs, 20);
     plan.bdq.trunk = vec![32];
     plan.bdq.value_hidden = 16;
@@ -28,12 +28,14 @@ fn a_bdq_trained_on_20_usvs_decides_fleets_of_40_and_80() {
         let settings = Settings {
             usvs,
             ..Settings::paper(TaskSet::Set1)
-        };
+        }
+        .validate()
+        .unwrap();
         // Step by step: every book of the larger fleet encodes into the same 43 features
         // the network was trained on, and the policy's action is the network's greedy one
         // on them.
         let mut policy = BdqPolicy::load(&model).unwrap();
-        let mut m = Mission::new(&settings, 9, Mode::Distributed).unwrap();
+        let mut m = Mission::new(&settings, 9, Mode::Distributed);
         let mut state = vec![0.0f32; STATE_LEN];
         let mut greedy = vec![0usize; 7];
         let mut auctions = 0;

@@ -156,9 +156,10 @@ fn states_part(
 /// A whole mission (task set 1, paper settings, [`MISSION_SEED`]) decided by the
 /// [`Auctioneer`] over `model`, measured per auction step.
 fn mission_part(o: &mut Out, model: &Model, step: &mut Stats) -> Result<(), Failure> {
-    let settings = Settings::paper(TaskSet::Set1);
-    let mut mission =
-        Mission::new(&settings, MISSION_SEED, Mode::Distributed).map_err(Failure::Settings)?;
+    let settings = Settings::paper(TaskSet::Set1)
+        .validate()
+        .map_err(Failure::Settings)?;
+    let mut mission = Mission::new(&settings, MISSION_SEED, Mode::Distributed);
     let mut auctioneer = Auctioneer::new(model).map_err(Failure::Auctioneer)?;
     report::write_mission(o, &mut mission, &mut auctioneer, MISSION_SEED, |a, book| {
         step.measure(|| a.run(book))

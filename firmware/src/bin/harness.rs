@@ -125,8 +125,8 @@ fn mission(weights: &str, seed: &str) -> Outcome {
         .map_err(|_| format!("bad seed {seed:?} (an unsigned integer)"))?;
     let model = load(weights)?;
     let mut auctioneer = Auctioneer::new(&model).map_err(|e| format!("{weights}: {e}"))?;
-    let settings = Settings::paper(TaskSet::Set1);
-    let mut m = Mission::new(&settings, seed, Mode::Distributed)?;
+    let settings = Settings::paper(TaskSet::Set1).validate()?;
+    let mut m = Mission::new(&settings, seed, Mode::Distributed);
     let mut out = String::new();
     let result = report::write_mission(&mut out, &mut m, &mut auctioneer, seed, |a, book| {
         a.run(book)

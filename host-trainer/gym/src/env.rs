@@ -7,7 +7,7 @@
 
 use rayon::prelude::*;
 
-use crate::upstream::{self, Env, MissionEnv, MissionRow, Outcome, RewardWeights, Settings};
+use crate::upstream::{self, Env, MissionEnv, MissionRow, Outcome, RewardWeights, ValidSettings};
 use crate::upstream::{DIMS, STATE_LEN, SUB_ACTIONS};
 use crate::GymError;
 
@@ -75,16 +75,16 @@ pub fn check_action(action: &[i64]) -> Result<[usize; DIMS], GymError> {
 }
 
 impl GymEnv {
-    /// An environment running missions with `settings` (validated) and reward `weights`.
-    pub fn new(settings: Settings, weights: RewardWeights) -> Result<Self, GymError> {
-        Ok(GymEnv {
-            env: upstream::mission_env(settings, weights)?,
+    /// An environment running missions with `settings` and reward `weights`.
+    pub fn new(settings: ValidSettings, weights: RewardWeights) -> Self {
+        GymEnv {
+            env: upstream::mission_env(settings, weights),
             base_seed: None,
             next_index: 0,
             episode: None,
             phase: Phase::NotReset,
             state: vec![0.0; STATE_LEN],
-        })
+        }
     }
 
     /// Seed the episode stream: the next [`reset`](Self::reset) starts mission
@@ -227,13 +227,15 @@ pub struct VecGymEnv {
 
 impl VecGymEnv {
     /// `n` environments (at least 1) with the same settings and weights.
-    pub fn new(n: usize, settings: Settings, weights: RewardWeights) -> Result<Self, GymError> {
+    pub fn new(
+        n: usize,
+        settings: ValidSettings,
+        weights: RewardWeights,
+    ) -> Result<Self, GymError> {
         if n == 0 {
             return Err(GymError::Value("num_envs must be at least 1".into()));
         }
-        let envs = (0..n)
-            .map(|_| GymEnv::new(settings, weights))
-            .collect::<Result<_, _>>()?;
+        let envs = (0..n).map(|_| GymEnv::new(settings, weights)).collect();
         Ok(VecGymEnv { envs })
     }
 
@@ -327,14 +329,14 @@ impl VecGymEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::upstream::{market_action, ConfigSource, TaskSet};
+    use crate::upstream::{market_action, ConfigSource, Settings, TaskSet};
 
     fn market() -> Vec<i64> {
         market_action().iter().map(|&l| l as i64).collect()
     }
 
-    fn env(settings: Settings) -> GymEnv {
-        GymEnv::new(settings, RewardWeights::default()).unwrap()
+    fn env(settings: ValidSettings) -> GymEnv {
+        GymEnv::new(settings, RewardWeights::default())
     }
 
     /// Runs one episode with `policy` (state -> action) and returns (rewards, states, row).
@@ -356,7 +358,7 @@ mod tests {
 
     #[test]
     fn market_episodes_are_the_clis_missions() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let mut e = env(s);
         e.seed(1);
         let cli = upstream::market_rows(&s, 3, 1);
@@ -369,7 +371,7 @@ mod tests {
 
     #[test]
     fn terminated_and_truncated_follow_the_outcome() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let mut e = env(s);
         e.seed(7);
         e.reset().unwrap();
@@ -378,8 +380,10 @@ mod tests {
         // An iteration cap of 20 truncates every mission.
         let capped = Settings {
             max_iterations: 20,
-            ..s
-        };
+            ..s.into_inner()
+        }
+        .validate()
+        .unwrap();
         let mut e = env(capped);
         e.seed(7);
         e.reset().unwrap();
@@ -391,7 +395,7 @@ mod tests {
 
     #[test]
     fn bad_use_is_an_error_and_changes_nothing() {
-        let mut e = env(Settings::paper(TaskSet::Set1));
+        let mut e = env(Settings::paper(TaskSet::Set1).validate().unwrap());
         assert!(matches!(e.step(&market()), Err(GymError::State(_))));
         assert!(matches!(e.reset(), Err(GymError::State(_))));
         e.seed(3);
@@ -415,7 +419,7 @@ mod tests {
 
     #[test]
     fn same_seed_same_episode() {
-        let s = Settings::paper(TaskSet::Set2);
+        let s = Settings::paper(TaskSet::Set2).validate().unwrap();
         let mut e = env(s);
         let run = |e: &mut GymEnv| {
             e.seed(11);
@@ -447,7 +451,9 @@ mod tests {
         let s = Settings {
             max_iterations: 60,
             ..Settings::paper(TaskSet::Set1)
-        };
+        }
+        .validate()
+        .unwrap();
         let seeds = [4u64, 9, 4];
         let n = seeds.len();
         let mut v = VecGymEnv::new(n, s, RewardWeights::default()).unwrap();

@@ -15,7 +15,7 @@ use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use serde_json::Value;
 
 use crate::env::{check_action, GymEnv, VecGymEnv, VecStepOut};
-use crate::upstream::{self, ConfigSource, Settings, DIMS, STATE_LEN, SUB_ACTIONS};
+use crate::upstream::{self, ConfigSource, ValidSettings, DIMS, STATE_LEN, SUB_ACTIONS};
 use crate::GymError;
 
 impl From<GymError> for PyErr {
@@ -146,7 +146,7 @@ fn setup(
     battery_wh: Option<f64>,
     config: Option<&Bound<'_, PyAny>>,
     reward: Option<&Bound<'_, PyAny>>,
-) -> PyResult<(Settings, upstream::RewardWeights)> {
+) -> PyResult<(ValidSettings, upstream::RewardWeights)> {
     let settings = upstream::settings(set, battery_wh, &config_source(config)?)?;
     let table = match reward.filter(|r| !r.is_none()) {
         Some(r) => Some(to_table(r, "reward")?),
@@ -212,7 +212,7 @@ fn step_info<'py>(py: Python<'py>, e: &GymEnv) -> PyResult<Bound<'py, PyDict>> {
 #[pyclass(name = "CoreEnv", module = "robocluster._core")]
 struct PyEnv {
     env: GymEnv,
-    settings: Settings,
+    settings: ValidSettings,
 }
 
 #[pymethods]
@@ -227,7 +227,7 @@ impl PyEnv {
     ) -> PyResult<Self> {
         let (settings, weights) = setup(set, battery_wh, config, reward)?;
         Ok(PyEnv {
-            env: GymEnv::new(settings, weights)?,
+            env: GymEnv::new(settings, weights),
             settings,
         })
     }

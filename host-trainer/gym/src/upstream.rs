@@ -8,7 +8,7 @@ pub use robocluster_shared::action::{Action, DIMS, SUB_ACTIONS};
 pub use robocluster_shared::mission::{Market, Metrics, Outcome};
 pub use robocluster_shared::observation::STATE_LEN;
 pub use robocluster_shared::rng::derive_seed;
-pub use robocluster_shared::settings::{Settings, TaskSet};
+pub use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 pub use robocluster_trainer::eval::{summarize, wilson95, MissionRow, Summary};
 pub use robocluster_trainer::mission_env::{MissionEnv, RewardWeights};
 pub use robocluster_trainer::rl::env::Env;
@@ -28,21 +28,24 @@ pub enum ConfigSource {
 }
 
 /// The settings of `config`, then `set` (1, 2 or 3) and `battery_wh` when given: the rules of
-/// the CLI's `--config`, `--set` and `--battery` (`robocluster_trainer::settings_io`).
+/// the CLI's `--config`, `--set` and `--battery` (`robocluster_trainer::settings_io`),
+/// validated once they are all applied.
 pub fn settings(
     set: Option<i64>,
     battery_wh: Option<f64>,
     config: &ConfigSource,
-) -> Result<Settings, GymError> {
+) -> Result<ValidSettings, GymError> {
     let mut s = match config {
         ConfigSource::Paper => Settings::paper(TaskSet::Set1),
         ConfigSource::File(p) => robocluster_trainer::settings_io::load(p)
-            .map_err(|e| GymError::Config(format!("{e:#}")))?,
+            .map_err(|e| GymError::Config(format!("{e:#}")))?
+            .into_inner(),
         ConfigSource::Table(t) => {
             let text = toml::to_string(t)
                 .map_err(|e| GymError::Config(format!("config is not a settings table: {e}")))?;
             robocluster_trainer::settings_io::parse(&text)
                 .map_err(|e| GymError::Config(format!("config: {e:#}")))?
+                .into_inner()
         }
     };
     if let Some(n) = set {
@@ -54,8 +57,7 @@ pub fn settings(
     if let Some(b) = battery_wh {
         s.battery_wh = b;
     }
-    s.validate().map_err(|e| GymError::Config(format!("{e}")))?;
-    Ok(s)
+    s.validate().map_err(|e| GymError::Config(format!("{e}")))
 }
 
 /// Reward weights: the trainer's defaults overlaid with `table` (the keys of a learner file's
@@ -78,9 +80,9 @@ pub fn reward_weights(table: Option<&toml::Table>) -> Result<RewardWeights, GymE
     Ok(w)
 }
 
-/// The learners' environment over `settings` (settings already validated).
-pub fn mission_env(settings: Settings, weights: RewardWeights) -> Result<MissionEnv, GymError> {
-    MissionEnv::new(settings, weights).map_err(|e| GymError::Config(format!("{e:#}")))
+/// The learners' environment over `settings`.
+pub fn mission_env(settings: ValidSettings, weights: RewardWeights) -> MissionEnv {
+    MissionEnv::new(settings, weights)
 }
 
 /// The metrics of the mission in progress in `env` (`None` before the first reset).
@@ -111,7 +113,7 @@ pub fn rows_from_json(rows: serde_json::Value) -> Result<Vec<MissionRow>, GymErr
 
 /// The tuned static search of `robocluster tune-static` (coordinate descent on training seeds).
 pub fn tune_static(
-    settings: &Settings,
+    settings: &ValidSettings,
     missions: usize,
     seed: u64,
     passes: usize,
@@ -138,7 +140,7 @@ pub fn write_results(path: &Path, rows: &[MissionRow]) -> Result<Summary, GymErr
 
 /// The rows of `robocluster evaluate --method market --missions N --seed S` (tests).
 #[cfg(test)]
-pub fn market_rows(settings: &Settings, missions: usize, seed: u64) -> Vec<MissionRow> {
+pub fn market_rows(settings: &ValidSettings, missions: usize, seed: u64) -> Vec<MissionRow> {
     use robocluster_trainer::eval::{run_missions, Runner};
     let make =
         || Box::new(Market::default()) as Box<dyn robocluster_shared::mission::Policy + Send>;

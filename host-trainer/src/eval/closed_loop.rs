@@ -8,7 +8,7 @@ use anyhow::Result;
 use robocluster_shared::action::{Action, DIMS};
 use robocluster_shared::auction::Book;
 use robocluster_shared::mission::Policy;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{run_missions, summarize, MissionRow, Runner, Summary};
@@ -110,7 +110,7 @@ fn same_tasks(a: &MissionRow, b: &MissionRow) -> bool {
 pub fn compare_closed_loop(
     model_dir: &Path,
     file: &Path,
-    settings: &Settings,
+    settings: &ValidSettings,
     missions: usize,
     seed: u64,
 ) -> Result<ClosedLoop> {
@@ -123,7 +123,7 @@ pub fn compare_closed_loop(
 pub fn compare_closed_loop_with(
     net: &BranchingQNet,
     firmware: &FirmwarePolicy,
-    settings: &Settings,
+    settings: &ValidSettings,
     missions: usize,
     seed: u64,
 ) -> Result<ClosedLoop> {

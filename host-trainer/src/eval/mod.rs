@@ -20,7 +20,7 @@ use robocluster_shared::mission::{
     run_local_mission, run_mission, run_mission_with_faults, Metrics, NoBackup, Policy,
 };
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 use robocluster_shared::task::TaskType;
 use serde::{Deserialize, Serialize};
 
@@ -423,7 +423,7 @@ pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
 
 /// Run `missions` missions seeded from `seed` and return their rows in mission order.
 pub fn run_missions(
-    settings: &Settings,
+    settings: &ValidSettings,
     runner: &Runner<'_>,
     missions: usize,
     seed: u64,
@@ -436,14 +436,13 @@ pub fn run_missions(
 /// from its own fault stream). With [`Faults::NONE`] the rows are those of [`run_missions`];
 /// otherwise they carry the fault columns.
 pub fn run_missions_with_faults(
-    settings: &Settings,
+    settings: &ValidSettings,
     runner: &Runner<'_>,
     faults: &Faults,
     missions: usize,
     seed: u64,
     pb: Option<&ProgressBar>,
 ) -> Result<Vec<MissionRow>> {
-    settings.validate()?;
     faults.validate(settings)?;
     let run = Missions {
         settings,
@@ -461,7 +460,7 @@ pub fn run_missions_with_faults(
             None => run_local_mission(settings, s),
             Some(p) => run_mission(settings, s, p.as_mut()),
         };
-        run.row(i, s, m)
+        Ok(run.row(i, s, &m))
     };
     match runner {
         Runner::Local => (0..missions)
@@ -485,7 +484,7 @@ pub fn run_missions_with_faults(
 
 /// The run of [`run_missions_with_faults`]: what every mission shares.
 struct Missions<'a> {
-    settings: &'a Settings,
+    settings: &'a ValidSettings,
     faults: &'a Faults,
     missions: usize,
     seed: u64,
@@ -500,21 +499,15 @@ impl Missions<'_> {
 
     /// Mission `i`'s row (with the fault columns when some fault is injected), the progress
     /// bar moved on.
-    fn row<E: std::error::Error + Send + Sync + 'static>(
-        &self,
-        i: usize,
-        s: u64,
-        m: std::result::Result<Metrics, E>,
-    ) -> Result<MissionRow> {
-        let m = m?;
+    fn row(&self, i: usize, s: u64, m: &Metrics) -> MissionRow {
         if let Some(pb) = self.pb {
             pb.inc(1);
         }
-        Ok(if self.faults.any() {
-            MissionRow::with_faults(i, s, &m)
+        if self.faults.any() {
+            MissionRow::with_faults(i, s, m)
         } else {
-            MissionRow::new(i, s, &m)
-        })
+            MissionRow::new(i, s, m)
+        }
     }
 
     /// The missions when some fault is injected (`faults.any()`).
@@ -534,11 +527,8 @@ impl Missions<'_> {
                     .map_init(make, |p, i| {
                         let s = self.seed_of(i);
                         let mut backup = NoBackup::new(p.as_mut());
-                        self.row(
-                            i,
-                            s,
-                            run_mission_with_faults(settings, s, faults, &mut backup),
-                        )
+                        let m = run_mission_with_faults(settings, s, faults, &mut backup)?;
+                        Ok(self.row(i, s, &m))
                     })
                     .collect()
             }
@@ -547,7 +537,8 @@ impl Missions<'_> {
                 .map(|i| {
                     let s = self.seed_of(i);
                     let mut f = make();
-                    self.row(i, s, run_mission_with_faults(settings, s, faults, &mut f))
+                    let m = run_mission_with_faults(settings, s, faults, &mut f)?;
+                    Ok(self.row(i, s, &m))
                 })
                 .collect(),
         }
@@ -669,7 +660,7 @@ pub fn format_summary(name: &str, s: &Summary) -> String {
 mod tests {
     use super::*;
     use robocluster_shared::mission::Market;
-    use robocluster_shared::settings::TaskSet;
+    use robocluster_shared::settings::{Settings, TaskSet};
 
     #[test]
     fn wilson_by_hand() {
@@ -685,7 +676,7 @@ mod tests {
 
     #[test]
     fn same_results_whatever_the_thread_count() {
-        let s = Settings::paper(TaskSet::Set1);
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
         let make = || Box::new(Market::default()) as Box<dyn Policy + Send>;
         let runner = Runner::Policy(&make);
         let one = rayon::ThreadPoolBuilder::new()

@@ -49,7 +49,7 @@ use anyhow::{Context, Result};
 use robocluster_firmware::format::{self};
 use robocluster_firmware::Model;
 use robocluster_shared::observation::STATE_LEN;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::{Settings, ValidSettings};
 use serde::{Deserialize, Serialize};
 
 use crate::fsutil::write_atomic;
@@ -66,7 +66,7 @@ pub const DEFAULT_CALIBRATION_MISSIONS: usize = 200;
 pub const DEFAULT_CALIBRATION_SEED: u64 = 0xCA11_B8A7;
 
 /// The mission settings a training directory was trained with (`DIR/train.json`).
-pub fn training_settings(model_dir: &Path) -> Result<Settings> {
+pub fn training_settings(model_dir: &Path) -> Result<ValidSettings> {
     let path = model_dir.join("train.json");
     let text = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let v: serde_json::Value =
@@ -79,8 +79,7 @@ pub fn training_settings(model_dir: &Path) -> Result<Settings> {
         serde_json::from_value(s).with_context(|| format!("{}: settings", path.display()))?;
     settings
         .validate()
-        .with_context(|| path.display().to_string())?;
-    Ok(settings)
+        .with_context(|| path.display().to_string())
 }
 
 /// A loaded model on the heap (half a megabyte: never on the stack).
@@ -135,7 +134,7 @@ pub fn export_weights(
     out: &Path,
     calibration_missions: usize,
     seed: u64,
-    settings: &Settings,
+    settings: &ValidSettings,
 ) -> Result<ExportReport> {
     export_weights_with(
         model_dir,
@@ -153,7 +152,7 @@ pub fn export_weights_with(
     out: &Path,
     calibration_missions: usize,
     seed: u64,
-    settings: &Settings,
+    settings: &ValidSettings,
     scheme: &Scheme,
 ) -> Result<ExportReport> {
     anyhow::ensure!(
@@ -228,7 +227,9 @@ mod tests {
     fn bad_model_dirs_are_clear_errors_and_write_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("w.rcq8");
-        let s = Settings::paper(robocluster_shared::settings::TaskSet::Set1);
+        let s = Settings::paper(robocluster_shared::settings::TaskSet::Set1)
+            .validate()
+            .unwrap();
         let e = export_weights(&dir.path().join("nope"), &out, 1, 0, &s).unwrap_err();
         assert!(e.to_string().contains("not a training directory"), "{e}");
         let e = export_weights(dir.path(), &out, 1, 0, &s).unwrap_err();

@@ -9,7 +9,7 @@ use robocluster_firmware::statefile;
 use robocluster_shared::mission::{Mission, Mode, Policy};
 use robocluster_shared::observation::{encode, STATE_LEN};
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::Settings;
+use robocluster_shared::settings::ValidSettings;
 
 use super::State;
 use crate::fsutil::write_atomic;
@@ -21,11 +21,10 @@ use crate::rl::net::BranchingQNet;
 /// order. Missions run in parallel; the result does not depend on the thread count.
 pub fn calibration_states(
     net: &BranchingQNet,
-    settings: &Settings,
+    settings: &ValidSettings,
     missions: usize,
     seed: u64,
 ) -> Result<Vec<State>> {
-    settings.validate()?;
     let policy = BdqPolicy::new(net.clone())?;
     let per_mission: Result<Vec<Vec<State>>> = (0..missions)
         .into_par_iter()
@@ -39,11 +38,11 @@ pub fn calibration_states(
 
 /// The states of one mission's auctions, `policy` deciding.
 pub fn mission_states<P: Policy + ?Sized>(
-    settings: &Settings,
+    settings: &ValidSettings,
     seed: u64,
     policy: &mut P,
 ) -> Result<Vec<State>> {
-    let mut m = Mission::new(settings, seed, Mode::Distributed)?;
+    let mut m = Mission::new(settings, seed, Mode::Distributed);
     let mut states = Vec::new();
     while !m.is_done() {
         let book = m.open_auction();

@@ -33,7 +33,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget};
 use rayon::prelude::*;
 use robocluster_shared::action::Action;
 use robocluster_shared::rng::derive_seed;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{progress_bar, run_missions, summarize, Runner, Summary};
@@ -169,20 +169,20 @@ pub struct Evaluated {
 }
 
 /// The task set's paper settings with its initial battery at `battery_wh`, validated.
-fn settings_for(set: u8, battery_wh: f64) -> Result<Settings> {
+fn settings_for(set: u8, battery_wh: f64) -> Result<ValidSettings> {
     let s = Settings {
         battery_wh,
-        ..paper_settings(set)?
+        ..paper_settings(set)?.into_inner()
     };
     s.validate()
-        .with_context(|| format!("settings of set {set} at {battery_wh} Wh"))?;
-    Ok(s)
+        .with_context(|| format!("settings of set {set} at {battery_wh} Wh"))
 }
 
-/// The paper's settings of task set `set` (Table VI, VIII and docs/model.md's choices).
-fn paper_settings(set: u8) -> Result<Settings> {
+/// The paper's settings of task set `set` (Table VI, VIII and docs/model.md's choices),
+/// validated.
+fn paper_settings(set: u8) -> Result<ValidSettings> {
     let set = TaskSet::from_number(set)?;
-    Ok(Settings::paper(set))
+    Ok(Settings::paper(set).validate()?)
 }
 
 /// Evaluation seed of a phase: independent per (set, battery), shared by every method.
@@ -458,7 +458,7 @@ impl<'a> Run<'a> {
                     spec,
                     method,
                     set,
-                    method.battery_wh(&paper_settings(set)?),
+                    method.battery_wh(&*paper_settings(set)?),
                     None,
                 );
                 let missions = self.plan.eval_missions;
