@@ -886,13 +886,7 @@ impl Bdq {
     pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
         let meta_path = path.with_extension("json");
         let meta: BdqMeta = net::read_json(&meta_path)?;
-        if meta.format != META_FORMAT {
-            return Err(NetError::Invalid(format!(
-                "{}: format {:?}, expected {META_FORMAT:?}",
-                meta_path.display(),
-                meta.format
-            )));
-        }
+        net::check_format(&meta_path, &meta.format, META_FORMAT)?;
         let mut bdq = Bdq::new(meta.bdq, meta.net.inputs, &meta.net.sub_actions, device)?;
         if bdq.net_config != meta.net {
             return Err(NetError::Invalid(
@@ -940,12 +934,7 @@ impl Bdq {
         let bad = |why: String| NetError::Invalid(format!("{}: {why}", file.display()));
         let mismatch = |why: super::StateMismatch| bad(why.0);
         let state: ResumeState = read_sealed(&file)?;
-        if state.format != RESUME_FORMAT {
-            return Err(bad(format!(
-                "format {:?}, expected {RESUME_FORMAT:?}",
-                state.format
-            )));
-        }
+        net::check_format(&file, &state.format, RESUME_FORMAT)?;
         state
             .memory
             .validate(

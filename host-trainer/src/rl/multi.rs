@@ -437,13 +437,7 @@ const MULTI_META: &str = "multi.json";
 fn read_meta(dir: &Path) -> Result<MultiMeta, NetError> {
     let path = dir.join(MULTI_META);
     let meta: MultiMeta = net::read_json(&path)?;
-    if meta.format != MULTI_FORMAT {
-        return Err(NetError::Invalid(format!(
-            "{}: format {:?}, expected {MULTI_FORMAT:?}",
-            path.display(),
-            meta.format
-        )));
-    }
+    net::check_format(&path, &meta.format, MULTI_FORMAT)?;
     if meta.agents.len() != meta.grouping.groups().len() {
         return Err(NetError::Invalid(format!(
             "{}: {} checkpoints for {} groups",
@@ -493,6 +487,7 @@ fn check_net(
 
 /// A multi-agent learner: one single-branch [`Bdq`] (a dueling double DQN) per group. See
 /// the module documentation.
+#[derive(Debug)]
 pub struct MultiAgent {
     config: MultiConfig,
     grouping: Grouping,
@@ -500,16 +495,6 @@ pub struct MultiAgent {
     agents: Vec<Bdq>,
     joints: Vec<usize>,
     episodes: u64,
-}
-
-impl std::fmt::Debug for MultiAgent {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("MultiAgent")
-            .field("config", &self.config)
-            .field("agents", &self.agents)
-            .field("episodes", &self.episodes)
-            .finish_non_exhaustive()
-    }
 }
 
 impl MultiAgent {

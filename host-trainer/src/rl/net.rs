@@ -782,6 +782,19 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
     Ok(serde_json::from_slice(&read_file(path)?)?)
 }
 
+/// The format tag `found` in the file `path` must be `expected`; the error names the file and
+/// both tags (every metadata and state file of the learners carries one).
+pub(crate) fn check_format(path: &Path, found: &str, expected: &str) -> Result<(), NetError> {
+    if found == expected {
+        Ok(())
+    } else {
+        Err(NetError::Invalid(format!(
+            "{}: format {found:?}, expected {expected:?}",
+            path.display()
+        )))
+    }
+}
+
 /// Write `bytes` to `path` atomically: to a temporary file in the same directory, synced,
 /// then renamed over `path`.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
