@@ -12,39 +12,35 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+/// The items of feature `learn`: each gets `#[cfg(feature = "learn")]`, written once here.
+macro_rules! with_learn {
+    ($($item:item)*) => { $( #[cfg(feature = "learn")] $item )* };
+}
+
 pub mod action_groups;
-#[cfg(feature = "learn")]
-pub mod curves;
-#[cfg(feature = "learn")]
-pub mod demos;
 pub mod eval;
-#[cfg(feature = "learn")]
-pub mod export;
 pub mod failover;
 pub mod fault_spec;
 pub mod fsutil;
-#[cfg(feature = "learn")]
-pub mod learner_file;
-#[cfg(feature = "learn")]
-pub mod manifest;
-#[cfg(feature = "learn")]
-pub mod method;
 pub mod mission_env;
-#[cfg(feature = "learn")]
-pub mod plots;
-#[cfg(feature = "learn")]
-pub mod policies;
-#[cfg(feature = "learn")]
-pub mod protocol;
-#[cfg(feature = "learn")]
-pub mod reproduce;
 pub mod rl;
-#[cfg(feature = "learn")]
-pub mod run_dir;
-#[cfg(feature = "learn")]
-pub mod scaling;
 pub mod settings_io;
 pub mod static_search;
 pub mod switch_search;
-#[cfg(feature = "learn")]
-pub mod train;
+
+// Everything that needs burn, plots or the CLI.
+with_learn! {
+    pub mod curves;
+    pub mod demos;
+    pub mod export;
+    pub mod learner_file;
+    pub mod manifest;
+    pub mod method;
+    pub mod plots;
+    pub mod policies;
+    pub mod protocol;
+    pub mod reproduce;
+    pub mod run_dir;
+    pub mod scaling;
+    pub mod train;
+}
