@@ -288,7 +288,7 @@ mod tests {
         let current = before % versions.len();
         assert_ne!(version, current);
         let backup: Vec<&(Book, Action, bool)> = rec.decisions.iter().filter(|d| d.2).collect();
-        assert_eq!(backup.len() as u32, m.backup_auctions);
+        assert_eq!(backup.len() as u32, m.faults.backup_auctions);
         assert!(backup.len() > 5, "{} backup decisions", backup.len());
         let mut differs = 0;
         for (book, action, _) in &backup {
@@ -322,7 +322,7 @@ mod tests {
         let m = run_mission_with_faults(&s, 1, &faults, &mut f).unwrap();
         assert_eq!(m.outcome, Some(Outcome::Success), "{m:?}");
         assert!(matches!(m.takeover, Some(Takeover::Copy(_))));
-        assert!(m.backup_auctions > 10 && f.backup_acting());
+        assert!(m.faults.backup_auctions > 10 && f.backup_acting());
     }
 
     /// A corrupted transfer is rejected by its CRC and the backup keeps its previous copy,
@@ -401,7 +401,7 @@ mod tests {
         );
         let last_good = pre.iter().rev().find(|p| p.1).unwrap().0;
         assert_eq!(m.takeover, Some(Takeover::Copy(last_good)));
-        assert!(m.transfers_rejected > 0);
+        assert!(m.faults.transfers_rejected > 0);
     }
 
     #[test]

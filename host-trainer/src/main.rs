@@ -629,14 +629,12 @@ fn scaling_cmd(args: &ScalingArgs) -> Result<()> {
     let pb = eval::progress_bar(total as u64, "scaling");
     let points = scaling::run(&plan, |p| {
         pb.inc(1);
+        let [rate, lo, hi] = eval::percent_with_ci(p.failure_rate, p.failure_rate_ci95);
         let line = format!(
-            "set {} {:>4} USVs {:<7} failure {:5.1} % ({:5.1}-{:5.1}), mean iterations {:6.1}, action {:?}",
+            "set {} {:>4} USVs {:<7} failure {rate:5.1} % ({lo:5.1}-{hi:5.1}), mean iterations {:6.1}, action {:?}",
             p.set,
             p.usvs,
             p.method,
-            100.0 * p.failure_rate,
-            100.0 * p.failure_rate_ci95[0],
-            100.0 * p.failure_rate_ci95[1],
             p.mean_iterations,
             p.action
         );

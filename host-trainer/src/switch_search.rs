@@ -18,7 +18,7 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{run_missions, summarize, Runner, Summary};
+use crate::eval::{percent_with_ci, run_missions, summarize, Runner, Summary};
 use crate::static_search::{self, coordinate_descent, Budget, SEARCH_SEED_TAG};
 
 /// The state feature a switching policy watches, read from the auction's book alone.
@@ -246,14 +246,12 @@ pub fn render(r: &StateValue) -> String {
             ),
             _ => levels(&f.below),
         };
+        let [rate, lo, hi] = percent_with_ci(e.failure_rate, e.failure_rate_ci95);
         format!(
-            "{name}: {rule}\n  search: {:.1} % failures ({} trials, {} missions); evaluation: {:.1} % [{:.1}, {:.1}] over {} missions, {:.1} iterations\n",
+            "{name}: {rule}\n  search: {:.1} % failures ({} trials, {} missions); evaluation: {rate:.1} % [{lo:.1}, {hi:.1}] over {} missions, {:.1} iterations\n",
             100.0 * f.search_failure_rate,
             f.trials,
             f.search_missions,
-            100.0 * e.failure_rate,
-            100.0 * e.failure_rate_ci95[0],
-            100.0 * e.failure_rate_ci95[1],
             e.missions,
             e.mean_iterations
         )

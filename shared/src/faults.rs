@@ -155,6 +155,27 @@ pub fn flip_bit(frame: &mut [u8], draw: u64) {
     }
 }
 
+/// What the faults cost one mission, counted as it runs ([`crate::mission::Metrics::faults`];
+/// all zero without faults). The trainer's rows carry them as they are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct FaultCounts {
+    /// Auctions decided by the backup after a failover.
+    pub backup_auctions: u32,
+    /// Running tasks lost with the failed USV (it was their server, or their last worker).
+    pub tasks_lost: u32,
+    /// Worker jobs of other USVs' tasks lost with the failed USV.
+    pub worker_jobs_lost: u32,
+    /// Capacity bids lost on the radio.
+    pub bids_lost: u32,
+    /// Worker-job offers lost on the radio.
+    pub offers_lost: u32,
+    /// Transfers of the weight file to the backup.
+    pub transfers: u32,
+    /// Transfers the backup rejected (CRC or sequence number), keeping its copy.
+    pub transfers_rejected: u32,
+}
+
 /// What the backup did at a failover.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]

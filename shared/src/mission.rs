@@ -21,7 +21,9 @@ use crate::auction::{
     capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus,
 };
 use crate::energy::{energy_wh, power_mw};
-use crate::faults::{fault_rng, FailureTime, FaultError, Faults, Replicated, Takeover, Transfer};
+use crate::faults::{
+    fault_rng, FailureTime, FaultCounts, FaultError, Faults, Replicated, Takeover, Transfer,
+};
 use crate::rng::Rng;
 use crate::settings::{AreaView, FleetIndex, Needs, ValidSettings, MAX_USVS, MAX_WORKERS};
 use crate::task::{apply_effect, choose_task, StartSnapshot, TaskType};
@@ -98,21 +100,8 @@ pub struct Metrics {
     pub auctioneer_failed_at: Option<u32>,
     /// Faults: how the backup took over (`None`: no failover).
     pub takeover: Option<Takeover>,
-    /// Faults: auctions decided by the backup after a failover.
-    pub backup_auctions: u32,
-    /// Faults: running tasks lost with the failed USV (it was their server, or their last
-    /// worker).
-    pub tasks_lost: u32,
-    /// Faults: worker jobs of other USVs' tasks lost with the failed USV.
-    pub worker_jobs_lost: u32,
-    /// Faults: capacity bids lost on the radio.
-    pub bids_lost: u32,
-    /// Faults: worker-job offers lost on the radio.
-    pub offers_lost: u32,
-    /// Faults: transfers of the weight file to the backup.
-    pub transfers: u32,
-    /// Faults: transfers the backup rejected (CRC or sequence number), keeping its copy.
-    pub transfers_rejected: u32,
+    /// Faults: what they cost the mission (lost tasks, jobs and messages, transfers).
+    pub faults: FaultCounts,
 }
 
 impl Metrics {
@@ -429,16 +418,16 @@ impl Mission {
                 None
             };
         Some(Transfer {
-            seq: self.metrics.transfers + 1,
+            seq: self.metrics.faults.transfers + 1,
             corrupt,
         })
     }
 
     /// Record a transfer and whether the backup accepted it.
     pub fn record_transfer(&mut self, accepted: bool) {
-        self.metrics.transfers += 1;
+        self.metrics.faults.transfers += 1;
         if !accepted {
-            self.metrics.transfers_rejected += 1;
+            self.metrics.faults.transfers_rejected += 1;
         }
     }
 
@@ -629,7 +618,7 @@ impl Mission {
     fn publish_offers(&mut self, task: FleetIndex, needs: Needs) {
         for _ in 0..self.settings.max_workers {
             if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
-                self.metrics.offers_lost += 1;
+                self.metrics.faults.offers_lost += 1;
                 continue;
             }
             let offer = Offer {
@@ -664,7 +653,7 @@ impl Mission {
             let b = book_index.get(i).copied().unwrap_or(FleetIndex::MAX);
             for bid in capacity_bids(b, &status, step, smallest) {
                 if Self::message_lost(&mut self.fault.rng, &self.fault.faults) {
-                    self.metrics.bids_lost += 1;
+                    self.metrics.faults.bids_lost += 1;
                     continue;
                 }
                 // Cannot fail: at most MAX_USVS USVs bid, each at most MAX_BIDS_PER_USV times
@@ -689,7 +678,7 @@ impl Mission {
         let counts = self.apply_allocation(&alloc);
         self.metrics.auctions += 1;
         if self.fault.backup_acting {
-            self.metrics.backup_auctions += 1;
+            self.metrics.faults.backup_auctions += 1;
         }
         let ran = self.run_iterations();
         self.report(before, ran, counts)
@@ -873,7 +862,7 @@ impl Mission {
             if !lost {
                 if let Some(pos) = t.workers.iter().position(|&w| w == dead) {
                     t.workers.remove(pos);
-                    self.metrics.worker_jobs_lost += 1;
+                    self.metrics.faults.worker_jobs_lost += 1;
                     // A task left without a worker computes nothing: lost too.
                     lost = t.worker_count() == 0;
                 }
@@ -887,7 +876,7 @@ impl Mission {
                     Err(back) => t = back,
                 }
             }
-            self.metrics.tasks_lost += 1;
+            self.metrics.faults.tasks_lost += 1;
             // A lost task was auctioned (fault injection runs distributed missions only).
             self.release(&t, false);
         }
@@ -1445,11 +1434,14 @@ mod tests {
             )
             .unwrap();
             assert_eq!(late.auctioneer_failed_at, None);
-            assert!(late.transfers > 0);
+            assert!(late.faults.transfers > 0);
             assert_eq!(
                 Metrics {
-                    transfers: 0,
-                    transfers_rejected: 0,
+                    faults: FaultCounts {
+                        transfers: 0,
+                        transfers_rejected: 0,
+                        ..late.faults
+                    },
                     ..late
                 },
                 plain
@@ -1470,14 +1462,14 @@ mod tests {
         let b = run_mission_with_faults(&s, 7, &f, &mut NoBackup::new(&mut p)).unwrap();
         assert_eq!(a, b);
         assert_ne!(a.trace_digest, plain.trace_digest);
-        assert!(a.bids_lost > 0 && a.offers_lost > 0, "{a:?}");
+        assert!(a.faults.bids_lost > 0 && a.faults.offers_lost > 0, "{a:?}");
         // About one message in ten: bids and offers lost against those sent.
         let mut m = Mission::with_faults(&s, 7, Mode::Distributed, &f).unwrap();
         let (mut sent, mut lost) = (0u32, 0u32);
         while !m.is_done() {
-            let before = m.metrics().bids_lost + m.metrics().offers_lost;
+            let before = m.metrics().faults.bids_lost + m.metrics().faults.offers_lost;
             let book = m.open_auction().clone();
-            let now = m.metrics().bids_lost + m.metrics().offers_lost;
+            let now = m.metrics().faults.bids_lost + m.metrics().faults.offers_lost;
             lost += now - before;
             sent += (book.bids.len() + book.offers.len()) as u32 + (now - before);
             m.close_auction(&Action::KEEP_ALL);
@@ -1517,9 +1509,12 @@ mod tests {
         assert_eq!(failovers, 1);
         assert_eq!(mt.auctioneer_failed_at, Some(10));
         assert_eq!(mt.takeover, Some(Takeover::Market));
-        assert_eq!(mt.backup_auctions, auctions_after);
+        assert_eq!(mt.faults.backup_auctions, auctions_after);
         // USV 0 ran jobs at iteration 10 in this mission (20 USVs, Market keeps everything).
-        assert!(mt.tasks_lost + mt.worker_jobs_lost > 0, "{mt:?}");
+        assert!(
+            mt.faults.tasks_lost + mt.faults.worker_jobs_lost > 0,
+            "{mt:?}"
+        );
         assert_eq!(m.batteries_wh().count(), s.usvs - 1);
         // The same seed gives the same faulty mission (the loop above made no transfers).
         let mut p = Market::default();
@@ -1527,8 +1522,11 @@ mod tests {
             run_mission_with_faults(&s, 3, &failure_at(10), &mut NoBackup::new(&mut p)).unwrap();
         assert_eq!(
             Metrics {
-                transfers: 0,
-                transfers_rejected: 0,
+                faults: FaultCounts {
+                    transfers: 0,
+                    transfers_rejected: 0,
+                    ..again.faults
+                },
                 ..again
             },
             mt
@@ -1578,7 +1576,7 @@ mod tests {
             }
         }
         assert_eq!(seqs, [1, 2, 3]);
-        assert_eq!(m.metrics().transfers_rejected, 3);
+        assert_eq!(m.metrics().faults.transfers_rejected, 3);
     }
 
     #[test]

@@ -11,7 +11,7 @@ use robocluster_shared::mission::Policy;
 use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{run_missions, summarize, MissionRow, Runner, Summary};
+use crate::eval::{percent_with_ci, run_missions, summarize, MissionRow, Runner, Summary};
 use crate::policies::BdqPolicy;
 use crate::policies::FirmwarePolicy;
 use crate::rl::net::BranchingQNet;
@@ -169,20 +169,17 @@ pub fn compare_closed_loop_with(
 impl ClosedLoop {
     /// A human-readable summary.
     pub fn text(&self) -> String {
+        let [f, f_lo, f_hi] =
+            percent_with_ci(self.float.failure_rate, self.float.failure_rate_ci95);
+        let [q, q_lo, q_hi] = percent_with_ci(self.int8.failure_rate, self.int8.failure_rate_ci95);
         format!(
-            "closed loop, {} missions (seed {}): failure rate float {:.1} % (95 % CI {:.1}-{:.1}), \
-             int8 {:.1} % (95 % CI {:.1}-{:.1}), gap {:+.1} pp\n  mean iterations float {:.1}, \
+            "closed loop, {} missions (seed {}): failure rate float {f:.1} % (95 % CI {f_lo:.1}-{f_hi:.1}), \
+             int8 {q:.1} % (95 % CI {q_lo:.1}-{q_hi:.1}), gap {:+.1} pp\n  mean iterations float {:.1}, \
              int8 {:.1}; same outcome {} / {}, identical missions {} / {}\n  along the int8 \
              missions ({} auctions): {:.2} % of branch decisions and {:.2} % of auctions as the \
              float network; firmware errors {}\n",
             self.missions,
             self.seed,
-            100.0 * self.float.failure_rate,
-            100.0 * self.float.failure_rate_ci95[0],
-            100.0 * self.float.failure_rate_ci95[1],
-            100.0 * self.int8.failure_rate,
-            100.0 * self.int8.failure_rate_ci95[0],
-            100.0 * self.int8.failure_rate_ci95[1],
             self.failure_rate_gap_pp,
             self.float.mean_iterations,
             self.int8.mean_iterations,

@@ -15,7 +15,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use robocluster_shared::faults::{Faults, Takeover};
+use robocluster_shared::faults::{FaultCounts, Faults, Takeover};
 use robocluster_shared::mission::{
     run_local_mission, run_mission, run_mission_with_faults, Metrics, NoBackup, Policy,
 };
@@ -27,9 +27,21 @@ use serde::{Deserialize, Serialize};
 use crate::failover::Failover;
 use crate::fsutil::write_atomic_with;
 
-/// A mission's fault columns (present only in runs with `--faults`; docs/results.md).
+/// A mission's fault columns (present only in runs with `--faults`; docs/results.md): the
+/// failover's, then the simulator's counts as they are, one column each.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FaultRow {
+    /// How the auctioneer failed and the backup took over.
+    #[serde(flatten)]
+    pub failover: FailoverColumns,
+    /// What the faults cost the mission.
+    #[serde(flatten)]
+    pub counts: FaultCounts,
+}
+
+/// The failover's columns of a [`FaultRow`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FailoverColumns {
     /// Iteration at whose end the auctioneer's USV failed (empty: no failure before the end).
     pub auctioneer_failed_at: Option<u32>,
     /// How the backup took over: `none`, `copy` (its last good copy) or `market` (no good
@@ -37,20 +49,6 @@ pub struct FaultRow {
     pub takeover: String,
     /// Sequence number of the copy the backup took over with.
     pub takeover_seq: Option<u32>,
-    /// Auctions decided by the backup.
-    pub backup_auctions: u32,
-    /// Running tasks lost with the failed USV.
-    pub tasks_lost: u32,
-    /// Worker jobs of other tasks lost with the failed USV.
-    pub worker_jobs_lost: u32,
-    /// Capacity bids lost on the radio.
-    pub bids_lost: u32,
-    /// Worker-job offers lost on the radio.
-    pub offers_lost: u32,
-    /// Transfers of the weight file to the backup.
-    pub transfers: u32,
-    /// Transfers the backup rejected (corrupted), keeping its previous copy.
-    pub transfers_rejected: u32,
 }
 
 impl FaultRow {
@@ -62,16 +60,12 @@ impl FaultRow {
             Some(Takeover::Market) => ("market", None),
         };
         FaultRow {
-            auctioneer_failed_at: m.auctioneer_failed_at,
-            takeover: takeover.to_string(),
-            takeover_seq,
-            backup_auctions: m.backup_auctions,
-            tasks_lost: m.tasks_lost,
-            worker_jobs_lost: m.worker_jobs_lost,
-            bids_lost: m.bids_lost,
-            offers_lost: m.offers_lost,
-            transfers: m.transfers,
-            transfers_rejected: m.transfers_rejected,
+            failover: FailoverColumns {
+                auctioneer_failed_at: m.auctioneer_failed_at,
+                takeover: takeover.to_string(),
+                takeover_seq,
+            },
+            counts: m.faults,
         }
     }
 }
@@ -307,14 +301,16 @@ fn summarize_faults(rows: &[MissionRow]) -> Option<FaultSummary> {
         return None;
     }
     let n = f.len() as f64;
-    let mean = |g: fn(&FaultRow) -> u32| f.iter().map(|(_, x)| g(x) as f64).sum::<f64>() / n;
+    let mean =
+        |g: fn(&FaultCounts) -> u32| f.iter().map(|(_, x)| g(&x.counts) as f64).sum::<f64>() / n;
+    let takeover = |x: &FaultRow, how: &str| x.failover.takeover == how;
     let over: Vec<&(&MissionRow, &FaultRow)> =
-        f.iter().filter(|(_, x)| x.takeover != "none").collect();
+        f.iter().filter(|(_, x)| !takeover(x, "none")).collect();
     Some(FaultSummary {
         spec: String::new(),
         failovers: over.len(),
-        takeovers_from_copy: over.iter().filter(|(_, x)| x.takeover == "copy").count(),
-        takeovers_to_market: over.iter().filter(|(_, x)| x.takeover == "market").count(),
+        takeovers_from_copy: over.iter().filter(|(_, x)| takeover(x, "copy")).count(),
+        takeovers_to_market: over.iter().filter(|(_, x)| takeover(x, "market")).count(),
         failure_rate_with_failover: if over.is_empty() {
             0.0
         } else {
@@ -325,9 +321,18 @@ fn summarize_faults(rows: &[MissionRow]) -> Option<FaultSummary> {
         mean_worker_jobs_lost: mean(|x| x.worker_jobs_lost),
         mean_bids_lost: mean(|x| x.bids_lost),
         mean_offers_lost: mean(|x| x.offers_lost),
-        transfers: f.iter().map(|(_, x)| x.transfers as u64).sum(),
-        transfers_rejected: f.iter().map(|(_, x)| x.transfers_rejected as u64).sum(),
+        transfers: f.iter().map(|(_, x)| x.counts.transfers as u64).sum(),
+        transfers_rejected: f
+            .iter()
+            .map(|(_, x)| x.counts.transfers_rejected as u64)
+            .sum(),
     })
+}
+
+/// A failure rate and its 95 % interval `[low, high]` in percent, as every report prints
+/// them: `[rate, low, high]`.
+pub fn percent_with_ci(rate: f64, ci95: [f64; 2]) -> [f64; 3] {
+    [100.0 * rate, 100.0 * ci95[0], 100.0 * ci95[1]]
 }
 
 /// 95 % Wilson score interval for `k` successes in `n` trials.
@@ -582,13 +587,15 @@ pub fn write_results(path: &Path, summary: &Summary, rows: &[MissionRow]) -> Res
             let mut w = csv::Writer::from_writer(f);
             for r in rows {
                 match &r.faults {
-                    // The fault columns after the others (csv flattens a tuple of structs).
+                    // The fault columns after the others (csv flattens a tuple of structs, not
+                    // serde's `flatten`).
                     Some(fr) => w.serialize((
                         MissionRow {
                             faults: None,
                             ..r.clone()
                         },
-                        fr,
+                        &fr.failover,
+                        fr.counts,
                     ))?,
                     None => w.serialize(r)?,
                 }
@@ -607,12 +614,10 @@ pub fn write_results(path: &Path, summary: &Summary, rows: &[MissionRow]) -> Res
 /// The summary as a human-readable table.
 pub fn format_summary(name: &str, s: &Summary) -> String {
     let t = s.tasks_per_type;
+    let [rate, lo, hi] = percent_with_ci(s.failure_rate, s.failure_rate_ci95);
     format!(
-        "{name}: {} missions\n  failure rate      {:.1} % (95 % CI {:.1}-{:.1} %; battery {}, timeout {})\n  iterations        min {:.0}  mean {:.1}  max {:.0}  ({} missions)\n  tasks per type    exploration {:.1}  search {:.1}  rescue {:.1}  path planning {:.1}  merging {:.1}\n  load              CPU {:.1} %  memory {:.1} %\n  final battery Wh  min {:.1}  mean {:.1}  max {:.1}\n  per mission       cancelled {:.1}  disqualified {:.1}\n",
+        "{name}: {} missions\n  failure rate      {rate:.1} % (95 % CI {lo:.1}-{hi:.1} %; battery {}, timeout {})\n  iterations        min {:.0}  mean {:.1}  max {:.0}  ({} missions)\n  tasks per type    exploration {:.1}  search {:.1}  rescue {:.1}  path planning {:.1}  merging {:.1}\n  load              CPU {:.1} %  memory {:.1} %\n  final battery Wh  min {:.1}  mean {:.1}  max {:.1}\n  per mission       cancelled {:.1}  disqualified {:.1}\n",
         s.missions,
-        100.0 * s.failure_rate,
-        100.0 * s.failure_rate_ci95[0],
-        100.0 * s.failure_rate_ci95[1],
         s.battery_failures,
         s.timeouts,
         s.iterations.min,
