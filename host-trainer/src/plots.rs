@@ -110,13 +110,17 @@ fn y_max<'a>(bars: impl Iterator<Item = &'a Bar>, headroom: f64, rate: bool) -> 
 /// Width in pixels of the legend's panel, right of the plot.
 const LEGEND_WIDTH: u32 = 190;
 
-/// Splits a figure into the plot and the legend's panel on its right (legends never cover
-/// the data).
-fn split_legend<DB: DrawingBackend>(
+/// Paints a figure white and splits it into the plot and the legend's panel on its right
+/// (legends never cover the data).
+fn blank_with_legend<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
-) -> (DrawingArea<DB, Shift>, DrawingArea<DB, Shift>) {
+) -> Result<(DrawingArea<DB, Shift>, DrawingArea<DB, Shift>)>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
     let width = root.dim_in_pixel().0;
-    root.split_horizontally(width.saturating_sub(LEGEND_WIDTH))
+    Ok(root.split_horizontally(width.saturating_sub(LEGEND_WIDTH)))
 }
 
 /// The legend: one row per series, its colour's mark beside its name, in the panel.
@@ -152,8 +156,7 @@ fn draw_bars<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, c: &BarChart) ->
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE)?;
-    let (plot, legend) = split_legend(root);
+    let (plot, legend) = blank_with_legend(root)?;
     let top = y_max(c.bars.iter().flatten().flatten(), 1.1, c.rate);
     let n_groups = c.groups.len().max(1);
     let n_series = c.series.len().max(1);
@@ -217,8 +220,7 @@ fn draw_lines<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, c: &LineChart) 
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE)?;
-    let (plot, legend) = split_legend(root);
+    let (plot, legend) = blank_with_legend(root)?;
     let top = y_max(c.ys.iter().flatten(), 1.1, c.rate);
     let (x0, x1) = match (c.xs.first(), c.xs.last()) {
         (Some(&a), Some(&b)) if b > a => (a, b),
@@ -264,23 +266,46 @@ where
 
 const SIZE: (u32, u32) = (900, 540);
 
-/// Write a figure as `stem.svg` and `stem.png` (the PNG only when a font is available).
+/// A chart that draws itself on any plotters backend (the SVG and the PNG alike).
+trait Figure {
+    /// Draw on `root`.
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static;
+}
+
+impl Figure for BarChart {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        draw_bars(root, self)
+    }
+}
+
+impl Figure for LineChart {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        draw_lines(root, self)
+    }
+}
+
+/// Write `chart` as `stem.svg` and `stem.png` (the PNG only when a font is available).
 /// Returns the files written. Each file is written atomically.
-fn write_figure(
-    stem: &Path,
-    svg: impl Fn(&mut String) -> Result<()>,
-    png: impl Fn(&Path) -> Result<()>,
-) -> Result<Vec<PathBuf>> {
+fn write_figure(stem: &Path, chart: &impl Figure) -> Result<Vec<PathBuf>> {
+    let font = font_ready();
     let mut written = Vec::new();
     let mut text = String::new();
-    svg(&mut text)?;
+    chart.draw(&SVGBackend::with_string(&mut text, SIZE).into_drawing_area())?;
     let svg_path = stem.with_extension("svg");
     crate::fsutil::write_atomic(&svg_path, text.as_bytes())?;
     written.push(svg_path);
-    if font_ready() {
+    if font {
         let png_path = stem.with_extension("png");
         let tmp = stem.with_extension("tmp.png");
-        png(&tmp)?;
+        chart.draw(&BitMapBackend::new(&tmp, SIZE).into_drawing_area())?;
         std::fs::rename(&tmp, &png_path)
             .with_context(|| format!("writing {}", png_path.display()))?;
         written.push(png_path);
@@ -290,22 +315,12 @@ fn write_figure(
 
 /// Write a grouped bar chart as SVG and PNG next to `stem` (no extension).
 pub fn bar_chart(stem: &Path, chart: &BarChart) -> Result<Vec<PathBuf>> {
-    font_ready();
-    write_figure(
-        stem,
-        |s| draw_bars(&SVGBackend::with_string(s, SIZE).into_drawing_area(), chart),
-        |p| draw_bars(&BitMapBackend::new(p, SIZE).into_drawing_area(), chart),
-    )
+    write_figure(stem, chart)
 }
 
 /// Write a line chart as SVG and PNG next to `stem` (no extension).
 pub fn line_chart(stem: &Path, chart: &LineChart) -> Result<Vec<PathBuf>> {
-    font_ready();
-    write_figure(
-        stem,
-        |s| draw_lines(&SVGBackend::with_string(s, SIZE).into_drawing_area(), chart),
-        |p| draw_lines(&BitMapBackend::new(p, SIZE).into_drawing_area(), chart),
-    )
+    write_figure(stem, chart)
 }
 
 #[cfg(test)]
