@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use robocluster_shared::faults::Faults;
-use robocluster_shared::settings::{Settings, TaskSet};
+use robocluster_shared::settings::{Settings, TaskSet, ValidSettings};
 use robocluster_trainer::eval;
 use robocluster_trainer::learner_file::LearnerFile;
 use robocluster_trainer::method::{Decider, Method, Source};
@@ -157,9 +157,11 @@ struct MissionArgs {
 }
 
 impl MissionArgs {
-    fn settings(&self) -> Result<Settings> {
+    /// The settings of `--config` (or the paper's), then `--set` and `--battery`, validated
+    /// once they are all applied.
+    fn settings(&self) -> Result<ValidSettings> {
         let mut s = match &self.config {
-            Some(p) => settings_io::load(p)?,
+            Some(p) => settings_io::load(p)?.into_inner(),
             None => Settings::paper(TaskSet::Set1),
         };
         if let Some(n) = self.set {
@@ -172,7 +174,7 @@ impl MissionArgs {
         if let Some(b) = self.battery {
             s.battery_wh = b;
         }
-        s.validate()?;
+        let s = s.validate()?;
         settings_io::check_host_limits(&s).context("--battery")?;
         Ok(s)
     }
@@ -627,14 +629,12 @@ fn scaling_cmd(args: &ScalingArgs) -> Result<()> {
     let pb = eval::progress_bar(total as u64, "scaling");
     let points = scaling::run(&plan, |p| {
         pb.inc(1);
+        let [rate, lo, hi] = eval::percent_with_ci(p.failure_rate, p.failure_rate_ci95);
         let line = format!(
-            "set {} {:>4} USVs {:<7} failure {:5.1} % ({:5.1}-{:5.1}), mean iterations {:6.1}, action {:?}",
+            "set {} {:>4} USVs {:<7} failure {rate:5.1} % ({lo:5.1}-{hi:5.1}), mean iterations {:6.1}, action {:?}",
             p.set,
             p.usvs,
             p.method,
-            100.0 * p.failure_rate,
-            100.0 * p.failure_rate_ci95[0],
-            100.0 * p.failure_rate_ci95[1],
             p.mean_iterations,
             p.action
         );
