@@ -57,7 +57,7 @@ fn main() -> Result<()> {
     for seed in seeds {
         let plan = TrainPlan::with_protocol(
             method,
-            Settings::paper(task_set),
+            Settings::paper(task_set).validate()?,
             Protocol::Robocluster,
             seed,
         );

@@ -110,7 +110,7 @@ pub fn resolve(
 /// ablation, `examples/demo_search.rs`).
 pub fn resolve_with_budget(
     demo: Demonstrator,
-    settings: &robocluster_shared::settings::Settings,
+    settings: &robocluster_shared::settings::ValidSettings,
     seed: u64,
     allowed: Option<static_search::Allowed<'_>>,
     budget: &Budget,
