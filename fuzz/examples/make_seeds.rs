@@ -22,7 +22,7 @@ use robocluster_shared::auction::{
     Bid, Book, Offer, TaskRequest, UsvStatus, MAX_BIDS, MAX_BIDS_PER_USV, MAX_OFFERS, MAX_TASKS,
 };
 use robocluster_shared::mission::{Market, Mission, Mode, Policy};
-use robocluster_shared::settings::{Needs, Settings, TaskSet, MAX_USVS, MAX_WORKERS};
+use robocluster_shared::settings::{FleetIndex, Needs, Settings, TaskSet, MAX_USVS, MAX_WORKERS};
 use robocluster_shared::task::TaskType;
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) {
@@ -75,14 +75,14 @@ fn full_book() -> Book {
         book.tasks
             .push(TaskRequest {
                 kind: TaskType::ALL[t % 5],
-                server: t as u8,
+                server: t as FleetIndex,
                 needs: Needs { cpu: 0.3, mem: 0.2 },
             })
             .unwrap();
         for _ in 0..MAX_WORKERS {
             book.offers
                 .push(Offer {
-                    task: t as u8,
+                    task: t as FleetIndex,
                     price: 0.5,
                 })
                 .unwrap();
@@ -93,7 +93,7 @@ fn full_book() -> Book {
             let free = 0.9 - 0.15 * k as f64;
             book.bids
                 .push(Bid {
-                    usv: u as u8,
+                    usv: u as FleetIndex,
                     rank: k as u8,
                     cpu: free,
                     mem: free,

@@ -28,7 +28,7 @@ use robocluster_shared::auction::{
     MAX_OFFERS, MAX_TASKS,
 };
 use robocluster_shared::observation::{encode, STATE_LEN};
-use robocluster_shared::settings::{Needs, MAX_USVS};
+use robocluster_shared::settings::{FleetIndex, Needs, MAX_USVS};
 use robocluster_shared::task::TaskType;
 
 use crate::bytes::{Reader, Writer};
@@ -71,7 +71,7 @@ pub fn read_book(r: &mut Reader<'_>) -> (Book, Action) {
         merge_need: r.value(1.0),
     };
     let mut book = Book::new(area, iteration, max_iterations, min_workers);
-    book.running = running;
+    book.running = running.map(FleetIndex::from);
     book.workers_follow_path = flags & 1 != 0;
     book.relative_thresholds = flags & 2 != 0;
     for _ in 0..r.count(MAX_USVS) {
@@ -85,7 +85,7 @@ pub fn read_book(r: &mut Reader<'_>) -> (Book, Action) {
     }
     for _ in 0..r.count(MAX_TASKS) {
         let kind = TaskType::from_index(usize::from(r.u8()) % 5).expect("index < 5");
-        let server = r.index(book.usvs.len());
+        let server = FleetIndex::from(r.index(book.usvs.len()));
         let needs = Needs {
             cpu: r.value(1.0),
             mem: r.value(1.0),
@@ -99,14 +99,14 @@ pub fn read_book(r: &mut Reader<'_>) -> (Book, Action) {
     }
     for _ in 0..r.count(MAX_OFFERS) {
         let o = Offer {
-            task: r.index(book.tasks.len()),
+            task: FleetIndex::from(r.index(book.tasks.len())),
             price: r.value(2.0),
         };
         book.offers.push(o).expect("count <= MAX_OFFERS");
     }
     for _ in 0..r.count(MAX_BIDS) {
         let b = Bid {
-            usv: r.index(book.usvs.len()),
+            usv: FleetIndex::from(r.index(book.usvs.len())),
             rank: r.u8(),
             cpu: r.value(1.0),
             mem: r.value(1.0),
@@ -117,6 +117,16 @@ pub fn read_book(r: &mut Reader<'_>) -> (Book, Action) {
     (book, action)
 }
 
+/// A fleet index or running count as the layout's one byte. The layout's indices are one
+/// byte whatever `FleetIndex` is (u8 by default; u16 when the trainer's `fleet-256` is
+/// unified in): [`Reader::index`] never returns more than 255, so every book read from bytes
+/// converts back exactly; a larger value (a book built by hand for a wider fleet) is written
+/// as 255, the layout's out-of-range index.
+#[allow(clippy::useless_conversion)] // u8 -> u8 in the default build
+fn byte(i: FleetIndex) -> u8 {
+    u8::try_from(i).unwrap_or(u8::MAX)
+}
+
 /// Writes `book` and `action` in the layout [`read_book`] reads (for seeds).
 pub fn write_book(w: &mut Writer, book: &Book, action: &Action) {
     w.raw(&action.levels());
@@ -124,7 +134,7 @@ pub fn write_book(w: &mut Writer, book: &Book, action: &Action) {
     w.u8(book.min_workers);
     w.u32(book.iteration);
     w.u32(book.max_iterations);
-    w.raw(&book.running);
+    w.raw(&book.running.map(byte));
     let a = &book.area;
     for x in [
         a.hazard,
@@ -147,18 +157,18 @@ pub fn write_book(w: &mut Writer, book: &Book, action: &Action) {
     w.count(book.tasks.len(), MAX_TASKS);
     for t in &book.tasks {
         w.u8(t.kind as u8);
-        w.index(t.server, book.usvs.len());
+        w.index(byte(t.server), book.usvs.len());
         w.value(t.needs.cpu, 1.0);
         w.value(t.needs.mem, 1.0);
     }
     w.count(book.offers.len(), MAX_OFFERS);
     for o in &book.offers {
-        w.index(o.task, book.tasks.len());
+        w.index(byte(o.task), book.tasks.len());
         w.value(o.price, 2.0);
     }
     w.count(book.bids.len(), MAX_BIDS);
     for b in &book.bids {
-        w.index(b.usv, book.usvs.len());
+        w.index(byte(b.usv), book.usvs.len());
         w.u8(b.rank);
         w.value(b.cpu, 1.0);
         w.value(b.mem, 1.0);
@@ -182,9 +192,9 @@ pub fn check_observation(book: &Book) -> [f32; STATE_LEN] {
     assert!(encode(book, &mut [0.0; STATE_LEN + 1]).is_err());
 
     let n = book.usvs.len();
-    let flip = |i: u8| -> u8 {
+    let flip = |i: FleetIndex| -> FleetIndex {
         if usize::from(i) < n {
-            (n - 1 - usize::from(i)) as u8
+            FleetIndex::try_from(n - 1 - usize::from(i)).expect("below the fleet's length")
         } else {
             i
         }

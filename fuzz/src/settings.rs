@@ -176,14 +176,12 @@ pub fn write_settings(w: &mut Writer, s: &Settings) {
         w.u16(0xFFFF);
         w.u32(s.max_iterations);
     }
-    w.u8(
-        u8::from(s.workers_follow_path)
-            | (u8::from(s.relative_thresholds) << 1)
-            | (u8::from(s.p_none_as_weight) << 2)
-            | (u8::from(s.effect_reading == EffectReading::Printed) << 3)
-            | (u8::from(s.area_slowdown == AreaSlowdown::Divide) << 4)
-            | (u8::from(s.area_view == AreaView::Exact) << 5),
-    );
+    w.u8(u8::from(s.workers_follow_path)
+        | (u8::from(s.relative_thresholds) << 1)
+        | (u8::from(s.p_none_as_weight) << 2)
+        | (u8::from(s.effect_reading == EffectReading::Printed) << 3)
+        | (u8::from(s.area_slowdown == AreaSlowdown::Divide) << 4)
+        | (u8::from(s.area_view == AreaView::Exact) << 5));
 }
 
 #[cfg(test)]

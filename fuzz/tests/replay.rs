@@ -12,6 +12,10 @@ use robocluster_fuzz::book::read_book;
 use robocluster_fuzz::bytes::Reader;
 use robocluster_fuzz::settings::read_settings;
 use robocluster_fuzz::targets;
+use robocluster_shared::settings::MAX_USVS;
+
+/// The fleet capacity the committed auction-book seeds were written at (the firmware's book).
+const SEEDS_MAX_USVS: usize = 32;
 
 /// Every file under `fuzz/<kind>/<target>/` (none if the directory does not exist).
 fn inputs(kind: &str, target: &str) -> Vec<(String, Vec<u8>)> {
@@ -64,6 +68,13 @@ fn auction_book_seeds_and_regressions() {
         "no seeds"
     );
     // The seeds written from missions decode to valid books (the fractions are rounded).
+    // They were written at the firmware's capacity (examples/make_seeds.rs, MAX_USVS = 32):
+    // under a wider fleet (the trainer's `fleet-256`, feature `trainer`) a count of all ones
+    // means another book, so their validity is checked only at that capacity; the replay
+    // above (no panic on any input) holds at every capacity.
+    if MAX_USVS != SEEDS_MAX_USVS {
+        return;
+    }
     for (name, bytes) in inputs("seeds", "auction_book") {
         let (book, _) = read_book(&mut Reader::new(&bytes));
         assert_eq!(
