@@ -1,7 +1,7 @@
 //! The demonstrator search of the `robocluster` protocol under other budgets (issue 15's
 //! lever "a stronger demonstrator search"). For each training seed, the action that
 //! `train --protocol robocluster --method M --set S --seed SEED` would demonstrate
-//! ([`train::resolve_demonstrator_with`]: the tuned static search on the run's training side,
+//! ([`train::resolve_demonstrator`]: the tuned static search on the run's training side,
 //! inside MA-T's mask for `ma-t`), under the budget given, printed as one CSV row. The search
 //! sees training seeds only; score each action on the evaluation missions afterwards with
 //! `robocluster evaluate --method static --action L0,...,L6 --set S --missions 1000 --seed 0`
@@ -62,7 +62,7 @@ fn main() -> Result<()> {
             seed,
         );
         let t = Instant::now();
-        let resolved = train::resolve_demonstrator_with(&plan, &budget)?;
+        let resolved = train::resolve_demonstrator(&plan, &budget)?;
         let Some(DemoPolicy::Static(levels)) = resolved.demonstrator.map(|d| d.policy) else {
             bail!("the robocluster protocol's demonstrator did not resolve to one action");
         };

@@ -39,7 +39,7 @@ pub const MAX_DEMO_MISSIONS: usize = 100_000;
 /// is 200 missions, at which many candidates fail none and the search cannot tell a rule
 /// failing 0.1 % from one failing 2 %: on set 3 (MA-T's mask, training seeds 1-5) the
 /// demonstrators found at 200 missions fail 0.4 / 0.1 / 2.1 / 0.3 / 0.1 % of the evaluation
-/// missions, those at 1000 fail 0.0-0.1 % (docs/results.md, "The demonstrator search").
+/// missions, those at 1000 fail 0.0-0.2 % (docs/results.md, "The demonstrator search").
 pub const TUNED_BUDGET: Budget = Budget {
     missions: 1000,
     passes: 3,
@@ -96,19 +96,9 @@ impl Demonstrator {
 /// have made, so when the search's best action is outside the mask, the search goes on
 /// inside it: from the allowed action nearest to that best one
 /// ([`static_search::nearest_allowed`]), coordinate descent over the allowed actions with the
-/// same budget and seeds ([`static_search::search_within`]).
+/// same budget and seeds ([`static_search::search_within`]). `budget` is the search's:
+/// [`TUNED_BUDGET`] for `train`, others for its ablation (`examples/demo_search.rs`).
 pub fn resolve(
-    demo: Demonstrator,
-    settings: &robocluster_shared::settings::ValidSettings,
-    seed: u64,
-    allowed: Option<static_search::Allowed<'_>>,
-) -> Result<Demonstrator> {
-    resolve_with_budget(demo, settings, seed, allowed, &TUNED_BUDGET)
-}
-
-/// [`resolve`] with another search budget than [`TUNED_BUDGET`] (the demonstrator search's
-/// ablation, `examples/demo_search.rs`).
-pub fn resolve_with_budget(
     demo: Demonstrator,
     settings: &robocluster_shared::settings::ValidSettings,
     seed: u64,

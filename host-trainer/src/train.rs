@@ -367,15 +367,10 @@ fn new_learner(plan: &TrainPlan, env: &MissionEnv) -> Result<Box<dyn Learner>> {
     Ok(learner)
 }
 
-/// `plan` with its demonstrator resolved ([`demos::resolve`]), inside the action mask of
-/// the plan's learner (MA-T's mission and energy masks; BDQ and MA-S have none).
-pub fn resolve_demonstrator(plan: &TrainPlan) -> Result<TrainPlan> {
-    resolve_demonstrator_with(plan, &demos::TUNED_BUDGET)
-}
-
-/// [`resolve_demonstrator`] with another search budget (the demonstrator search's ablation,
-/// `examples/demo_search.rs`).
-pub fn resolve_demonstrator_with(
+/// `plan` with its demonstrator resolved ([`demos::resolve`]) by a search of `budget`
+/// ([`demos::TUNED_BUDGET`] for `train`), inside the action mask of the plan's learner
+/// (MA-T's mission and energy masks; BDQ and MA-S have none).
+pub fn resolve_demonstrator(
     plan: &TrainPlan,
     budget: &crate::static_search::Budget,
 ) -> Result<TrainPlan> {
@@ -387,7 +382,7 @@ pub fn resolve_demonstrator_with(
         };
         let allows = grouping.as_ref().map(|g| |levels: &[u8]| g.allows(levels));
         let allowed: Option<crate::static_search::Allowed<'_>> = allows.as_ref().map(|f| f as _);
-        plan.demonstrator = Some(demos::resolve_with_budget(
+        plan.demonstrator = Some(demos::resolve(
             d,
             &plan.settings,
             plan.seed,
@@ -610,7 +605,7 @@ pub fn train_with(
     check_plan(plan)?;
     let env = MissionEnv::new(plan.settings, plan.reward);
     let _lock = crate::run_dir::claim_fresh(dir, force)?;
-    let plan = &resolve_demonstrator(plan)?;
+    let plan = &resolve_demonstrator(plan, &demos::TUNED_BUDGET)?;
     let learner = new_learner(plan, &env)?;
     write_atomic(&dir.join("train.json"), &serde_json::to_vec_pretty(plan)?)?;
     run(
