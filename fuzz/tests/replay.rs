@@ -93,7 +93,9 @@ fn mission_settings_seeds_and_regressions() {
     );
     for (name, bytes) in inputs("seeds", "mission_settings") {
         let s = read_settings(&mut Reader::new(&bytes));
-        assert!(s.validate().is_ok(), "seed {name}");
+        if let Err(e) = s.validate() {
+            panic!("seed {name}: {e}");
+        }
     }
 }
 
