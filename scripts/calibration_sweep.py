@@ -19,6 +19,7 @@ run.
 """
 import argparse
 import csv
+import io
 import itertools
 import os
 import sys
@@ -112,14 +113,11 @@ def main():
             r = rows[-1]
             print(f"j_i {j} T_i {t} path {v} cruise {c} km/h: " + " / ".join(
                 f"{100 * r[f'market_set{s}']:.1f}" for s in (1, 2, 3)), file=sys.stderr)
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, "sweep.csv")
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-            w.writeheader()
-            w.writerows(rows)
-        with open(path) as f:
-            write_atomic(os.path.join(args.out, "sweep.csv"), f.read())
+    table = io.StringIO()
+    w = csv.DictWriter(table, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(os.path.join(args.out, "sweep.csv"), table.getvalue())
     text = summary(rows)
     write_atomic(os.path.join(args.out, "sweep.md"), text + "\n")
     print(text)

@@ -11,6 +11,7 @@ Every number comes from `robocluster evaluate ... --seed 0` on the settings writ
 """
 import argparse
 import csv
+import functools
 import json
 import os
 import subprocess
@@ -31,9 +32,15 @@ READINGS = [
 TYPES = ["exploration", "search", "rescue", "path_planning", "merging"]
 
 
-def config_with(binary, change):
-    text = subprocess.run([binary, "config", "--default"], check=True,
+@functools.lru_cache(maxsize=None)
+def default_config(binary):
+    """`robocluster config --default`'s text (read once per binary)."""
+    return subprocess.run([binary, "config", "--default"], check=True,
                           capture_output=True, text=True).stdout
+
+
+def config_with(binary, change):
+    text = default_config(binary)
     if change:
         keys = {line.split("=")[0].strip() for line in change.splitlines()}
         lines = [l for l in text.splitlines() if l.split("=")[0].strip() not in keys]
