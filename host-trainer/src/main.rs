@@ -110,9 +110,14 @@ struct TrainArgs {
     /// protocol's: paper 5, robocluster 20].
     #[arg(long, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     select_every: Option<u64>,
-    /// Greedy missions per selection [default: the protocol's: paper 20, robocluster 100].
+    /// Greedy missions per selection [default: the protocol's: paper 20, robocluster 300].
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     select_missions: Option<u64>,
+    /// How selection breaks a tie in failures: `shorter` missions (then the earlier model)
+    /// or always the `earlier` model [default: the protocol's: paper shorter, robocluster
+    /// earlier].
+    #[arg(long, value_enum)]
+    select_ties: Option<train::Ties>,
     /// Which model `model.*` is: the best of the selections or the last (both are written,
     /// in `best/` and `last/`).
     #[arg(long, value_enum, default_value_t = Pick::Best)]
@@ -122,7 +127,7 @@ struct TrainArgs {
     #[arg(
         long,
         value_name = "DIR",
-        conflicts_with_all = ["method", "protocol", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "select_every", "select_missions", "pick", "force"]
+        conflicts_with_all = ["method", "protocol", "out", "missions", "seed", "checkpoint_every", "learner", "set", "battery", "config", "select_every", "select_missions", "select_ties", "pick", "force"]
     )]
     resume: Option<PathBuf>,
     /// Replace the training run already in `--out` (its files are removed first). Without
@@ -520,6 +525,7 @@ fn train_cmd(args: &TrainArgs) -> Result<()> {
                     .select_missions
                     .map_or(defaults.missions, |n| n as usize),
                 model: args.pick,
+                ties: args.select_ties.unwrap_or(defaults.ties),
             };
             if let Some(file) = &learner {
                 file.apply_to(&mut plan)?;

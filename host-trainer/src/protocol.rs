@@ -19,7 +19,8 @@
 //!   with the large-margin loss (weight 1, margin 0.8); and a greedy evaluation on
 //!   [`ROBOCLUSTER_SELECT_MISSIONS`] training-side missions every
 //!   [`ROBOCLUSTER_SELECT_EVERY`] training missions, which is both the learning curve
-//!   (`selection.csv`) and the model selection. Every learner (BDQ, MA-S, MA-T) gets the
+//!   (`selection.csv`) and the model selection, a later model replacing the selected one
+//!   only by failing fewer of them ([`Ties::Earlier`]). Every learner (BDQ, MA-S, MA-T) gets the
 //!   same changes: for the multi-agent learners they apply to each sub-agent.
 
 use serde::{Deserialize, Serialize};
@@ -27,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use crate::demos::{DemoPolicy, Demonstrator};
 use crate::rl::bdq::{BdqConfig, DemoConfig, TdLoss};
 use crate::rl::net::InitScheme;
-use crate::train::{Pick, Selection, TrainPlan};
+use crate::train::{Pick, Selection, Ties, TrainPlan};
 
 /// A named training protocol (see the module documentation).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -65,9 +66,11 @@ pub const ROBOCLUSTER_PRETRAIN_STEPS: u64 = 2000;
 /// curve's step (issue 15: every 20 missions).
 pub const ROBOCLUSTER_SELECT_EVERY: usize = 20;
 
-/// Greedy training-side missions per evaluation of the `robocluster` protocol (issue 15:
-/// 100 held-out missions).
-pub const ROBOCLUSTER_SELECT_MISSIONS: usize = 100;
+/// Greedy training-side missions per evaluation of the `robocluster` protocol. Issue 15's
+/// curve asks for 100 held-out missions; at 100, a model failing 2-4 % of the evaluation
+/// missions failed none of them and was selected (docs/results.md, "Model selection's
+/// tie-break"), so the protocol evaluates on 300.
+pub const ROBOCLUSTER_SELECT_MISSIONS: usize = 300;
 
 impl Protocol {
     /// Its name in outputs and files (`paper`, `robocluster`).
@@ -97,6 +100,7 @@ impl Protocol {
                 every: ROBOCLUSTER_SELECT_EVERY,
                 missions: ROBOCLUSTER_SELECT_MISSIONS,
                 model: Pick::Best,
+                ties: Ties::Earlier,
             },
         }
     }
@@ -198,7 +202,8 @@ mod tests {
                 Some(DemoPolicy::TunedStatic)
             );
             assert_eq!(p.selection.every, 20);
-            assert_eq!(p.selection.missions, 100);
+            assert_eq!(p.selection.missions, 300);
+            assert_eq!(p.selection.ties, Ties::Earlier);
             for c in [&p.bdq, &p.multi.agent] {
                 assert_eq!(c.learning_rate, 1e-4);
                 assert_eq!(c.loss, TdLoss::Huber(1.0));

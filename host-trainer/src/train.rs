@@ -24,8 +24,10 @@
 //! # Model selection (issue 22)
 //!
 //! Every `selection.every` training missions and after the last one, the greedy policy runs
-//! `selection.missions` missions without learning; the model with the lowest failure rate
-//! (then the fewest mean iterations; the earlier on a tie) is kept in `best/`. Those missions
+//! `selection.missions` missions without learning; the model with the lowest failure rate is
+//! kept in `best/`. Two models that fail as many of those missions are told apart by
+//! `selection.ties` ([`Ties`]): the fewer mean iterations (then the earlier model), or always
+//! the earlier model. Those missions
 //! are seeded `derive_seed(derive_seed(seed, SELECTION_SEED_LABEL), i)`, `i < missions`, the
 //! same missions at every selection: training-side seeds, never the evaluation seeds of
 //! `evaluate` and `reproduce` (`derive_seed(eval_seed, i)`). `model.*` is the one
@@ -139,6 +141,20 @@ impl Pick {
     }
 }
 
+/// How model selection breaks a tie between two models that fail as many selection missions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ties {
+    /// The model whose missions were shorter (fewer mean iterations), then the earlier one
+    /// (what runs stored before this choice existed did).
+    #[default]
+    Shorter,
+    /// The earlier model: a later one replaces it only by failing fewer missions. Shorter
+    /// missions are no evidence of a safer policy: a policy that drains batteries faster can
+    /// finish sooner and fail more (docs/results.md, "Model selection's tie-break").
+    Earlier,
+}
+
 /// Model selection during training (see the module doc).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Selection {
@@ -148,6 +164,10 @@ pub struct Selection {
     pub missions: usize,
     /// The model `model.*` is.
     pub model: Pick,
+    /// How a tie in failures is broken (runs stored before this field existed read
+    /// `shorter`).
+    #[serde(default)]
+    pub ties: Ties,
 }
 
 impl Default for Selection {
@@ -157,6 +177,7 @@ impl Default for Selection {
             every: 0,
             missions: DEFAULT_SELECT_MISSIONS,
             model: Pick::Last,
+            ties: Ties::Shorter,
         }
     }
 }
@@ -169,7 +190,17 @@ impl Selection {
             every: DEFAULT_SELECT_EVERY,
             missions: DEFAULT_SELECT_MISSIONS,
             model: Pick::Best,
+            ties: Ties::Shorter,
         }
+    }
+
+    /// Whether an evaluation (`failure_rate`, `mean_iterations`) beats the best so far
+    /// (`incumbent`; none before the first evaluation).
+    pub fn beats(&self, failure_rate: f64, mean_iterations: f64, incumbent: Option<&SelectionRow>) -> bool {
+        incumbent.is_none_or(|b| match self.ties {
+            Ties::Shorter => (failure_rate, mean_iterations) < (b.failure_rate, b.mean_iterations),
+            Ties::Earlier => failure_rate < b.failure_rate,
+        })
     }
 
     /// Whether a selection runs after `done` of `total` missions.
@@ -791,10 +822,10 @@ fn select(
     }
     let n = plan.selection.missions as f64;
     let (failure_rate, mean_iterations) = (failed as f64 / n, iterations as f64 / n);
-    let best = selections
-        .iter()
-        .rfind(|r| r.best)
-        .is_none_or(|b| (failure_rate, mean_iterations) < (b.failure_rate, b.mean_iterations));
+    let incumbent = selections.iter().rfind(|r| r.best);
+    let best = plan
+        .selection
+        .beats(failure_rate, mean_iterations, incumbent);
     if best {
         save_model_dir(learner, &dir.join(Pick::Best.name()))?;
     }
@@ -1043,6 +1074,29 @@ mod tests {
         assert!(!Selection::default().due(5, 12));
     }
 
+    /// The two tie-breaks on the evaluations of docs/results.md's example (seed 2 of MA-T on
+    /// set 2): no failures at mission 0 (131.14 iterations) and at mission 100 (130.74).
+    #[test]
+    fn selection_ties_shorter_takes_the_shorter_missions_earlier_keeps_the_incumbent() {
+        let incumbent = SelectionRow {
+            mission: 0,
+            failure_rate: 0.0,
+            mean_iterations: 131.14,
+            best: true,
+        };
+        let shorter = Selection { ties: Ties::Shorter, ..Selection::standard() };
+        let earlier = Selection { ties: Ties::Earlier, ..Selection::standard() };
+        for s in [shorter, earlier] {
+            assert!(s.beats(0.5, 200.0, None), "the first evaluation is the best so far");
+            assert!(!s.beats(0.01, 100.0, Some(&incumbent)), "more failures never win");
+            assert!(!s.beats(0.0, 131.14, Some(&incumbent)), "an exact tie keeps the earlier");
+        }
+        assert!(shorter.beats(0.0, 130.74, Some(&incumbent)));
+        assert!(!earlier.beats(0.0, 130.74, Some(&incumbent)));
+        let worse = SelectionRow { failure_rate: 0.02, ..incumbent };
+        assert!(earlier.beats(0.01, 140.0, Some(&worse)), "fewer failures win");
+    }
+
     /// A small run with a selection after every mission: `best/`, `last/`, `model.*` (the
     /// best's bytes), `selection.csv` and `train.json`'s result agree; `model_source` names
     /// each; the health columns are filled.
@@ -1057,6 +1111,7 @@ mod tests {
             every: 1,
             missions: 2,
             model: Pick::Best,
+            ties: Ties::Shorter,
         };
         let rows = train(&plan, tmp.path(), false).unwrap();
         assert_eq!(rows.len(), 3);
@@ -1117,6 +1172,7 @@ mod tests {
             every: 1,
             missions: 2,
             model: Pick::Best,
+            ties: Ties::Shorter,
         };
         train(&plan, tmp.path(), false).unwrap();
         let csv = std::fs::read_to_string(tmp.path().join("selection.csv")).unwrap();
