@@ -326,6 +326,11 @@ struct ReproduceArgs {
     /// A learner settings file applied to every training (see `train --learner`).
     #[arg(long)]
     learner: Option<PathBuf>,
+    /// Training protocols every learner is trained under, e.g. `--protocols paper`
+    /// [default: paper,robocluster]. The int8 exports and Fig. 11's BDQ are the paper
+    /// protocol's.
+    #[arg(long, value_delimiter = ',', value_enum)]
+    protocols: Option<Vec<Protocol>>,
     /// Print the run's phases (name, stage, kind, the phases each needs, its key) as JSON
     /// lines, and run nothing.
     #[arg(long)]
@@ -714,6 +719,13 @@ fn reproduce_cmd(args: &ReproduceArgs) -> Result<()> {
     if let Some(f) = &args.learner {
         anyhow::ensure!(f.exists(), "--learner {}: no such file", f.display());
         plan.learner_file = Some(f.clone());
+    }
+    if let Some(ps) = &args.protocols {
+        // Report order, each once.
+        plan.protocols = Protocol::ALL
+            .into_iter()
+            .filter(|p| ps.contains(p))
+            .collect();
     }
     if args.plan {
         let mut text = String::new();

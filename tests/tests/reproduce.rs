@@ -6,8 +6,9 @@ use std::time::Duration;
 
 use robocluster_trainer::eval::MissionRow;
 use robocluster_trainer::method::Method;
+use robocluster_trainer::protocol::Protocol;
 use robocluster_trainer::reproduce::{
-    pct, phase_list, reproduce, run, Invocation, ReproducePlan, Timing, Worker,
+    pct, phase_list, reproduce, run, Invocation, ReproducePlan, RoboclusterSizes, Timing, Worker,
 };
 
 fn failure_rate_from_csv(path: &Path) -> (usize, usize) {
@@ -36,8 +37,42 @@ fn quick_reproduction_on_tiny_sizes() {
     plan.sets = vec![1, 3];
     plan.learner_file = Some(learner);
     plan.calibration_missions = 2;
+    plan.robocluster = RoboclusterSizes {
+        missions: 1,
+        select_missions: 2,
+        search_missions: 2,
+        pretrain_steps: 5,
+    };
     let out = dir.path().join("results");
     let rep = reproduce(&plan, &out, false).unwrap();
+
+    // Both protocols: every learner and set evaluated under each; a robocluster training
+    // records the demonstrator its search found, and the report has its section and figure.
+    for protocol in Protocol::ALL {
+        for m in [Method::Bdq, Method::MaT, Method::MaS] {
+            for &set in &plan.sets {
+                let n = (rep.evaluations.iter())
+                    .filter(|e| e.method == m && e.set == set && e.protocol == protocol)
+                    .filter(|e| !e.csv.contains("sweep-"))
+                    .count();
+                assert_eq!(n, plan.train_seeds, "{m} set {set} {}", protocol.name());
+            }
+        }
+    }
+    let record: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("models/robocluster-bdq-set1-seed0/train.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(record["protocol"], "robocluster");
+    assert_eq!(record["missions"], 1);
+    assert_eq!(
+        record["demonstrator"]["policy"]["static"]
+            .as_array()
+            .map(Vec::len),
+        Some(7),
+        "the searched action, not `tuned-static`: {}",
+        record["demonstrator"]
+    );
 
     let report = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
     for stem in [
@@ -46,6 +81,7 @@ fn quick_reproduction_on_tiny_sizes() {
         "fig11_battery_sweep",
         "fig12_load",
         "fig13_final_battery",
+        "fig10_robocluster",
     ] {
         assert!(out.join(format!("{stem}.svg")).exists(), "{stem}.svg");
         assert!(

@@ -3,7 +3,9 @@
 //! Phases, each a pure function of its settings and seeds:
 //! 1. **baselines**: Local at 325 Wh and at 3250 Wh, Market, on each set;
 //! 2. **tuned static**: the best fixed action by coordinate descent on training seeds;
-//! 3. **train**: BDQ, MA-T and MA-S on each set, for several training seeds;
+//! 3. **train**: BDQ, MA-T and MA-S on each set, for several training seeds, under each
+//!    training protocol of the plan (`paper`: Table VII and 40 missions; `robocluster`: our
+//!    recipe, [`crate::protocol`], with its demonstrator searched per training seed);
 //! 4. **evaluate**: every trained model on the evaluation seeds (greedy, no learning);
 //! 5. **firmware**: every trained BDQ exported to int8 and run by the firmware crate (host
 //!    build) on the evaluation seeds, beside its float network;
@@ -38,6 +40,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval::{progress_bar, run_missions, summarize, Runner, Summary};
 use crate::method::{Decider, Method, Source};
+use crate::protocol::Protocol;
+use crate::static_search::Budget;
 use crate::train::{self, LearnerKind, TrainPlan};
 use phases::{Phase, Phases};
 pub use spec::{phase_list, PlanLine, Spec, Worker, STAGES};
@@ -67,6 +71,13 @@ pub struct ReproducePlan {
     pub sets: Vec<u8>,
     /// Learner settings file applied to every training (as `train --learner`).
     pub learner_file: Option<PathBuf>,
+    /// The training protocols every learner is trained under, in report order (runs
+    /// recorded before protocols existed read `paper` alone).
+    #[serde(default = "paper_only")]
+    pub protocols: Vec<Protocol>,
+    /// The sizes of the `robocluster` protocol's trainings.
+    #[serde(default = "RoboclusterSizes::protocol")]
+    pub robocluster: RoboclusterSizes,
     /// Calibration missions of each int8 export.
     pub calibration_missions: usize,
     /// Version of robocluster.
@@ -75,12 +86,13 @@ pub struct ReproducePlan {
 
 impl ReproducePlan {
     /// The full reproduction: the paper's protocol (40 training missions, 1000 evaluation
-    /// missions), 3 training seeds, the 250-400 Wh sweep.
+    /// missions) and the `robocluster` protocol at its own sizes, 5 training seeds per
+    /// learner, set and protocol (issue 15), the 250-400 Wh sweep.
     pub fn full(seed: u64) -> Self {
         ReproducePlan {
             seed,
             train_missions: 40,
-            train_seeds: 3,
+            train_seeds: 5,
             eval_missions: 1000,
             static_missions: 200,
             static_passes: 2,
@@ -89,17 +101,26 @@ impl ReproducePlan {
             learners: vec![LearnerKind::Bdq, LearnerKind::MaT, LearnerKind::MaS],
             sets: vec![1, 2, 3],
             learner_file: None,
+            protocols: Protocol::ALL.to_vec(),
+            robocluster: RoboclusterSizes::PROTOCOL,
             calibration_missions: crate::export::DEFAULT_CALIBRATION_MISSIONS,
             version: env!("CARGO_PKG_VERSION").into(),
         }
     }
 
-    /// The trainings: (task set, learner, training seed), sets first.
-    pub fn training_jobs(&self) -> Vec<(u8, LearnerKind, usize)> {
+    /// The trainings, protocols first, then sets, learners and training seeds.
+    pub fn training_jobs(&self) -> Vec<TrainJob> {
         let mut jobs = Vec::new();
-        for &set in &self.sets {
-            for &learner in &self.learners {
-                jobs.extend((0..self.train_seeds).map(|k| (set, learner, k)));
+        for &protocol in &self.protocols {
+            for &set in &self.sets {
+                for &learner in &self.learners {
+                    jobs.extend((0..self.train_seeds).map(|seed| TrainJob {
+                        set,
+                        learner,
+                        seed,
+                        protocol,
+                    }));
+                }
             }
         }
         jobs
@@ -116,7 +137,69 @@ impl ReproducePlan {
             sweep_wh: vec![250.0, 325.0, 400.0],
             sweep_missions: 100,
             calibration_missions: 20,
+            robocluster: RoboclusterSizes {
+                missions: 4,
+                select_missions: 10,
+                search_missions: 10,
+                pretrain_steps: 50,
+            },
             ..Self::full(seed)
+        }
+    }
+}
+
+/// One training of a reproduction: seed `seed` of `learner` on `set` under `protocol`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct TrainJob {
+    /// Task set.
+    pub set: u8,
+    /// The learner.
+    pub learner: LearnerKind,
+    /// Training seed index.
+    pub seed: usize,
+    /// The training protocol.
+    pub protocol: Protocol,
+}
+
+/// The sizes of a reproduction's `robocluster` trainings: the protocol's own in the full run
+/// ([`RoboclusterSizes::PROTOCOL`], so that each training is `train --protocol robocluster`
+/// with the reproduction's training seed), smaller in `--quick`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RoboclusterSizes {
+    /// Training missions.
+    pub missions: usize,
+    /// Greedy training-side missions per model selection.
+    pub select_missions: usize,
+    /// Missions per trial of the demonstrator's search (on the training seed's side).
+    pub search_missions: usize,
+    /// Pre-training steps on the demonstrations.
+    pub pretrain_steps: u64,
+}
+
+/// The protocols of runs recorded before protocols existed.
+fn paper_only() -> Vec<Protocol> {
+    vec![Protocol::Paper]
+}
+
+impl RoboclusterSizes {
+    /// [`RoboclusterSizes::PROTOCOL`], as a function (serde's default).
+    pub const fn protocol() -> Self {
+        Self::PROTOCOL
+    }
+
+    /// The protocol's own sizes.
+    pub const PROTOCOL: RoboclusterSizes = RoboclusterSizes {
+        missions: crate::protocol::ROBOCLUSTER_MISSIONS,
+        select_missions: crate::protocol::ROBOCLUSTER_SELECT_MISSIONS,
+        search_missions: crate::demos::TUNED_BUDGET.missions,
+        pretrain_steps: crate::protocol::ROBOCLUSTER_PRETRAIN_STEPS,
+    };
+
+    /// The demonstrator search's budget: the protocol's, at `search_missions` per trial.
+    pub fn search_budget(&self) -> Budget {
+        Budget {
+            missions: self.search_missions,
+            ..crate::demos::TUNED_BUDGET
         }
     }
 }
@@ -162,6 +245,9 @@ pub struct Evaluated {
     pub battery_wh: f64,
     /// Training seed index for learned methods.
     pub train_seed: Option<usize>,
+    /// The training protocol of a learned method (`paper` for every other).
+    #[serde(default)]
+    pub protocol: Protocol,
     /// The summary over the evaluation missions.
     pub summary: Summary,
     /// The CSV file with every mission's row, relative to the output directory.
@@ -197,6 +283,7 @@ struct EvalJob {
     set: u8,
     battery_wh: f64,
     train_seed: Option<usize>,
+    protocol: Protocol,
 }
 
 impl EvalJob {
@@ -207,6 +294,7 @@ impl EvalJob {
             set,
             battery_wh,
             train_seed: seed,
+            protocol: Protocol::Paper,
         }
     }
 }
@@ -238,6 +326,7 @@ fn evaluate_into(
         set: job.set,
         battery_wh: job.battery_wh,
         train_seed: job.train_seed,
+        protocol: job.protocol,
         summary,
         csv,
     })
@@ -295,9 +384,39 @@ pub struct Reproduction {
     pub static_actions: BTreeMap<u8, [u8; 7]>,
 }
 
-fn model_dir(out: &Path, learner: LearnerKind, set: u8, k: usize) -> PathBuf {
-    out.join("models")
-        .join(format!("{}-set{set}-seed{k}", learner.name()))
+/// The model directory of a training (the paper protocol's keep the names of runs made
+/// before protocols existed).
+fn model_dir(out: &Path, job: TrainJob) -> PathBuf {
+    out.join("models").join(job_name(job))
+}
+
+/// A training's name: `LEARNER-setS-seedK`, prefixed `robocluster-` under that protocol.
+pub fn job_name(job: TrainJob) -> String {
+    let prefix = match job.protocol {
+        Protocol::Paper => "",
+        Protocol::Robocluster => "robocluster-",
+    };
+    format!("{prefix}{}-set{}-seed{}", job.learner.name(), job.set, job.seed)
+}
+
+/// The paper protocol's BDQ of seed `k` on `set` (the one exported and swept).
+fn paper_bdq(set: u8, seed: usize) -> TrainJob {
+    TrainJob {
+        set,
+        learner: LearnerKind::Bdq,
+        seed,
+        protocol: Protocol::Paper,
+    }
+}
+
+/// The key of a training: its plan, and under the `robocluster` protocol the budget its
+/// demonstrator is searched with (a `paper` training's key is its plan alone).
+#[derive(Serialize)]
+struct TrainKey<'a> {
+    #[serde(flatten)]
+    plan: &'a TrainPlan,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    demonstrator_search: Option<Budget>,
 }
 
 /// The greedy policy of the model a learner trained in `dir`.
@@ -350,7 +469,7 @@ struct ExportKey<'a> {
 #[serde(rename_all = "snake_case")]
 enum Upstream<'a> {
     Action([u8; 7]),
-    Train(&'a TrainPlan),
+    Train(&'a TrainKey<'a>),
     Export(&'a ExportKey<'a>),
 }
 
@@ -422,12 +541,12 @@ impl<'a> Run<'a> {
                 version: &p.version,
             })?,
             Spec::StaticEval { .. } => return Ok(None),
-            Spec::Train { set, learner, seed } => {
-                serde_json::to_value(&self.train_plan(set, learner, seed)?)?
+            Spec::Train { job } => {
+                serde_json::to_value(self.train_key(job, &self.train_plan(job)?))?
             }
-            Spec::LearnedEval { set, learner, seed } => serde_json::to_value(&EvalKey {
+            Spec::LearnedEval { job } => serde_json::to_value(&EvalKey {
                 eval: self.missions_key(p.eval_missions),
-                of: Upstream::Train(&self.train_plan(set, learner, seed)?),
+                of: Upstream::Train(&self.train_key(job, &self.train_plan(job)?)),
             })?,
             Spec::Export { set, seed } => {
                 serde_json::to_value(self.export_key(&self.bdq_plan(set, seed)?))?
@@ -439,7 +558,7 @@ impl<'a> Run<'a> {
             Spec::Sweep { method, .. } => match method {
                 Method::Bdq => serde_json::to_value(&EvalKey {
                     eval: self.missions_key(p.sweep_missions),
-                    of: Upstream::Train(&self.bdq_plan(1, 0)?),
+                    of: Upstream::Train(&self.train_key(paper_bdq(1, 0), &self.bdq_plan(1, 0)?)),
                 })?,
                 _ => serde_json::to_value(self.missions_key(p.sweep_missions))?,
             },
@@ -468,17 +587,20 @@ impl<'a> Run<'a> {
             }
             Spec::Search { set } => Output::Search(self.search(spec, set, &key()?)?),
             Spec::StaticEval { set } => Output::eval(self.static_evaluation(spec, set)?),
-            Spec::Train { set, learner, seed } => {
-                self.train(spec, &self.train_plan(set, learner, seed)?)?;
+            Spec::Train { job } => {
+                self.train(spec, job)?;
                 Output::Train
             }
-            Spec::LearnedEval { set, learner, seed } => {
-                let dir = model_dir(self.out, learner, set, seed);
-                let method = Method::of_learner(learner);
-                let battery = paper_settings(set)?.battery_wh;
-                let job = EvalJob::new(spec, method, set, battery, Some(seed));
+            Spec::LearnedEval { job: t } => {
+                let dir = model_dir(self.out, t);
+                let method = Method::of_learner(t.learner);
+                let battery = paper_settings(t.set)?.battery_wh;
+                let job = EvalJob {
+                    protocol: t.protocol,
+                    ..EvalJob::new(spec, method, t.set, battery, Some(t.seed))
+                };
                 let missions = self.plan.eval_missions;
-                Output::eval(self.evaluation(job, &key()?, missions, || learned(learner, &dir))?)
+                Output::eval(self.evaluation(job, &key()?, missions, || learned(t.learner, &dir))?)
             }
             Spec::Export { set, seed } => Output::Export(self.export(spec, set, seed)?),
             Spec::FirmwareEval { set, seed } => {
@@ -496,7 +618,7 @@ impl<'a> Run<'a> {
             Spec::Sweep { method, battery_wh } => {
                 let seed = (method == Method::Bdq).then_some(0);
                 let job = EvalJob::new(spec, method, 1, battery_wh, seed);
-                let dir = model_dir(self.out, LearnerKind::Bdq, 1, 0);
+                let dir = model_dir(self.out, paper_bdq(1, 0));
                 let missions = self.plan.sweep_missions;
                 Output::eval(self.evaluation(job, &key()?, missions, || match method {
                     Method::Bdq => learned(LearnerKind::Bdq, &dir),
@@ -572,31 +694,60 @@ impl<'a> Run<'a> {
         })
     }
 
-    /// The training plan of seed `k` of `learner` on `set`.
-    fn train_plan(&self, set: u8, learner: LearnerKind, k: usize) -> Result<TrainPlan> {
+    /// The training plan of `job`: seed `derive_seed(seed, 1000 + k)` for training seed `k`;
+    /// the paper protocol at the plan's training missions, or the `robocluster` protocol at
+    /// the plan's [`RoboclusterSizes`] (its demonstrator still to be searched); then the
+    /// learner file, as `train --learner` applies it.
+    fn train_plan(&self, job: TrainJob) -> Result<TrainPlan> {
         let p = self.plan;
-        let seed = derive_seed(p.seed, 1000 + k as u64);
-        let mut tp = TrainPlan::new(learner, paper_settings(set)?, p.train_missions, seed);
+        let seed = derive_seed(p.seed, 1000 + job.seed as u64);
+        let settings = paper_settings(job.set)?;
+        let mut tp = match job.protocol {
+            Protocol::Paper => TrainPlan::new(job.learner, settings, p.train_missions, seed),
+            Protocol::Robocluster => {
+                let sizes = p.robocluster;
+                let mut tp = TrainPlan::with_protocol(job.learner, settings, job.protocol, seed);
+                tp.set_missions(sizes.missions);
+                tp.selection.missions = sizes.select_missions;
+                tp.bdq.demo.pretrain_steps = sizes.pretrain_steps;
+                tp.multi.agent.demo.pretrain_steps = sizes.pretrain_steps;
+                tp
+            }
+        };
         if let Some(f) = &p.learner_file {
             train::apply_learner_file(&mut tp, f)?;
         }
         Ok(tp)
     }
 
-    fn bdq_plan(&self, set: u8, k: usize) -> Result<TrainPlan> {
-        self.train_plan(set, LearnerKind::Bdq, k)
+    /// The key of training `job` whose plan is `tp`.
+    fn train_key<'k>(&self, job: TrainJob, tp: &'k TrainPlan) -> TrainKey<'k> {
+        TrainKey {
+            plan: tp,
+            demonstrator_search: (job.protocol == Protocol::Robocluster)
+                .then(|| self.plan.robocluster.search_budget()),
+        }
     }
 
-    /// One training (each learner is single-threaded; a stage runs two at a time).
-    fn train(&self, spec: &Spec, tp: &TrainPlan) -> Result<()> {
-        let Spec::Train { set, learner, seed } = *spec else {
-            anyhow::bail!("phase {}: not a training", spec.name());
-        };
-        let dir = model_dir(self.out, learner, set, seed);
+    fn bdq_plan(&self, set: u8, k: usize) -> Result<TrainPlan> {
+        self.train_plan(paper_bdq(set, k))
+    }
+
+    /// One training (each learner is single-threaded; a stage runs two at a time). Under the
+    /// `robocluster` protocol its demonstrator is searched first, on the training seed's
+    /// side ([`train::resolve_demonstrator`]); `models/NAME/train.json` records the action.
+    fn train(&self, spec: &Spec, job: TrainJob) -> Result<()> {
+        let tp = self.train_plan(job)?;
+        let dir = model_dir(self.out, job);
         let log = dir.join("train_log.csv");
-        let phase = Phase::new(spec.name(), tp, || {
+        let key = self.train_key(job, &tp);
+        let phase = Phase::new(spec.name(), &key, || {
             let t = Instant::now();
-            train::train(tp, &dir, false)?;
+            let resolved = match key.demonstrator_search {
+                Some(budget) => train::resolve_demonstrator(&tp, &budget)?,
+                None => tp.clone(),
+            };
+            train::train(&resolved, &dir, false)?;
             Ok(t.elapsed().as_secs_f64())
         })?;
         self.phases.run(phase.output(log))?;
@@ -619,7 +770,7 @@ impl<'a> Run<'a> {
     fn export(&self, spec: &Spec, set: u8, k: usize) -> Result<ExportSummary> {
         let p = self.plan;
         let tp = self.bdq_plan(set, k)?;
-        let dir = model_dir(self.out, LearnerKind::Bdq, set, k);
+        let dir = model_dir(self.out, paper_bdq(set, k));
         let rel = firmware_file(set, k);
         let file = self.out.join(&rel);
         let name = spec.name();
@@ -793,6 +944,10 @@ pub fn reproduce(plan: &ReproducePlan, out: &Path, show: bool) -> Result<Reprodu
 pub fn run(plan: &ReproducePlan, out: &Path, inv: Invocation) -> Result<Outcome> {
     let t0 = Instant::now();
     anyhow::ensure!(plan.train_seeds >= 1 && plan.eval_missions >= 1 && plan.train_missions >= 1, "reproduce: the plan needs at least one training seed, training mission and evaluation mission");
+    anyhow::ensure!(
+        !plan.protocols.is_empty(),
+        "reproduce: the plan needs at least one training protocol"
+    );
     if let Some(s) = inv.stage {
         anyhow::ensure!(
             (1..=STAGES).contains(&s),

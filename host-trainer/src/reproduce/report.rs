@@ -12,14 +12,22 @@ use crate::eval::Summary;
 use crate::fsutil::write_atomic;
 use crate::method::Method;
 use crate::plots::{bar_chart, line_chart, Bar, BarChart, LineChart};
+use crate::protocol::Protocol;
 use robocluster_shared::task::TaskType;
 
-/// The evaluations of the main comparison (325 Wh and Local's 3250 Wh, no sweep), grouped by
-/// (method, set): learned methods have one entry per training seed.
+/// The evaluations of the main comparison (325 Wh and Local's 3250 Wh, no sweep, learners of
+/// the paper protocol), grouped by (method, set): learned methods have one entry per
+/// training seed.
 fn main_table(rep: &Reproduction) -> Table<'_> {
+    protocol_table(rep, Protocol::Paper)
+}
+
+/// The evaluations at 325 Wh (and Local's 3250 Wh) of every method that is not learned, and
+/// of the learners trained under `protocol`, grouped as [`main_table`] groups them.
+fn protocol_table(rep: &Reproduction, protocol: Protocol) -> Table<'_> {
     let mut t: Table<'_> = BTreeMap::new();
     for e in &rep.evaluations {
-        if e.csv.contains("sweep-") {
+        if e.csv.contains("sweep-") || e.protocol != protocol && e.train_seed.is_some() {
             continue;
         }
         t.entry((e.method, e.set)).or_default().push(e);
@@ -130,7 +138,7 @@ fn header(r: &mut String, rep: &Reproduction) -> Result<()> {
         r,
         "# robocluster: reproduction of Gautier et al. (T-ASE 2022), section VI\n"
     )?;
-    writeln!(r, "- robocluster {} ; seed {} ; training: {} missions x {} seeds per learner and set ; evaluation: {} missions per method and set ; sweep: {} missions per point", p.version, p.seed, p.train_missions, p.train_seeds, p.eval_missions, p.sweep_missions)?;
+    writeln!(r, "- robocluster {} ; seed {} ; training: {} missions (paper protocol) x {} seeds per learner, set and protocol ; protocols: {} ; evaluation: {} missions per method and set ; sweep: {} missions per point", p.version, p.seed, p.train_missions, p.train_seeds, p.protocols.iter().map(|x| x.name()).collect::<Vec<_>>().join(", "), p.eval_missions, p.sweep_missions)?;
     writeln!(r, "- evaluation missions of set s at battery b are seeded `derive_seed(derive_seed({}, s), bits(b))`, mission i with `derive_seed(that, i)`: every method meets the same missions", p.seed)?;
     writeln!(r, "- training seed k of a learner: `derive_seed({}, 1000 + k)`; static search on seeds tagged `SEARCH_SEED_TAG` (never evaluation seeds)", p.seed)?;
     writeln!(r, "- wall times: `timing.json` (each phase's recorded time; kept out of this report and `summary.json`, which depend on the results only, so a run shared by several workers renders the same bytes)")?;
@@ -419,7 +427,60 @@ fn beyond_the_paper(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
         writeln!(r, "- set {set}: levels {:?} (moving threshold {:.0} %, static threshold {:.0} %, keep exploration {}, search {}, rescue {}, path planning {}, merging {})", levels, 10.0 * levels[0] as f64, 10.0 * levels[1] as f64, keep(levels[2], 6), keep(levels[3], 6), keep(levels[4], 6), keep(levels[5], 6), keep(levels[6], 5))?;
     }
     writeln!(r)?;
+    robocluster_protocol(r, cx)?;
     firmware_table(r, rep)?;
+    Ok(())
+}
+
+/// The learners of the `robocluster` protocol beside the tuned static rule and Market, and
+/// issue 15's goal per learner and set.
+fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
+    let p = &cx.rep.plan;
+    if !p.protocols.contains(&Protocol::Robocluster) {
+        return Ok(());
+    }
+    let rc = p.robocluster;
+    writeln!(r, "### The learners under the `robocluster` protocol (issue 15)\n")?;
+    writeln!(r, "Each learner trained as `train --protocol robocluster` does ({} training missions; its demonstrator, the best fixed action of a coordinate descent on the training seed's own missions at {} missions per trial; {} pre-training steps; model selection on {} training-side missions), with the training seeds above, then evaluated on the evaluation missions. Issue 15's goal: each learner fails at most the tuned static rule plus 1 point on every set, with a spread over the training seeds (max - min) of at most 5 points. Failure rate (%):\n", rc.missions, rc.search_missions, rc.pretrain_steps, rc.select_missions)?;
+    let mut table = protocol_table(cx.rep, Protocol::Robocluster);
+    table.retain(|(m, _), _| {
+        matches!(m, Method::Market | Method::Static | Method::Bdq | Method::MaT | Method::MaS)
+    });
+    let mut chart = method_figure(
+        r,
+        (&table, cx.sets),
+        ("Failure rate, robocluster protocol", "failure rate (%)"),
+        (|s| format!(" set {s} |"), "---|"),
+        failure_cell,
+    )?;
+    chart.rate = true;
+    writeln!(r, "\n![robocluster protocol](fig10_robocluster.png)\n")?;
+    bar_chart(&cx.out.join("fig10_robocluster"), &chart)?;
+    writeln!(r, "| set | learner | seeds | failure: mean (min-max) | spread | tuned static | goal |")?;
+    writeln!(r, "|---|---|---|---|---|---|---|")?;
+    for &set in cx.sets {
+        let rule = table.get(&(Method::Static, set)).and_then(|es| es.first());
+        for m in [Method::Bdq, Method::MaT, Method::MaS] {
+            let Some(es) = table.get(&(m, set)) else {
+                continue;
+            };
+            let rates: Vec<f64> = es.iter().map(|e| e.summary.failure_rate).collect();
+            let (mean, _) = mean_sd(&rates);
+            let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min);
+            let hi = rates.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let goal = rule.map_or("-", |e| {
+                let met = hi <= e.summary.failure_rate + 0.01 + 1e-12 && hi - lo <= 0.05 + 1e-12;
+                if met {
+                    "met"
+                } else {
+                    "missed"
+                }
+            });
+            let rule = rule.map_or("-".into(), |e| pct(e.summary.failure_rate));
+            writeln!(r, "| {set} | {} | {} | {} ({}-{}) | {} | {rule} | {goal} |", m.label(), rates.len(), pct(mean), pct(lo), pct(hi), pct(hi - lo))?;
+        }
+    }
+    writeln!(r)?;
     Ok(())
 }
 
@@ -438,6 +499,7 @@ fn firmware_table(r: &mut String, rep: &Reproduction) -> Result<()> {
                 e.method == method
                     && e.set == set
                     && e.train_seed == Some(k)
+                    && e.protocol == Protocol::Paper
                     && !e.csv.contains("sweep-")
             })
             .map_or("-".to_string(), |e| pct(e.summary.failure_rate))

@@ -14,9 +14,8 @@
 
 use serde::Serialize;
 
-use super::ReproducePlan;
+use super::{ReproducePlan, TrainJob};
 use crate::method::Method;
-use crate::train::LearnerKind;
 
 /// The last stage.
 pub const STAGES: u8 = 3;
@@ -44,23 +43,17 @@ pub enum Spec {
     },
     /// One training of a learner.
     Train {
-        /// Task set.
-        set: u8,
-        /// The learner.
-        learner: LearnerKind,
-        /// Training seed index.
-        seed: usize,
+        /// Which training.
+        #[serde(flatten)]
+        job: TrainJob,
     },
     /// A trained model on the evaluation missions.
     LearnedEval {
-        /// Task set.
-        set: u8,
-        /// The learner.
-        learner: LearnerKind,
-        /// Training seed index.
-        seed: usize,
+        /// Which training's model.
+        #[serde(flatten)]
+        job: TrainJob,
     },
-    /// A trained BDQ quantized to int8 (`export-weights`).
+    /// A trained BDQ of the paper protocol quantized to int8 (`export-weights`).
     Export {
         /// Task set.
         set: u8,
@@ -74,7 +67,8 @@ pub enum Spec {
         /// Training seed index.
         seed: usize,
     },
-    /// One point of Fig. 11's sweep on set 1: Market, or BDQ of training seed 0.
+    /// One point of Fig. 11's sweep on set 1: Market, or the paper protocol's BDQ of
+    /// training seed 0.
     Sweep {
         /// Market or BDQ.
         method: Method,
@@ -90,12 +84,8 @@ impl Spec {
             Spec::Baseline { method, set } => format!("{method}-set{set}"),
             Spec::Search { set } => format!("static-search-set{set}"),
             Spec::StaticEval { set } => format!("static-set{set}"),
-            Spec::Train { set, learner, seed } => {
-                format!("train-{}-set{set}-seed{seed}", learner.name())
-            }
-            Spec::LearnedEval { set, learner, seed } => {
-                format!("{}-set{set}-seed{seed}", learner.name())
-            }
+            Spec::Train { job } => format!("train-{}", super::job_name(job)),
+            Spec::LearnedEval { job } => super::job_name(job),
             Spec::Export { set, seed } => format!("export-bdq-set{set}-seed{seed}"),
             Spec::FirmwareEval { set, seed } => format!("firmware-set{set}-seed{seed}"),
             Spec::Sweep { method, battery_wh } => format!("sweep-{method}-{battery_wh:.0}wh"),
@@ -106,20 +96,16 @@ impl Spec {
     pub fn needs(&self) -> Vec<Spec> {
         match *self {
             Spec::StaticEval { set } => vec![Spec::Search { set }],
-            Spec::LearnedEval { set, learner, seed } => vec![Spec::Train { set, learner, seed }],
+            Spec::LearnedEval { job } => vec![Spec::Train { job }],
             Spec::Export { set, seed } => vec![Spec::Train {
-                set,
-                learner: LearnerKind::Bdq,
-                seed,
+                job: super::paper_bdq(set, seed),
             }],
             Spec::FirmwareEval { set, seed } => vec![Spec::Export { set, seed }],
             Spec::Sweep {
                 method: Method::Bdq,
                 ..
             } => vec![Spec::Train {
-                set: 1,
-                learner: LearnerKind::Bdq,
-                seed: 0,
+                job: super::paper_bdq(1, 0),
             }],
             _ => Vec::new(),
         }
@@ -149,15 +135,10 @@ pub fn phase_list(plan: &ReproducePlan) -> Vec<Spec> {
         list.extend([Spec::Search { set }, Spec::StaticEval { set }]);
     }
     let jobs = plan.training_jobs();
-    list.extend(
-        jobs.iter()
-            .map(|&(set, learner, seed)| Spec::Train { set, learner, seed }),
-    );
-    list.extend(
-        jobs.iter()
-            .map(|&(set, learner, seed)| Spec::LearnedEval { set, learner, seed }),
-    );
-    let bdq = plan.learners.contains(&LearnerKind::Bdq);
+    list.extend(jobs.iter().map(|&job| Spec::Train { job }));
+    list.extend(jobs.iter().map(|&job| Spec::LearnedEval { job }));
+    let bdq = plan.learners.contains(&crate::train::LearnerKind::Bdq)
+        && plan.protocols.contains(&crate::protocol::Protocol::Paper);
     if bdq {
         for &set in &plan.sets {
             for seed in 0..plan.train_seeds {
@@ -263,10 +244,10 @@ mod tests {
             }
         }
         let count = |st| list.iter().filter(|s| s.stage() == st).count();
-        // Quick: 3 sets x (3 baselines + 1 search + 6 trainings) + 3 Market sweep points;
-        // 3 x (1 + 6 + 2) + 3 BDQ sweep points; 3 x 2 firmware evaluations.
-        assert_eq!((count(1), count(2), count(3)), (33, 30, 6));
-        assert_eq!(list.len(), 69);
+        // Quick: 3 sets x (3 baselines + 1 search + 2 protocols x 6 trainings) + 3 Market
+        // sweep points; 3 x (1 + 2 x 6 + 2) + 3 BDQ sweep points; 3 x 2 firmware evaluations.
+        assert_eq!((count(1), count(2), count(3)), (51, 48, 6));
+        assert_eq!(list.len(), 105);
         let mut names: Vec<String> = list.iter().map(Spec::name).collect();
         names.sort();
         names.dedup();
