@@ -2,13 +2,15 @@
 # The runs behind docs/results.md, "The robocluster protocol (issue 15)": trainings under the
 # `robocluster` protocol and the recipe without its demonstrations, each followed by a
 # 1000-mission evaluation of the model `train` selected on held-out missions (`--seed 99`) and,
-# for the protocol's runs, on the evaluation missions (`evaluate`'s default seed 0); and the best fixed rule of each set (`tune-static`, then the same
-# 1000 missions). Finished runs are reused, so the script can be stopped and started again.
+# for the protocol's runs, on the evaluation missions (`evaluate`'s default seed 0), with the
+# last model beside it (`--pick last`); and the best fixed rule of each set (`tune-static`,
+# then the same 1000 missions). Finished runs are reused, so the script can be stopped and started again.
 #
 # Usage: scripts/protocol_runs.sh OUT_DIR JOB...
 #   JOB = KIND:SET:SEED, KIND one of
 #     R   BDQ, `train --protocol robocluster`
 #     M   MA-T, `train --protocol robocluster`
+#     A   MA-S, `train --protocol robocluster`
 #     B   BDQ, the robocluster recipe without demonstrations (learner file below)
 #     T   BDQ, issue 22's combined recipe with Table VII's memory and target period, 400
 #         missions (learner file below; trained, not evaluated: an ablation row)
@@ -39,7 +41,7 @@ failed=0
 for job in "$@"; do
   IFS=: read -r kind set seed <<<"$job"
   dir="$OUT/$kind-set$set-s$seed"
-  [ -f "$dir/eval.json" ] && continue
+  [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || [ "$kind" = S ]; } && continue
   [ -f "$dir/heldout.json" ] && { [ "$kind" = T ] || [ "$kind" = B ]; } && continue
   case $kind in
     S)
@@ -51,6 +53,7 @@ for job in "$@"; do
       continue ;;
     R) method=bdq; args=(--protocol robocluster) ;;
     M) method=ma-t; args=(--protocol robocluster) ;;
+    A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     T) method=bdq
@@ -73,7 +76,12 @@ for job in "$@"; do
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --seed 99 \
       --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
   [ "$kind" = T ] || [ "$kind" = B ] && continue   # ablation rows: no evaluation missions
-  run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
-    --out "$dir/eval.json" >>"$dir.log" 2>&1
+  [ -f "$dir/eval.json" ] ||
+    run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
+      --out "$dir/eval.json" >>"$dir.log" 2>&1
+  # The model after the last training mission on the same missions: what the learning after
+  # the pre-trained model gave, beside the model selection kept.
+  run evaluate --method "$method" --model "$dir" --pick last --set "$set" --missions 1000 \
+    --threads 1 --out "$dir/last-eval.json" >>"$dir.log" 2>&1
 done
 exit $failed

@@ -9,7 +9,9 @@ protocol"), printing two Markdown tables:
    --seed 99`), mean and min-max over the seeds of a row;
 2. the protocol on the evaluation missions: each selected model's failure rate on the 1000
    evaluation missions (eval.json), per learner and set, against the best fixed rule of the
-   same set, with the goal (at most the rule + 1 point, a spread over seeds of at most 5).
+   same set, with the goal (at most the rule + 1 point, a spread over seeds of at most 5), and
+   the last model of each run on the same missions (last-eval.json, `evaluate --pick last`)
+   with the training mission each selected model is from.
 
 Usage: python3 scripts/protocol_summary.py OUT_DIR
 """
@@ -23,6 +25,7 @@ import sys
 KINDS = {
     "R": "BDQ, robocluster protocol",
     "M": "MA-T, robocluster protocol",
+    "A": "MA-S, robocluster protocol",
     "B": "BDQ, robocluster recipe without demonstrations",
     "T": "BDQ, issue 22's recipe, Table VII memory and target, 400 missions",
 }
@@ -42,7 +45,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMBT])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(r"([RMABT])-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found
@@ -90,8 +93,9 @@ def main(out):
               f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} | {held_txt} |")
     print()
     print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | per seed | "
-          "spread | best fixed rule | goal: at most rule + 1, spread at most 5 |")
-    print("|---|---|---|---|---|---|---|---|")
+          "spread | best fixed rule | goal: at most rule + 1, spread at most 5 | "
+          "selected after (missions) | last model, same missions |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         if kind in "BT":
             continue
@@ -112,8 +116,15 @@ def main(out):
             if len(pts) < 5 and max(pts) > 100 * rule + 1.0:
                 verdict = "missed"
             rule_txt = f"{100 * rule:.1f}"
+        picked = []
+        for d in done:
+            with open(os.path.join(d, "train.json")) as f:
+                picked.append(str(json.load(f).get("result", {}).get("best_mission", "-")))
+        lasts = [failure(os.path.join(d, "last-eval.json")) for d in done
+                 if os.path.exists(os.path.join(d, "last-eval.json"))]
+        last_txt = spread(lasts) + ("" if len(lasts) == len(done) else f" ({len(lasts)} seeds)")
         print(f"| {s} | {KINDS[kind].split(',')[0]} | {len(pts)} | {spread(evals)} | {per_seed} | {sp:.1f} | "
-              f"{rule_txt} | {verdict} |")
+              f"{rule_txt} | {verdict} | {', '.join(picked)} | {last_txt} |")
 
 
 if __name__ == "__main__":

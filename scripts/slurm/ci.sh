@@ -7,7 +7,7 @@
 #   scripts/slurm/ci.sh BIN [WORKDIR]     # BIN: a robocluster binary
 #
 # OPTIONS: $RC_SLURM_OPTIONS, by default `--quick --sets 1` (the quick run's phases of set 1
-# and the sweep: 27 of its 69 phases, every kind; the whole `--quick` takes about three times
+# and the sweep: 39 of its 105 phases, every kind; the whole `--quick` takes about three times
 # as long, which would push the test command past its 30-minute budget on two cores).
 #
 # Installs nothing (test.sh installs slurm-wlm and munge); stops the daemons it started.
