@@ -302,7 +302,7 @@ struct ScalingArgs {
 
 #[derive(Args, Debug)]
 struct ReproduceArgs {
-    /// Fewer missions and seeds, the same code paths (about 2 minutes).
+    /// Fewer missions and seeds, the same code paths (about 5 minutes on 2 cores).
     #[arg(long)]
     quick: bool,
     /// Output directory.
