@@ -99,6 +99,19 @@ pub fn list_files(dir: &Path, skip: &[&str]) -> Result<Vec<String>> {
 }
 
 impl Manifest {
+    /// The manifest as seen from its subdirectory `sub`: the files under `sub/`, by path
+    /// relative to it (the other fields as they are). A run's `best/` and `last/` models are
+    /// listed in the run's manifest, not in one of their own.
+    pub fn under(&self, sub: &str) -> Manifest {
+        let prefix = format!("{sub}/");
+        Manifest {
+            files: (self.files.iter())
+                .filter_map(|(k, v)| Some((k.strip_prefix(&prefix)?.to_string(), v.clone())))
+                .collect(),
+            ..self.clone()
+        }
+    }
+
     /// A manifest of the files now under `dir` (top-level names in `skip` left out), for
     /// `learner` with `network`, bound to the plan whose `train.json` bytes are `plan`.
     pub fn of_dir(

@@ -25,7 +25,7 @@ use robocluster_shared::observation::STATE_LEN;
 
 use crate::manifest::{crc_hex, first_difference, Manifest, MANIFEST};
 use crate::rl::net::BranchingQNet;
-use crate::train::{checkpoints_dir, LearnerKind, TrainPlan};
+use crate::train::{checkpoints_dir, LearnerKind, Pick, TrainPlan};
 
 /// The lock file of a run directory.
 pub const LOCK: &str = ".lock";
@@ -321,8 +321,18 @@ pub fn verify_checkpoint(ckpt: &Path, plan: &TrainPlan) -> Result<Manifest> {
 
 /// Verifies the final model of run directory `dir` before it is loaded: its manifest, every
 /// file it lists, its kind among `kinds`, and `train.json` and `model` (the files or
-/// directory named `model*` at the top) listed. Returns the manifest.
+/// directory named `model*` at the top) listed. Returns the manifest. For a run's `best/` or
+/// `last/` (`evaluate --pick`), which have no manifest of their own, the run's manifest is
+/// read, its kind checked, and the files under that subdirectory verified; it is returned as
+/// seen from there ([`Manifest::under`]), so a damaged `last/` does not refuse `best/`.
 pub fn verify_model(dir: &Path, kinds: &[LearnerKind]) -> Result<Manifest> {
+    if let Some((run, pick)) = picked_model(dir) {
+        let m = Manifest::read(run)?;
+        m.require_kind(run, kinds)?;
+        let sub = m.under(pick.name());
+        sub.verify_files(dir)?;
+        return Ok(sub);
+    }
     anyhow::ensure!(
         dir.is_dir(),
         "{} is not a training directory (train one with `robocluster train --out {}`)",
@@ -341,6 +351,20 @@ pub fn verify_model(dir: &Path, kinds: &[LearnerKind]) -> Result<Manifest> {
     m.verify_files(dir)?;
     m.require(dir, PLAN)?;
     Ok(m)
+}
+
+/// `DIR/best` or `DIR/last` of a finished run: `DIR` and which, when `dir` has no manifest of
+/// its own and `DIR` has one.
+fn picked_model(dir: &Path) -> Option<(&Path, Pick)> {
+    if dir.join(MANIFEST).is_file() {
+        return None;
+    }
+    let name = dir.file_name()?.to_str()?;
+    let pick = [Pick::Best, Pick::Last]
+        .into_iter()
+        .find(|p| p.name() == name)?;
+    let run = dir.parent()?;
+    run.join(MANIFEST).is_file().then_some((run, pick))
 }
 
 /// Refuses a `train.json` edited since the run's newest verified manifest (a checkpoint's,

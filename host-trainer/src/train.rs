@@ -1138,6 +1138,20 @@ mod tests {
         let (dir, which) = model_source(tmp.path(), Some(Pick::Last)).unwrap();
         assert_eq!(dir, tmp.path().join("last"));
         assert!(which.starts_with("the last model"), "{which}");
+        // `evaluate --pick best|last` loads them, verified by the run's manifest: a byte
+        // changed in last/ is refused, best/ still loads.
+        for p in [Pick::Best, Pick::Last] {
+            let (dir, _) = model_source(tmp.path(), Some(p)).unwrap();
+            crate::policies::BdqPolicy::load(&dir).unwrap();
+        }
+        let bpk = tmp.path().join("last/model.bpk");
+        let mut bytes = std::fs::read(&bpk).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 1;
+        std::fs::write(&bpk, bytes).unwrap();
+        let e = crate::policies::BdqPolicy::load_net(&tmp.path().join("last")).unwrap_err();
+        assert!(format!("{e:#}").contains("last/model.bpk"), "{e:#}");
+        crate::policies::BdqPolicy::load(&tmp.path().join("best")).unwrap();
         // The plan reads back from the train.json with its result.
         let plan_back: TrainPlan = serde_json::from_value(record).unwrap();
         assert_eq!(plan_back.selection, plan.selection);
