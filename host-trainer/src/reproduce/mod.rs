@@ -995,3 +995,46 @@ pub fn run(plan: &ReproducePlan, out: &Path, inv: Invocation) -> Result<Outcome>
         timing,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A full run's `robocluster` training is `train --protocol robocluster` with the
+    /// reproduction's training seed, and its key names the protocol's demonstrator search; a
+    /// `paper` training's key is its plan alone (the records of runs made before protocols
+    /// existed stay valid), and `--quick` shrinks only the sizes it names.
+    #[test]
+    fn robocluster_trainings_are_the_protocols_and_paper_keys_are_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        let plan = ReproducePlan::full(3);
+        let run = Run::new(&plan, dir.path(), false, 0);
+        let job = |protocol| TrainJob {
+            set: 2,
+            learner: LearnerKind::MaT,
+            seed: 4,
+            protocol,
+        };
+        let rc = run.train_plan(job(Protocol::Robocluster)).unwrap();
+        let settings = paper_settings(2).unwrap();
+        let direct =
+            TrainPlan::with_protocol(LearnerKind::MaT, settings, Protocol::Robocluster, derive_seed(3, 1004));
+        let json = |p: &TrainPlan| serde_json::to_value(p).unwrap();
+        assert_eq!(json(&rc), json(&direct));
+        let key = serde_json::to_value(run.train_key(job(Protocol::Robocluster), &rc)).unwrap();
+        assert_eq!(key["demonstrator_search"]["missions"], 1000);
+        let paper = run.train_plan(job(Protocol::Paper)).unwrap();
+        let key = serde_json::to_value(run.train_key(job(Protocol::Paper), &paper)).unwrap();
+        assert_eq!(key, json(&paper));
+        assert_eq!(paper.missions, 40);
+
+        let quick = ReproducePlan::quick(3);
+        let run = Run::new(&quick, dir.path(), false, 0);
+        let small = run.train_plan(job(Protocol::Robocluster)).unwrap();
+        assert_eq!((small.missions, small.selection.missions), (4, 10));
+        assert_eq!(small.multi.agent.demo.pretrain_steps, 50);
+        assert_eq!(small.selection.ties, crate::train::Ties::Earlier);
+        assert_eq!(job_name(job(Protocol::Robocluster)), "robocluster-ma-t-set2-seed4");
+        assert_eq!(job_name(job(Protocol::Paper)), "ma-t-set2-seed4");
+    }
+}
