@@ -147,6 +147,32 @@ fn header(r: &mut String, rep: &Reproduction) -> Result<()> {
     Ok(())
 }
 
+/// The failure rates of a cell's evaluations, one per training seed, with their mean,
+/// standard deviation, minimum and maximum.
+struct SeedRates {
+    rates: Vec<f64>,
+    mean: f64,
+    sd: f64,
+    lo: f64,
+    hi: f64,
+}
+
+impl SeedRates {
+    fn of(es: &[&Evaluated]) -> Self {
+        let rates: Vec<f64> = es.iter().map(|e| e.summary.failure_rate).collect();
+        let (mean, sd) = mean_sd(&rates);
+        let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = rates.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        SeedRates {
+            rates,
+            mean,
+            sd,
+            lo,
+            hi,
+        }
+    }
+}
+
 /// A failure-rate cell of Fig. 10: one evaluation with its 95 % interval, or the mean and
 /// deviation over training seeds (whiskers: min-max over the seeds).
 fn failure_cell(r: &mut String, c: Option<&Vec<&Evaluated>>) -> Result<Option<Bar>> {
@@ -165,10 +191,13 @@ fn failure_cell(r: &mut String, c: Option<&Vec<&Evaluated>>) -> Result<Option<Ba
             })
         }
         Some(es) => {
-            let rates: Vec<f64> = es.iter().map(|e| e.summary.failure_rate).collect();
-            let (mean, sd) = mean_sd(&rates);
-            let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min);
-            let hi = rates.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let SeedRates {
+                rates,
+                mean,
+                sd,
+                lo,
+                hi,
+            } = SeedRates::of(es);
             let each: Vec<String> = rates.iter().map(|x| pct(*x)).collect();
             write!(
                 r,
@@ -432,6 +461,13 @@ fn beyond_the_paper(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
     Ok(())
 }
 
+/// Issue 15's goal: every training seed fails at most this share of missions more than the
+/// tuned static rule (1 point) ...
+const GOAL_ABOVE_RULE: f64 = 0.01;
+
+/// ... and the seeds' failure rates span at most this (5 points).
+const GOAL_SPREAD: f64 = 0.05;
+
 /// The learners of the `robocluster` protocol beside the tuned static rule and Market, and
 /// issue 15's goal per learner and set.
 fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
@@ -464,12 +500,16 @@ fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
             let Some(es) = table.get(&(m, set)) else {
                 continue;
             };
-            let rates: Vec<f64> = es.iter().map(|e| e.summary.failure_rate).collect();
-            let (mean, _) = mean_sd(&rates);
-            let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min);
-            let hi = rates.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let SeedRates {
+                rates,
+                mean,
+                lo,
+                hi,
+                ..
+            } = SeedRates::of(es);
             let goal = rule.map_or("-", |e| {
-                let met = hi <= e.summary.failure_rate + 0.01 + 1e-12 && hi - lo <= 0.05 + 1e-12;
+                let met = hi <= e.summary.failure_rate + GOAL_ABOVE_RULE + 1e-12
+                    && hi - lo <= GOAL_SPREAD + 1e-12;
                 if met {
                     "met"
                 } else {
