@@ -14,6 +14,10 @@
 #     B   BDQ, the robocluster recipe without demonstrations (learner file below)
 #     T   BDQ, issue 22's combined recipe with Table VII's memory and target period, 400
 #         missions (learner file below; trained, not evaluated: an ablation row)
+#     N G L J P   BDQ, the B recipe with one of issue 15's levers (ablation rows, like B):
+#         N 3-step returns, G 2 gradient steps per auction, L the learning rate decayed
+#         linearly to a tenth over the 200 missions, J joint exploration (all branches or
+#         none), P prioritized replay (alpha 0.6, beta 0.4 to 1)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -36,26 +40,40 @@ learning_starts = 1000
 TOML
 { cat "$OUT/table-vii-target.toml"; printf 'memory_capacity = 10000\ntarget_update_every = 2000\n'; } \
   >"$OUT/no-demos.toml"
+lever() { { cat "$OUT/no-demos.toml"; printf '%s\n' "$2"; } >"$OUT/lever-$1.toml"; }
+lever N 'n_step = 3'
+lever G 'gradient_steps = 2'
+lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
+lever J 'exploration = "joint"'
+lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
 failed=0
 for job in "$@"; do
   IFS=: read -r kind set seed <<<"$job"
   dir="$OUT/$kind-set$set-s$seed"
-  [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || [ "$kind" = S ]; } && continue
-  [ -f "$dir/heldout.json" ] && { [ "$kind" = T ] || [ "$kind" = B ]; } && continue
+  [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
+  ablation=false
+  case $kind in T|B|N|G|L|J|P) ablation=true ;; esac
+  [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
       mkdir -p "$dir"
-      run tune-static --set "$set" --out "$dir/tune.json" >"$dir.log" 2>&1
+      [ -f "$dir/tune.json" ] || run tune-static --set "$set" --out "$dir/tune.json" >"$dir.log" 2>&1
       action=$(python3 -c 'import json,sys; print(",".join(map(str, json.load(open(sys.argv[1]))["best"]["levels"])))' "$dir/tune.json")
-      run evaluate --method static --action "$action" --set "$set" --missions 1000 --threads 1 \
-        --out "$dir/eval.json" >>"$dir.log" 2>&1
+      [ -f "$dir/eval.json" ] ||
+        run evaluate --method static --action "$action" --set "$set" --missions 1000 --threads 1 \
+          --out "$dir/eval.json" >>"$dir.log" 2>&1
+      # The same rule on the ablation rows' held-out missions (seed 99): their yardstick.
+      run evaluate --method static --action "$action" --set "$set" --missions 1000 --seed 99 \
+        --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
       continue ;;
     R) method=bdq; args=(--protocol robocluster) ;;
     M) method=ma-t; args=(--protocol robocluster) ;;
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    N|G|L|J|P) method=bdq
+       args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     T) method=bdq
        args=(--learner "$OUT/table-vii-target.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     *) echo "unknown job $job" >&2; exit 2 ;;
@@ -75,7 +93,7 @@ for job in "$@"; do
   [ -f "$dir/heldout.json" ] ||
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --seed 99 \
       --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
-  [ "$kind" = T ] || [ "$kind" = B ] && continue   # ablation rows: no evaluation missions
+  $ablation && continue   # ablation rows: no evaluation missions
   [ -f "$dir/eval.json" ] ||
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
       --out "$dir/eval.json" >>"$dir.log" 2>&1

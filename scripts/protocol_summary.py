@@ -7,7 +7,11 @@ protocol"), printing two Markdown tables:
    the model `train` selected (optimistic: the lowest of the evaluations on those very
    missions), and the selected model on 1000 held-out missions (heldout.json, `evaluate
    --seed 99`), mean and min-max over the seeds of a row;
-2. the protocol on the evaluation missions: each selected model's failure rate on the 1000
+2. issue 15's levers, each the B recipe (no demonstrations) with one change: per seed, the
+   selected model's failure rate on the 1000 held-out missions, against the best fixed rule
+   of the set on the same missions (S-setS-s0/heldout.json), the training mission the model
+   was selected after, and the training's wall time;
+3. the protocol on the evaluation missions: each selected model's failure rate on the 1000
    evaluation missions (eval.json), per learner and set, against the best fixed rule of the
    same set, with the goal (at most the rule + 1 point, a spread over seeds of at most 5), and
    the last model of each run on the same missions (last-eval.json, `evaluate --pick last`)
@@ -28,7 +32,16 @@ KINDS = {
     "A": "MA-S, robocluster protocol",
     "B": "BDQ, robocluster recipe without demonstrations",
     "T": "BDQ, issue 22's recipe, Table VII memory and target, 400 missions",
+    "N": "BDQ, no demonstrations, 3-step returns",
+    "G": "BDQ, no demonstrations, 2 gradient steps per auction",
+    "L": "BDQ, no demonstrations, learning rate decayed to a tenth",
+    "J": "BDQ, no demonstrations, joint exploration",
+    "P": "BDQ, no demonstrations, prioritized replay",
 }
+# The ablation rows: trained, evaluated on held-out training-side missions only.
+ABLATION = "BTNGLJP"
+# The lever rows beside their baseline B, in table order.
+LEVERS = "BNGLJP"
 
 
 def finished(d):
@@ -45,7 +58,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMABT])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(r"([RMABTNGLJP])-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found
@@ -92,12 +105,14 @@ def main(out):
         print(f"| {s} | {KINDS[kind]} | {len(sel)} | {spread(first)} (after {'/'.join(first_at)}) "
               f"| {spread(last)} (after {'/'.join(last_at)}) | {spread(best)} | {held_txt} |")
     print()
+    lever_table(out, found)
+    print()
     print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | per seed | "
           "spread | best fixed rule | goal: at most rule + 1, spread at most 5 | "
           "selected after (missions) | last model, same missions |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        if kind in "BT":
+        if kind in ABLATION:
             continue
         done = [d for d in dirs if os.path.exists(os.path.join(d, "eval.json"))]
         evals = [failure(os.path.join(d, "eval.json")) for d in done]
@@ -125,6 +140,43 @@ def main(out):
         last_txt = spread(lasts) + ("" if len(lasts) == len(done) else f" ({len(lasts)} seeds)")
         print(f"| {s} | {KINDS[kind].split(',')[0]} | {len(pts)} | {spread(evals)} | {per_seed} | {sp:.1f} | "
               f"{rule_txt} | {verdict} | {', '.join(picked)} | {last_txt} |")
+
+
+def wall_seconds(log):
+    """The training's wall time, as `train` printed it ("trained ... in 64.9 s")."""
+    try:
+        with open(log) as f:
+            m = re.search(r"^trained .* in ([0-9.]+) s", f.read(), re.M)
+    except OSError:
+        return "-"
+    return f"{float(m[1]):.0f}" if m else "-"
+
+
+def lever_table(out, found):
+    print("| set | row | seeds | held-out failure: mean (min-max) | per seed | seeds within the "
+          "rule + 1 | best fixed rule, same missions | selected after (missions) | "
+          "training wall time (s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], LEVERS.find(kv[0][0]))):
+        if kind not in LEVERS:
+            continue
+        done = [d for d in dirs if os.path.exists(os.path.join(d, "heldout.json"))]
+        if not done:
+            continue
+        held = [failure(os.path.join(d, "heldout.json")) for d in done]
+        per_seed = ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(done, held))
+        rule_path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
+        rule = failure(rule_path) if os.path.exists(rule_path) else None
+        within = "-" if rule is None else str(sum(100 * h <= 100 * rule + 1.0 for h in held))
+        picked, walls = [], []
+        for d in done:
+            with open(os.path.join(d, "train.json")) as f:
+                result = json.load(f).get("result", {})
+            picked.append(str(result.get("best_mission", "-")))
+            walls.append(wall_seconds(d + ".log"))
+        rule_txt = "-" if rule is None else f"{100 * rule:.1f}"
+        print(f"| {s} | {KINDS[kind]} | {len(done)} | {spread(held)} | {per_seed} | "
+              f"{within} of {len(done)} | {rule_txt} | {', '.join(picked)} | {', '.join(walls)} |")
 
 
 if __name__ == "__main__":

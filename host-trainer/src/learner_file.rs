@@ -199,7 +199,8 @@ pub fn overlay<T: Serialize + DeserializeOwned>(
     patch: &toml::Table,
     prefix: &str,
 ) -> Result<T> {
-    let base = toml::Table::try_from(base).context("internal: settings to TOML")?;
+    let mut base = toml::Table::try_from(base).context("internal: settings to TOML")?;
+    fill_implicit(&mut base, prefix)?;
     let mut merged = base.clone();
     let mut leaves = Vec::new();
     merge(&mut merged, patch, prefix, &mut leaves)?;
@@ -217,6 +218,34 @@ pub fn overlay<T: Serialize + DeserializeOwned>(
             anyhow::bail!("`{prefix}`: {}", e.message().trim())
         }
     }
+}
+
+/// Puts back into a BDQ's settings table (`[bdq]`, or `[multi]`'s `agent`) the keys its
+/// serialization leaves out while they hold their defaults (`BdqConfig`'s issue-15 levers,
+/// absent from older files and kept out of `train.json` unless set), so a learner file may
+/// set them.
+fn fill_implicit(table: &mut toml::Table, prefix: &str) -> Result<()> {
+    let agent = match prefix {
+        "bdq" => Some(&mut *table),
+        "multi" => table.get_mut("agent").and_then(toml::Value::as_table_mut),
+        _ => None,
+    };
+    let Some(agent) = agent else {
+        return Ok(());
+    };
+    let d = BdqConfig::default();
+    let implicit = [
+        ("n_step", toml::Value::try_from(d.n_step)),
+        ("gradient_steps", toml::Value::try_from(d.gradient_steps)),
+        ("exploration", toml::Value::try_from(d.exploration)),
+        ("lr_decay", toml::Value::try_from(d.lr_decay)),
+        ("priority", toml::Value::try_from(d.priority)),
+    ];
+    for (k, v) in implicit {
+        let v = v.with_context(|| format!("internal: `{k}` to TOML"))?;
+        agent.entry(k).or_insert(v);
+    }
+    Ok(())
 }
 
 /// Merges `patch` into `base`, refusing keys `base` lacks; records every replaced leaf
@@ -458,6 +487,36 @@ mod tests {
         }
         assert!(err("[bdqq]\ngamma = 0.5").contains("unknown table `[bdqq]`"));
         assert!(err("gamma = 0.5").contains("unknown table `[gamma]`"));
+    }
+
+    /// Issue 15's levers, which `train.json` leaves out while they hold their defaults, can be
+    /// set in `[bdq]` and `[multi.agent]`; a wrong value names the key.
+    #[test]
+    fn levers_can_be_set_though_train_json_omits_them() {
+        let mut p = plan();
+        apply(
+            &mut p,
+            "[bdq]\nn_step = 3\ngradient_steps = 2\nexploration = \"joint\"\n\
+             lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }\n\
+             priority = { alpha = 0.6, beta_episodes = 200 }\n\
+             [multi.agent]\nn_step = 2\n[multi.agent.lr_decay]\nfinal_fraction = 0.5",
+        )
+        .unwrap();
+        assert_eq!((p.bdq.n_step, p.bdq.gradient_steps), (3, 2));
+        assert_eq!(p.bdq.exploration, crate::rl::bdq::Exploration::Joint);
+        assert_eq!(
+            (p.bdq.lr_decay.final_fraction, p.bdq.lr_decay.episodes_to_final),
+            (0.1, 200)
+        );
+        assert_eq!(
+            (p.bdq.priority.alpha, p.bdq.priority.beta_episodes, p.bdq.priority.beta_start),
+            (0.6, 200, 0.4)
+        );
+        assert_eq!(p.multi.agent.n_step, 2);
+        assert_eq!(p.multi.agent.lr_decay.final_fraction, 0.5);
+        assert_eq!(p.multi.agent.gradient_steps, 1);
+        assert!(err("[bdq]\nexploration = \"boltzman\"").contains("`bdq.exploration`"));
+        assert!(err("[bdq.lr_decay]\nfinal = 0.1").contains("`bdq.lr_decay.final`"));
     }
 
     #[test]

@@ -84,11 +84,11 @@ struct TrainArgs {
     #[command(flatten)]
     mission: MissionArgs,
     /// The training protocol the plan starts from: `paper` (Table VII, 40 missions) or
-    /// `robocluster` (our recipe, 400 missions; docs/results.md). A learner file's
+    /// `robocluster` (our recipe, 200 missions; docs/results.md). A learner file's
     /// `protocol = "..."` chooses it too (the two must agree).
     #[arg(long, value_enum)]
     protocol: Option<Protocol>,
-    /// Training missions [default: the protocol's: paper 40, robocluster 400].
+    /// Training missions [default: the protocol's: paper 40, robocluster 200].
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     missions: Option<u64>,
     /// Seed of the run (network, exploration, replay, missions).

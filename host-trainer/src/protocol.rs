@@ -208,7 +208,7 @@ mod tests {
                 assert_eq!(c.learning_rate, 1e-4);
                 assert_eq!(c.loss, TdLoss::Huber(1.0));
                 assert_eq!(c.memory_capacity, ROBOCLUSTER_MEMORY);
-                // Exploration decays over 4/5 of the 400 missions, counted in missions.
+                // Exploration decays over 4/5 of the 200 missions, counted in missions.
                 assert_eq!(c.epsilon.decay_episodes, 160);
                 assert_eq!(c.target_update_every, 2000);
                 assert_eq!(c.demo.pretrain_steps, 2000);

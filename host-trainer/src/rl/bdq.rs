@@ -78,7 +78,8 @@ use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingNetConfig, BranchingQNet, InitScheme, NetError, NetHealth};
 pub use super::net::{dueling_aggregate, scale_gradient};
-use super::replay::{Batch, ReplayMemory, Transition};
+use super::priority::{importance_weights, PriorityConfig, SumTree};
+use super::replay::{Batch, NStep, ReplayMemory, Transition};
 
 /// Linear epsilon decay, in iterations (environment steps) or in finished episodes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -205,6 +206,95 @@ pub struct BdqConfig {
     pub init: InitScheme,
     /// Learning from demonstrations (default: off; see [`DemoConfig`]).
     pub demo: DemoConfig,
+    /// n-step returns (default 1, the 1-step target of eq. 14): the replay memory holds
+    /// `(s_t, a_t, r_t + ... + gamma^(n-1) r_{t+n-1}, s_{t+n}, done)` ([`NStep`]) and the
+    /// target bootstraps with `gamma^n`. Demonstrations stay 1-step transitions bootstrapped
+    /// with `gamma`. Issue 15's lever; files written before it read 1.
+    #[serde(skip_serializing_if = "is_one_usize")]
+    pub n_step: usize,
+    /// Learning steps per due step (default 1), each on a fresh batch: issue 15's "gradient
+    /// steps per auction". Files written before it read 1.
+    #[serde(skip_serializing_if = "is_one_u32")]
+    pub gradient_steps: u32,
+    /// A linear decay of the learning rate (default: `final_fraction` 1, a constant rate as
+    /// Table VII's). Files written before it read the constant rate.
+    #[serde(skip_serializing_if = "LrDecay::is_constant")]
+    pub lr_decay: LrDecay,
+    /// How a step explores (default [`Exploration::PerBranch`], step 1 of the module
+    /// documentation). Files written before it read per-branch.
+    #[serde(skip_serializing_if = "Exploration::is_per_branch")]
+    pub exploration: Exploration,
+    /// Prioritized replay (default `alpha` 0: uniform, [`super::priority`]). Files written
+    /// before it read uniform.
+    #[serde(skip_serializing_if = "PriorityConfig::is_uniform")]
+    pub priority: PriorityConfig,
+}
+
+fn is_one_usize(n: &usize) -> bool {
+    *n == 1
+}
+
+fn is_one_u32(n: &u32) -> bool {
+    *n == 1
+}
+
+/// A linear learning-rate decay in finished episodes: `learning_rate * (1 - (1 -
+/// final_fraction) * min(1, episodes / episodes_to_final))`, constant within an episode (as
+/// the exploration schedule in episodes). `final_fraction` 1 (the default) is a constant rate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LrDecay {
+    /// The learning rate's share left at the end of the decay (e.g. 0.1).
+    pub final_fraction: f64,
+    /// Length of the decay in finished episodes (missions); `final_fraction` after it.
+    pub episodes_to_final: u64,
+}
+
+impl Default for LrDecay {
+    fn default() -> Self {
+        LrDecay {
+            final_fraction: 1.0,
+            episodes_to_final: 0,
+        }
+    }
+}
+
+impl LrDecay {
+    /// Whether it keeps the rate constant (`final_fraction` 1).
+    pub fn is_constant(&self) -> bool {
+        self.final_fraction == 1.0
+    }
+
+    /// The learning rate after `episodes` finished episodes, from `base`.
+    pub fn rate(&self, base: f64, episodes: u64) -> f64 {
+        if self.is_constant() {
+            return base;
+        }
+        let f = if self.episodes_to_final == 0 {
+            1.0
+        } else {
+            (episodes as f64 / self.episodes_to_final as f64).min(1.0)
+        };
+        base * (1.0 - (1.0 - self.final_fraction) * f)
+    }
+}
+
+/// How an epsilon-greedy step explores.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Exploration {
+    /// Each branch explores on its own with probability epsilon (the BDQ reference).
+    #[default]
+    PerBranch,
+    /// With probability epsilon every branch explores at once, else none does: the whole
+    /// action is either uniform or greedy (a flat DQN's epsilon-greedy over the joint action).
+    Joint,
+}
+
+impl Exploration {
+    fn is_per_branch(&self) -> bool {
+        *self == Exploration::PerBranch
+    }
 }
 
 /// Learning from demonstrations, DQfD's way (Hester et al. 2018; issue 15): transitions of
@@ -278,6 +368,11 @@ impl Default for BdqConfig {
             branch_hidden: 128,
             init: InitScheme::Uniform,
             demo: DemoConfig::default(),
+            n_step: 1,
+            gradient_steps: 1,
+            lr_decay: LrDecay::default(),
+            exploration: Exploration::PerBranch,
+            priority: PriorityConfig::default(),
         }
     }
 }
@@ -569,6 +664,13 @@ pub struct Bdq {
     target: BranchingQNet,
     optim: Adam,
     memory: ReplayMemory,
+    /// The n-step windows of the running episode (`None` for 1-step returns).
+    n_step: Option<NStep>,
+    /// The replay memory's priorities (`None`: uniform replay).
+    priorities: Option<SumTree>,
+    /// Scratch of a prioritized draw: the slots and their probabilities.
+    slots: Vec<usize>,
+    probs: Vec<f64>,
     /// The demonstrations ([`DemoConfig`]), kept for the whole run.
     demos: Option<ReplayMemory>,
     batch: Batch,
@@ -613,6 +715,21 @@ impl Bdq {
                 "batch_size and memory_capacity must be >= 1".into(),
             ));
         }
+        if config.n_step == 0 || config.gradient_steps == 0 {
+            return Err(NetError::Invalid(
+                "n_step and gradient_steps must be >= 1".into(),
+            ));
+        }
+        if let Some(why) = config.priority.problem() {
+            return Err(NetError::Invalid(why));
+        }
+        let d = config.lr_decay;
+        if !(d.final_fraction.is_finite() && (0.0..=1.0).contains(&d.final_fraction)) {
+            return Err(NetError::Invalid(format!(
+                "lr_decay.final_fraction {} is not in [0, 1]",
+                d.final_fraction
+            )));
+        }
         let net_config = config.net_config(state_len, sub_actions);
         let device = device.clone().autodiff();
         let plain = device.clone().without_autodiff();
@@ -622,6 +739,12 @@ impl Bdq {
         let dims = sub_actions.len();
         Ok(Bdq {
             memory: ReplayMemory::new(config.memory_capacity, state_len, dims),
+            n_step: (config.n_step > 1)
+                .then(|| NStep::new(config.n_step, config.gamma, state_len, dims)),
+            priorities: (!config.priority.is_uniform())
+                .then(|| SumTree::new(config.memory_capacity)),
+            slots: vec![0; config.batch_size],
+            probs: vec![0.0; config.batch_size],
             demos: None,
             batch: Batch::new(config.batch_size, state_len, dims),
             explore_rng: Rng::new(derive_seed(config.seed, 1)),
@@ -737,21 +860,63 @@ impl Bdq {
             Some(_) => self.config.demo.demo_rows(b),
             None => 0,
         };
-        if k < b {
-            self.memory
-                .sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b - k);
-        }
+        let weights = match &self.priorities {
+            Some(tree) if k < b => {
+                // Prioritized replay: stratified draws by priority, importance weights (demo
+                // rows weigh 1).
+                let (slots, probs) = (&mut self.slots[..b - k], &mut self.probs[..b - k]);
+                tree.sample(&mut self.replay_rng, self.memory.len(), slots, probs);
+                self.memory.fill_rows(&mut self.batch, 0..b - k, slots);
+                let beta = self.config.priority.beta(self.episodes);
+                let mut w = importance_weights(probs, self.memory.len(), beta);
+                w.resize(b, 1.0);
+                Some(w)
+            }
+            _ => {
+                if k < b {
+                    self.memory
+                        .sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b - k);
+                }
+                None
+            }
+        };
         if let Some(demos) = self.demos.as_ref().filter(|_| k > 0) {
             demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, b - k..b);
         }
-        self.learn_on_batch(k)
+        let Some(weights) = weights else {
+            return self.learn_on_batch(k);
+        };
+        let (loss, row_td) = self.learn_weighted(k, &weights);
+        // New priorities of the replay rows drawn: their mean |TD error| over the branches.
+        let (alpha, eps) = (self.config.priority.alpha, self.config.priority.epsilon);
+        if let Some(tree) = &mut self.priorities {
+            for (&slot, &td) in self.slots[..b - k].iter().zip(&row_td) {
+                tree.set(slot, td as f64 + eps, alpha);
+            }
+        }
+        loss
     }
 
     /// Steps 3.2 to 3.5 on the batch in `self.batch`, whose last `demo_rows` rows are
     /// demonstrations (the large-margin loss of [`margin_loss`] is added on them).
     fn learn_on_batch(&mut self, demo_rows: usize) -> f32 {
-        let (loss, abs_td) = self.batch_loss(demo_rows);
+        let (loss, abs_td, _) = self.batch_loss(demo_rows, None);
+        self.step_on(loss, abs_td)
+    }
 
+    /// [`learn_on_batch`](Self::learn_on_batch) with each row's loss weighted by `weights`
+    /// (prioritized replay's importance weights); also returns each row's mean `|TD error|`
+    /// over the branches (before the update).
+    fn learn_weighted(&mut self, demo_rows: usize, weights: &[f32]) -> (f32, Vec<f32>) {
+        let (loss, abs_td, row_td) = self.batch_loss(demo_rows, Some(weights));
+        let row_td = row_td
+            .map(|t| net::tensor_to_vec(t.into_data()))
+            .unwrap_or_default();
+        (self.step_on(loss, abs_td), row_td)
+    }
+
+    /// Step 3.5 on a loss of the online network's graph.
+    fn step_on(&mut self, loss: Tensor<1>, abs_td: Tensor<1>) -> f32 {
         // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`). The loss's value
         // is read and its graph dropped, and so is the acting snapshot, before the step: both
         // share the parameters' buffers, which Adam then updates in place instead of copying.
@@ -759,9 +924,11 @@ impl Bdq {
         let loss = loss.into_scalar::<f32>();
         self.acting = None;
         let online = std::mem::replace(&mut self.online, self.target.clone());
-        self.online = self
-            .optim
-            .step(self.config.learning_rate, online, &mut grads);
+        let rate = self
+            .config
+            .lr_decay
+            .rate(self.config.learning_rate, self.episodes);
+        self.online = self.optim.step(rate, online, &mut grads);
         self.updates += 1;
         self.stats = self.stats.plus(LearnStats {
             updates: 1,
@@ -772,8 +939,14 @@ impl Bdq {
     }
 
     /// Steps 3.2 to 3.4 on the batch in `self.batch`: the loss (on the autodiff device, the
-    /// online network's graph attached) and the mean `|TD error|` (detached).
-    fn batch_loss(&mut self, demo_rows: usize) -> (Tensor<1>, Tensor<1>) {
+    /// online network's graph attached) and the mean `|TD error|` (detached). With `weights`
+    /// (one per row), each row's TD loss is weighted by it, and each row's mean `|TD error|`
+    /// over the branches comes back too (`[1, B]`, detached).
+    fn batch_loss(
+        &mut self,
+        demo_rows: usize,
+        weights: Option<&[f32]>,
+    ) -> (Tensor<1>, Tensor<1>, Option<Tensor<2>>) {
         let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
         let plain = self.plain.clone();
         let host = |v: &[f32], shape: [usize; 2], device: &Device| {
@@ -802,8 +975,22 @@ impl Bdq {
             .sum_dim(0)
             .reshape([b, 1]);
         let reward = host(&self.batch.rewards, [b, 1], &plain);
-        let not_done = host(&self.batch.not_done, [b, 1], &plain);
-        let y = reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32);
+        let y = if self.config.n_step == 1 {
+            let not_done = host(&self.batch.not_done, [b, 1], &plain);
+            reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32)
+        } else {
+            // n-step rows bootstrap with gamma^n, the demonstration rows (the last
+            // `demo_rows`, 1-step transitions) with gamma.
+            let g = self.config.gamma;
+            let gn = g.powi(self.config.n_step as i32);
+            let bootstrap: Vec<f32> = (0..b)
+                .map(|row| {
+                    let discount = if row < b - demo_rows { gn } else { g };
+                    self.batch.not_done[row] * discount / dims as f32
+                })
+                .collect();
+            reward + host(&bootstrap, [b, 1], &plain) * next_value
+        };
 
         // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1), padded form.
         let scale = if self.config.scale_trunk_gradient {
@@ -825,7 +1012,15 @@ impl Bdq {
         let taken = Tensor::<3, Int>::from_data(TensorData::new(taken, [dims, b, 1]), &self.device);
         let errors = q.clone().gather(2, taken).reshape([dims, b]) - y.reshape([1, b]);
         let abs_td = errors.clone().detach().abs().mean();
-        let mut loss = loss_of_error_matrix(errors, self.config.loss);
+        let (mut loss, row_td) = match weights {
+            None => (loss_of_error_matrix(errors, self.config.loss), None),
+            Some(w) => {
+                let row_td = errors.clone().detach().abs().mean_dim(0);
+                let w = Tensor::<2>::from_data(TensorData::new(w.to_vec(), [1, b]), &self.device);
+                let weighted = per_sample_loss(errors, self.config.loss) * w;
+                (weighted.mean(), Some(row_td))
+            }
+        };
         let demo = &self.config.demo;
         if demo_rows > 0 && demo.margin_weight > 0.0 {
             let k = demo_rows;
@@ -835,7 +1030,7 @@ impl Bdq {
             loss = loss + j_e.mul_scalar(demo.margin_weight);
         }
 
-        (loss, abs_td)
+        (loss, abs_td, row_td)
     }
 
     /// Keep `demos` as the run's demonstrations ([`DemoConfig`]); they must be transitions of
@@ -919,6 +1114,9 @@ impl Bdq {
             replay_rng: self.replay_rng.clone(),
         };
         write_sealed(&resume_path(path), &state)?;
+        if let Some(tree) = &self.priorities {
+            write_sealed(&priorities_path(path), tree)?;
+        }
         match &self.demos {
             Some(d) => write_sealed(&demos_path(path), d),
             None => Ok(()),
@@ -948,6 +1146,13 @@ impl Bdq {
         bdq.memory = state.memory;
         bdq.explore_rng = state.explore_rng;
         bdq.replay_rng = state.replay_rng;
+        if bdq.priorities.is_some() {
+            let file = priorities_path(path);
+            let tree: SumTree = read_sealed(&file)?;
+            tree.validate(bdq.config.memory_capacity)
+                .map_err(|e| NetError::Invalid(format!("{}: {}", file.display(), e.0)))?;
+            bdq.priorities = Some(tree);
+        }
         let demos = demos_path(path);
         if demos.exists() {
             bdq.set_demonstrations(read_sealed(&demos)?)
@@ -955,6 +1160,12 @@ impl Bdq {
         }
         Ok(bdq)
     }
+}
+
+/// The priorities' file of the resumable checkpoint at `path` (only with prioritized
+/// replay).
+fn priorities_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("priorities")
 }
 
 /// The demonstrations' file of the resumable checkpoint at `path` (only with
@@ -1005,9 +1216,18 @@ impl Learner for Bdq {
         );
         let eps = self.epsilon() as f64;
         let mut any_greedy = false;
-        for e in self.explore.iter_mut() {
-            *e = self.explore_rng.chance(eps);
-            any_greedy |= !*e;
+        match self.config.exploration {
+            Exploration::PerBranch => {
+                for e in self.explore.iter_mut() {
+                    *e = self.explore_rng.chance(eps);
+                    any_greedy |= !*e;
+                }
+            }
+            Exploration::Joint => {
+                let explore = self.explore_rng.chance(eps);
+                self.explore.fill(explore);
+                any_greedy = !explore;
+            }
         }
         if any_greedy {
             let mut greedy = std::mem::take(&mut self.greedy);
@@ -1031,12 +1251,33 @@ impl Learner for Bdq {
     /// it, learn if due, copy the target network if due. Returns the loss if a learning step
     /// ran.
     fn observe(&mut self, t: Transition<'_>) -> Option<f32> {
-        self.memory.push(t);
+        let slot = self.memory.next_slot();
+        let stored = match &mut self.n_step {
+            Some(acc) => acc.push(t, &mut self.memory),
+            None => {
+                self.memory.push(t);
+                1
+            }
+        };
+        if let Some(tree) = &mut self.priorities {
+            // New transitions get the largest priority seen so far.
+            let (p, alpha) = (tree.max_priority(), self.config.priority.alpha);
+            for j in 0..stored {
+                tree.set((slot + j) % self.config.memory_capacity, p, alpha);
+            }
+        }
         self.steps += 1;
         let ready = self.steps >= self.config.learning_starts as u64
             && self.memory.len() >= self.config.batch_size;
-        let loss =
-            (ready && self.steps % self.config.train_every.max(1) == 0).then(|| self.learn_step());
+        let loss = (ready && self.steps % self.config.train_every.max(1) == 0).then(|| {
+            let n = self.config.gradient_steps.max(1);
+            let sum: f32 = (0..n).map(|_| self.learn_step()).sum();
+            if n == 1 {
+                sum
+            } else {
+                sum / n as f32
+            }
+        });
         if target_update_due(&self.config, self.steps) {
             self.target = self.online.valid();
         }
@@ -1084,8 +1325,13 @@ impl Learner for Bdq {
         self.episodes
     }
 
+    /// Counts the episode; an episode cut without a terminal state leaves n-step windows
+    /// pending, which are dropped ([`NStep`]).
     fn finish_episode(&mut self) {
         self.episodes += 1;
+        if let Some(acc) = &mut self.n_step {
+            acc.clear();
+        }
     }
 
     /// `derive_seed(seed, 3)`: episode `k` of the learner's life is reset with seed
@@ -1260,7 +1506,20 @@ mod tests {
                 });
             }
             bdq.memory.sample_into(&mut bdq.replay_rng, &mut bdq.batch);
-            let (padded, _) = bdq.batch_loss(0);
+            let (padded, _, _) = bdq.batch_loss(0, None);
+            // Importance weights scale each row's loss: all ones give the same loss, a
+            // weight of 3 on every row three times it, and each row's |TD error| comes back.
+            let ones = vec![1.0f32; bdq.batch.size()];
+            let (w1, _, rows) = bdq.batch_loss(0, Some(&ones));
+            let (w3, _, _) = bdq.batch_loss(0, Some(&vec![3.0f32; bdq.batch.size()]));
+            let (p, w1, w3) = (
+                padded.clone().into_scalar::<f32>(),
+                w1.into_scalar::<f32>(),
+                w3.into_scalar::<f32>(),
+            );
+            assert!((w1 - p).abs() <= 1e-6 * p.abs().max(1.0), "{w1} {p}");
+            assert!((w3 - 3.0 * p).abs() <= 1e-5 * p.abs().max(1.0), "{w3} {p}");
+            assert_eq!(rows.map(|r| r.dims()), Some([1, bdq.batch.size()]));
 
             let (b, dims) = (bdq.batch.size(), sub_actions.len());
             let (plain, ad) = (bdq.plain.clone(), bdq.device.clone());
@@ -1625,6 +1884,201 @@ mod tests {
         send::<BranchingQNet>();
     }
 
+    /// Issue 15's levers are off by default, absent from files that do not set them (so
+    /// older `train.json` files and their digests are unchanged), read from files that do,
+    /// and refused when impossible.
+    #[test]
+    fn levers_default_off_and_read_from_files() {
+        let json = serde_json::to_string(&BdqConfig::default()).unwrap();
+        for key in ["n_step", "gradient_steps", "lr_decay", "exploration"] {
+            assert!(!json.contains(&format!("\"{key}\"")), "{key} in {json}");
+        }
+        let c: BdqConfig = serde_json::from_str(
+            r#"{"n_step": 3, "gradient_steps": 2, "exploration": "joint",
+                "lr_decay": {"final_fraction": 0.1, "episodes_to_final": 200}}"#,
+        )
+        .unwrap();
+        assert_eq!((c.n_step, c.gradient_steps), (3, 2));
+        assert_eq!(c.exploration, Exploration::Joint);
+        assert_eq!(
+            c.lr_decay,
+            LrDecay {
+                final_fraction: 0.1,
+                episodes_to_final: 200
+            }
+        );
+        let back: BdqConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        for bad in [
+            BdqConfig {
+                n_step: 0,
+                ..small_config(1)
+            },
+            BdqConfig {
+                gradient_steps: 0,
+                ..small_config(1)
+            },
+            BdqConfig {
+                lr_decay: LrDecay {
+                    final_fraction: 1.5,
+                    episodes_to_final: 10,
+                },
+                ..small_config(1)
+            },
+        ] {
+            let e = Bdq::for_env(bad, &env).unwrap_err().to_string();
+            assert!(e.contains("n_step") || e.contains("final_fraction"), "{e}");
+        }
+    }
+
+    /// The linear learning-rate decay, by hand: 1e-4 to a tenth over 100 episodes.
+    #[test]
+    fn lr_decay_by_hand() {
+        let d = LrDecay {
+            final_fraction: 0.1,
+            episodes_to_final: 100,
+        };
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(d.rate(1e-4, 0), 1e-4));
+        assert!(close(d.rate(1e-4, 50), 0.55e-4)); // 1 - 0.9 * 0.5
+        assert!(close(d.rate(1e-4, 100), 1e-5));
+        assert!(close(d.rate(1e-4, 400), 1e-5));
+    }
+
+    /// A 3-step learner with gamma g stores the 3-step windows of its episodes and takes the
+    /// same learning step as a 1-step learner with gamma g^3 that is fed those windows.
+    #[test]
+    fn n_step_learner_is_a_one_step_learner_on_the_windows() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let g = 0.5f32;
+        let three = BdqConfig {
+            n_step: 3,
+            gamma: g,
+            ..small_config(4)
+        };
+        let mut a = Bdq::for_env(three, &env).unwrap();
+        let mut b = Bdq::for_env(
+            BdqConfig {
+                gamma: g.powi(3),
+                ..small_config(4)
+            },
+            &env,
+        )
+        .unwrap();
+        let states: Vec<[f32; 4]> = (0..6).map(|k| [k as f32 * 0.1, 1.0, -0.5, 0.0]).collect();
+        let rewards = [1.0f32, 2.0, 4.0, 8.0, 16.0];
+        for k in 0..5 {
+            a.observe(Transition {
+                state: &states[k],
+                action: &[k % 3, k % 4, k % 2],
+                reward: rewards[k],
+                next_state: &states[k + 1],
+                done: k == 4,
+            });
+        }
+        // Windows: s0 -> 1 + 1 + 1 = 3 (to s3), s1 -> 6 (s4), s2 -> 12 (s5, the terminal
+        // one reached by the fifth), then the terminal flush s3 -> 8 + 8 = 16, s4 -> 16.
+        let m = a.memory();
+        let got: Vec<(f32, f32, bool)> = (0..m.len())
+            .map(|i| {
+                let (_, _, r, s2, d) = m.get(i);
+                (r, s2[0], d)
+            })
+            .collect();
+        let want = [
+            (3.0, 0.3, false),
+            (6.0, 0.4, false),
+            (12.0, 0.5, true),
+            (16.0, 0.5, true),
+            (16.0, 0.5, true),
+        ];
+        assert_eq!(got.len(), want.len());
+        for ((r, s2, d), (wr, ws2, wd)) in got.iter().zip(want) {
+            assert!(
+                (r - wr).abs() < 1e-6 && (s2 - ws2).abs() < 1e-6 && *d == wd,
+                "{got:?}"
+            );
+        }
+        for i in 0..m.len() {
+            let (s, act, r, s2, done) = m.get(i);
+            let act: Vec<usize> = act.iter().map(|&x| x as usize).collect();
+            b.observe(Transition {
+                state: s,
+                action: &act,
+                reward: r,
+                next_state: s2,
+                done,
+            });
+        }
+        let (la, lb) = (a.learn_step(), b.learn_step());
+        assert!((la - lb).abs() <= 1e-5 * lb.abs().max(1.0), "{la} {lb}");
+        let q = [0.2f32, 1.0, -0.5, 0.0];
+        let (qa, qb) = (a.policy().q_values(&q, 1), b.policy().q_values(&q, 1));
+        for (x, y) in qa.iter().zip(&qb) {
+            assert!((x - y).abs() < 1e-5, "{qa:?} {qb:?}");
+        }
+    }
+
+    /// Joint exploration explores every branch or none; per-branch exploration mixes them.
+    /// Several gradient steps per due step are that many updates.
+    #[test]
+    fn joint_exploration_and_gradient_steps() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let half = EpsilonSchedule {
+            start: 0.5,
+            end: 0.5,
+            decay_steps: 0,
+            decay_episodes: 0,
+        };
+        let flags = |exploration| {
+            let mut bdq = Bdq::for_env(
+                BdqConfig {
+                    exploration,
+                    epsilon: half,
+                    ..small_config(3)
+                },
+                &env,
+            )
+            .unwrap();
+            let mut action = [0usize; 3];
+            (0..200)
+                .map(|_| {
+                    bdq.act(&[0.0, 1.0, 0.0, 0.0], &mut action);
+                    bdq.explore.clone()
+                })
+                .collect::<Vec<_>>()
+        };
+        let joint = flags(Exploration::Joint);
+        assert!(joint.iter().all(|f| f.iter().all(|&e| e == f[0])));
+        assert!(joint.iter().any(|f| f[0]) && joint.iter().any(|f| !f[0]));
+        let per_branch = flags(Exploration::PerBranch);
+        assert!(per_branch.iter().any(|f| f.iter().any(|&e| e != f[0])));
+
+        let mut bdq = Bdq::for_env(
+            BdqConfig {
+                gradient_steps: 3,
+                learning_starts: 1,
+                batch_size: 2,
+                ..small_config(3)
+            },
+            &env,
+        )
+        .unwrap();
+        let s = [0.0f32, 1.0, 0.0, 0.0];
+        for k in 0..4u64 {
+            let loss = bdq.observe(Transition {
+                state: &s,
+                action: &[0, 1, 0],
+                reward: 1.0,
+                next_state: &s,
+                done: false,
+            });
+            assert_eq!(loss.is_some(), k >= 1, "step {k}");
+        }
+        assert_eq!(bdq.updates(), 9);
+    }
+
     /// Same seed, same run, bit for bit.
     #[test]
     fn training_is_deterministic() {
@@ -1707,6 +2161,78 @@ mod tests {
         let mut env3 = env2.clone();
         let c = train(&mut plain, &mut env3, 25, |_| {});
         assert_ne!(c, a);
+    }
+
+    /// Prioritized replay: new transitions get the largest priority, a learning step sets
+    /// each drawn slot's priority to its mean |TD error| + epsilon (to the power alpha), and
+    /// a resumed learner with the levers on (priorities, 3-step returns, two gradient steps,
+    /// a decaying rate) continues bit for bit; a missing priorities file is named.
+    #[test]
+    fn prioritized_replay_updates_and_resumes() {
+        let per = PriorityConfig {
+            alpha: 0.6,
+            beta_start: 0.4,
+            beta_episodes: 20,
+            epsilon: 1e-6,
+        };
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+        let mut bdq = Bdq::for_env(
+            BdqConfig {
+                priority: per,
+                learning_starts: 10_000,
+                ..small_config(6)
+            },
+            &env,
+        )
+        .unwrap();
+        let s = [0.0f32, 1.0, 0.0, 0.0];
+        for k in 0..5usize {
+            bdq.observe(Transition {
+                state: &s,
+                action: &[k % 3, k % 4, k % 2],
+                reward: k as f32,
+                next_state: &s,
+                done: false,
+            });
+        }
+        let tree = bdq.priorities.clone().unwrap();
+        assert_eq!(tree.total(), 5.0, "five slots of priority 1");
+        bdq.learn_step();
+        let tree = bdq.priorities.as_ref().unwrap();
+        assert!(tree.total() != 5.0);
+        for &slot in &bdq.slots {
+            let p = tree.get(slot);
+            assert!(p > 0.0 && p != 1.0, "slot {slot}: {p}");
+        }
+
+        let config = BdqConfig {
+            priority: per,
+            n_step: 3,
+            gradient_steps: 2,
+            lr_decay: LrDecay {
+                final_fraction: 0.1,
+                episodes_to_final: 40,
+            },
+            ..small_config(9)
+        };
+        let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+        let mut bdq = Bdq::for_env(config, &env).unwrap();
+        train(&mut bdq, &mut env, 30, |_| {});
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bdq.bpk");
+        bdq.save_resumable(&path).unwrap();
+        let mut resumed = Bdq::load_resumable(&path, &Device::flex()).unwrap();
+        let mut env2 = env.clone();
+        let a = train(&mut bdq, &mut env, 20, |_| {});
+        let b = train(&mut resumed, &mut env2, 20, |_| {});
+        assert_eq!(a, b, "episode statistics");
+        assert_eq!(bdq.priorities, resumed.priorities);
+        assert_eq!(bdq.policy().layers(), resumed.policy().layers());
+        std::fs::remove_file(path.with_extension("priorities")).unwrap();
+        let e = Bdq::load_resumable(&path, &Device::flex())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bdq.priorities"), "{e}");
     }
 
     #[test]

@@ -7,6 +7,7 @@
 //! | [`learner`] | — | the [`Learner`](learner::Learner) trait and its one episode loop (BDQ, MA-S, MA-T) |
 //! | [`net`] | IV-B-1, Fig. 6, eq. 13 | the branching dueling Q-network (BDQ: N branches; dueling DQN: 1) |
 //! | [`replay`] | Table VII | ring replay memory (256) with uniform sampling into preallocated batches |
+//! | [`priority`] | — | proportional prioritized replay (Schaul et al. 2016): a sum tree, importance weights |
 //! | [`adam`] | Table VII | Adam with per-tensor norm clipping, on host buffers, state serializable |
 //! | [`bdq`] | IV-B-1, eqs. 13-14, Table VII | the BDQ learner |
 //! | [`multi`] | IV-B-2, Figs. 7-8, Table VII | MA-S and MA-T: one dueling double DQN per group of dimensions |
@@ -23,6 +24,8 @@ pub mod learner;
 pub mod multi;
 #[cfg(feature = "learn")]
 pub mod net;
+#[cfg(feature = "learn")]
+pub mod priority;
 pub mod replay;
 pub mod synthetic;
 

@@ -176,19 +176,147 @@ impl ReplayMemory {
         assert_eq!(batch.state_len, self.state_len, "batch state length");
         assert_eq!(batch.dims, self.dims, "batch action dimensions");
         assert!(rows.end <= batch.size, "rows past the batch");
-        let (sl, dims) = (self.state_len, self.dims);
         for b in rows {
             let i = rng.below(self.len as u64) as usize;
-            batch.indices[b] = i;
-            batch.states[b * sl..(b + 1) * sl].copy_from_slice(&self.states[i * sl..(i + 1) * sl]);
-            batch.next_states[b * sl..(b + 1) * sl]
-                .copy_from_slice(&self.next_states[i * sl..(i + 1) * sl]);
-            for d in 0..dims {
-                batch.actions[b * dims + d] = self.actions[i * dims + d] as i64;
-            }
-            batch.rewards[b] = self.rewards[i];
-            batch.not_done[b] = if self.dones[i] { 0.0 } else { 1.0 };
+            self.copy_row(i, batch, b);
         }
+    }
+
+    /// Fill rows `rows.start..rows.start + slots.len()` of `batch` with the stored transitions
+    /// `slots` (storage order, each below [`len`](Self::len)): prioritized replay's draws.
+    ///
+    /// # Panics
+    ///
+    /// If a slot is not below `len`, the batch was made for other sizes or the rows reach
+    /// past it.
+    pub fn fill_rows(&self, batch: &mut Batch, rows: Range<usize>, slots: &[usize]) {
+        assert_eq!(batch.state_len, self.state_len, "batch state length");
+        assert_eq!(batch.dims, self.dims, "batch action dimensions");
+        assert_eq!(rows.len(), slots.len(), "one slot per row");
+        assert!(rows.end <= batch.size, "rows past the batch");
+        for (b, &i) in rows.zip(slots) {
+            assert!(i < self.len, "slot {i} of {} transitions", self.len);
+            self.copy_row(i, batch, b);
+        }
+    }
+
+    /// Copy stored transition `i` into row `b` of `batch`.
+    fn copy_row(&self, i: usize, batch: &mut Batch, b: usize) {
+        let (sl, dims) = (self.state_len, self.dims);
+        batch.indices[b] = i;
+        batch.states[b * sl..(b + 1) * sl].copy_from_slice(&self.states[i * sl..(i + 1) * sl]);
+        batch.next_states[b * sl..(b + 1) * sl]
+            .copy_from_slice(&self.next_states[i * sl..(i + 1) * sl]);
+        for d in 0..dims {
+            batch.actions[b * dims + d] = self.actions[i * dims + d] as i64;
+        }
+        batch.rewards[b] = self.rewards[i];
+        batch.not_done[b] = if self.dones[i] { 0.0 } else { 1.0 };
+    }
+
+    /// The slot the next [`push`](Self::push) writes (storage order).
+    pub fn next_slot(&self) -> usize {
+        self.next
+    }
+}
+
+/// n-step returns (issue 15's lever; Sutton and Barto 7.1): turns the stream of one
+/// episode's 1-step transitions into `(s_t, a_t, R_t, s_{t+n}, done)` with
+/// `R_t = r_t + gamma r_{t+1} + ... + gamma^(n-1) r_{t+n-1}`, which the learner bootstraps
+/// with `gamma^n` ([`Bdq`](super::bdq::Bdq)'s target). Near a terminal transition the window
+/// is shorter and ends in the terminal state (`done`, no bootstrap), so every transition of an
+/// episode that ends in a terminal state is stored once. An episode *cut* without a terminal
+/// state ([`NStep::clear`] at the cut) drops its last `n - 1` windows, which have no `n`-th
+/// successor inside the episode: the mission never cuts (it ends in success, an empty battery
+/// or the timeout, all terminal), so training on missions loses none. `n = 1` passes every
+/// transition through unchanged.
+///
+/// Pending windows are not part of a resumable checkpoint: checkpoints are taken between
+/// episodes, when none is pending.
+#[derive(Clone, Debug)]
+pub struct NStep {
+    n: usize,
+    gamma: f32,
+    state_len: usize,
+    dims: usize,
+    /// The pending windows' first states, actions and rewards, oldest first.
+    states: std::collections::VecDeque<Vec<f32>>,
+    actions: std::collections::VecDeque<Vec<usize>>,
+    rewards: std::collections::VecDeque<f32>,
+}
+
+impl NStep {
+    /// An empty accumulator for `n`-step returns (`n >= 1`) discounted by `gamma`.
+    pub fn new(n: usize, gamma: f32, state_len: usize, dims: usize) -> Self {
+        assert!(n >= 1, "n-step returns need n >= 1");
+        NStep {
+            n,
+            gamma,
+            state_len,
+            dims,
+            states: std::collections::VecDeque::with_capacity(n),
+            actions: std::collections::VecDeque::with_capacity(n),
+            rewards: std::collections::VecDeque::with_capacity(n),
+        }
+    }
+
+    /// Its `n`.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Windows waiting for their `n`-th successor.
+    pub fn pending(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// Forget the pending windows (an episode cut without a terminal state).
+    pub fn clear(&mut self) {
+        self.states.clear();
+        self.actions.clear();
+        self.rewards.clear();
+    }
+
+    /// The discounted sum of the pending rewards, oldest first.
+    fn window_return(&self) -> f32 {
+        let mut ret = 0.0f32;
+        let mut discount = 1.0f32;
+        for &r in &self.rewards {
+            ret += discount * r;
+            discount *= self.gamma;
+        }
+        ret
+    }
+
+    /// Take one 1-step transition; store into `memory` every window it completes: the oldest
+    /// pending one once `n` are pending, and all of them (shorter, ending in the terminal
+    /// state) when `t.done`. Returns how many it stored.
+    pub fn push(&mut self, t: Transition<'_>, memory: &mut ReplayMemory) -> usize {
+        assert_eq!(t.state.len(), self.state_len, "state length");
+        assert_eq!(t.action.len(), self.dims, "action dimensions");
+        self.states.push_back(t.state.to_vec());
+        self.actions.push_back(t.action.to_vec());
+        self.rewards.push_back(t.reward);
+        let mut stored = 0;
+        while self.pending() == self.n || (t.done && self.pending() > 0) {
+            let reward = self.window_return();
+            let (Some(state), Some(action), Some(_)) = (
+                self.states.pop_front(),
+                self.actions.pop_front(),
+                self.rewards.pop_front(),
+            ) else {
+                break;
+            };
+            memory.push(Transition {
+                state: &state,
+                action: &action,
+                reward,
+                next_state: t.next_state,
+                done: t.done,
+            });
+            stored += 1;
+        }
+        stored
     }
 }
 
@@ -324,5 +452,77 @@ mod tests {
             .unwrap_err()
             .0
             .contains("in order"));
+    }
+
+    /// Push `rewards` as one episode on a 1-value state `k`, the last transition terminal
+    /// if `terminal`, through an `n`-step accumulator; the stored `(state, reward, next, done)`.
+    fn n_step_episode(n: usize, rewards: &[f32], terminal: bool) -> Vec<(f32, f32, f32, bool)> {
+        let mut m = ReplayMemory::new(16, 1, 1);
+        let mut acc = NStep::new(n, 0.5, 1, 1);
+        for (k, &r) in rewards.iter().enumerate() {
+            let done = terminal && k + 1 == rewards.len();
+            acc.push(
+                Transition {
+                    state: &[k as f32],
+                    action: &[k % 2],
+                    reward: r,
+                    next_state: &[k as f32 + 1.0],
+                    done,
+                },
+                &mut m,
+            );
+        }
+        (0..m.len())
+            .map(|i| {
+                let (s, _, r, s2, d) = m.get(i);
+                (s[0], r, s2[0], d)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn n_step_returns_by_hand() {
+        // gamma 0.5, rewards 1, 2, 4, 8, terminal after the fourth: n = 3 stores
+        // s0: 1 + 0.5*2 + 0.25*4 = 3 -> s3, once three are pending; the terminal fourth then
+        // completes s1: 2 + 0.5*4 + 0.25*8 = 6, and flushes s2: 4 + 0.5*8 = 8 and s3: 8, all
+        // three ending in the terminal state s4.
+        let got = n_step_episode(3, &[1.0, 2.0, 4.0, 8.0], true);
+        assert_eq!(
+            got,
+            vec![
+                (0.0, 3.0, 3.0, false),
+                (1.0, 6.0, 4.0, true),
+                (2.0, 8.0, 4.0, true),
+                (3.0, 8.0, 4.0, true),
+            ]
+        );
+        // n = 1 stores the transitions themselves.
+        let one = n_step_episode(1, &[1.0, 2.0, 4.0], true);
+        assert_eq!(
+            one,
+            vec![
+                (0.0, 1.0, 1.0, false),
+                (1.0, 2.0, 2.0, false),
+                (2.0, 4.0, 3.0, true)
+            ]
+        );
+        // Cut without a terminal state: the last n - 1 windows stay pending, then clear.
+        let cut = n_step_episode(3, &[1.0, 2.0, 4.0, 8.0], false);
+        assert_eq!(cut, vec![(0.0, 3.0, 3.0, false), (1.0, 6.0, 4.0, false)]);
+        let mut acc = NStep::new(3, 0.5, 1, 1);
+        let mut m = ReplayMemory::new(4, 1, 1);
+        acc.push(
+            Transition {
+                state: &[0.0],
+                action: &[0],
+                reward: 1.0,
+                next_state: &[1.0],
+                done: false,
+            },
+            &mut m,
+        );
+        assert_eq!((acc.pending(), m.len()), (1, 0));
+        acc.clear();
+        assert_eq!(acc.pending(), 0);
     }
 }
