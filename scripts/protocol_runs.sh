@@ -18,6 +18,9 @@
 #         N 3-step returns, G 2 gradient steps per auction, L the learning rate decayed
 #         linearly to a tenth over the 200 missions, J joint exploration (all branches or
 #         none), P prioritized replay (alpha 0.6, beta 0.4 to 1)
+#     D   BDQ, the B recipe for 400 missions (issue 15's whole budget)
+#     C   BDQ, the B recipe for 400 missions with joint exploration and the learning rate
+#         decayed linearly to a tenth over them (the two levers whose seeds spread least)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -46,6 +49,9 @@ lever G 'gradient_steps = 2'
 lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
 lever J 'exploration = "joint"'
 lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
+lever D ''
+lever C 'exploration = "joint"
+lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
 failed=0
 for job in "$@"; do
@@ -53,7 +59,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|P) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|P|C|D) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -74,6 +80,8 @@ for job in "$@"; do
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     N|G|L|J|P) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    C|D) method=bdq
+       args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     T) method=bdq
        args=(--learner "$OUT/table-vii-target.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     *) echo "unknown job $job" >&2; exit 2 ;;

@@ -37,11 +37,13 @@ KINDS = {
     "L": "BDQ, no demonstrations, learning rate decayed to a tenth",
     "J": "BDQ, no demonstrations, joint exploration",
     "P": "BDQ, no demonstrations, prioritized replay",
+    "D": "BDQ, no demonstrations, 400 missions",
+    "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJP"
+ABLATION = "BTNGLJPCD"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJP"
+LEVERS = "BNGLJPDC"
 
 
 def finished(d):
@@ -58,7 +60,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMABTNGLJP])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(r"([RMABTNGLJPCD])-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found

@@ -98,7 +98,7 @@ fn stale(name: &str) -> bool {
         .is_some_and(|n| n.len() == 6 && n.bytes().all(|b| b.is_ascii_digit()))
 }
 
-/// Removes the stale temporary files and directories under `dir` (see [`stale`]); the
+/// Removes the stale temporary files and directories under `dir` (see `stale`); the
 /// number removed.
 pub fn remove_stale_temps(dir: &Path) -> Result<usize> {
     let mut removed = 0;

@@ -1,5 +1,5 @@
 //! Issue 23: failure rate and iterations against the fleet's size. For each task set and
-//! fleet size, the static rule is tuned on training seeds ([`static_search`], its own seeds),
+//! fleet size, the static rule is tuned on training seeds ([`crate::static_search`], its own seeds),
 //! then Market, the tuned static rule and optionally a BDQ trained on another fleet size (the
 //! state vector is pooled, so the same network runs on any fleet) are evaluated on the same
 //! evaluation seeds. `robocluster scaling` writes the points as JSON and CSV and draws two

@@ -34,6 +34,14 @@
 //!    network ([`target_update_due`]: iterations of the environment, `iterations_per_step` per
 //!    learner step, so every 20 auctions on the mission).
 //!
+//! Issue 15's levers change these steps, each off by default (docs/model.md, "Ablation
+//! options"): [`BdqConfig::exploration`] (step 1: the whole action explores or none of it),
+//! [`BdqConfig::n_step`] (step 2 stores n-step windows, [`NStep`]; step 3.2 bootstraps with
+//! `gamma^n`), [`BdqConfig::priority`] (step 3.1 draws by priority, step 3.4 weights each row
+//! by its importance weight and step 3.5 sets the drawn rows' new priorities,
+//! [`super::priority`]), [`BdqConfig::gradient_steps`] (step 3 runs that many times) and
+//! [`BdqConfig::lr_decay`] (step 3.5's rate falls linearly in missions).
+//!
 //! Table VII fixes the learning rate (1e-3), gamma (0.95 for BDQ; 0.90 for the multi-agent
 //! learners, a setting here), the target period (40), the memory (256) and the batch (32). The
 //! exploration schedule, the network sizes (the BDQ reference's 512-256 trunk and 128-unit
@@ -388,7 +396,7 @@ impl BdqConfig {
     }
 }
 
-/// What one training episode did, passed to the per-episode callback of [`Bdq::train`].
+/// What one training episode did, passed to the per-episode callback of [`super::learner::train`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
     /// Index of the episode over the learner's life (0-based).
