@@ -21,6 +21,10 @@
 #     D   BDQ, the B recipe for 400 missions (issue 15's whole budget)
 #     C   BDQ, the B recipe for 400 missions with joint exploration and the learning rate
 #         decayed linearly to a tenth over them (the two levers whose seeds spread least)
+#     U   MA-T, the B recipe (every sub-agent), 200 missions
+#     V   MA-T, the B recipe for 400 missions with the learning rate decayed linearly to a
+#         tenth over them (joint exploration is per-branch exploration for its one-branch
+#         sub-agents)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -34,22 +38,28 @@ mkdir -p "$OUT"
 # with the same stability changes.
 # Issue 22's combined recipe (the T row, with Table VII's memory and target period) and the
 # same with the robocluster protocol's memory and target period (the B row).
-cat >"$OUT/table-vii-target.toml" <<'TOML'
+# Each learner file is written to a temporary name and renamed, so that a run started in
+# parallel never reads one half written.
+put() { local tmp; tmp=$(mktemp "$1.XXXXXX"); cat >"$tmp"; mv -f "$tmp" "$1"; }
+put "$OUT/table-vii-target.toml" <<'TOML'
 [bdq]
 learning_rate = 1e-4
 loss = { Huber = 1.0 }
 init = "xavier-zero-bias"
 learning_starts = 1000
 TOML
-{ cat "$OUT/table-vii-target.toml"; printf 'memory_capacity = 10000\ntarget_update_every = 2000\n'; } \
-  >"$OUT/no-demos.toml"
-lever() { { cat "$OUT/no-demos.toml"; printf '%s\n' "$2"; } >"$OUT/lever-$1.toml"; }
+{ cat "$OUT/table-vii-target.toml"; printf 'memory_capacity = 10000\ntarget_update_every = 2000\n'; } |
+  put "$OUT/no-demos.toml"
+lever() { { cat "$OUT/no-demos.toml"; printf '%s\n' "$2"; } | put "$OUT/lever-$1.toml"; }
 lever N 'n_step = 3'
 lever G 'gradient_steps = 2'
 lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
 lever J 'exploration = "joint"'
 lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
 lever D ''
+sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
+{ cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'; } |
+  put "$OUT/lever-V.toml"
 lever C 'exploration = "joint"
 lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
@@ -59,7 +69,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|P|C|D) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|P|C|D|U|V) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -82,6 +92,10 @@ for job in "$@"; do
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
+    U) method=ma-t
+       args=(--learner "$OUT/lever-U.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    V) method=ma-t
+       args=(--learner "$OUT/lever-V.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     T) method=bdq
        args=(--learner "$OUT/table-vii-target.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     *) echo "unknown job $job" >&2; exit 2 ;;

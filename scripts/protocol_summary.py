@@ -39,11 +39,13 @@ KINDS = {
     "P": "BDQ, no demonstrations, prioritized replay",
     "D": "BDQ, no demonstrations, 400 missions",
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
+    "U": "MA-T, robocluster recipe without demonstrations",
+    "V": "MA-T, no demonstrations, 400 missions, decayed learning rate",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJPCD"
+ABLATION = "BTNGLJPCDUV"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJPDC"
+LEVERS = "BNGLJPDCUV"
 
 
 def finished(d):
@@ -60,7 +62,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMABTNGLJPCD])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(r"([RMABTNGLJPCDUV])-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found
