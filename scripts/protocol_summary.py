@@ -62,7 +62,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(r"([RMABTNGLJPCDUV])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(rf"([{''.join(KINDS)}])-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found

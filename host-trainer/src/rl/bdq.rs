@@ -218,11 +218,11 @@ pub struct BdqConfig {
     /// `(s_t, a_t, r_t + ... + gamma^(n-1) r_{t+n-1}, s_{t+n}, done)` ([`NStep`]) and the
     /// target bootstraps with `gamma^n`. Demonstrations stay 1-step transitions bootstrapped
     /// with `gamma`. Issue 15's lever; files written before it read 1.
-    #[serde(skip_serializing_if = "is_one_usize")]
+    #[serde(skip_serializing_if = "is_one")]
     pub n_step: usize,
     /// Learning steps per due step (default 1), each on a fresh batch: issue 15's "gradient
     /// steps per auction". Files written before it read 1.
-    #[serde(skip_serializing_if = "is_one_u32")]
+    #[serde(skip_serializing_if = "is_one")]
     pub gradient_steps: u32,
     /// A linear decay of the learning rate (default: `final_fraction` 1, a constant rate as
     /// Table VII's). Files written before it read the constant rate.
@@ -238,12 +238,9 @@ pub struct BdqConfig {
     pub priority: PriorityConfig,
 }
 
-fn is_one_usize(n: &usize) -> bool {
-    *n == 1
-}
-
-fn is_one_u32(n: &u32) -> bool {
-    *n == 1
+/// `n == 1`: a count left at its default (serde's `skip_serializing_if`).
+fn is_one<T: PartialEq + From<u8>>(n: &T) -> bool {
+    *n == T::from(1)
 }
 
 /// A linear learning-rate decay in finished episodes: `learning_rate * (1 - (1 -
@@ -646,6 +643,11 @@ struct ResumeState {
 
 const RESUME_FORMAT: &str = "robocluster-bdq-resume/1";
 
+/// A host buffer of the batch as a `shape` tensor on `device`.
+fn host_tensor(v: &[f32], shape: [usize; 2], device: &Device) -> Tensor<2> {
+    Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
+}
+
 /// The target network's file of the resumable checkpoint at `path`.
 fn target_path(path: &Path) -> std::path::PathBuf {
     path.with_extension("target.bpk")
@@ -891,13 +893,10 @@ impl Bdq {
         if let Some(demos) = self.demos.as_ref().filter(|_| k > 0) {
             demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, b - k..b);
         }
-        let Some(weights) = weights else {
-            return self.learn_on_batch(k);
-        };
-        let (loss, row_td) = self.learn_weighted(k, &weights);
+        let (loss, row_td) = self.learn_on_batch(k, weights.as_deref());
         // New priorities of the replay rows drawn: their mean |TD error| over the branches.
         let (alpha, eps) = (self.config.priority.alpha, self.config.priority.epsilon);
-        if let Some(tree) = &mut self.priorities {
+        if let (Some(tree), Some(row_td)) = (&mut self.priorities, row_td) {
             for (&slot, &td) in self.slots[..b - k].iter().zip(&row_td) {
                 tree.set(slot, td as f64 + eps, alpha);
             }
@@ -906,25 +905,18 @@ impl Bdq {
     }
 
     /// Steps 3.2 to 3.5 on the batch in `self.batch`, whose last `demo_rows` rows are
-    /// demonstrations (the large-margin loss of [`margin_loss`] is added on them).
-    fn learn_on_batch(&mut self, demo_rows: usize) -> f32 {
-        let (loss, abs_td, _) = self.batch_loss(demo_rows, None);
-        self.step_on(loss, abs_td)
-    }
+    /// demonstrations (the large-margin loss of [`margin_loss`] is added on them). With
+    /// `weights` (prioritized replay's importance weights, one per row) each row's TD loss is
+    /// weighted, and each row's mean `|TD error|` over the branches before the update comes
+    /// back too.
+    fn learn_on_batch(
+        &mut self,
+        demo_rows: usize,
+        weights: Option<&[f32]>,
+    ) -> (f32, Option<Vec<f32>>) {
+        let (loss, abs_td, row_td) = self.batch_loss(demo_rows, weights);
+        let row_td = row_td.map(|t| net::tensor_to_vec(t.into_data()));
 
-    /// [`learn_on_batch`](Self::learn_on_batch) with each row's loss weighted by `weights`
-    /// (prioritized replay's importance weights); also returns each row's mean `|TD error|`
-    /// over the branches (before the update).
-    fn learn_weighted(&mut self, demo_rows: usize, weights: &[f32]) -> (f32, Vec<f32>) {
-        let (loss, abs_td, row_td) = self.batch_loss(demo_rows, Some(weights));
-        let row_td = row_td
-            .map(|t| net::tensor_to_vec(t.into_data()))
-            .unwrap_or_default();
-        (self.step_on(loss, abs_td), row_td)
-    }
-
-    /// Step 3.5 on a loss of the online network's graph.
-    fn step_on(&mut self, loss: Tensor<1>, abs_td: Tensor<1>) -> f32 {
         // 3.5 backward, per-parameter norm clipping and Adam (`super::adam`). The loss's value
         // is read and its graph dropped, and so is the acting snapshot, before the step: both
         // share the parameters' buffers, which Adam then updates in place instead of copying.
@@ -943,7 +935,7 @@ impl Bdq {
             td_abs_sum: abs_td.into_scalar::<f32>() as f64,
             grad_norm_sum: self.optim.last_grad_norm() as f64,
         });
-        loss
+        (loss, row_td)
     }
 
     /// Steps 3.2 to 3.4 on the batch in `self.batch`: the loss (on the autodiff device, the
@@ -956,49 +948,7 @@ impl Bdq {
         weights: Option<&[f32]>,
     ) -> (Tensor<1>, Tensor<1>, Option<Tensor<2>>) {
         let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
-        let plain = self.plain.clone();
-        let host = |v: &[f32], shape: [usize; 2], device: &Device| {
-            Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
-        };
-
-        // 3.2 eq. 14: online argmax (over allowed sub-actions), target evaluation, mean over
-        // branches (no gradient). Both networks in the padded form, Q-values `[N, B, W]`
-        // (`BranchingQNet::q_padded`): the padding and the masked sub-actions are excluded
-        // from the argmax by one mask.
-        let next = host(&self.batch.next_states, [b, sl], &plain);
-        let width = self.online.padded_width();
-        let excluded = self
-            .online
-            .padding_mask(self.mask.as_deref(), &plain)
-            .expand([dims, b, width]);
-        let best = self
-            .policy()
-            .q_padded(next.clone(), 1.0)
-            .mask_fill(excluded, f32::NEG_INFINITY)
-            .argmax(2);
-        let next_value = self
-            .target
-            .q_padded(next, 1.0)
-            .gather(2, best)
-            .sum_dim(0)
-            .reshape([b, 1]);
-        let reward = host(&self.batch.rewards, [b, 1], &plain);
-        let y = if self.config.n_step == 1 {
-            let not_done = host(&self.batch.not_done, [b, 1], &plain);
-            reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32)
-        } else {
-            // n-step rows bootstrap with gamma^n, the demonstration rows (the last
-            // `demo_rows`, 1-step transitions) with gamma.
-            let g = self.config.gamma;
-            let gn = g.powi(self.config.n_step as i32);
-            let bootstrap: Vec<f32> = (0..b)
-                .map(|row| {
-                    let discount = if row < b - demo_rows { gn } else { g };
-                    self.batch.not_done[row] * discount / dims as f32
-                })
-                .collect();
-            reward + host(&bootstrap, [b, 1], &plain) * next_value
-        };
+        let y = self.td_target(demo_rows);
 
         // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1), padded form.
         let scale = if self.config.scale_trunk_gradient {
@@ -1006,7 +956,7 @@ impl Bdq {
         } else {
             1.0
         };
-        let states = host(&self.batch.states, [b, sl], &self.device);
+        let states = host_tensor(&self.batch.states, [b, sl], &self.device);
         let q = self.online.q_padded(states, scale);
 
         // 3.4 the loss of the sub-actions taken, mean over the batch then over branches (one
@@ -1024,7 +974,7 @@ impl Bdq {
             None => (loss_of_error_matrix(errors, self.config.loss), None),
             Some(w) => {
                 let row_td = errors.clone().detach().abs().mean_dim(0);
-                let w = Tensor::<2>::from_data(TensorData::new(w.to_vec(), [1, b]), &self.device);
+                let w = host_tensor(w, [1, b], &self.device);
                 let weighted = per_sample_loss(errors, self.config.loss) * w;
                 (weighted.mean(), Some(row_td))
             }
@@ -1039,6 +989,52 @@ impl Bdq {
         }
 
         (loss, abs_td, row_td)
+    }
+
+    /// Step 3.2 on the batch in `self.batch` (whose last `demo_rows` rows are
+    /// demonstrations): the TD target `y`, `[B, 1]`, on the device without autodiff.
+    fn td_target(&mut self, demo_rows: usize) -> Tensor<2> {
+        let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
+        let plain = self.plain.clone();
+
+        // 3.2 eq. 14: online argmax (over allowed sub-actions), target evaluation, mean over
+        // branches (no gradient). Both networks in the padded form, Q-values `[N, B, W]`
+        // (`BranchingQNet::q_padded`): the padding and the masked sub-actions are excluded
+        // from the argmax by one mask.
+        let next = host_tensor(&self.batch.next_states, [b, sl], &plain);
+        let width = self.online.padded_width();
+        let excluded = self
+            .online
+            .padding_mask(self.mask.as_deref(), &plain)
+            .expand([dims, b, width]);
+        let best = self
+            .policy()
+            .q_padded(next.clone(), 1.0)
+            .mask_fill(excluded, f32::NEG_INFINITY)
+            .argmax(2);
+        let next_value = self
+            .target
+            .q_padded(next, 1.0)
+            .gather(2, best)
+            .sum_dim(0)
+            .reshape([b, 1]);
+        let reward = host_tensor(&self.batch.rewards, [b, 1], &plain);
+        if self.config.n_step == 1 {
+            let not_done = host_tensor(&self.batch.not_done, [b, 1], &plain);
+            reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32)
+        } else {
+            // n-step rows bootstrap with gamma^n, the demonstration rows (the last
+            // `demo_rows`, 1-step transitions) with gamma.
+            let g = self.config.gamma;
+            let gn = g.powi(self.config.n_step as i32);
+            let bootstrap: Vec<f32> = (0..b)
+                .map(|row| {
+                    let discount = if row < b - demo_rows { gn } else { g };
+                    self.batch.not_done[row] * discount / dims as f32
+                })
+                .collect();
+            reward + host_tensor(&bootstrap, [b, 1], &plain) * next_value
+        }
     }
 
     /// Keep `demos` as the run's demonstrations ([`DemoConfig`]); they must be transitions of
@@ -1271,7 +1267,7 @@ impl Learner for Bdq {
             // New transitions get the largest priority seen so far.
             let (p, alpha) = (tree.max_priority(), self.config.priority.alpha);
             for j in 0..stored {
-                tree.set((slot + j) % self.config.memory_capacity, p, alpha);
+                tree.set((slot + j) % self.memory.capacity(), p, alpha);
             }
         }
         self.steps += 1;
@@ -1312,7 +1308,7 @@ impl Learner for Bdq {
             if let Some(demos) = &self.demos {
                 demos.sample_rows_into(&mut self.replay_rng, &mut self.batch, 0..b);
             }
-            sum += self.learn_on_batch(b);
+            sum += self.learn_on_batch(b, None).0;
             if target_update_due(&self.config, step) {
                 self.target = self.online.valid();
             }

@@ -239,10 +239,8 @@ pub struct NStep {
     gamma: f32,
     state_len: usize,
     dims: usize,
-    /// The pending windows' first states, actions and rewards, oldest first.
-    states: std::collections::VecDeque<Vec<f32>>,
-    actions: std::collections::VecDeque<Vec<usize>>,
-    rewards: std::collections::VecDeque<f32>,
+    /// The pending windows' first `(state, action, reward)`, oldest first.
+    pending: std::collections::VecDeque<(Vec<f32>, Vec<usize>, f32)>,
 }
 
 impl NStep {
@@ -254,9 +252,7 @@ impl NStep {
             gamma,
             state_len,
             dims,
-            states: std::collections::VecDeque::with_capacity(n),
-            actions: std::collections::VecDeque::with_capacity(n),
-            rewards: std::collections::VecDeque::with_capacity(n),
+            pending: std::collections::VecDeque::with_capacity(n),
         }
     }
 
@@ -267,21 +263,19 @@ impl NStep {
 
     /// Windows waiting for their `n`-th successor.
     pub fn pending(&self) -> usize {
-        self.rewards.len()
+        self.pending.len()
     }
 
     /// Forget the pending windows (an episode cut without a terminal state).
     pub fn clear(&mut self) {
-        self.states.clear();
-        self.actions.clear();
-        self.rewards.clear();
+        self.pending.clear();
     }
 
     /// The discounted sum of the pending rewards, oldest first.
     fn window_return(&self) -> f32 {
         let mut ret = 0.0f32;
         let mut discount = 1.0f32;
-        for &r in &self.rewards {
+        for &(_, _, r) in &self.pending {
             ret += discount * r;
             discount *= self.gamma;
         }
@@ -294,17 +288,12 @@ impl NStep {
     pub fn push(&mut self, t: Transition<'_>, memory: &mut ReplayMemory) -> usize {
         assert_eq!(t.state.len(), self.state_len, "state length");
         assert_eq!(t.action.len(), self.dims, "action dimensions");
-        self.states.push_back(t.state.to_vec());
-        self.actions.push_back(t.action.to_vec());
-        self.rewards.push_back(t.reward);
+        self.pending
+            .push_back((t.state.to_vec(), t.action.to_vec(), t.reward));
         let mut stored = 0;
         while self.pending() == self.n || (t.done && self.pending() > 0) {
             let reward = self.window_return();
-            let (Some(state), Some(action), Some(_)) = (
-                self.states.pop_front(),
-                self.actions.pop_front(),
-                self.rewards.pop_front(),
-            ) else {
+            let Some((state, action, _)) = self.pending.pop_front() else {
                 break;
             };
             memory.push(Transition {
