@@ -798,6 +798,13 @@ fn probe_states(plan: &TrainPlan, env: &mut MissionEnv) -> Vec<f32> {
     probe
 }
 
+/// Missions a greedy evaluation steps in lockstep, their auctions decided by one batched
+/// forward pass per round (model selection here, `evaluate` in [`crate::eval`]). Each
+/// mission's decisions are those it would get alone; 64 states per pass cost about a sixth of
+/// 64 passes at batch 1 for the reference network (docs/PERFORMANCE.md, "Lockstep
+/// missions").
+pub const LOCKSTEP_MISSIONS: usize = 64;
+
 /// The seed of selection mission `i` of `plan` (see the module doc).
 pub fn selection_seed(plan: &TrainPlan, i: usize) -> u64 {
     derive_seed(derive_seed(plan.seed, SELECTION_SEED_LABEL), i as u64)
@@ -812,13 +819,21 @@ fn select(
     done: usize,
     selections: &mut Vec<SelectionRow>,
 ) -> Result<()> {
-    let mut env = MissionEnv::new(plan.settings, plan.reward);
     let (mut failed, mut iterations) = (0usize, 0u64);
-    for i in 0..plan.selection.missions {
-        learner::run_greedy(learner, &mut env, selection_seed(plan, i));
-        let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
-        failed += usize::from(!m.success());
-        iterations += u64::from(m.iterations);
+    let seeds: Vec<u64> = (0..plan.selection.missions)
+        .map(|i| selection_seed(plan, i))
+        .collect();
+    for chunk in seeds.chunks(LOCKSTEP_MISSIONS) {
+        let mut envs: Vec<MissionEnv> = chunk
+            .iter()
+            .map(|_| MissionEnv::new(plan.settings, plan.reward))
+            .collect();
+        learner::run_greedy_lockstep(learner, &mut envs, chunk);
+        for env in &envs {
+            let m = env.mission().map(|m| *m.metrics()).unwrap_or_default();
+            failed += usize::from(!m.success());
+            iterations += u64::from(m.iterations);
+        }
     }
     let n = plan.selection.missions as f64;
     let (failure_rate, mean_iterations) = (failed as f64 / n, iterations as f64 / n);

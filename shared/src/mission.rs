@@ -1109,6 +1109,24 @@ impl Mission {
 pub trait Policy {
     /// Decide the action for this book.
     fn decide(&mut self, book: &Book) -> Action;
+
+    /// Decide the auctions of several missions at once, `out[i]` for `books[i]` (missions
+    /// stepped in lockstep, the host's evaluations). Each decision must be the one
+    /// [`decide`](Self::decide) makes for that book alone: a policy overrides this only to
+    /// do the same work faster (the learned policies' one batched forward pass). The
+    /// provided method decides the books one by one; extra entries of the longer slice are
+    /// left alone.
+    fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
+        for (book, action) in books.iter().zip(out.iter_mut()) {
+            *action = self.decide(book);
+        }
+    }
+
+    /// Whether [`decide_batch`](Self::decide_batch) is faster than deciding the books one by
+    /// one, so that a runner should step missions in lockstep (false unless overridden).
+    fn batches(&self) -> bool {
+        false
+    }
 }
 
 /// The static Market auction (VI): one fixed action at every auction; by default keep every

@@ -15,9 +15,12 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
+use robocluster_shared::action::Action;
+use robocluster_shared::auction::Book;
 use robocluster_shared::faults::{FaultCounts, Faults, Takeover};
 use robocluster_shared::mission::{
-    run_local_mission, run_mission, run_mission_with_faults, Metrics, NoBackup, Policy,
+    run_local_mission, run_mission, run_mission_with_faults, Metrics, Mission, Mode, NoBackup,
+    Policy,
 };
 use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::ValidSettings;
@@ -26,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::failover::Failover;
 use crate::fsutil::write_atomic_with;
+use crate::train::LOCKSTEP_MISSIONS;
 
 /// A mission's fault columns (present only in runs with `--faults`; docs/results.md): the
 /// failover's, then the simulator's counts as they are, one column each.
@@ -403,7 +407,9 @@ pub enum Runner<'a> {
     /// The Local method (no auction).
     Local,
     /// A policy deciding every auction; the closure makes one per worker thread. Policies
-    /// must decide from the book alone (no state carried between missions), so results do
+    /// must decide from the book alone (no state carried between auctions or missions): a
+    /// policy that [batches](Policy::batches) steps [`LOCKSTEP_MISSIONS`] missions at a time
+    /// in lockstep ([`run_missions_lockstep`]), so its decisions interleave, and results do
     /// not depend on how missions are spread over threads.
     Policy(&'a (dyn Fn() -> Box<dyn Policy + Send> + Sync)),
     /// A policy with a weight file and a backup (the auctioneer's failure needs one); the
@@ -472,10 +478,33 @@ pub fn run_missions_with_faults(
             .into_par_iter()
             .map(|i| one(None, i))
             .collect(),
-        Runner::Policy(make) => (0..missions)
-            .into_par_iter()
-            .map_init(make, |p, i| one(Some(p), i))
-            .collect(),
+        // LOCKSTEP_MISSIONS missions at a time per thread, in lockstep for a policy that
+        // decides in batches: the same rows as one mission at a time (`Policy::decide_batch`
+        // decides each book as `decide` would).
+        Runner::Policy(make) => {
+            let chunks: Vec<Vec<MissionRow>> = (0..missions.div_ceil(LOCKSTEP_MISSIONS))
+                .into_par_iter()
+                .map_init(make, |p, c| {
+                    let first = c * LOCKSTEP_MISSIONS;
+                    let ids: Vec<usize> =
+                        (first..missions.min(first + LOCKSTEP_MISSIONS)).collect();
+                    let seeds: Vec<u64> = ids.iter().map(|&i| run.seed_of(i)).collect();
+                    let metrics = if p.batches() {
+                        run_missions_lockstep(settings, &seeds, p.as_mut())
+                    } else {
+                        seeds
+                            .iter()
+                            .map(|&s| run_mission(settings, s, p.as_mut()))
+                            .collect()
+                    };
+                    ids.iter()
+                        .zip(seeds.iter().zip(&metrics))
+                        .map(|(&i, (&s, m))| run.row(i, s, m))
+                        .collect()
+                })
+                .collect();
+            Ok(chunks.into_iter().flatten().collect())
+        }
         // No fault: the auctioneer alone decides, as any policy.
         Runner::Replicated(make) => (0..missions)
             .into_par_iter()
@@ -485,6 +514,37 @@ pub fn run_missions_with_faults(
             )
             .collect(),
     }
+}
+
+/// Runs one distributed mission per seed with `policy`, the missions in lockstep: at every
+/// round the open auctions of the missions still running are decided together
+/// ([`Policy::decide_batch`]: the learned policies' one batched forward pass), then closed.
+/// Each mission's metrics are [`run_mission`]'s for its seed (test below).
+pub fn run_missions_lockstep<P: Policy + ?Sized>(
+    settings: &ValidSettings,
+    seeds: &[u64],
+    policy: &mut P,
+) -> Vec<Metrics> {
+    let mut missions: Vec<Mission> = seeds
+        .iter()
+        .map(|&s| Mission::new(settings, s, Mode::Distributed))
+        .collect();
+    let mut actions = vec![Action::KEEP_ALL; missions.len()];
+    // The missions still running, in order.
+    let mut live: Vec<usize> = (0..missions.len()).collect();
+    live.retain(|&i| !missions[i].is_done());
+    while !live.is_empty() {
+        for &i in &live {
+            missions[i].open_auction();
+        }
+        let books: Vec<&Book> = live.iter().map(|&i| missions[i].book()).collect();
+        policy.decide_batch(&books, &mut actions[..live.len()]);
+        for (&i, a) in live.iter().zip(&actions) {
+            missions[i].close_auction(a);
+        }
+        live.retain(|&i| !missions[i].is_done());
+    }
+    missions.iter().map(|m| *m.metrics()).collect()
 }
 
 /// The run of [`run_missions_with_faults`]: what every mission shares.
@@ -706,6 +766,60 @@ mod tests {
             .install(|| run_missions(&s, &Runner::Local, 4, 5, None))
             .unwrap();
         assert_eq!(l1, l2);
+    }
+
+    /// Missions in lockstep (70: two chunks of [`LOCKSTEP_MISSIONS`], the second short)
+    /// give every mission [`run_mission`]'s metrics for its seed, trace digest included,
+    /// with the learned policies' batched decisions (a BDQ and an MA-T, freshly initialised)
+    /// and with a policy deciding book by book; so do all 70 in one lockstep batch.
+    #[test]
+    fn lockstep_missions_are_the_missions_alone() {
+        use crate::policies::{BdqPolicy, MaPolicy};
+        use crate::rl::multi::{MultiAgent, MultiConfig};
+        use crate::rl::net::BranchingNetConfig;
+        use burn::tensor::Device;
+        use robocluster_shared::action::SUB_ACTIONS;
+        use robocluster_shared::observation::STATE_LEN;
+
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let d = Device::flex();
+        let net = BranchingNetConfig::new(STATE_LEN, SUB_ACTIONS.to_vec())
+            .with_trunk(vec![32])
+            .with_value_hidden(16)
+            .with_branch_hidden(16)
+            .init(4, &d)
+            .unwrap();
+        let bdq = BdqPolicy::new(net).unwrap();
+        let mut config = MultiConfig::default();
+        // Seed 4 (both networks): missions of different lengths, none at the iteration cap.
+        config.agent.seed = 4;
+        let mut ma = MultiAgent::new(config, STATE_LEN, &SUB_ACTIONS, &d).unwrap();
+        let ma = MaPolicy::new(ma.policy()).unwrap();
+        let make_bdq = move || Box::new(bdq.clone()) as Box<dyn Policy + Send>;
+        let make_ma = move || Box::new(ma.clone()) as Box<dyn Policy + Send>;
+        let make_market = || Box::new(Market::default()) as Box<dyn Policy + Send>;
+        let makers: [&(dyn Fn() -> Box<dyn Policy + Send> + Sync); 3] =
+            [&make_bdq, &make_ma, &make_market];
+        let missions = LOCKSTEP_MISSIONS + 6;
+        for make in makers {
+            let rows = run_missions(&s, &Runner::Policy(make), missions, 21, None).unwrap();
+            let seeds: Vec<u64> = (0..missions).map(|i| derive_seed(21, i as u64)).collect();
+            let all_at_once = run_missions_lockstep(&s, &seeds, make().as_mut());
+            let mut p = make();
+            let mut iterations = Vec::new();
+            for (i, row) in rows.iter().enumerate() {
+                let alone = run_mission(&s, seeds[i], p.as_mut());
+                assert_eq!(all_at_once[i], alone, "mission {i}");
+                assert_eq!(*row, MissionRow::new(i, seeds[i], &alone), "mission {i}");
+                iterations.push(alone.iterations);
+            }
+            iterations.sort();
+            iterations.dedup();
+            assert!(
+                iterations.len() > 3,
+                "the missions must differ in length: {iterations:?}"
+            );
+        }
     }
 
     #[test]

@@ -18,6 +18,7 @@ use robocluster_shared::mission::Policy;
 use robocluster_shared::observation::{encode, STATE_LEN};
 
 use crate::failover::{ReplicaPolicy, WeightFile};
+use crate::rl::bdq::greedy_rows_masked;
 use crate::rl::multi::MultiPolicy;
 use crate::rl::net::{BranchingNetConfig, BranchingQNet, LayerWeights};
 use crate::run_dir;
@@ -155,10 +156,42 @@ impl WeightFile for BdqPolicy {
 
 impl Policy for BdqPolicy {
     fn decide(&mut self, book: &Book) -> Action {
-        let _ = encode(book, &mut self.state);
-        self.net.greedy(&self.state, &mut self.action);
-        log::debug!("iteration {}: bdq action {:?}", book.iteration, self.action);
-        Action::from_indices(&self.action).unwrap_or(Action::KEEP_ALL)
+        let mut action = [Action::KEEP_ALL];
+        self.decide_batch(&[book], &mut action);
+        log::debug!("iteration {}: bdq action {:?}", book.iteration, action[0]);
+        action[0]
+    }
+
+    /// Yes: one forward pass at batch 64 costs about a sixth of 64 at batch 1.
+    fn batches(&self) -> bool {
+        true
+    }
+
+    /// Every book's greedy action from one forward pass at batch `books.len()`.
+    fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
+        let rows = books.len().min(out.len());
+        encode_rows(&books[..rows], &mut self.state);
+        self.action.resize(rows * DIMS, 0);
+        let q = self.net.q_values(&self.state, rows);
+        greedy_rows_masked(&q, &SUB_ACTIONS, None, &mut self.action);
+        decode_rows(&self.action, &mut out[..rows]);
+    }
+}
+
+/// The states of `books`, row-major `[books.len()][STATE_LEN]`, into `states` (resized).
+fn encode_rows(books: &[&Book], states: &mut Vec<f32>) {
+    states.resize(books.len() * STATE_LEN, 0.0);
+    for (book, row) in books.iter().zip(states.chunks_exact_mut(STATE_LEN)) {
+        // The buffer is STATE_LEN long: encode cannot fail.
+        let _ = encode(book, row);
+    }
+}
+
+/// The [`Action`] of every row of per-dimension indices (`[out.len()][DIMS]`); an index off
+/// the grid (none the networks above produce) decides [`Action::KEEP_ALL`].
+fn decode_rows(indices: &[usize], out: &mut [Action]) {
+    for (row, a) in indices.chunks_exact(DIMS).zip(out.iter_mut()) {
+        *a = Action::from_indices(row).unwrap_or(Action::KEEP_ALL);
     }
 }
 
@@ -221,8 +254,23 @@ impl MaPolicy {
 
 impl Policy for MaPolicy {
     fn decide(&mut self, book: &Book) -> Action {
-        let _ = encode(book, &mut self.state);
-        self.policy.greedy(&self.state, &mut self.action);
-        Action::from_indices(&self.action).unwrap_or(Action::KEEP_ALL)
+        let mut action = [Action::KEEP_ALL];
+        self.decide_batch(&[book], &mut action);
+        action[0]
+    }
+
+    /// Yes: one forward pass at batch 64 costs about a sixth of 64 at batch 1.
+    fn batches(&self) -> bool {
+        true
+    }
+
+    /// Every book's greedy action from one forward pass per sub-agent at batch
+    /// `books.len()`.
+    fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
+        let rows = books.len().min(out.len());
+        encode_rows(&books[..rows], &mut self.state);
+        self.action.resize(rows * DIMS, 0);
+        self.policy.greedy_batch(&self.state, &mut self.action);
+        decode_rows(&self.action, &mut out[..rows]);
     }
 }

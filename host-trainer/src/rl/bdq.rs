@@ -455,6 +455,29 @@ pub fn mask_q(q: Tensor<2>, allowed: &[bool]) -> Tensor<2> {
     q.mask_fill(mask.expand([b, n]), f32::NEG_INFINITY)
 }
 
+/// [`greedy_from_q_masked`] of every row of a row-major block of Q-values
+/// (`[rows][sum_d n_d]`, e.g. [`BranchingQNet::q_values`] of `rows` states) into `out`
+/// (`[rows][branches]`); `rows` is `out.len() / sub_actions.len()`.
+pub fn greedy_rows_masked(
+    q: &[f32],
+    sub_actions: &[usize],
+    mask: Option<&[Vec<bool>]>,
+    out: &mut [usize],
+) {
+    let width: usize = sub_actions.iter().sum();
+    assert_eq!(
+        q.len() * sub_actions.len(),
+        out.len() * width,
+        "one row of Q-values per row of actions"
+    );
+    for (row, a) in q
+        .chunks_exact(width)
+        .zip(out.chunks_exact_mut(sub_actions.len()))
+    {
+        greedy_from_q_masked(row, sub_actions, mask, a);
+    }
+}
+
 /// Per-branch argmax of a flat row of Q-values (`[sum_d n_d]`, branches in order) over the
 /// allowed sub-actions only (`mask[d][a]`; every sub-action with `mask == None`), lowest
 /// index on ties. A branch whose mask allows nothing gets sub-action 0 (masks set through
@@ -1359,12 +1382,15 @@ impl Learner for Bdq {
     /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)` (over the allowed
     /// sub-actions if there is a mask).
     fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        if self.mask.is_none() {
-            self.policy().greedy(state, action);
-            return;
-        }
-        let q = self.policy().q_values(state, 1);
-        greedy_from_q_masked(
+        self.act_greedy_batch(state, action);
+    }
+
+    /// [`act_greedy`](Learner::act_greedy) of every row, from one forward pass at batch
+    /// `rows` (a row's Q-values are the same bits at any batch: `net.rs`'s test).
+    fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
+        let rows = action.len() / self.net_config.sub_actions.len();
+        let q = self.policy().q_values(states, rows);
+        greedy_rows_masked(
             &q,
             &self.net_config.sub_actions,
             self.mask.as_deref(),

@@ -66,6 +66,18 @@ pub trait Learner {
     /// Greedy action for `state` (no exploration, no generator drawn), into `action`.
     fn act_greedy(&mut self, state: &[f32], action: &mut [usize]);
 
+    /// Greedy actions for several states at once: `states` row-major `[rows][state_len]`,
+    /// `action` `[rows][dims]`, each row's action the one [`act_greedy`](Self::act_greedy)
+    /// gives for that state alone (missions in lockstep, [`run_greedy_lockstep`]). The
+    /// provided method calls `act_greedy` row by row; the learners override it with one
+    /// batched forward pass.
+    fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
+        let (n, d) = (self.state_len(), self.sub_actions().len());
+        for (s, a) in states.chunks_exact(n).zip(action.chunks_exact_mut(d)) {
+            self.act_greedy(s, a);
+        }
+    }
+
     /// Its network's (networks') health on the probe states `probe` (row-major
     /// `[n][state_len]`).
     fn health(&mut self, probe: &[f32]) -> NetHealth;
@@ -74,30 +86,57 @@ pub trait Learner {
     fn take_learn_stats(&mut self) -> LearnStats;
 }
 
-/// Runs one greedy episode of `learner` on `env` from `seed`, without learning or touching
-/// any of the learner's generators or counters (model selection, issue 22); cut after
-/// [`Learner::max_episode_steps`] iterations (if not 0). Returns the iterations run; the
-/// caller reads the episode's outcome from `env`.
-pub fn run_greedy<L: Learner + ?Sized, E: Env + ?Sized>(
+/// Runs one greedy episode of `learner` on each of `envs`, episode `i` from `seeds[i]`, the
+/// episodes stepped in lockstep: at every round the states of the episodes still running are
+/// decided together ([`Learner::act_greedy_batch`], one batched forward pass), then each of
+/// those environments steps. No learning, and none of the learner's generators or counters
+/// is touched (model selection, issue 22). An episode is cut after
+/// [`Learner::max_episode_steps`] iterations (if not 0). Each episode runs exactly as it
+/// would alone: the batch changes how fast, not what is decided. Returns the iterations of
+/// each episode; the caller reads the outcomes from `envs`.
+///
+/// # Panics
+///
+/// If `seeds` and `envs` differ in length.
+pub fn run_greedy_lockstep<L: Learner + ?Sized, E: Env>(
     learner: &mut L,
-    env: &mut E,
-    seed: u64,
-) -> usize {
-    let mut state = Vec::with_capacity(learner.state_len());
-    let mut next = Vec::with_capacity(learner.state_len());
-    let mut action = vec![0; learner.sub_actions().len()];
+    envs: &mut [E],
+    seeds: &[u64],
+) -> Vec<usize> {
+    assert_eq!(envs.len(), seeds.len(), "one seed per environment");
+    let (n, dims) = (learner.state_len(), learner.sub_actions().len());
     let max_steps = learner.max_episode_steps();
-    env.reset(seed, &mut state);
-    let mut steps = 0;
-    loop {
-        learner.act_greedy(&state, &mut action);
-        let step = env.step(&action, &mut next);
-        steps += 1;
-        if step.done || (max_steps > 0 && steps >= max_steps) {
-            return steps;
-        }
-        std::mem::swap(&mut state, &mut next);
+    let mut states = vec![0.0; envs.len() * n];
+    let mut state = Vec::with_capacity(n);
+    for (env, (&seed, row)) in envs
+        .iter_mut()
+        .zip(seeds.iter().zip(states.chunks_exact_mut(n)))
+    {
+        env.reset(seed, &mut state);
+        row.copy_from_slice(&state);
     }
+    let mut steps = vec![0usize; envs.len()];
+    // The episodes still running, in order; their states are packed at the front of `states`.
+    let mut live: Vec<usize> = (0..envs.len()).collect();
+    let mut actions = vec![0usize; envs.len() * dims];
+    while !live.is_empty() {
+        let k = live.len();
+        learner.act_greedy_batch(&states[..k * n], &mut actions[..k * dims]);
+        let mut kept = 0;
+        for slot in 0..k {
+            let i = live[slot];
+            let step = envs[i].step(&actions[slot * dims..(slot + 1) * dims], &mut state);
+            steps[i] += 1;
+            if step.done || (max_steps > 0 && steps[i] >= max_steps) {
+                continue;
+            }
+            live[kept] = i;
+            states[kept * n..(kept + 1) * n].copy_from_slice(&state);
+            kept += 1;
+        }
+        live.truncate(kept);
+    }
+    steps
 }
 
 /// Trains `learner` for `episodes` episodes on `env`, calling `on_episode` after each.
@@ -160,4 +199,112 @@ pub fn train<L: Learner + ?Sized, E: Env + ?Sized>(
         all.push(stats);
     }
     all
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mission_env::{MissionEnv, RewardWeights};
+    use crate::rl::bdq::{Bdq, BdqConfig};
+    use crate::rl::multi::{MultiAgent, MultiConfig, MultiKind};
+    use burn::tensor::Device;
+    use robocluster_shared::action::SUB_ACTIONS;
+    use robocluster_shared::observation::STATE_LEN;
+    use robocluster_shared::rng::Rng;
+    use robocluster_shared::settings::{Settings, TaskSet};
+
+    fn agent(seed: u64, max_episode_steps: usize) -> BdqConfig {
+        BdqConfig {
+            seed,
+            trunk: vec![64],
+            value_hidden: 32,
+            branch_hidden: 32,
+            max_episode_steps,
+            ..BdqConfig::default()
+        }
+    }
+
+    /// A BDQ with an action mask, and an MA-T (its groups masked), both freshly
+    /// initialised: their greedy choices vary with the state.
+    fn learners(max_episode_steps: usize) -> Vec<Box<dyn Learner>> {
+        let d = Device::flex();
+        let mut bdq = Bdq::new(agent(7, max_episode_steps), STATE_LEN, &SUB_ACTIONS, &d).unwrap();
+        // Every branch forbids its sub-actions 1, 4, 7.
+        let mask = SUB_ACTIONS
+            .iter()
+            .map(|&n| (0..n).map(|a| a % 3 != 1).collect())
+            .collect();
+        bdq.set_action_mask(Some(mask)).unwrap();
+        let ma_t = MultiConfig {
+            kind: MultiKind::MaT,
+            agent: agent(8, max_episode_steps),
+            ..MultiConfig::default()
+        };
+        let ma_t = MultiAgent::new(ma_t, STATE_LEN, &SUB_ACTIONS, &d).unwrap();
+        vec![Box::new(bdq), Box::new(ma_t)]
+    }
+
+    /// A batch of states decides every row as that state alone does, bit for bit (the
+    /// batched forward pass changes no Q-value), and the test sees several actions.
+    #[test]
+    fn a_batch_decides_each_row_as_alone() {
+        let mut rng = Rng::new(3);
+        let rows = 70;
+        let states: Vec<f32> = (0..rows * STATE_LEN)
+            .map(|_| rng.uniform(0.0, 1.0) as f32)
+            .collect();
+        for mut l in learners(0) {
+            let dims = l.sub_actions().len();
+            let mut batch = vec![0; rows * dims];
+            l.act_greedy_batch(&states, &mut batch);
+            let mut alone = vec![0; rows * dims];
+            for (s, a) in states
+                .chunks_exact(STATE_LEN)
+                .zip(alone.chunks_exact_mut(dims))
+            {
+                l.act_greedy(s, a);
+            }
+            assert_eq!(batch, alone);
+            let mut distinct: Vec<&[usize]> = batch.chunks_exact(dims).collect();
+            distinct.sort();
+            distinct.dedup();
+            assert!(
+                distinct.len() > 5,
+                "only {} distinct actions",
+                distinct.len()
+            );
+        }
+    }
+
+    /// Missions in lockstep end as each does alone (metrics and trace digest), cut or not.
+    #[test]
+    fn lockstep_missions_run_as_alone() {
+        let s = Settings::paper(TaskSet::Set1).validate().unwrap();
+        let seeds = [11, 12, 13, 14, 15];
+        for cut in [0, 23] {
+            for mut l in learners(cut) {
+                let mut envs: Vec<MissionEnv> = seeds
+                    .iter()
+                    .map(|_| MissionEnv::new(s, RewardWeights::default()))
+                    .collect();
+                let steps = run_greedy_lockstep(l.as_mut(), &mut envs, &seeds);
+                if cut == 0 {
+                    let mut lengths = steps.clone();
+                    lengths.sort();
+                    lengths.dedup();
+                    assert!(lengths.len() > 2, "missions of one length: {steps:?}");
+                }
+                for (i, &seed) in seeds.iter().enumerate() {
+                    let mut one = [MissionEnv::new(s, RewardWeights::default())];
+                    let alone = run_greedy_lockstep(l.as_mut(), &mut one, &[seed]);
+                    assert_eq!(steps[i], alone[0]);
+                    let m = |e: &MissionEnv| *e.mission().unwrap().metrics();
+                    assert_eq!(m(&envs[i]), m(&one[0]), "mission {i}, cut {cut}");
+                    if cut > 0 {
+                        assert_eq!(steps[i], cut);
+                    }
+                }
+            }
+        }
+    }
 }

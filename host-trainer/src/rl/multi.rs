@@ -727,27 +727,41 @@ impl MultiPolicy {
             .collect()
     }
 
-    /// Greedy joint sub-action of every group for `state` (argmax over the allowed ones,
-    /// lowest index on ties), into `joints`.
-    pub fn greedy_joints(&self, state: &[f32], joints: &mut [usize]) {
-        assert_eq!(joints.len(), self.nets.len(), "one joint index per group");
-        for (g, (net, j)) in self.nets.iter().zip(joints.iter_mut()).enumerate() {
-            let q = net.q_values(state, 1);
-            let mask = self.grouping.groups()[g].allowed.as_ref();
-            greedy_from_q_masked(
-                &q,
-                net.sub_actions(),
-                mask.map(std::slice::from_ref),
-                std::slice::from_mut(j),
-            );
-        }
-    }
-
     /// Greedy action for `state`, one index per dimension of the environment.
     pub fn greedy(&self, state: &[f32], action: &mut [usize]) {
-        let mut joints = vec![0; self.nets.len()];
-        self.greedy_joints(state, &mut joints);
-        self.grouping.decode_all(&joints, action);
+        self.greedy_batch(state, action);
+    }
+
+    /// [`greedy`](Self::greedy) of every row of `states` (row-major `[rows][inputs]`) into
+    /// `action` (`[rows][dims]`): one forward pass per group at batch `rows`, each group's
+    /// argmax over its allowed joint sub-actions (lowest index on ties), decoded row by row.
+    pub fn greedy_batch(&self, states: &[f32], action: &mut [usize]) {
+        let dims = self.grouping.sub_actions().len();
+        let rows = action.len() / dims;
+        let groups = self.nets.len();
+        let mut joints = vec![0; rows * groups];
+        for (g, net) in self.nets.iter().enumerate() {
+            let q = net.q_values(states, rows);
+            let mask = self.grouping.groups()[g].allowed.as_ref();
+            // Row r's joint index of group g at r * groups + g.
+            let mut one = [0usize];
+            let width: usize = net.sub_actions().iter().sum();
+            for (r, row) in q.chunks_exact(width).enumerate() {
+                greedy_from_q_masked(
+                    row,
+                    net.sub_actions(),
+                    mask.map(std::slice::from_ref),
+                    &mut one,
+                );
+                joints[r * groups + g] = one[0];
+            }
+        }
+        for (j, a) in joints
+            .chunks_exact(groups)
+            .zip(action.chunks_exact_mut(dims))
+        {
+            self.grouping.decode_all(j, a);
+        }
     }
 }
 
@@ -898,10 +912,28 @@ impl Learner for MultiAgent {
     /// Greedy action for `state`: every sub-agent's argmax over its allowed joint
     /// sub-actions, decoded into `action` (one index per dimension).
     fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        for (agent, j) in self.agents.iter_mut().zip(self.joints.iter_mut()) {
-            agent.act_greedy(state, std::slice::from_mut(j));
+        self.act_greedy_batch(state, action);
+    }
+
+    /// [`act_greedy`](Learner::act_greedy) of every row: each sub-agent's batched
+    /// [`Bdq`] greedy actions (one forward pass each), decoded row by row.
+    fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
+        let dims = self.grouping.sub_actions().len();
+        let rows = action.len() / dims;
+        let mut joints = vec![0; rows * self.agents.len()];
+        for (agent, j) in self
+            .agents
+            .iter_mut()
+            .zip(joints.chunks_exact_mut(rows.max(1)))
+        {
+            agent.act_greedy_batch(states, j);
         }
-        self.grouping.decode_all(&self.joints, action);
+        for (r, a) in action.chunks_exact_mut(dims).enumerate() {
+            for (g, j) in self.joints.iter_mut().enumerate() {
+                *j = joints[g * rows + r];
+            }
+            self.grouping.decode_all(&self.joints, a);
+        }
     }
 
     /// The mean over the sub-agents of their networks' health.

@@ -829,6 +829,34 @@ pub(crate) mod tests {
         Device::flex()
     }
 
+    /// The reference network's Q-values of a state are the same bits whatever the batch it is
+    /// in (sizes 1 to 70 and 97, where the matrix kernels' tiling changes): missions stepped
+    /// in lockstep (`run_greedy_lockstep`, `eval::run_missions_lockstep`) decide exactly as
+    /// missions alone.
+    #[test]
+    fn q_values_do_not_depend_on_the_batch() {
+        use robocluster_shared::rng::Rng;
+        let net = BranchingNetConfig::new(43, vec![9, 9, 7, 7, 7, 7, 6])
+            .init(5, &device())
+            .unwrap();
+        let mut rng = Rng::new(8);
+        let states: Vec<f32> = (0..97 * 43).map(|_| rng.uniform(0.0, 1.0) as f32).collect();
+        let alone: Vec<Vec<f32>> = states
+            .chunks_exact(43)
+            .map(|s| net.q_values(s, 1))
+            .collect();
+        for batch in (1..=70).chain([97]) {
+            let q = net.q_values(&states[..batch * 43], batch);
+            for (r, row) in q.chunks_exact(52).enumerate() {
+                let same = row
+                    .iter()
+                    .zip(&alone[r])
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "state {r} in a batch of {batch}");
+            }
+        }
+    }
+
     /// The forward pass as it was before the padded form (issue 15): eq. 13 branch by branch.
     /// The reference of the padded form.
     pub(crate) fn per_branch_forward(
