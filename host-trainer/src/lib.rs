@@ -30,6 +30,13 @@ pub mod switch_search;
 
 // Everything that needs burn, plots or the CLI.
 with_learn! {
+    // mimalloc as the allocator of every binary that learns: burn allocates and frees every
+    // intermediate tensor of a learning step, and glibc's malloc returned the larger ones to
+    // the kernel and faulted them back in at every step (docs/PERFORMANCE.md, "The
+    // allocator").
+    #[global_allocator]
+    static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
     pub mod curves;
     pub mod demos;
     pub mod export;

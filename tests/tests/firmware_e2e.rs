@@ -127,6 +127,32 @@ fn closed_loop_float_and_int8_on_the_same_missions() {
         c.shadow_branch_agreement
     );
     assert!(c.same_outcome >= 6, "{}", c.same_outcome);
+
+    // The same counts one mission at a time, every book decided alone (the run above steps
+    // its missions in lockstep, the float shadow batched).
+    use robocluster_shared::mission::Policy;
+    let mut int8 = FirmwarePolicy::load(&file).unwrap();
+    let mut float = robocluster_trainer::policies::BdqPolicy::load(&model).unwrap();
+    let (mut auctions, mut agree) = (0u64, 0u64);
+    for i in 0..8 {
+        let seed = robocluster_shared::rng::derive_seed(0, i);
+        let mut m = Mission::new(&settings, seed, Mode::Distributed);
+        while !m.is_done() {
+            let book = m.open_auction();
+            let (a, f) = (int8.decide(book), float.decide(book));
+            auctions += 1;
+            agree += a
+                .levels()
+                .iter()
+                .zip(f.levels())
+                .filter(|(x, y)| **x == *y)
+                .count() as u64;
+            m.close_auction(&a);
+        }
+    }
+    assert_eq!(c.auctions, auctions);
+    let branch_decisions = (auctions * robocluster_shared::action::DIMS as u64) as f64;
+    assert_eq!(c.shadow_branch_agreement, agree as f64 / branch_decisions);
 }
 
 /// Faithfulness on a real trained network, over more than 10 000 states of real missions

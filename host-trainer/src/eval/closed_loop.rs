@@ -33,15 +33,11 @@ struct Shadowed {
     counts: Arc<ShadowCounts>,
 }
 
-impl Policy for Shadowed {
-    fn decide(&mut self, book: &Book) -> Action {
-        let before = self.int8.errors();
-        let a = self.int8.decide(book);
-        let f = self.float.decide(book);
+impl Shadowed {
+    /// Counts one auction: the int8 decision `a` against the float network's `f`.
+    fn count(&self, a: Action, f: Action) {
         let c = &self.counts;
         c.auctions.fetch_add(1, Ordering::Relaxed);
-        c.errors
-            .fetch_add(self.int8.errors() - before, Ordering::Relaxed);
         let same = a
             .levels()
             .iter()
@@ -51,7 +47,41 @@ impl Policy for Shadowed {
         c.branch_agree.fetch_add(same as u64, Ordering::Relaxed);
         c.all_agree
             .fetch_add(u64::from(same == DIMS), Ordering::Relaxed);
+    }
+
+    /// The int8 decision of `book`, the firmware's rejections counted.
+    fn int8_decide(&mut self, book: &Book) -> Action {
+        let before = self.int8.errors();
+        let a = self.int8.decide(book);
+        self.counts
+            .errors
+            .fetch_add(self.int8.errors() - before, Ordering::Relaxed);
         a
+    }
+}
+
+impl Policy for Shadowed {
+    fn decide(&mut self, book: &Book) -> Action {
+        let a = self.int8_decide(book);
+        let f = self.float.decide(book);
+        self.count(a, f);
+        a
+    }
+
+    /// The int8 auctioneer book by book; its float shadow in one batched forward pass.
+    fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
+        let rows = books.len().min(out.len());
+        let mut shadow = vec![Action::KEEP_ALL; rows];
+        self.float.decide_batch(&books[..rows], &mut shadow);
+        for ((book, a), f) in books.iter().zip(out.iter_mut()).zip(shadow) {
+            *a = self.int8_decide(book);
+            self.count(*a, f);
+        }
+    }
+
+    /// Yes: the float shadow's forward pass is most of an auction's cost.
+    fn batches(&self) -> bool {
+        true
     }
 }
 
