@@ -18,6 +18,8 @@
 #         N 3-step returns, G 2 gradient steps per auction, L the learning rate decayed
 #         linearly to a tenth over the 200 missions, J joint exploration (all branches or
 #         none), P prioritized replay (alpha 0.6, beta 0.4 to 1)
+#     Q W BDQ, the B recipe with another reward (issue 15's reward lever): Q without the
+#         weakest battery's term (min_battery = 0), W with four times it (min_battery = 20)
 #     D   BDQ, the B recipe for 400 missions (issue 15's whole budget)
 #     C   BDQ, the B recipe for 400 missions with joint exploration and the learning rate
 #         decayed linearly to a tenth over them (the two levers whose seeds spread least)
@@ -56,6 +58,10 @@ lever G 'gradient_steps = 2'
 lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
 lever J 'exploration = "joint"'
 lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
+lever Q '[reward]
+min_battery = 0.0'
+lever W '[reward]
+min_battery = 20.0'
 lever D ''
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 { cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'; } |
@@ -69,7 +75,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|P|C|D|U|V) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|P|Q|W|C|D|U|V) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -88,7 +94,7 @@ for job in "$@"; do
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    N|G|L|J|P) method=bdq
+    N|G|L|J|P|Q|W) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;

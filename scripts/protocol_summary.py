@@ -37,15 +37,17 @@ KINDS = {
     "L": "BDQ, no demonstrations, learning rate decayed to a tenth",
     "J": "BDQ, no demonstrations, joint exploration",
     "P": "BDQ, no demonstrations, prioritized replay",
+    "Q": "BDQ, no demonstrations, reward without the weakest battery's term",
+    "W": "BDQ, no demonstrations, reward with four times the weakest battery's term",
     "D": "BDQ, no demonstrations, 400 missions",
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
     "U": "MA-T, robocluster recipe without demonstrations",
     "V": "MA-T, no demonstrations, 400 missions, decayed learning rate",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJPCDUV"
+ABLATION = "BTNGLJPQWCDUV"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJPDCUV"
+LEVERS = "BNGLJPQWDCUV"
 
 
 def finished(d):
