@@ -156,10 +156,9 @@ impl WeightFile for BdqPolicy {
 
 impl Policy for BdqPolicy {
     fn decide(&mut self, book: &Book) -> Action {
-        let mut action = [Action::KEEP_ALL];
-        self.decide_batch(&[book], &mut action);
-        log::debug!("iteration {}: bdq action {:?}", book.iteration, action[0]);
-        action[0]
+        let action = decide_alone(self, book);
+        log::debug!("iteration {}: bdq action {action:?}", book.iteration);
+        action
     }
 
     /// Yes: one forward pass at batch 64 costs about a sixth of 64 at batch 1.
@@ -169,27 +168,41 @@ impl Policy for BdqPolicy {
 
     /// Every book's greedy action from one forward pass at batch `books.len()`.
     fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
-        let rows = books.len().min(out.len());
-        encode_rows(&books[..rows], &mut self.state);
-        self.action.resize(rows * DIMS, 0);
-        let q = self.net.q_values(&self.state, rows);
-        greedy_rows_masked(&q, &SUB_ACTIONS, None, &mut self.action);
-        decode_rows(&self.action, &mut out[..rows]);
+        let net = &self.net;
+        decide_rows(books, out, &mut self.state, &mut self.action, |states, indices| {
+            let q = net.q_values(states, indices.len() / DIMS);
+            greedy_rows_masked(&q, &SUB_ACTIONS, None, indices);
+        });
     }
 }
 
-/// The states of `books`, row-major `[books.len()][STATE_LEN]`, into `states` (resized).
-fn encode_rows(books: &[&Book], states: &mut Vec<f32>) {
-    states.resize(books.len() * STATE_LEN, 0.0);
+/// A learned policy's decision of one book: its batched decision of a batch of one.
+fn decide_alone(policy: &mut impl Policy, book: &Book) -> Action {
+    let mut action = [Action::KEEP_ALL];
+    policy.decide_batch(&[book], &mut action);
+    action[0]
+}
+
+/// A learned policy's batched decision: the states of `books` encoded into `states`
+/// (row-major `[rows][STATE_LEN]`), `greedy` writing each row's per-dimension indices into
+/// `indices` (`[rows][DIMS]`), and those decoded into `out`; an index off the grid (none the
+/// networks produce) decides [`Action::KEEP_ALL`]. `rows` is the shorter of `books` and
+/// `out`.
+fn decide_rows(
+    books: &[&Book],
+    out: &mut [Action],
+    states: &mut Vec<f32>,
+    indices: &mut Vec<usize>,
+    greedy: impl FnOnce(&[f32], &mut [usize]),
+) {
+    let rows = books.len().min(out.len());
+    states.resize(rows * STATE_LEN, 0.0);
     for (book, row) in books.iter().zip(states.chunks_exact_mut(STATE_LEN)) {
         // The buffer is STATE_LEN long: encode cannot fail.
         let _ = encode(book, row);
     }
-}
-
-/// The [`Action`] of every row of per-dimension indices (`[out.len()][DIMS]`); an index off
-/// the grid (none the networks above produce) decides [`Action::KEEP_ALL`].
-fn decode_rows(indices: &[usize], out: &mut [Action]) {
+    indices.resize(rows * DIMS, 0);
+    greedy(states, indices);
     for (row, a) in indices.chunks_exact(DIMS).zip(out.iter_mut()) {
         *a = Action::from_indices(row).unwrap_or(Action::KEEP_ALL);
     }
@@ -254,9 +267,7 @@ impl MaPolicy {
 
 impl Policy for MaPolicy {
     fn decide(&mut self, book: &Book) -> Action {
-        let mut action = [Action::KEEP_ALL];
-        self.decide_batch(&[book], &mut action);
-        action[0]
+        decide_alone(self, book)
     }
 
     /// Yes: one forward pass at batch 64 costs about a sixth of 64 at batch 1.
@@ -267,10 +278,9 @@ impl Policy for MaPolicy {
     /// Every book's greedy action from one forward pass per sub-agent at batch
     /// `books.len()`.
     fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
-        let rows = books.len().min(out.len());
-        encode_rows(&books[..rows], &mut self.state);
-        self.action.resize(rows * DIMS, 0);
-        self.policy.greedy_batch(&self.state, &mut self.action);
-        decode_rows(&self.action, &mut out[..rows]);
+        let policy = &self.policy;
+        decide_rows(books, out, &mut self.state, &mut self.action, |states, indices| {
+            policy.greedy_batch(states, indices)
+        });
     }
 }
