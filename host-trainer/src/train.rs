@@ -60,7 +60,7 @@ use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
 use crate::demos::{self, Demonstrator};
-use crate::eval::progress_bar;
+use crate::eval::{progress_bar, LOCKSTEP_MISSIONS};
 use crate::fsutil::write_atomic;
 use crate::mission_env::{MissionEnv, RewardWeights};
 use crate::protocol::Protocol;
@@ -797,13 +797,6 @@ fn probe_states(plan: &TrainPlan, env: &mut MissionEnv) -> Vec<f32> {
     }
     probe
 }
-
-/// Missions a greedy evaluation steps in lockstep, their auctions decided by one batched
-/// forward pass per round (model selection here, `evaluate` in [`crate::eval`]). Each
-/// mission's decisions are those it would get alone; 64 states per pass cost about a sixth of
-/// 64 passes at batch 1 for the reference network (docs/PERFORMANCE.md, "Lockstep
-/// missions").
-pub const LOCKSTEP_MISSIONS: usize = 64;
 
 /// The seed of selection mission `i` of `plan` (see the module doc).
 pub fn selection_seed(plan: &TrainPlan, i: usize) -> u64 {

@@ -29,7 +29,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::failover::Failover;
 use crate::fsutil::write_atomic_with;
-use crate::train::LOCKSTEP_MISSIONS;
 
 /// A mission's fault columns (present only in runs with `--faults`; docs/results.md): the
 /// failover's, then the simulator's counts as they are, one column each.
@@ -401,6 +400,13 @@ pub fn summarize(rows: &[MissionRow]) -> Summary {
         faults: summarize_faults(rows),
     }
 }
+
+/// Missions a greedy evaluation steps in lockstep, their auctions decided by one batched
+/// forward pass per round ([`run_missions_lockstep`] here, model selection in
+/// `train`). Each mission's decisions are those it would get alone; 64 states per pass cost
+/// about a sixth of 64 passes at batch 1 for the reference network (docs/PERFORMANCE.md,
+/// "Lockstep missions").
+pub const LOCKSTEP_MISSIONS: usize = 64;
 
 /// What decides the missions of a run.
 pub enum Runner<'a> {
