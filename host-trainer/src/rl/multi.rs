@@ -80,7 +80,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::action_groups::{ma_t_mask, mission_budget, MA_T_GROUPS};
 
-use super::bdq::{greedy_from_q_masked, Bdq, BdqConfig, LearnStats};
+use super::bdq::{greedy_rows_masked, Bdq, BdqConfig, LearnStats};
 use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError, NetHealth};
@@ -738,29 +738,24 @@ impl MultiPolicy {
     pub fn greedy_batch(&self, states: &[f32], action: &mut [usize]) {
         let dims = self.grouping.sub_actions().len();
         let rows = action.len() / dims;
-        let groups = self.nets.len();
-        let mut joints = vec![0; rows * groups];
-        for (g, net) in self.nets.iter().enumerate() {
-            let q = net.q_values(states, rows);
-            let mask = self.grouping.groups()[g].allowed.as_ref();
-            // Row r's joint index of group g at r * groups + g.
-            let mut one = [0usize];
-            let width: usize = net.sub_actions().iter().sum();
-            for (r, row) in q.chunks_exact(width).enumerate() {
-                greedy_from_q_masked(
-                    row,
-                    net.sub_actions(),
-                    mask.map(std::slice::from_ref),
-                    &mut one,
-                );
-                joints[r * groups + g] = one[0];
-            }
-        }
-        for (j, a) in joints
-            .chunks_exact(groups)
-            .zip(action.chunks_exact_mut(dims))
+        // Group g's joint index of row r at g * rows + r, as in `MultiAgent::act_greedy_batch`.
+        let mut joints = vec![0; rows * self.nets.len()];
+        for (g, (net, j)) in self
+            .nets
+            .iter()
+            .zip(joints.chunks_exact_mut(rows.max(1)))
+            .enumerate()
         {
-            self.grouping.decode_all(j, a);
+            let mask = self.grouping.groups()[g].allowed.as_ref();
+            let q = net.q_values(states, rows);
+            greedy_rows_masked(&q, net.sub_actions(), mask.map(std::slice::from_ref), j);
+        }
+        let mut row_joints = vec![0; self.nets.len()];
+        for (r, a) in action.chunks_exact_mut(dims).enumerate() {
+            for (g, j) in row_joints.iter_mut().enumerate() {
+                *j = joints[g * rows + r];
+            }
+            self.grouping.decode_all(&row_joints, a);
         }
     }
 }
@@ -959,7 +954,7 @@ impl Learner for MultiAgent {
 mod tests {
     use super::*;
     use crate::action_groups::{mission_mask, PAPER_MISSION_BUDGET};
-    use crate::rl::bdq::{mask_q, mean_td_target, EpsilonSchedule};
+    use crate::rl::bdq::{greedy_from_q_masked, mask_q, mean_td_target, EpsilonSchedule};
     use crate::rl::learner::train;
     use crate::rl::net::tensor_to_vec;
     use crate::rl::synthetic::SyntheticBandits;
