@@ -18,7 +18,7 @@ use robocluster_shared::mission::Policy;
 use robocluster_shared::observation::{encode, STATE_LEN};
 
 use crate::failover::{ReplicaPolicy, WeightFile};
-use crate::rl::bdq::greedy_rows_masked;
+use crate::rl::bdq::greedy_batch;
 use crate::rl::multi::MultiPolicy;
 use crate::rl::net::{BranchingNetConfig, BranchingQNet, LayerWeights};
 use crate::run_dir;
@@ -170,8 +170,7 @@ impl Policy for BdqPolicy {
     fn decide_batch(&mut self, books: &[&Book], out: &mut [Action]) {
         let net = &self.net;
         decide_rows(books, out, &mut self.state, &mut self.action, |states, indices| {
-            let q = net.q_values(states, indices.len() / DIMS);
-            greedy_rows_masked(&q, &SUB_ACTIONS, None, indices);
+            greedy_batch(net, states, None, indices)
         });
     }
 }

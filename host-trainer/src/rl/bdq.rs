@@ -455,21 +455,30 @@ pub fn mask_q(q: Tensor<2>, allowed: &[bool]) -> Tensor<2> {
     q.mask_fill(mask.expand([b, n]), f32::NEG_INFINITY)
 }
 
-/// [`greedy_from_q_masked`] of every row of a row-major block of Q-values
-/// (`[rows][sum_d n_d]`, e.g. [`BranchingQNet::q_values`] of `rows` states) into `out`
-/// (`[rows][branches]`); `rows` is `out.len() / sub_actions.len()`.
-pub fn greedy_rows_masked(
-    q: &[f32],
-    sub_actions: &[usize],
+/// The no-autodiff snapshot of `online` in `acting`, made on first use after a learning
+/// step ([`Bdq::policy`]); a free function so that a caller can borrow the learner's other
+/// fields beside it.
+fn acting_snapshot<'a>(
+    acting: &'a mut Option<BranchingQNet>,
+    online: &BranchingQNet,
+) -> &'a BranchingQNet {
+    acting.get_or_insert_with(|| online.valid())
+}
+
+/// The greedy sub-actions of `net` for every row of `states` (row-major `[rows][inputs]`)
+/// into `out` (`[rows][branches]`, `rows = out.len() / branches`): one forward pass at batch
+/// `rows`, then [`greedy_from_q_masked`] row by row. A row's Q-values are the same bits at
+/// any batch (`net.rs`'s test), so each row decides as that state alone would.
+pub fn greedy_batch(
+    net: &BranchingQNet,
+    states: &[f32],
     mask: Option<&[Vec<bool>]>,
     out: &mut [usize],
 ) {
+    let sub_actions = net.sub_actions();
+    let rows = out.len() / sub_actions.len();
+    let q = net.q_values(states, rows);
     let width: usize = sub_actions.iter().sum();
-    assert_eq!(
-        q.len() * sub_actions.len(),
-        out.len() * width,
-        "one row of Q-values per row of actions"
-    );
     for (row, a) in q
         .chunks_exact(width)
         .zip(out.chunks_exact_mut(sub_actions.len()))
@@ -875,7 +884,7 @@ impl Bdq {
     /// The online network without autodiff: what acts, what is evaluated and exported
     /// ([`BranchingQNet::layers`]). Cached until the next learning step.
     pub fn policy(&mut self) -> &BranchingQNet {
-        self.acting.get_or_insert_with(|| self.online.valid())
+        acting_snapshot(&mut self.acting, &self.online)
     }
 
     /// One learning step on a batch drawn from the replay memory (step 3 of the module
@@ -1379,23 +1388,12 @@ impl Learner for Bdq {
         self.save_resumable(&dir.join("learner.bpk"))
     }
 
-    /// Greedy action for `state`: `action[d] = argmax_a Q_d(state, a)` (over the allowed
-    /// sub-actions if there is a mask).
-    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        self.act_greedy_batch(state, action);
-    }
-
-    /// [`act_greedy`](Learner::act_greedy) of every row, from one forward pass at batch
-    /// `rows` (a row's Q-values are the same bits at any batch: `net.rs`'s test).
+    /// Greedy actions: `action[d] = argmax_a Q_d(state, a)` for every row (over the allowed
+    /// sub-actions if there is a mask), from one forward pass at batch `rows`.
     fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
-        let rows = action.len() / self.net_config.sub_actions.len();
-        let q = self.policy().q_values(states, rows);
-        greedy_rows_masked(
-            &q,
-            &self.net_config.sub_actions,
-            self.mask.as_deref(),
-            action,
-        );
+        // `policy()`'s snapshot, borrowed beside the mask.
+        let net = acting_snapshot(&mut self.acting, &self.online);
+        greedy_batch(net, states, self.mask.as_deref(), action);
     }
 
     fn health(&mut self, probe: &[f32]) -> NetHealth {

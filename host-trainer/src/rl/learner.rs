@@ -63,20 +63,16 @@ pub trait Learner {
     /// counters).
     fn save_state(&self, dir: &Path) -> Result<(), NetError>;
 
-    /// Greedy action for `state` (no exploration, no generator drawn), into `action`.
-    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]);
-
-    /// Greedy actions for several states at once: `states` row-major `[rows][state_len]`,
-    /// `action` `[rows][dims]`, each row's action the one [`act_greedy`](Self::act_greedy)
-    /// gives for that state alone (missions in lockstep, [`run_greedy_lockstep`]). The
-    /// provided method calls `act_greedy` row by row; the learners override it with one
-    /// batched forward pass.
-    fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
-        let (n, d) = (self.state_len(), self.sub_actions().len());
-        for (s, a) in states.chunks_exact(n).zip(action.chunks_exact_mut(d)) {
-            self.act_greedy(s, a);
-        }
+    /// Greedy action for `state` (no exploration, no generator drawn), into `action`: the
+    /// batch of one of [`act_greedy_batch`](Self::act_greedy_batch).
+    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
+        self.act_greedy_batch(state, action);
     }
+
+    /// Greedy actions for several states at once (no exploration, no generator drawn):
+    /// `states` row-major `[rows][state_len]`, `action` `[rows][dims]`, each row's action the
+    /// one that state gets alone (missions in lockstep, [`run_greedy_lockstep`]).
+    fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]);
 
     /// Its network's (networks') health on the probe states `probe` (row-major
     /// `[n][state_len]`).

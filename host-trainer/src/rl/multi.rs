@@ -80,7 +80,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::action_groups::{ma_t_mask, mission_budget, MA_T_GROUPS};
 
-use super::bdq::{greedy_rows_masked, Bdq, BdqConfig, LearnStats};
+use super::bdq::{greedy_batch, Bdq, BdqConfig, LearnStats};
 use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError, NetHealth};
@@ -310,6 +310,26 @@ impl Grouping {
         );
         for (g, &j) in joints.iter().enumerate() {
             self.decode(g, j, action);
+        }
+    }
+
+    /// Every row's action from group-major joint indices (`joints[g * rows + r]` is group
+    /// `g`'s joint index of row `r`, as the sub-agents' batched argmaxes write them) into
+    /// `action` (`[rows][dims]`, `rows = action.len() / dims`).
+    pub fn decode_rows(&self, joints: &[usize], action: &mut [usize]) {
+        let dims = self.sub_actions.len();
+        let rows = action.len() / dims;
+        assert_eq!(
+            joints.len(),
+            rows * self.groups.len(),
+            "one joint index per group and row"
+        );
+        let mut row = vec![0; self.groups.len()];
+        for (r, a) in action.chunks_exact_mut(dims).enumerate() {
+            for (g, j) in row.iter_mut().enumerate() {
+                *j = joints[g * rows + r];
+            }
+            self.decode_all(&row, a);
         }
     }
 
@@ -736,9 +756,7 @@ impl MultiPolicy {
     /// `action` (`[rows][dims]`): one forward pass per group at batch `rows`, each group's
     /// argmax over its allowed joint sub-actions (lowest index on ties), decoded row by row.
     pub fn greedy_batch(&self, states: &[f32], action: &mut [usize]) {
-        let dims = self.grouping.sub_actions().len();
-        let rows = action.len() / dims;
-        // Group g's joint index of row r at g * rows + r, as in `MultiAgent::act_greedy_batch`.
+        let rows = action.len() / self.grouping.sub_actions().len();
         let mut joints = vec![0; rows * self.nets.len()];
         for (g, (net, j)) in self
             .nets
@@ -747,16 +765,9 @@ impl MultiPolicy {
             .enumerate()
         {
             let mask = self.grouping.groups()[g].allowed.as_ref();
-            let q = net.q_values(states, rows);
-            greedy_rows_masked(&q, net.sub_actions(), mask.map(std::slice::from_ref), j);
+            greedy_batch(net, states, mask.map(std::slice::from_ref), j);
         }
-        let mut row_joints = vec![0; self.nets.len()];
-        for (r, a) in action.chunks_exact_mut(dims).enumerate() {
-            for (g, j) in row_joints.iter_mut().enumerate() {
-                *j = joints[g * rows + r];
-            }
-            self.grouping.decode_all(&row_joints, a);
-        }
+        self.grouping.decode_rows(&joints, action);
     }
 }
 
@@ -904,17 +915,11 @@ impl Learner for MultiAgent {
         self.save_resumable(&dir.join("learner"))
     }
 
-    /// Greedy action for `state`: every sub-agent's argmax over its allowed joint
-    /// sub-actions, decoded into `action` (one index per dimension).
-    fn act_greedy(&mut self, state: &[f32], action: &mut [usize]) {
-        self.act_greedy_batch(state, action);
-    }
-
-    /// [`act_greedy`](Learner::act_greedy) of every row: each sub-agent's batched
-    /// [`Bdq`] greedy actions (one forward pass each), decoded row by row.
+    /// Greedy actions for every row: each sub-agent's argmax over its allowed joint
+    /// sub-actions (its [`Bdq`]'s batched greedy actions, one forward pass each), decoded
+    /// row by row into one index per dimension.
     fn act_greedy_batch(&mut self, states: &[f32], action: &mut [usize]) {
-        let dims = self.grouping.sub_actions().len();
-        let rows = action.len() / dims;
+        let rows = action.len() / self.grouping.sub_actions().len();
         let mut joints = vec![0; rows * self.agents.len()];
         for (agent, j) in self
             .agents
@@ -923,12 +928,7 @@ impl Learner for MultiAgent {
         {
             agent.act_greedy_batch(states, j);
         }
-        for (r, a) in action.chunks_exact_mut(dims).enumerate() {
-            for (g, j) in self.joints.iter_mut().enumerate() {
-                *j = joints[g * rows + r];
-            }
-            self.grouping.decode_all(&self.joints, a);
-        }
+        self.grouping.decode_rows(&joints, action);
     }
 
     /// The mean over the sub-agents of their networks' health.
