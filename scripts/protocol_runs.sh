@@ -18,6 +18,9 @@
 #         N 3-step returns, G 2 gradient steps per auction, L the learning rate decayed
 #         linearly to a tenth over the 200 missions, J joint exploration (all branches or
 #         none), P prioritized replay (alpha 0.6, beta 0.4 to 1)
+#     K   BDQ, the B recipe with Boltzmann exploration (per branch, a softmax of the online
+#         Q-values at a temperature falling geometrically from 1 to 0.01 over the epsilon
+#         schedule's decay)
 #     Q W BDQ, the B recipe with another reward (issue 15's reward lever): Q without the
 #         weakest battery's term (min_battery = 0), W with four times it (min_battery = 20)
 #     D   BDQ, the B recipe for 400 missions (issue 15's whole budget)
@@ -58,6 +61,7 @@ lever G 'gradient_steps = 2'
 lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
 lever J 'exploration = "joint"'
 lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
+lever K 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }'
 lever Q '[reward]
 min_battery = 0.0'
 lever W '[reward]
@@ -75,7 +79,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|P|Q|W|C|D|U|V) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|P|Q|W|C|D|U|V) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -94,7 +98,7 @@ for job in "$@"; do
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    N|G|L|J|P|Q|W) method=bdq
+    N|G|L|J|K|P|Q|W) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;

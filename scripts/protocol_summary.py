@@ -37,6 +37,7 @@ KINDS = {
     "L": "BDQ, no demonstrations, learning rate decayed to a tenth",
     "J": "BDQ, no demonstrations, joint exploration",
     "P": "BDQ, no demonstrations, prioritized replay",
+    "K": "BDQ, no demonstrations, Boltzmann exploration",
     "Q": "BDQ, no demonstrations, reward without the weakest battery's term",
     "W": "BDQ, no demonstrations, reward with four times the weakest battery's term",
     "D": "BDQ, no demonstrations, 400 missions",
@@ -45,9 +46,9 @@ KINDS = {
     "V": "MA-T, no demonstrations, 400 missions, decayed learning rate",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJPQWCDUV"
+ABLATION = "BTNGLJKPQWCDUV"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJPQWDCUV"
+LEVERS = "BNGLJKPQWDCUV"
 
 
 def finished(d):

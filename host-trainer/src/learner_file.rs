@@ -516,6 +516,18 @@ mod tests {
         assert_eq!(p.multi.agent.lr_decay.final_fraction, 0.5);
         assert_eq!(p.multi.agent.gradient_steps, 1);
         assert!(err("[bdq]\nexploration = \"boltzman\"").contains("`bdq.exploration`"));
+        apply(
+            &mut p,
+            "[bdq]\nexploration = { boltzmann = { start = 1.0, end = 0.01 } }",
+        )
+        .unwrap();
+        assert_eq!(
+            p.bdq.exploration,
+            crate::rl::bdq::Exploration::Boltzmann {
+                start: 1.0,
+                end: 0.01
+            }
+        );
         assert!(err("[bdq.lr_decay]\nfinal = 0.1").contains("`bdq.lr_decay.final`"));
     }
 

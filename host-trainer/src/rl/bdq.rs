@@ -35,7 +35,8 @@
 //!    learner step, so every 20 auctions on the mission).
 //!
 //! Issue 15's levers change these steps, each off by default (docs/model.md, "Ablation
-//! options"): [`BdqConfig::exploration`] (step 1: the whole action explores or none of it),
+//! options"): [`BdqConfig::exploration`] (step 1: the whole action explores or none of it,
+//! or every branch draws from a softmax of its Q-values, [`Exploration::Boltzmann`]),
 //! [`BdqConfig::n_step`] (step 2 stores n-step windows, [`NStep`]; step 3.2 bootstraps with
 //! `gamma^n`), [`BdqConfig::priority`] (step 3.1 draws by priority, step 3.4 weights each row
 //! by its importance weight and step 3.5 sets the drawn rows' new priorities,
@@ -123,6 +124,22 @@ impl EpsilonSchedule {
             self.linear(episodes, self.decay_episodes)
         } else {
             self.at(step)
+        }
+    }
+
+    /// How much of the decay is done after `step` iterations and `episodes` finished
+    /// episodes, in `[0, 1]` (1 once it has ended, and for a decay of length 0); the same
+    /// count [`value`](Self::value) uses.
+    pub fn progress(&self, step: u64, episodes: u64) -> f64 {
+        let (done, length) = if self.decay_episodes > 0 {
+            (episodes, self.decay_episodes)
+        } else {
+            (step, self.decay_steps)
+        };
+        if length == 0 || done >= length {
+            1.0
+        } else {
+            done as f64 / length as f64
         }
     }
 
@@ -284,8 +301,8 @@ impl LrDecay {
     }
 }
 
-/// How an epsilon-greedy step explores.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// How a training step explores.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Exploration {
     /// Each branch explores on its own with probability epsilon (the BDQ reference).
@@ -294,11 +311,98 @@ pub enum Exploration {
     /// With probability epsilon every branch explores at once, else none does: the whole
     /// action is either uniform or greedy (a flat DQN's epsilon-greedy over the joint action).
     Joint,
+    /// Boltzmann (softmax) exploration, per branch: branch `d` draws sub-action `a` with
+    /// probability `exp(Q_d(s, a) / tau) / sum_b exp(Q_d(s, b) / tau)` over its allowed
+    /// sub-actions ([`boltzmann_draw`]). The temperature `tau` falls geometrically from
+    /// `start` to `end` along the epsilon schedule's decay ([`Exploration::temperature`]);
+    /// epsilon itself is then unused. In TOML:
+    /// `exploration = { boltzmann = { start = 1.0, end = 0.01 } }`.
+    Boltzmann {
+        /// Temperature at the start of the decay, in units of Q (> 0).
+        start: f32,
+        /// Temperature from the end of the decay on (> 0).
+        end: f32,
+    },
 }
 
 impl Exploration {
     fn is_per_branch(&self) -> bool {
         *self == Exploration::PerBranch
+    }
+
+    /// Boltzmann's temperature once a fraction `progress` (in `[0, 1]`) of the decay is
+    /// done: `start * (end / start)^progress`, geometric so that each stretch of the decay
+    /// divides the temperature by the same factor (1 to 0.01 is 0.1 halfway). `None` for
+    /// the epsilon-greedy variants.
+    pub fn temperature(&self, progress: f64) -> Option<f64> {
+        match *self {
+            Exploration::Boltzmann { start, end } => {
+                let (s, e) = (f64::from(start), f64::from(end));
+                Some(s * (e / s).powf(progress.clamp(0.0, 1.0)))
+            }
+            _ => None,
+        }
+    }
+
+    /// Why these settings cannot train (a temperature not finite and positive), if so.
+    fn problem(&self) -> Option<String> {
+        match *self {
+            Exploration::Boltzmann { start, end }
+                if !(start.is_finite() && end.is_finite() && start > 0.0 && end > 0.0) =>
+            {
+                Some(format!(
+                    "exploration.boltzmann temperatures must be finite and > 0 (start {start}, end {end})"
+                ))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// One Boltzmann draw per branch from a flat row of Q-values (`[sum_d n_d]`, branches in
+/// order) at temperature `tau`: branch `d` takes allowed sub-action `a` (`mask[d][a]`, every
+/// one with `mask == None`) with probability `exp((Q_d(a) - m_d) / tau) / Z_d`, `m_d` the
+/// branch's largest allowed Q (which changes no probability and keeps `exp` from
+/// overflowing). One uniform draw of `rng` per branch, inverted through the cumulative
+/// weights in sub-action order. A branch whose mask allows nothing gets sub-action 0.
+pub fn boltzmann_draw(
+    q: &[f32],
+    sub_actions: &[usize],
+    mask: Option<&[Vec<bool>]>,
+    tau: f64,
+    rng: &mut Rng,
+    out: &mut [usize],
+) {
+    let allowed = |d: usize, a: usize| mask.is_none_or(|m| m[d][a]);
+    let mut offset = 0;
+    for (d, (&n, slot)) in sub_actions.iter().zip(out.iter_mut()).enumerate() {
+        let row = &q[offset..offset + n];
+        offset += n;
+        let m = (0..n)
+            .filter(|&a| allowed(d, a))
+            .map(|a| f64::from(row[a]))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let weight = |a: usize| {
+            if allowed(d, a) {
+                ((f64::from(row[a]) - m) / tau).exp()
+            } else {
+                0.0
+            }
+        };
+        let total: f64 = (0..n).map(weight).sum();
+        let u = rng.next_f64() * total;
+        let (mut acc, mut pick) = (0.0, None);
+        for a in 0..n {
+            let w = weight(a);
+            if w > 0.0 {
+                acc += w;
+                pick = Some(a);
+                if u < acc {
+                    break;
+                }
+            }
+        }
+        *slot = pick.unwrap_or(0);
     }
 }
 
@@ -763,6 +867,9 @@ impl Bdq {
             ));
         }
         if let Some(why) = config.priority.problem() {
+            return Err(NetError::Invalid(why));
+        }
+        if let Some(why) = config.exploration.problem() {
             return Err(NetError::Invalid(why));
         }
         let d = config.lr_decay;
@@ -1233,6 +1340,15 @@ fn read_sealed<T: serde::de::DeserializeOwned>(file: &Path) -> Result<T, NetErro
     postcard::from_bytes(payload).map_err(|e| bad(format!("cannot decode: {e}")))
 }
 
+impl Bdq {
+    /// Boltzmann's temperature now (`None` for epsilon-greedy exploration): the epsilon
+    /// schedule's decay sets how far along it is.
+    fn temperature(&self) -> Option<f64> {
+        let progress = self.config.epsilon.progress(self.steps, self.episodes);
+        self.config.exploration.temperature(progress)
+    }
+}
+
 impl Learner for Bdq {
     fn state_len(&self) -> usize {
         self.net_config.inputs
@@ -1250,6 +1366,14 @@ impl Learner for Bdq {
             self.explore.len(),
             "one sub-action per branch"
         );
+        if let Some(tau) = self.temperature() {
+            let net = acting_snapshot(&mut self.acting, &self.online);
+            let q = net.q_values(state, 1);
+            let sub_actions = &self.net_config.sub_actions;
+            let mask = self.mask.as_deref();
+            boltzmann_draw(&q, sub_actions, mask, tau, &mut self.explore_rng, action);
+            return;
+        }
         let eps = self.epsilon() as f64;
         let mut any_greedy = false;
         match self.config.exploration {
@@ -1264,6 +1388,7 @@ impl Learner for Bdq {
                 self.explore.fill(explore);
                 any_greedy = !explore;
             }
+            Exploration::Boltzmann { .. } => unreachable!("drawn above"),
         }
         if any_greedy {
             let mut greedy = std::mem::take(&mut self.greedy);
@@ -2105,6 +2230,129 @@ mod tests {
             assert_eq!(loss.is_some(), k >= 1, "step {k}");
         }
         assert_eq!(bdq.updates(), 9);
+    }
+
+    /// Boltzmann's temperature by hand: 1 to 0.01 is 0.1 halfway (geometric), the schedule's
+    /// progress counted as epsilon counts it; epsilon-greedy variants have none.
+    #[test]
+    fn boltzmann_temperature_falls_geometrically() {
+        let b = Exploration::Boltzmann {
+            start: 1.0,
+            end: 0.01,
+        };
+        let close = |x: Option<f64>, y: f64| (x.unwrap() - y).abs() < 1e-8;
+        assert!(close(b.temperature(0.0), 1.0));
+        assert!(close(b.temperature(0.5), 0.1));
+        assert!(close(b.temperature(1.0), 0.01));
+        assert!(close(b.temperature(7.0), 0.01));
+        assert_eq!(Exploration::Joint.temperature(0.5), None);
+        let e = EpsilonSchedule {
+            start: 1.0,
+            end: 0.0,
+            decay_steps: 100,
+            decay_episodes: 10,
+        };
+        assert_eq!(e.progress(99, 5), 0.5);
+        assert_eq!(e.progress(0, 12), 1.0);
+        assert_eq!(
+            EpsilonSchedule {
+                decay_episodes: 0,
+                ..e
+            }
+            .progress(25, 5),
+            0.25
+        );
+        assert_eq!(
+            EpsilonSchedule {
+                decay_steps: 0,
+                decay_episodes: 0,
+                ..e
+            }
+            .progress(0, 0),
+            1.0
+        );
+    }
+
+    /// The draws' frequencies are the softmax worked by hand: at tau 0.1, Q-values 0 and
+    /// 0.1 ln 3 give 1/4 and 3/4; a masked sub-action is never drawn, however large its Q;
+    /// near tau 0 the draw is the masked argmax.
+    #[test]
+    fn boltzmann_draws_follow_the_softmax() {
+        let sub_actions = [2usize, 3];
+        let q = [0.0f32, (0.1 * 3f64.ln()) as f32, 0.0, 0.0, 5.0];
+        let mask = vec![vec![true, true], vec![true, true, false]];
+        let mut rng = Rng::new(7);
+        let (mut counts0, mut counts1) = ([0u32; 2], [0u32; 3]);
+        let mut out = [0usize; 2];
+        let n = 40_000;
+        for _ in 0..n {
+            boltzmann_draw(&q, &sub_actions, Some(&mask), 0.1, &mut rng, &mut out);
+            counts0[out[0]] += 1;
+            counts1[out[1]] += 1;
+        }
+        let share = |c: u32| f64::from(c) / f64::from(n);
+        assert!((share(counts0[1]) - 0.75).abs() < 0.01, "{counts0:?}");
+        assert!((share(counts1[0]) - 0.5).abs() < 0.01, "{counts1:?}");
+        assert_eq!(counts1[2], 0);
+        // Without the mask, Q = 5 at tau 0.1 is everything.
+        boltzmann_draw(&q, &sub_actions, None, 0.1, &mut rng, &mut out);
+        assert_eq!(out[1], 2);
+        let q = [0.0f32, 0.2, 0.3, 0.1, 5.0];
+        let mut greedy = [0usize; 2];
+        greedy_from_q_masked(&q, &sub_actions, Some(&mask), &mut greedy);
+        assert_eq!(greedy, [1, 0]);
+        for _ in 0..100 {
+            boltzmann_draw(&q, &sub_actions, Some(&mask), 1e-6, &mut rng, &mut out);
+            assert_eq!(out, greedy);
+        }
+    }
+
+    /// A learner with Boltzmann exploration acts from the softmax of its own Q-values (the
+    /// same draws as `boltzmann_draw` on them with the same stream), stays inside its mask,
+    /// and refuses a temperature that is not positive.
+    #[test]
+    fn boltzmann_learner_acts_from_its_q_values() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let config = BdqConfig {
+            exploration: Exploration::Boltzmann {
+                start: 0.05,
+                end: 0.05,
+            },
+            ..small_config(3)
+        };
+        let mut bdq = Bdq::for_env(config.clone(), &env).unwrap();
+        let mask = vec![
+            vec![true, false, true],
+            vec![false, true, true, true],
+            vec![true, true],
+        ];
+        bdq.set_action_mask(Some(mask.clone())).unwrap();
+        let s = [0.0f32, 1.0, 0.0, 0.0];
+        let q = bdq.policy().q_values(&s, 1);
+        let mut rng = bdq.explore_rng.clone();
+        let (mut action, mut expected) = ([0usize; 3], [0usize; 3]);
+        let mut seen = [[false; 4]; 3];
+        for _ in 0..300 {
+            bdq.act(&s, &mut action);
+            boltzmann_draw(&q, &[3, 4, 2], Some(&mask), 0.05, &mut rng, &mut expected);
+            assert_eq!(action, expected);
+            for (d, &a) in action.iter().enumerate() {
+                assert!(mask[d][a], "branch {d} took masked {a}");
+                seen[d][a] = true;
+            }
+        }
+        assert!(
+            seen.iter().any(|b| b.iter().filter(|&&x| x).count() > 1),
+            "{seen:?}"
+        );
+        for (start, end) in [(0.0, 0.1), (1.0, -1.0), (f32::NAN, 0.1)] {
+            let bad = BdqConfig {
+                exploration: Exploration::Boltzmann { start, end },
+                ..config.clone()
+            };
+            let err = Bdq::for_env(bad, &env).err().unwrap().to_string();
+            assert!(err.contains("temperatures must be finite and > 0"), "{err}");
+        }
     }
 
     /// Same seed, same run, bit for bit.
