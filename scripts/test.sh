@@ -38,7 +38,22 @@ fi
 aarch64-linux-gnu-gcc --version | head -1
 qemu-aarch64 --version | head -1
 
+# --- Disk: a cold run's target directories (target/ and fuzz/target/) peak at about 2.7 GB,
+# measured (docs/PERFORMANCE.md, "The test run's disk"). Below 4 GiB free, say so now: a full
+# disk otherwise shows up minutes later as a linker's "No space left on device".
+target_dir=${CARGO_TARGET_DIR:-target}
+mkdir -p "$target_dir"
+free_mb=$(df -Pm "$target_dir" | awk 'NR == 2 { print $4 }')
+step "disk: ${free_mb} MB free where $target_dir is"
+if [ "${free_mb:-0}" -lt 4096 ]; then
+  printf '\033[33mwarning: only %s MB free on the filesystem of %s; a cold run needs about 2.7 GB (docs/PERFORMANCE.md, "The test run'"'"'s disk")\033[0m\n' \
+    "$free_mb" "$target_dir" >&2
+fi
+
 export CARGO_TERM_COLOR=${CARGO_TERM_COLOR:-never}
+# No incremental caches: a fresh clone's run never reuses them, and they were the largest
+# part of the target directory (docs/PERFORMANCE.md, "The test run's disk").
+export CARGO_INCREMENTAL=${CARGO_INCREMENTAL:-0}
 # Keep property tests to a size two cores finish quickly; override for longer runs.
 export PROPTEST_CASES=${PROPTEST_CASES:-64}
 
@@ -126,4 +141,6 @@ run "reproduce --quick as Slurm job arrays = one process, byte for byte (scripts
 printf '\n\033[1m==> wall time per step\033[0m\n'
 printf '%s\n' "${timings[@]}"
 printf '%5d s  in all\n' "$SECONDS"
+printf '%s MB in %s and fuzz/target at the end\n' \
+  "$(du -smc "$target_dir" fuzz/target 2>/dev/null | awk 'END { print $1 }')" "$target_dir"
 printf '\n\033[32mall checks passed\033[0m\n'
