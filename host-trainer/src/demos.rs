@@ -23,7 +23,9 @@ use serde::{Deserialize, Serialize};
 use crate::mission_env::MissionEnv;
 use crate::rl::env::Env;
 use crate::rl::replay::{ReplayMemory, Transition};
-use crate::static_search::{self, Budget};
+use crate::static_search::{self, Budget, SearchResult};
+use robocluster_shared::settings::ValidSettings;
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
 /// Label of the demonstration missions' seeds under the run's seed.
 pub const DEMO_SEED_LABEL: u64 = 0xDE30_5EED;
@@ -109,8 +111,7 @@ pub fn resolve(
         return Ok(demo);
     }
     let search_seed = derive_seed(seed, DEMO_SEARCH_LABEL);
-    let r = static_search::search_with_budget(settings, search_seed, budget, |_| {})
-        .context("the demonstrator's static search")?;
+    let r = search_once(settings, search_seed, budget).context("the demonstrator's static search")?;
     log::info!(
         "demonstrator: tuned static action {:?} ({} trials of {} missions; {:.1} % failed)",
         r.best.levels,
@@ -141,6 +142,44 @@ pub fn resolve(
         policy: DemoPolicy::Static(levels),
         ..demo
     })
+}
+
+/// A search this process has run or is running, by everything its result depends on.
+type SearchCell = (
+    ValidSettings,
+    u64,
+    Budget,
+    Arc<OnceLock<Result<SearchResult, String>>>,
+);
+
+/// The searches of this process ([`search_once`]).
+static SEARCHES: Mutex<Vec<SearchCell>> = Mutex::new(Vec::new());
+
+/// [`static_search::search_with_budget`] of `settings`, `seed` and `budget`, run once per
+/// process: the search depends on nothing else, so the learners that share a set and a
+/// training seed (BDQ, MA-T and MA-S in `reproduce`) share its result instead of each
+/// playing its 130 000 missions again. A thread asking for a search another thread is
+/// running waits for it. An error is kept too, as its message (the same inputs fail the same
+/// way). Processes do not share searches (`reproduce --worker` runs one per worker).
+fn search_once(settings: &ValidSettings, seed: u64, budget: &Budget) -> Result<SearchResult> {
+    let cell = {
+        let mut searches = SEARCHES.lock().unwrap_or_else(PoisonError::into_inner);
+        let found = searches
+            .iter()
+            .find(|(s, k, b, _)| s == settings && *k == seed && b == budget)
+            .map(|(.., cell)| Arc::clone(cell));
+        found.unwrap_or_else(|| {
+            let cell = Arc::new(OnceLock::new());
+            searches.push((*settings, seed, *budget, Arc::clone(&cell)));
+            cell
+        })
+    };
+    cell.get_or_init(|| {
+        static_search::search_with_budget(settings, seed, budget, |_| {})
+            .map_err(|e| format!("{e:#}"))
+    })
+    .clone()
+    .map_err(anyhow::Error::msg)
 }
 
 /// The action a resolved demonstrator takes at every auction.
@@ -198,4 +237,44 @@ pub fn record(
         });
     }
     Ok((memory, succeeded))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robocluster_shared::settings::Settings;
+
+    /// The entries of this process's searches for these inputs.
+    fn entries(settings: &ValidSettings, seed: u64, budget: &Budget) -> usize {
+        let searches = SEARCHES.lock().unwrap_or_else(PoisonError::into_inner);
+        searches
+            .iter()
+            .filter(|(s, k, b, cell)| s == settings && *k == seed && b == budget && cell.get().is_some())
+            .count()
+    }
+
+    /// A second search of the same inputs is the first one's result, held once; other
+    /// inputs are searches of their own, and equal to a search run directly.
+    #[test]
+    fn a_search_runs_once_per_process() {
+        let settings = Settings::default().validate().unwrap();
+        let budget = Budget {
+            missions: 4,
+            passes: 1,
+            restarts: 0,
+            max_trials: 3,
+        };
+        let seed = 0x5EA_4C40;
+        let first = search_once(&settings, seed, &budget).unwrap();
+        assert_eq!(entries(&settings, seed, &budget), 1);
+        let again = search_once(&settings, seed, &budget).unwrap();
+        assert_eq!(first, again);
+        assert_eq!(entries(&settings, seed, &budget), 1);
+        let direct = static_search::search_with_budget(&settings, seed, &budget, |_| {}).unwrap();
+        assert_eq!(first, direct);
+        let other = search_once(&settings, seed + 1, &budget).unwrap();
+        assert_eq!(entries(&settings, seed + 1, &budget), 1);
+        let direct = static_search::search_with_budget(&settings, seed + 1, &budget, |_| {}).unwrap();
+        assert_eq!(other, direct);
+    }
 }
