@@ -30,6 +30,8 @@
 #     V   MA-T, the B recipe for 400 missions with the learning rate decayed linearly to a
 #         tenth over them (joint exploration is per-branch exploration for its one-branch
 #         sub-agents)
+#     Y Z MA-T, the U recipe with one lever, 200 missions: Y Boltzmann exploration (as K),
+#         Z the learning rate decayed linearly to a tenth over the 200 missions (as L)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -70,6 +72,10 @@ lever D ''
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 { cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'; } |
   put "$OUT/lever-V.toml"
+{ cat "$OUT/lever-U.toml"; echo 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }'; } |
+  put "$OUT/lever-Y.toml"
+{ cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'; } |
+  put "$OUT/lever-Z.toml"
 lever C 'exploration = "joint"
 lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
@@ -79,7 +85,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|P|Q|W|C|D|U|V) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -102,8 +108,8 @@ for job in "$@"; do
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
-    U) method=ma-t
-       args=(--learner "$OUT/lever-U.toml" --missions 200 --select-every 20 --select-missions 100) ;;
+    U|Y|Z) method=ma-t
+       args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     V) method=ma-t
        args=(--learner "$OUT/lever-V.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     T) method=bdq

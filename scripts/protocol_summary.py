@@ -44,11 +44,13 @@ KINDS = {
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
     "U": "MA-T, robocluster recipe without demonstrations",
     "V": "MA-T, no demonstrations, 400 missions, decayed learning rate",
+    "Y": "MA-T, no demonstrations, Boltzmann exploration",
+    "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJKPQWCDUV"
+ABLATION = "BTNGLJKPQWCDUVYZ"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJKPQWDCUV"
+LEVERS = "BNGLJKPQWDCUVYZ"
 
 
 def finished(d):
