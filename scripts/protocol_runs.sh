@@ -18,6 +18,8 @@
 #         N 3-step returns, G 2 gradient steps per auction, L the learning rate decayed
 #         linearly to a tenth over the 200 missions, J joint exploration (all branches or
 #         none), P prioritized replay (alpha 0.6, beta 0.4 to 1)
+#     F   BDQ, the B recipe with three times the failure penalty (`[reward] failure = -30`,
+#         the default is -10)
 #     K   BDQ, the B recipe with Boltzmann exploration (per branch, a softmax of the online
 #         Q-values at a temperature falling geometrically from 1 to 0.01 over the epsilon
 #         schedule's decay)
@@ -64,6 +66,8 @@ lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
 lever J 'exploration = "joint"'
 lever P 'priority = { alpha = 0.6, beta_start = 0.4, beta_episodes = 200, epsilon = 1e-6 }'
 lever K 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }'
+lever F '[reward]
+failure = -30.0'
 lever Q '[reward]
 min_battery = 0.0'
 lever W '[reward]
@@ -85,7 +89,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -104,7 +108,7 @@ for job in "$@"; do
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    N|G|L|J|K|P|Q|W) method=bdq
+    N|G|L|J|K|F|P|Q|W) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;

@@ -40,6 +40,7 @@ KINDS = {
     "K": "BDQ, no demonstrations, Boltzmann exploration",
     "Q": "BDQ, no demonstrations, reward without the weakest battery's term",
     "W": "BDQ, no demonstrations, reward with four times the weakest battery's term",
+    "F": "BDQ, no demonstrations, reward with three times the failure penalty",
     "D": "BDQ, no demonstrations, 400 missions",
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
     "U": "MA-T, robocluster recipe without demonstrations",
@@ -48,9 +49,9 @@ KINDS = {
     "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJKPQWCDUVYZ"
+ABLATION = "BTNGLJKPQWFCDUVYZ"
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJKPQWDCUVYZ"
+LEVERS = "BNGLJKPQWFDCUVYZ"
 
 
 def finished(d):
