@@ -59,7 +59,8 @@ learning_starts = 1000
 TOML
 { cat "$OUT/table-vii-target.toml"; printf 'memory_capacity = 10000\ntarget_update_every = 2000\n'; } |
   put "$OUT/no-demos.toml"
-lever() { { cat "$OUT/no-demos.toml"; printf '%s\n' "$2"; } | put "$OUT/lever-$1.toml"; }
+# lever ID LINES [BASE]: BASE's learner file (default no-demos) plus LINES, as lever-ID.toml.
+lever() { { cat "$OUT/${3:-no-demos}.toml"; printf '%s\n' "$2"; } | put "$OUT/lever-$1.toml"; }
 lever N 'n_step = 3'
 lever G 'gradient_steps = 2'
 lever L 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'
@@ -74,12 +75,9 @@ lever W '[reward]
 min_battery = 20.0'
 lever D ''
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
-{ cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'; } |
-  put "$OUT/lever-V.toml"
-{ cat "$OUT/lever-U.toml"; echo 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }'; } |
-  put "$OUT/lever-Y.toml"
-{ cat "$OUT/lever-U.toml"; echo 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }'; } |
-  put "$OUT/lever-Z.toml"
+lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
+lever Y 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }' lever-U
+lever Z 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }' lever-U
 lever C 'exploration = "joint"
 lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }

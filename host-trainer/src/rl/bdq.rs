@@ -120,26 +120,29 @@ impl EpsilonSchedule {
     /// `start + (end - start) * min(1, episodes / decay_episodes)`, if `decay_episodes > 0`;
     /// else by iterations ([`at`](Self::at)).
     pub fn value(&self, step: u64, episodes: u64) -> f32 {
-        if self.decay_episodes > 0 {
-            self.linear(episodes, self.decay_episodes)
-        } else {
-            self.at(step)
-        }
+        let (done, length) = self.decay_count(step, episodes);
+        self.linear(done, length)
     }
 
     /// How much of the decay is done after `step` iterations and `episodes` finished
     /// episodes, in `[0, 1]` (1 once it has ended, and for a decay of length 0); the same
     /// count [`value`](Self::value) uses.
     pub fn progress(&self, step: u64, episodes: u64) -> f64 {
-        let (done, length) = if self.decay_episodes > 0 {
-            (episodes, self.decay_episodes)
-        } else {
-            (step, self.decay_steps)
-        };
+        let (done, length) = self.decay_count(step, episodes);
         if length == 0 || done >= length {
             1.0
         } else {
             done as f64 / length as f64
+        }
+    }
+
+    /// What the decay counts and its length: finished episodes if `decay_episodes > 0`,
+    /// else iterations.
+    fn decay_count(&self, step: u64, episodes: u64) -> (u64, u64) {
+        if self.decay_episodes > 0 {
+            (episodes, self.decay_episodes)
+        } else {
+            (step, self.decay_steps)
         }
     }
 
