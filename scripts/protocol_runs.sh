@@ -25,6 +25,17 @@
 #         schedule's decay)
 #     Q W BDQ, the B recipe with another reward (issue 15's reward lever): Q without the
 #         weakest battery's term (min_battery = 0), W with four times it (min_battery = 20)
+#     E H I O  BDQ, the B recipe with another reward's weights (the defaults are progress 20,
+#         time 0.05, min_battery 5, success 10, failure -10): E three times the success
+#         reward (success = 30), H twice the progress weight (progress = 40), I four times the
+#         time cost (time = 0.2), O every weight divided by ten (the TD errors then mostly stay
+#         inside the Huber loss's quadratic zone)
+#     X1 X2  BDQ, the B recipe with per-branch epsilon schedules (`branch_epsilon`; the B
+#         recipe's shared one is 1 to 0.05 over 160 of the 200 missions): X1 the two battery
+#         thresholds decay over all 200 missions and the five task counts over 80, X2 the
+#         reverse (counts over 200, thresholds over 80)
+#     X3  BDQ, the B recipe with NoisyNet exploration (factorised noise on the head layers,
+#         sigma_0 = 0.5; epsilon unused)
 #     D   BDQ, the B recipe for 400 missions (issue 15's whole budget)
 #     C   BDQ, the B recipe for 400 missions with joint exploration and the learning rate
 #         decayed linearly to a tenth over them (the two levers whose seeds spread least)
@@ -73,6 +84,27 @@ lever Q '[reward]
 min_battery = 0.0'
 lever W '[reward]
 min_battery = 20.0'
+lever E '[reward]
+success = 30.0'
+lever H '[reward]
+progress = 40.0'
+lever I '[reward]
+time = 0.2'
+lever O '[reward]
+progress = 2.0
+time = 0.005
+min_battery = 0.5
+success = 1.0
+failure = -1.0'
+# branch_schedules T C: seven per-branch schedules from 1 to 0.05, the two thresholds' over
+# T missions and the five counts' over C.
+branch_schedules() {
+  local t="{ start = 1.0, end = 0.05, decay_episodes = $1 }" c="{ start = 1.0, end = 0.05, decay_episodes = $2 }"
+  printf 'branch_epsilon = [%s, %s, %s, %s, %s, %s, %s]' "$t" "$t" "$c" "$c" "$c" "$c" "$c"
+}
+lever X1 "$(branch_schedules 200 80)"
+lever X2 "$(branch_schedules 80 200)"
+lever X3 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever D ''
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
@@ -87,7 +119,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|F|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -106,7 +138,7 @@ for job in "$@"; do
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    N|G|L|J|K|F|P|Q|W) method=bdq
+    N|G|L|J|K|F|E|H|I|O|X1|X2|X3|P|Q|W) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     C|D) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;

@@ -41,6 +41,13 @@ KINDS = {
     "Q": "BDQ, no demonstrations, reward without the weakest battery's term",
     "W": "BDQ, no demonstrations, reward with four times the weakest battery's term",
     "F": "BDQ, no demonstrations, reward with three times the failure penalty",
+    "E": "BDQ, no demonstrations, reward with three times the success reward",
+    "H": "BDQ, no demonstrations, reward with twice the progress weight",
+    "I": "BDQ, no demonstrations, reward with four times the time cost",
+    "O": "BDQ, no demonstrations, every reward weight divided by ten",
+    "X1": "BDQ, no demonstrations, per-branch epsilon: thresholds over 200 missions, counts over 80",
+    "X2": "BDQ, no demonstrations, per-branch epsilon: counts over 200 missions, thresholds over 80",
+    "X3": "BDQ, no demonstrations, NoisyNet exploration (sigma_0 0.5)",
     "D": "BDQ, no demonstrations, 400 missions",
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
     "U": "MA-T, robocluster recipe without demonstrations",
@@ -49,9 +56,11 @@ KINDS = {
     "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = "BTNGLJKPQWFCDUVYZ"
+ABLATION = ("B", "T", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3",
+            "C", "D", "U", "V", "Y", "Z")
 # The lever rows beside their baseline B, in table order.
-LEVERS = "BNGLJKPQWFDCUVYZ"
+LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "C",
+          "U", "V", "Y", "Z")
 
 
 def finished(d):
@@ -68,7 +77,7 @@ def finished(d):
 def runs(out):
     found = {}
     for d in sorted(glob.glob(os.path.join(out, "*-set*-s*"))):
-        m = re.fullmatch(rf"([{''.join(KINDS)}])-set(\d)-s(\d+)", os.path.basename(d))
+        m = re.fullmatch(rf"({'|'.join(KINDS)})-set(\d)-s(\d+)", os.path.basename(d))
         if m and finished(d):
             found.setdefault((m[1], int(m[2])), []).append(d)
     return found
@@ -167,7 +176,7 @@ def lever_table(out, found):
           "rule + 1 | best fixed rule, same missions | selected after (missions) | "
           "training wall time (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], LEVERS.find(kv[0][0]))):
+    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], LEVERS.index(kv[0][0]) if kv[0][0] in LEVERS else -1)):
         if kind not in LEVERS:
             continue
         done = [d for d in dirs if os.path.exists(os.path.join(d, "heldout.json"))]

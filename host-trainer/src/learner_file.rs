@@ -240,6 +240,7 @@ fn fill_implicit(table: &mut toml::Table, prefix: &str) -> Result<()> {
         ("exploration", toml::Value::try_from(d.exploration)),
         ("lr_decay", toml::Value::try_from(d.lr_decay)),
         ("priority", toml::Value::try_from(d.priority)),
+        ("branch_epsilon", toml::Value::try_from(d.branch_epsilon)),
     ];
     for (k, v) in implicit {
         let v = v.with_context(|| format!("internal: `{k}` to TOML"))?;
@@ -529,6 +530,24 @@ mod tests {
             }
         );
         assert!(err("[bdq.lr_decay]\nfinal = 0.1").contains("`bdq.lr_decay.final`"));
+        apply(
+            &mut p,
+            "[bdq]\nexploration = \"per-branch\"\nbranch_epsilon = [\n\
+             { start = 1.0, end = 0.05, decay_episodes = 200 },\n\
+             { start = 0.5, end = 0.01, decay_steps = 900 }]",
+        )
+        .unwrap();
+        apply(&mut p, "[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }").unwrap();
+        assert_eq!(
+            p.multi.agent.exploration,
+            crate::rl::bdq::Exploration::Noisy { sigma_0: 0.5 }
+        );
+        let b = &p.bdq.branch_epsilon;
+        assert_eq!(b.len(), 2);
+        assert_eq!((b[0].start, b[0].end, b[0].decay_episodes, b[0].decay_steps), (1.0, 0.05, 200, 0));
+        assert_eq!((b[1].start, b[1].end, b[1].decay_episodes, b[1].decay_steps), (0.5, 0.01, 0, 900));
+        let e = err("[bdq]\nbranch_epsilon = [{ start = 1.0, ends = 0.1 }]");
+        assert!(e.contains("`bdq.branch_epsilon`") && e.contains("ends"), "{e}");
     }
 
     #[test]

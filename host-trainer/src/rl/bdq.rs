@@ -36,7 +36,10 @@
 //!
 //! Issue 15's levers change these steps, each off by default (docs/model.md, "Ablation
 //! options"): [`BdqConfig::exploration`] (step 1: the whole action explores or none of it,
-//! or every branch draws from a softmax of its Q-values, [`Exploration::Boltzmann`]),
+//! or every branch draws from a softmax of its Q-values, [`Exploration::Boltzmann`], or the
+//! action is the argmax under NoisyNet's noise, [`Exploration::Noisy`], which also puts noise
+//! in step 3's forward passes), [`BdqConfig::branch_epsilon`] (step 1: one epsilon schedule
+//! per branch),
 //! [`BdqConfig::n_step`] (step 2 stores n-step windows, [`NStep`]; step 3.2 bootstraps with
 //! `gamma^n`), [`BdqConfig::priority`] (step 3.1 draws by priority, step 3.4 weights each row
 //! by its importance weight and step 3.5 sets the drawn rows' new priorities,
@@ -92,13 +95,15 @@ use super::replay::{Batch, NStep, ReplayMemory, Transition};
 
 /// Linear epsilon decay, in iterations (environment steps) or in finished episodes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EpsilonSchedule {
     /// Epsilon at iteration 0.
     pub start: f32,
     /// Epsilon from iteration `decay_steps` (or episode `decay_episodes`) on.
     pub end: f32,
     /// Length of the linear decay, in iterations (0: `end` from the start). Used when
-    /// `decay_episodes` is 0.
+    /// `decay_episodes` is 0. Omitted, 0 (so a schedule in episodes need not name it).
+    #[serde(default)]
     pub decay_steps: u64,
     /// Length of the linear decay in finished episodes (0: decay in iterations, by
     /// `decay_steps`). Epsilon is constant within an episode and steps down when one ends, so
@@ -252,6 +257,14 @@ pub struct BdqConfig {
     /// documentation). Files written before it read per-branch.
     #[serde(skip_serializing_if = "Exploration::is_per_branch")]
     pub exploration: Exploration,
+    /// One exploration schedule per branch, in branch order (default empty: every branch
+    /// follows [`epsilon`](BdqConfig::epsilon)). Branch `d` then explores with probability
+    /// `branch_epsilon[d]`'s value; only with [`Exploration::PerBranch`]. Issue 15's
+    /// "per-branch epsilon schedules"; files written before it read the shared schedule. In
+    /// TOML: `branch_epsilon = [{ start = 1.0, end = 0.05, decay_episodes = 200 }, ...]`,
+    /// one entry per branch.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub branch_epsilon: Vec<EpsilonSchedule>,
     /// Prioritized replay (default `alpha` 0: uniform, [`super::priority`]). Files written
     /// before it read uniform.
     #[serde(skip_serializing_if = "PriorityConfig::is_uniform")]
@@ -326,6 +339,17 @@ pub enum Exploration {
         /// Temperature from the end of the decay on (> 0).
         end: f32,
     },
+    /// NoisyNet (Fortunato et al., ICLR 2018), factorised Gaussian noise on the head layers
+    /// ([`net::NoisyScales`]): every action is the argmax of the online network with fresh
+    /// noise, every learning step draws fresh noise for each of its three forward passes
+    /// (online on `s`, online and target on `s'`), and the noise scales `sigma` are learned
+    /// with the weights, from `sigma_0 / sqrt(inputs)`. Epsilon is unused. The greedy policy
+    /// (evaluation, model selection, export) is the mean network. In TOML:
+    /// `exploration = { noisy = { sigma_0 = 0.5 } }`.
+    Noisy {
+        /// The paper's `sigma_0` (0.5 for factorised noise; > 0).
+        sigma_0: f32,
+    },
 }
 
 impl Exploration {
@@ -357,9 +381,50 @@ impl Exploration {
                     "exploration.boltzmann temperatures must be finite and > 0 (start {start}, end {end})"
                 ))
             }
+            Exploration::Noisy { sigma_0 } if !(sigma_0.is_finite() && sigma_0 > 0.0) => Some(
+                format!("exploration.noisy.sigma_0 must be finite and > 0 (got {sigma_0})"),
+            ),
             _ => None,
         }
     }
+
+    /// NoisyNet's `sigma_0`, for [`Exploration::Noisy`].
+    pub fn noisy_sigma_0(&self) -> Option<f32> {
+        match *self {
+            Exploration::Noisy { sigma_0 } => Some(sigma_0),
+            _ => None,
+        }
+    }
+}
+
+/// Why `config.branch_epsilon` cannot train a learner of `branches` branches, if so: a list
+/// that is neither empty nor one schedule per branch, a rate outside `[0, 1]`, or branch
+/// schedules beside an exploration that is not per branch.
+fn branch_epsilon_problem(config: &BdqConfig, branches: usize) -> Option<String> {
+    let schedules = &config.branch_epsilon;
+    if schedules.is_empty() {
+        return None;
+    }
+    if schedules.len() != branches {
+        return Some(format!(
+            "branch_epsilon has {} schedules for {branches} branches (one per branch, or none)",
+            schedules.len()
+        ));
+    }
+    if config.exploration != Exploration::PerBranch {
+        return Some("branch_epsilon needs exploration = \"per-branch\"".into());
+    }
+    let rate = |e: f32| (0.0..=1.0).contains(&e);
+    schedules
+        .iter()
+        .position(|e| !(rate(e.start) && rate(e.end)))
+        .map(|d| {
+            let e = schedules[d];
+            format!(
+                "branch_epsilon[{d}]: start {} and end {} must be in [0, 1]",
+                e.start, e.end
+            )
+        })
 }
 
 /// One Boltzmann draw per branch from a flat row of Q-values (`[sum_d n_d]`, branches in
@@ -484,6 +549,7 @@ impl Default for BdqConfig {
             gradient_steps: 1,
             lr_decay: LrDecay::default(),
             exploration: Exploration::PerBranch,
+            branch_epsilon: Vec::new(),
             priority: PriorityConfig::default(),
         }
     }
@@ -765,6 +831,10 @@ struct BdqMeta {
     /// The action mask, if any (absent from checkpoints of unmasked learners).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     mask: Option<Vec<Vec<bool>>>,
+    /// Whether the network carries NoisyNet's noise scales (absent: false), read by
+    /// [`BranchingQNet::load`] too.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    noisy: bool,
 }
 
 const META_FORMAT: &str = "robocluster-bdq/1";
@@ -875,6 +945,9 @@ impl Bdq {
         if let Some(why) = config.exploration.problem() {
             return Err(NetError::Invalid(why));
         }
+        if let Some(why) = branch_epsilon_problem(&config, sub_actions.len()) {
+            return Err(NetError::Invalid(why));
+        }
         let d = config.lr_decay;
         if !(d.final_fraction.is_finite() && (0.0..=1.0).contains(&d.final_fraction)) {
             return Err(NetError::Invalid(format!(
@@ -885,7 +958,10 @@ impl Bdq {
         let net_config = config.net_config(state_len, sub_actions);
         let device = device.clone().autodiff();
         let plain = device.clone().without_autodiff();
-        let online = net_config.init_with(derive_seed(config.seed, 0), config.init, &device)?;
+        let mut online = net_config.init_with(derive_seed(config.seed, 0), config.init, &device)?;
+        if let Some(sigma_0) = config.exploration.noisy_sigma_0() {
+            online = online.with_noise_scales(sigma_0);
+        }
         let target = online.valid();
         let adam = AdamConfig::new(config.adam_epsilon, config.grad_clip_norm);
         let dims = sub_actions.len();
@@ -1099,7 +1175,8 @@ impl Bdq {
             1.0
         };
         let states = host_tensor(&self.batch.states, [b, sl], &self.device);
-        let q = self.online.q_padded(states, scale);
+        let noise = self.draw_noise();
+        let q = self.online.q_padded_noisy(states, scale, noise.as_ref());
 
         // 3.4 the loss of the sub-actions taken, mean over the batch then over branches (one
         // mean over the `[N, B]` errors: every branch has B of them).
@@ -1149,14 +1226,15 @@ impl Bdq {
             .online
             .padding_mask(self.mask.as_deref(), &plain)
             .expand([dims, b, width]);
+        let (online_noise, target_noise) = (self.draw_noise(), self.draw_noise());
         let best = self
             .policy()
-            .q_padded(next.clone(), 1.0)
+            .q_padded_noisy(next.clone(), 1.0, online_noise.as_ref())
             .mask_fill(excluded, f32::NEG_INFINITY)
             .argmax(2);
         let next_value = self
             .target
-            .q_padded(next, 1.0)
+            .q_padded_noisy(next, 1.0, target_noise.as_ref())
             .gather(2, best)
             .sum_dim(0)
             .reshape([b, 1]);
@@ -1214,6 +1292,7 @@ impl Bdq {
             episodes: self.episodes,
             updates: self.updates,
             mask: self.mask.clone(),
+            noisy: self.online.is_noisy(),
         };
         net::write_atomic(
             &path.with_extension("json"),
@@ -1350,6 +1429,16 @@ impl Bdq {
         let progress = self.config.epsilon.progress(self.steps, self.episodes);
         self.config.exploration.temperature(progress)
     }
+
+    /// Fresh NoisyNet noise for the head layers from the exploration generator, `None`
+    /// without noisy exploration (and then no draw).
+    fn draw_noise(&mut self) -> Option<net::HeadNoise> {
+        self.config.exploration.noisy_sigma_0()?;
+        Some(net::HeadNoise::draw(
+            &self.net_config,
+            &mut self.explore_rng,
+        ))
+    }
 }
 
 impl Learner for Bdq {
@@ -1369,6 +1458,18 @@ impl Learner for Bdq {
             self.explore.len(),
             "one sub-action per branch"
         );
+        if self.config.exploration.noisy_sigma_0().is_some() {
+            let noise = self.draw_noise();
+            let net = acting_snapshot(&mut self.acting, &self.online);
+            let q = net.q_values_noisy(state, 1, noise.as_ref());
+            greedy_from_q_masked(
+                &q,
+                &self.net_config.sub_actions,
+                self.mask.as_deref(),
+                action,
+            );
+            return;
+        }
         if let Some(tau) = self.temperature() {
             let net = acting_snapshot(&mut self.acting, &self.online);
             let q = net.q_values(state, 1);
@@ -1381,7 +1482,12 @@ impl Learner for Bdq {
         let mut any_greedy = false;
         match self.config.exploration {
             Exploration::PerBranch => {
-                for e in self.explore.iter_mut() {
+                let schedules = &self.config.branch_epsilon;
+                for (d, e) in self.explore.iter_mut().enumerate() {
+                    let eps = match schedules.get(d) {
+                        Some(b) => f64::from(b.value(self.steps, self.episodes)),
+                        None => eps,
+                    };
                     *e = self.explore_rng.chance(eps);
                     any_greedy |= !*e;
                 }
@@ -1391,7 +1497,9 @@ impl Learner for Bdq {
                 self.explore.fill(explore);
                 any_greedy = !explore;
             }
-            Exploration::Boltzmann { .. } => unreachable!("drawn above"),
+            Exploration::Boltzmann { .. } | Exploration::Noisy { .. } => {
+                unreachable!("drawn above")
+            }
         }
         if any_greedy {
             let mut greedy = std::mem::take(&mut self.greedy);
@@ -1477,8 +1585,19 @@ impl Learner for Bdq {
         Some(sum / n as f32)
     }
 
+    /// The shared schedule's rate; with [`BdqConfig::branch_epsilon`], the mean of the
+    /// branches' rates (what the training log reports); 0 with noisy exploration.
     fn epsilon(&self) -> f32 {
-        self.config.epsilon.value(self.steps, self.episodes)
+        if self.config.exploration.noisy_sigma_0().is_some() {
+            return 0.0;
+        }
+        let (step, episodes) = (self.steps, self.episodes);
+        let schedules = &self.config.branch_epsilon;
+        if schedules.is_empty() {
+            return self.config.epsilon.value(step, episodes);
+        }
+        let sum: f32 = schedules.iter().map(|e| e.value(step, episodes)).sum();
+        sum / schedules.len() as f32
     }
 
     fn steps(&self) -> u64 {
@@ -2177,6 +2296,72 @@ mod tests {
     }
 
     /// Joint exploration explores every branch or none; per-branch exploration mixes them.
+    /// A constant schedule at rate `e`.
+    fn constant_epsilon(e: f32) -> EpsilonSchedule {
+        EpsilonSchedule {
+            start: e,
+            end: e,
+            decay_steps: 0,
+            decay_episodes: 0,
+        }
+    }
+
+    /// With `branch_epsilon`, each branch explores at its own schedule's rate. Rates 1, 0
+    /// and 1/2 on three branches, 2000 actions: branch 0 explores every time, branch 1
+    /// never, branch 2 about 1000 times (binomial, standard deviation
+    /// `sqrt(2000 / 4)` = 22.4; the bounds are 5 of them). The log's rate is the mean,
+    /// (1 + 0 + 0.5) / 3 = 0.5.
+    #[test]
+    fn branch_epsilon_schedules_set_each_branch_rate() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let config = BdqConfig {
+            branch_epsilon: vec![
+                constant_epsilon(1.0),
+                constant_epsilon(0.0),
+                constant_epsilon(0.5),
+            ],
+            ..small_config(3)
+        };
+        let mut bdq = Bdq::for_env(config, &env).unwrap();
+        assert!((bdq.epsilon() - 0.5).abs() < 1e-6);
+        let mut action = [0usize; 3];
+        let mut explored = [0usize; 3];
+        for _ in 0..2000 {
+            bdq.act(&[0.0, 1.0, 0.0, 0.0], &mut action);
+            for (n, &e) in explored.iter_mut().zip(&bdq.explore) {
+                *n += usize::from(e);
+            }
+        }
+        assert_eq!(explored[..2], [2000, 0]);
+        assert!((888..=1112).contains(&explored[2]), "{explored:?}");
+    }
+
+    /// Branch schedules that cannot train are refused by name: a list of the wrong length,
+    /// a rate outside `[0, 1]`, or beside joint exploration.
+    #[test]
+    fn branch_epsilon_problems_are_refused() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let refused = |branch_epsilon: Vec<EpsilonSchedule>, exploration| {
+            let config = BdqConfig {
+                branch_epsilon,
+                exploration,
+                ..small_config(3)
+            };
+            match Bdq::for_env(config, &env) {
+                Err(NetError::Invalid(why)) => why,
+                other => panic!("accepted: {other:?}"),
+            }
+        };
+        let per_branch = Exploration::PerBranch;
+        let two = vec![constant_epsilon(0.1); 2];
+        assert!(refused(two, per_branch).contains("2 schedules for 3 branches"));
+        let mut high = vec![constant_epsilon(0.1); 3];
+        high[1].start = 1.5;
+        assert!(refused(high, per_branch).contains("branch_epsilon[1]"));
+        let three = vec![constant_epsilon(0.1); 3];
+        assert!(refused(three, Exploration::Joint).contains("per-branch"));
+    }
+
     /// Several gradient steps per due step are that many updates.
     #[test]
     fn joint_exploration_and_gradient_steps() {
@@ -2307,6 +2492,63 @@ mod tests {
         for _ in 0..100 {
             boltzmann_draw(&q, &sub_actions, Some(&mask), 1e-6, &mut rng, &mut out);
             assert_eq!(out, greedy);
+        }
+    }
+
+    /// A learner with NoisyNet exploration acts by the argmax of its online network under
+    /// the noise its exploration generator draws (so one state gets several actions), acts
+    /// greedily by the mean network, learns its noise scales, saves and loads them, and
+    /// refuses a `sigma_0` that is not positive.
+    #[test]
+    fn noisy_learner_explores_by_its_noise_and_learns_its_scales() {
+        let env = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        let config = BdqConfig {
+            exploration: Exploration::Noisy { sigma_0: 0.5 },
+            learning_starts: 8,
+            batch_size: 8,
+            ..small_config(3)
+        };
+        let mut bdq = Bdq::for_env(config.clone(), &env).unwrap();
+        assert_eq!(bdq.epsilon(), 0.0);
+        // Acting: the argmax of the online network under the noise the exploration
+        // generator draws next, so the action varies for one state; the greedy action is
+        // the mean network's.
+        let s = [0.0f32, 1.0, 0.0, 0.0];
+        let mut rng = bdq.explore_rng.clone();
+        let (mut action, mut expected) = ([0usize; 3], [0usize; 3]);
+        let mut distinct = std::collections::BTreeSet::new();
+        for _ in 0..200 {
+            bdq.act(&s, &mut action);
+            let noise = net::HeadNoise::draw(&bdq.net_config, &mut rng);
+            let q = bdq.policy().q_values_noisy(&s, 1, Some(&noise));
+            net::greedy_from_q(&q, &[3, 4, 2], &mut expected);
+            assert_eq!(action, expected);
+            distinct.insert(action);
+        }
+        assert!(distinct.len() > 1, "{distinct:?}");
+        let mean_q = bdq.policy().q_values(&s, 1);
+        net::greedy_from_q(&mean_q, &[3, 4, 2], &mut expected);
+        bdq.act_greedy(&s, &mut action);
+        assert_eq!(action, expected);
+        // Learning moves the noise scales, and a saved learner loads with them.
+        let before = bdq.policy().noise_scales().unwrap();
+        let mut e = SyntheticBandits::new(vec![3, 4, 2], 3, 1, 8);
+        crate::rl::learner::train(&mut bdq, &mut e, 20, |_| {});
+        let after = bdq.policy().noise_scales().unwrap();
+        assert_ne!(before, after);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("noisy.bpk");
+        bdq.save(&path).unwrap();
+        let loaded = BranchingQNet::load(&path, &Device::flex()).unwrap();
+        assert_eq!(loaded.noise_scales().unwrap(), after);
+        assert_eq!(loaded.layers(), bdq.policy().layers());
+        for sigma_0 in [0.0, -1.0, f32::NAN] {
+            let bad = BdqConfig {
+                exploration: Exploration::Noisy { sigma_0 },
+                ..config.clone()
+            };
+            let err = Bdq::for_env(bad, &env).err().unwrap().to_string();
+            assert!(err.contains("sigma_0 must be finite and > 0"), "{err}");
         }
     }
 

@@ -116,6 +116,13 @@ impl BranchingNetConfig {
         }
     }
 
+    /// The indices, in [`layer_shapes`](Self::layer_shapes)' order, of the head layers
+    /// (value hidden, value out, each branch's hidden and out): the layers that carry noise
+    /// scales in a noisy network ([`BranchingQNet::with_noise_scales`]).
+    pub fn head_layers(&self) -> std::ops::Range<usize> {
+        self.trunk.len()..self.trunk.len() + 2 + 2 * self.branches()
+    }
+
     /// The same configuration with other trunk widths.
     pub fn with_trunk(mut self, trunk: Vec<usize>) -> Self {
         self.trunk = trunk;
@@ -371,8 +378,94 @@ pub struct BranchingQNet {
     value_out: Linear,
     branch_hidden: Vec<Linear>,
     branch_out: Vec<Linear>,
+    /// NoisyNet's noise scales of the head layers, when the configuration is `noisy`.
+    noise: Option<NoisyScales>,
     #[module(skip)]
     config: BranchingNetConfig,
+}
+
+/// The learnable noise scales `sigma` of one factorised Gaussian noisy layer (Fortunato et
+/// al., "Noisy Networks for Exploration", ICLR 2018, eq. 9 with factorised noise): the layer
+/// computes `y = x (mu_W + sigma_W * eps_W) + mu_b + sigma_b * eps_b`, with `mu` the plain
+/// layer's weight and bias.
+#[derive(Module, Debug)]
+pub struct NoisyScale {
+    /// `sigma_W`, burn's layout `[in, out]`.
+    weight: Param<Tensor<2>>,
+    /// `sigma_b`, `[out]`.
+    bias: Param<Tensor<1>>,
+}
+
+/// The noise scales of every head layer, in [`BranchingNetConfig::head_layers`]' order:
+/// value hidden, value out, then each branch's hidden and out layer. The trunk carries no
+/// noise (Rainbow's placement: the dueling streams' layers, not the shared torso).
+#[derive(Module, Debug)]
+pub struct NoisyScales {
+    layers: Vec<NoisyScale>,
+}
+
+/// One draw of factorised noise for every head layer (the NoisyNet paper's eq. 10 and 11):
+/// per layer of `p` inputs and `q` outputs, `f(eps_i)` for `p` and `f(eps_j)` for `q`
+/// standard normal draws, `f(x) = sgn(x) sqrt(|x|)`, so that `eps_W[i][j] = f(eps_i)
+/// f(eps_j)` and `eps_b[j] = f(eps_j)`. One draw serves a whole batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadNoise {
+    /// Per head layer, `(f(eps_in), f(eps_out))`.
+    layers: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+/// `f(x) = sgn(x) sqrt(|x|)`, NoisyNet's eq. 11.
+pub fn noise_transform(x: f32) -> f32 {
+    x.signum() * x.abs().sqrt()
+}
+
+/// A standard normal draw by the Box-Muller transform of two uniform draws of `rng`
+/// (`u1` in `(0, 1]`, so the logarithm is finite).
+pub fn standard_normal(rng: &mut Rng) -> f64 {
+    let u1 = 1.0 - rng.next_f64();
+    let u2 = rng.next_f64();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+impl HeadNoise {
+    /// Fresh noise for the head layers of `config`, from `rng`: each layer's input draws,
+    /// then its output draws, layer by layer in [`BranchingNetConfig::head_layers`]' order.
+    pub fn draw(config: &BranchingNetConfig, rng: &mut Rng) -> Self {
+        let shapes = config.layer_shapes();
+        let mut f = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| noise_transform(standard_normal(rng) as f32))
+                .collect()
+        };
+        let layers = shapes[config.head_layers()]
+            .iter()
+            .map(|&(inputs, outputs)| {
+                let f_in = f(inputs);
+                (f_in, f(outputs))
+            })
+            .collect();
+        HeadNoise { layers }
+    }
+}
+
+/// `layer`'s output for `x` (`[B, in]`), with noise: `x mu_W + mu_b + ((x * f_in) sigma_W) *
+/// f_out + sigma_b * f_out`, which is `x (mu_W + sigma_W * (f_in f_out^T)) + mu_b + sigma_b *
+/// f_out` without forming the `[in, out]` noise matrix. Gradients reach `mu` and `sigma`;
+/// the noise is a constant.
+fn noisy_forward(
+    layer: &Linear,
+    scale: &NoisyScale,
+    (f_in, f_out): &(Vec<f32>, Vec<f32>),
+    x: Tensor<2>,
+) -> Tensor<2> {
+    let device = x.device();
+    let row =
+        |v: &Vec<f32>| Tensor::<2>::from_data(TensorData::new(v.clone(), [1, v.len()]), &device);
+    let (f_in, f_out) = (row(f_in), row(f_out));
+    let mean = layer.forward(x.clone());
+    let weight_noise = (x * f_in).matmul(scale.weight.val()) * f_out.clone();
+    let bias_noise = scale.bias.val().unsqueeze::<2>() * f_out;
+    mean + weight_noise + bias_noise
 }
 
 /// Eq. 13: `Q_d(s, a) = V(s) + (A_d(s, a) - (1/n_d) sum_{a'} A_d(s, a'))`.
@@ -442,6 +535,38 @@ pub(crate) fn tensor_to_vec(data: TensorData) -> Vec<f32> {
 #[derive(Serialize, Deserialize)]
 struct NetMeta {
     net: BranchingNetConfig,
+    /// Whether the record holds noise scales (absent: false, as in every file before them).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    noisy: bool,
+}
+
+impl NoisyScales {
+    /// Scales for every head layer of `config`, each entry `value(p)` for a layer of `p`
+    /// inputs.
+    fn constant(
+        config: &BranchingNetConfig,
+        value: impl Fn(usize) -> f32,
+        device: &Device,
+    ) -> Self {
+        let shapes = config.layer_shapes();
+        let layers = shapes[config.head_layers()]
+            .iter()
+            .map(|&(inputs, outputs)| {
+                let v = value(inputs);
+                let w = Tensor::<2>::from_data(
+                    TensorData::new(vec![v; inputs * outputs], [inputs, outputs]),
+                    device,
+                );
+                let b =
+                    Tensor::<1>::from_data(TensorData::new(vec![v; outputs], [outputs]), device);
+                NoisyScale {
+                    weight: Param::from_tensor(w),
+                    bias: Param::from_tensor(b),
+                }
+            })
+            .collect();
+        NoisyScales { layers }
+    }
 }
 
 impl BranchingQNet {
@@ -490,8 +615,39 @@ impl BranchingQNet {
             value_out,
             branch_hidden,
             branch_out,
+            noise: None,
             config,
         })
+    }
+
+    /// The same network with NoisyNet's noise scales on its head layers, each at the
+    /// factorised initial value `sigma_0 / sqrt(p)`, `p` the layer's inputs (the paper's 0.5
+    /// for `sigma_0`), replacing any it had. The mean weights are unchanged.
+    pub fn with_noise_scales(mut self, sigma_0: f32) -> Self {
+        let device = self.device();
+        let init = |inputs: usize| sigma_0 / (inputs as f32).sqrt();
+        self.noise = Some(NoisyScales::constant(&self.config, init, &device));
+        self
+    }
+
+    /// Whether the head layers carry noise scales ([`with_noise_scales`]).
+    ///
+    /// [`with_noise_scales`]: Self::with_noise_scales
+    pub fn is_noisy(&self) -> bool {
+        self.noise.is_some()
+    }
+
+    /// The noise scales as `(sigma_W, sigma_b)` per head layer (`sigma_W` row-major
+    /// `[out][in]`, as [`LayerWeights`]), `None` without noisy heads.
+    pub fn noise_scales(&self) -> Option<Vec<LayerWeights>> {
+        let scales = self.noise.as_ref()?;
+        let layers = scales.layers.iter().map(|s| {
+            linear_to(&Linear {
+                weight: s.weight.clone(),
+                bias: Some(s.bias.clone()),
+            })
+        });
+        Some(layers.collect())
     }
 
     /// The network's sizes.
@@ -527,6 +683,23 @@ impl BranchingQNet {
     /// `trunk_grad_scale`, the advantages padded and stacked (module documentation, "The
     /// padded form of the heads").
     fn streams(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Streams {
+        self.streams_with(x, trunk_grad_scale, None)
+    }
+
+    /// [`streams`](Self::streams), the head layers with `noise` and the network's noise
+    /// scales when both are there (the mean weights alone otherwise).
+    fn streams_with(
+        &self,
+        x: Tensor<2>,
+        trunk_grad_scale: f32,
+        noise: Option<&HeadNoise>,
+    ) -> Streams {
+        let noisy = self.noise.as_ref().zip(noise);
+        // Head layer `k` (value hidden 0, value out 1, branch d's hidden 2 + 2d, out 3 + 2d).
+        let head = |k: usize, layer: &Linear, x: Tensor<2>| match noisy {
+            Some((scales, noise)) => noisy_forward(layer, &scales.layers[k], &noise.layers[k], x),
+            None => layer.forward(x),
+        };
         let mut trunk = Vec::with_capacity(self.trunk.len());
         let mut h = x;
         for layer in &self.trunk {
@@ -538,18 +711,20 @@ impl BranchingQNet {
         // Each stream's hidden and output layers on their own (fusing them cost more than it
         // saved on this backend: module documentation); the branch outputs padded with zero
         // columns to `W` and stacked into one `[N, B, W]` tensor.
-        let value_hidden = relu(self.value_hidden.forward(h.clone()));
-        let value = self.value_out.forward(value_hidden.clone());
+        let value_hidden = relu(head(0, &self.value_hidden, h.clone()));
+        let value = head(1, &self.value_out, value_hidden.clone());
         let branch_hidden: Vec<Tensor<2>> = self
             .branch_hidden
             .iter()
-            .map(|layer| relu(layer.forward(h.clone())))
+            .enumerate()
+            .map(|(d, layer)| relu(head(2 + 2 * d, layer, h.clone())))
             .collect();
         let advantages = branch_hidden
             .iter()
             .zip(&self.branch_out)
-            .map(|(x, layer)| {
-                let a = layer.forward(x.clone());
+            .enumerate()
+            .map(|(d, (x, layer))| {
+                let a = head(3 + 2 * d, layer, x.clone());
                 match width - a.dims()[1] {
                     0 => a,
                     pad => a.pad([(0, 0), (0, pad)], PadMode::Constant(0.0)),
@@ -576,7 +751,19 @@ impl BranchingQNet {
     /// to be masked before an argmax ([`padding_mask`](Self::padding_mask)) and never
     /// gathered. The trunk's gradient is scaled by `trunk_grad_scale` (1.0: unscaled).
     pub fn q_padded(&self, x: Tensor<2>, trunk_grad_scale: f32) -> Tensor<3> {
-        let s = self.streams(x, trunk_grad_scale);
+        self.q_padded_noisy(x, trunk_grad_scale, None)
+    }
+
+    /// [`q_padded`](Self::q_padded) with the head layers' noise (NoisyNet): `noise` times the
+    /// network's noise scales added to the mean weights, one draw for the whole batch. With
+    /// `None`, or a network without noise scales, the mean weights alone: `q_padded`.
+    pub fn q_padded_noisy(
+        &self,
+        x: Tensor<2>,
+        trunk_grad_scale: f32,
+        noise: Option<&HeadNoise>,
+    ) -> Tensor<3> {
+        let s = self.streams_with(x, trunk_grad_scale, noise);
         self.aggregate_padded(s.value, s.advantages)
     }
 
@@ -712,6 +899,18 @@ impl BranchingQNet {
     /// Q-values of `batch` states (`states` row-major `[batch][inputs]`) read back to the host,
     /// row-major `[batch][sum_d n_d]` with the branches side by side in order.
     pub fn q_values(&self, states: &[f32], batch: usize) -> Vec<f32> {
+        self.q_values_noisy(states, batch, None)
+    }
+
+    /// [`q_values`](Self::q_values) with the head layers' noise ([`q_padded_noisy`]).
+    ///
+    /// [`q_padded_noisy`]: Self::q_padded_noisy
+    pub fn q_values_noisy(
+        &self,
+        states: &[f32],
+        batch: usize,
+        noise: Option<&HeadNoise>,
+    ) -> Vec<f32> {
         assert_eq!(
             states.len(),
             batch * self.config.inputs,
@@ -722,7 +921,7 @@ impl BranchingQNet {
             TensorData::new(states.to_vec(), [batch, self.config.inputs]),
             &device,
         );
-        self.padded_to_rows(self.q_padded(x, 1.0))
+        self.padded_to_rows(self.q_padded_noisy(x, 1.0, noise))
     }
 
     /// The greedy sub-action of each branch for one state: `out[d] = argmax_a Q_d(state, a)`
@@ -738,6 +937,7 @@ impl BranchingQNet {
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         let meta = serde_json::to_vec_pretty(&NetMeta {
             net: self.config.clone(),
+            noisy: self.is_noisy(),
         })?;
         write_atomic(&path.with_extension("json"), &meta)?;
         save_record(self.clone(), path)
@@ -746,7 +946,10 @@ impl BranchingQNet {
     /// Load a network saved by [`save`](Self::save) (or a BDQ checkpoint) onto `device`.
     pub fn load(path: &Path, device: &Device) -> Result<Self, NetError> {
         let meta: NetMeta = read_json(&path.with_extension("json"))?;
-        let net = meta.net.init(0, device)?;
+        let mut net = meta.net.init(0, device)?;
+        if meta.noisy {
+            net = net.with_noise_scales(0.0);
+        }
         load_record(net, path)
     }
 }
@@ -855,6 +1058,104 @@ pub(crate) mod tests {
                 assert!(same, "state {r} in a batch of {batch}");
             }
         }
+    }
+
+    /// NoisyNet's `f(x) = sgn(x) sqrt(|x|)` (eq. 11), by hand.
+    #[test]
+    fn noise_transform_is_the_signed_root() {
+        assert_eq!(noise_transform(4.0), 2.0);
+        assert_eq!(noise_transform(-0.25), -0.5);
+        assert_eq!(noise_transform(0.0), 0.0);
+    }
+
+    /// Box-Muller draws have mean 0 and variance 1: over 20 000 draws the mean's standard
+    /// deviation is `1/sqrt(20000)` = 0.0071 and the variance's `sqrt(2/20000)` = 0.010; the
+    /// bounds are five of each.
+    #[test]
+    fn standard_normal_draws_are_standard() {
+        let mut rng = Rng::new(3);
+        let x: Vec<f64> = (0..20_000).map(|_| standard_normal(&mut rng)).collect();
+        let mean = x.iter().sum::<f64>() / x.len() as f64;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / x.len() as f64;
+        assert!(mean.abs() < 0.036, "{mean}");
+        assert!((var - 1.0).abs() < 0.05, "{var}");
+    }
+
+    /// One noisy layer, by hand: `mu_W = [1, 2]`, `mu_b = 0.5`, `sigma_W = [0.1, 0.2]`,
+    /// `sigma_b = 0.3`, `f(eps_in) = [1, -2]`, `f(eps_out) = [0.5]`, `x = [3, 4]`:
+    /// `y = 3 + 8 + 0.5 + (3 * 1 * 0.1 + 4 * (-2) * 0.2) * 0.5 + 0.3 * 0.5 = 11.0`.
+    #[test]
+    fn a_noisy_layer_by_hand() {
+        let d = device();
+        let t2 =
+            |v: Vec<f32>, shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, shape), &d);
+        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [1]), &d);
+        let layer = Linear {
+            weight: Param::from_tensor(t2(vec![1.0, 2.0], [2, 1])),
+            bias: Some(Param::from_tensor(t1(vec![0.5]))),
+        };
+        let scale = NoisyScale {
+            weight: Param::from_tensor(t2(vec![0.1, 0.2], [2, 1])),
+            bias: Param::from_tensor(t1(vec![0.3])),
+        };
+        let y = noisy_forward(
+            &layer,
+            &scale,
+            &(vec![1.0, -2.0], vec![0.5]),
+            t2(vec![3.0, 4.0], [1, 2]),
+        );
+        let y = tensor_to_vec(y.into_data());
+        assert!((y[0] - 11.0).abs() < 1e-5, "{y:?}");
+    }
+
+    /// The noisy network is the plain network with the noisy weights `mu + sigma * (f_in
+    /// f_out^T)` and biases `mu_b + sigma_b * f_out` written out; without noise it is its mean
+    /// network. The scales start at `sigma_0 / sqrt(p)`: 0.5 / sqrt(64) = 0.0625 for the
+    /// layers fed by the 64-wide trunk, 0.5 / sqrt(16) = 0.125 for those fed by a 16-wide
+    /// hidden layer.
+    #[test]
+    fn noisy_heads_are_the_written_out_noisy_weights() {
+        let config = BranchingNetConfig::new(5, vec![3, 4])
+            .with_trunk(vec![64])
+            .with_value_hidden(16)
+            .with_branch_hidden(16);
+        let net = config.init(2, &device()).unwrap().with_noise_scales(0.5);
+        let scales = net.noise_scales().unwrap();
+        assert_eq!(scales.len(), 6);
+        let firsts: Vec<f32> = scales.iter().map(|s| s.weight[0]).collect();
+        assert_eq!(firsts, [0.0625, 0.125, 0.0625, 0.125, 0.0625, 0.125]);
+        assert!(scales
+            .iter()
+            .all(|s| s.bias.iter().chain(&s.weight).all(|&v| v == s.weight[0])));
+
+        let noise = HeadNoise::draw(&config, &mut Rng::new(9));
+        let mut layers = net.layers();
+        for (k, l) in config.head_layers().enumerate() {
+            let (f_in, f_out) = &noise.layers[k];
+            let (layer, sigma) = (&mut layers[l], &scales[k]);
+            for o in 0..layer.outputs {
+                for i in 0..layer.inputs {
+                    let w = o * layer.inputs + i;
+                    layer.weight[w] += sigma.weight[w] * f_in[i] * f_out[o];
+                }
+                layer.bias[o] += sigma.bias[o] * f_out[o];
+            }
+        }
+        let written = BranchingQNet::from_layers(config.clone(), &layers, &device()).unwrap();
+        let mean = BranchingQNet::from_layers(config.clone(), &net.layers(), &device()).unwrap();
+        let mut rng = Rng::new(4);
+        let states: Vec<f32> = (0..3 * 5).map(|_| rng.uniform(0.0, 1.0) as f32).collect();
+        let noisy = net.q_values_noisy(&states, 3, Some(&noise));
+        let expected = written.q_values(&states, 3);
+        assert!(
+            noisy
+                .iter()
+                .zip(&expected)
+                .all(|(a, b)| (a - b).abs() < 1e-5),
+            "{noisy:?} {expected:?}"
+        );
+        assert_ne!(noisy, net.q_values(&states, 3));
+        assert_eq!(net.q_values(&states, 3), mean.q_values(&states, 3));
     }
 
     /// The forward pass as it was before the padded form (issue 15): eq. 13 branch by branch.
