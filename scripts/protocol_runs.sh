@@ -45,6 +45,8 @@
 #         sub-agents)
 #     Y Z MA-T, the U recipe with one lever, 200 missions: Y Boltzmann exploration (as K),
 #         Z the learning rate decayed linearly to a tenth over the 200 missions (as L)
+#     X4  MA-T, the U recipe with NoisyNet exploration (as X3, every sub-agent), 200 missions
+#     X5  BDQ, the X3 recipe (NoisyNet) for 400 missions
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -105,11 +107,13 @@ branch_schedules() {
 lever X1 "$(branch_schedules 200 80)"
 lever X2 "$(branch_schedules 80 200)"
 lever X3 'exploration = { noisy = { sigma_0 = 0.5 } }'
+lever X5 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever D ''
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
 lever Y 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }' lever-U
 lever Z 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }' lever-U
+lever X4 'exploration = { noisy = { sigma_0 = 0.5 } }' lever-U
 lever C 'exploration = "joint"
 lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
@@ -119,7 +123,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -140,9 +144,9 @@ for job in "$@"; do
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     N|G|L|J|K|F|E|H|I|O|X1|X2|X3|P|Q|W) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    C|D) method=bdq
+    C|D|X5) method=bdq
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
-    U|Y|Z) method=ma-t
+    U|Y|Z|X4) method=ma-t
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     V) method=ma-t
        args=(--learner "$OUT/lever-V.toml" --missions 400 --select-every 20 --select-missions 100) ;;

@@ -48,19 +48,21 @@ KINDS = {
     "X1": "BDQ, no demonstrations, per-branch epsilon: thresholds over 200 missions, counts over 80",
     "X2": "BDQ, no demonstrations, per-branch epsilon: counts over 200 missions, thresholds over 80",
     "X3": "BDQ, no demonstrations, NoisyNet exploration (sigma_0 0.5)",
+    "X5": "BDQ, no demonstrations, NoisyNet exploration, 400 missions",
     "D": "BDQ, no demonstrations, 400 missions",
     "C": "BDQ, no demonstrations, 400 missions, joint exploration and decayed learning rate",
     "U": "MA-T, robocluster recipe without demonstrations",
     "V": "MA-T, no demonstrations, 400 missions, decayed learning rate",
     "Y": "MA-T, no demonstrations, Boltzmann exploration",
     "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
+    "X4": "MA-T, no demonstrations, NoisyNet exploration (sigma_0 0.5)",
 }
 # The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = ("B", "T", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3",
-            "C", "D", "U", "V", "Y", "Z")
+ABLATION = ("B", "T", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "X5",
+            "C", "D", "U", "V", "Y", "Z", "X4")
 # The lever rows beside their baseline B, in table order.
-LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "C",
-          "U", "V", "Y", "Z")
+LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "X5", "C",
+          "U", "V", "Y", "Z", "X4")
 
 
 def finished(d):

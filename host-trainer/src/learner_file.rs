@@ -355,8 +355,9 @@ fn check_demo(c: &DemoConfig, prefix: &str) -> Result<()> {
     range(&k("batch_share"), f64::from(c.batch_share), 0.0, 1.0)
 }
 
-/// Range-checks a BDQ's (or a sub-agent's) settings, keys named under `prefix`.
-pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
+/// Range-checks a BDQ's (or a sub-agent's) settings, keys named under `prefix`, and runs
+/// the levers' own checks ([`BdqConfig::problem`]) for a learner of `branches` branches.
+pub fn check_agent(c: &BdqConfig, prefix: &str, branches: usize) -> Result<()> {
     check_demo(&c.demo, prefix)?;
     let k = |name: &str| format!("{prefix}.{name}");
     positive(&k("learning_rate"), c.learning_rate, 1.0)?;
@@ -417,7 +418,12 @@ pub fn check_agent(c: &BdqConfig, prefix: &str) -> Result<()> {
         c.branch_hidden as u64,
         1,
         MAX_WIDTH as u64,
-    )
+    )?;
+    // The levers' checks last, so that a key the ranges above name is named by its key.
+    match c.problem(branches) {
+        Some(why) => anyhow::bail!("`{prefix}`: {why}"),
+        None => Ok(()),
+    }
 }
 
 /// Range-checks every learner value of `plan` (both learners' settings and the reward
@@ -426,8 +432,9 @@ pub fn check(plan: &TrainPlan) -> Result<()> {
     if let Some(d) = &plan.demonstrator {
         d.check()?;
     }
-    check_agent(&plan.bdq, "bdq")?;
-    check_agent(&plan.multi.agent, "multi.agent")?;
+    // BDQ has one branch per action dimension; every multi-agent sub-agent has one branch.
+    check_agent(&plan.bdq, "bdq", robocluster_shared::action::DIMS)?;
+    check_agent(&plan.multi.agent, "multi.agent", 1)?;
     count(
         "multi.mission_budget",
         plan.multi.mission_budget as u64,
@@ -530,11 +537,14 @@ mod tests {
             }
         );
         assert!(err("[bdq.lr_decay]\nfinal = 0.1").contains("`bdq.lr_decay.final`"));
+        let rest = ", { start = 0.1, end = 0.1 }".repeat(5);
         apply(
             &mut p,
-            "[bdq]\nexploration = \"per-branch\"\nbranch_epsilon = [\n\
-             { start = 1.0, end = 0.05, decay_episodes = 200 },\n\
-             { start = 0.5, end = 0.01, decay_steps = 900 }]",
+            &format!(
+                "[bdq]\nexploration = \"per-branch\"\nbranch_epsilon = [\n\
+                 {{ start = 1.0, end = 0.05, decay_episodes = 200 }},\n\
+                 {{ start = 0.5, end = 0.01, decay_steps = 900 }}{rest}]"
+            ),
         )
         .unwrap();
         apply(&mut p, "[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }").unwrap();
@@ -543,9 +553,16 @@ mod tests {
             crate::rl::bdq::Exploration::Noisy { sigma_0: 0.5 }
         );
         let b = &p.bdq.branch_epsilon;
-        assert_eq!(b.len(), 2);
+        assert_eq!(b.len(), 7);
         assert_eq!((b[0].start, b[0].end, b[0].decay_episodes, b[0].decay_steps), (1.0, 0.05, 200, 0));
         assert_eq!((b[1].start, b[1].end, b[1].decay_episodes, b[1].decay_steps), (0.5, 0.01, 0, 900));
+        // The levers' own checks run here, before `train` makes a run directory.
+        let e = err("[bdq]\nbranch_epsilon = [{ start = 1.0, end = 0.1 }]");
+        assert!(e.contains("`bdq`: branch_epsilon has 1 schedules for 7 branches"), "{e}");
+        let e = err("[multi.agent]\nexploration = { noisy = { sigma_0 = 0.0 } }");
+        assert!(e.contains("`multi.agent`: exploration.noisy.sigma_0"), "{e}");
+        let e = err("[bdq]\nexploration = { boltzmann = { start = 0.0, end = 1.0 } }");
+        assert!(e.contains("temperatures must be finite and > 0"), "{e}");
         let e = err("[bdq]\nbranch_epsilon = [{ start = 1.0, ends = 0.1 }]");
         assert!(e.contains("`bdq.branch_epsilon`") && e.contains("ends"), "{e}");
     }

@@ -210,6 +210,24 @@ fn learner_file_typos_and_non_finite_values_are_refused_by_name() {
         ("[multi]\nmision_budget = 3\n", "`multi.mision_budget`"),
         ("[reward]\nprogress = nan\n", "`reward.progress`"),
         ("[bdq]\nbatch_size = -1\n", "`bdq.batch_size`"),
+        // The levers' own checks, which ran only when the learner was built (after the run
+        // directory and its lock were made) until they joined these.
+        (
+            "[bdq]\nbranch_epsilon = [{ start = 1.0, end = 0.1 }]\n",
+            "branch_epsilon has 1 schedules for 7 branches",
+        ),
+        (
+            "[bdq]\nexploration = { boltzmann = { start = 0.0, end = 1.0 } }\n",
+            "temperatures must be finite and > 0",
+        ),
+        (
+            "[multi.agent]\nexploration = { noisy = { sigma_0 = -1.0 } }\n",
+            "`multi.agent`: exploration.noisy.sigma_0",
+        ),
+        (
+            "[bdq]\nn_step = 0\n",
+            "n_step and gradient_steps must be >= 1",
+        ),
     ] {
         let file = tmp.path().join("learner.toml");
         std::fs::write(&file, text).unwrap();

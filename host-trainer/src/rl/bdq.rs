@@ -556,6 +556,29 @@ impl Default for BdqConfig {
 }
 
 impl BdqConfig {
+    /// Why these settings cannot train a learner of `branches` branches, if so: what
+    /// [`Bdq::new`] refuses before it builds anything. `learner_file::check` asks it too,
+    /// so that a learner file's bad lever is refused before a run directory exists.
+    pub fn problem(&self, branches: usize) -> Option<String> {
+        if self.batch_size == 0 || self.memory_capacity == 0 {
+            return Some("batch_size and memory_capacity must be >= 1".into());
+        }
+        if self.n_step == 0 || self.gradient_steps == 0 {
+            return Some("n_step and gradient_steps must be >= 1".into());
+        }
+        let d = self.lr_decay;
+        if !(d.final_fraction.is_finite() && (0.0..=1.0).contains(&d.final_fraction)) {
+            return Some(format!(
+                "lr_decay.final_fraction {} is not in [0, 1]",
+                d.final_fraction
+            ));
+        }
+        self.priority
+            .problem()
+            .or_else(|| self.exploration.problem())
+            .or_else(|| branch_epsilon_problem(self, branches))
+    }
+
     /// The network these settings describe for `inputs` state features and the given
     /// sub-actions per branch.
     pub fn net_config(&self, inputs: usize, sub_actions: &[usize]) -> BranchingNetConfig {
@@ -929,31 +952,8 @@ impl Bdq {
         sub_actions: &[usize],
         device: &Device,
     ) -> Result<Self, NetError> {
-        if config.batch_size == 0 || config.memory_capacity == 0 {
-            return Err(NetError::Invalid(
-                "batch_size and memory_capacity must be >= 1".into(),
-            ));
-        }
-        if config.n_step == 0 || config.gradient_steps == 0 {
-            return Err(NetError::Invalid(
-                "n_step and gradient_steps must be >= 1".into(),
-            ));
-        }
-        if let Some(why) = config.priority.problem() {
+        if let Some(why) = config.problem(sub_actions.len()) {
             return Err(NetError::Invalid(why));
-        }
-        if let Some(why) = config.exploration.problem() {
-            return Err(NetError::Invalid(why));
-        }
-        if let Some(why) = branch_epsilon_problem(&config, sub_actions.len()) {
-            return Err(NetError::Invalid(why));
-        }
-        let d = config.lr_decay;
-        if !(d.final_fraction.is_finite() && (0.0..=1.0).contains(&d.final_fraction)) {
-            return Err(NetError::Invalid(format!(
-                "lr_decay.final_fraction {} is not in [0, 1]",
-                d.final_fraction
-            )));
         }
         let net_config = config.net_config(state_len, sub_actions);
         let device = device.clone().autodiff();
