@@ -1,0 +1,85 @@
+//! How much noise a NoisyNet run's network kept (issue 15's noisy-layer lever): for each
+//! model given (a BDQ checkpoint `model.bpk`, or a run directory holding one), the mean of
+//! its noise scales `|sigma|` over each group of head layers, beside their initial value
+//! `sigma_0 / sqrt(inputs)`, as one CSV row. A mean that fell far below its start means the
+//! network learned to turn its exploration down; one that stayed near it, that it kept
+//! exploring.
+//!
+//! ```text
+//! cargo run --release -p robocluster-trainer --example noise_scales -- 0.5 runs/X3-set1-s1 ...
+//! ```
+//!
+//! The first argument is the run's `sigma_0`. Columns: model, then for the value stream's
+//! and the branches' hidden and output layers the mean `|sigma_W|` and its ratio to the
+//! initial value.
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::Device;
+use robocluster_trainer::rl::net::{BranchingQNet, LayerWeights};
+
+fn mean_abs(layers: &[&LayerWeights]) -> f64 {
+    let (sum, n) = layers.iter().fold((0.0f64, 0usize), |(s, n), l| {
+        let s = s + l.weight.iter().map(|w| f64::from(w.abs())).sum::<f64>();
+        (s, n + l.weight.len())
+    });
+    sum / n.max(1) as f64
+}
+
+fn main() -> Result<()> {
+    let mut args = std::env::args().skip(1);
+    let sigma_0: f64 = args
+        .next()
+        .context("usage: noise_scales SIGMA_0 MODEL...")?
+        .parse()
+        .context("SIGMA_0 must be a number")?;
+    println!(
+        "model,value_hidden,value_hidden_ratio,value_out,value_out_ratio,\
+         branch_hidden,branch_hidden_ratio,branch_out,branch_out_ratio"
+    );
+    for arg in args {
+        let path = PathBuf::from(&arg);
+        let file = if path.is_dir() {
+            path.join("model.bpk")
+        } else {
+            path
+        };
+        let net = BranchingQNet::load(&file, &Device::flex())
+            .with_context(|| format!("cannot load {}", file.display()))?;
+        let Some(scales) = net.noise_scales() else {
+            bail!("{}: not a NoisyNet model (no noise scales)", file.display());
+        };
+        // Head layers: value hidden, value out, then each branch's hidden and out.
+        let group = |pick: &dyn Fn(usize) -> bool| -> Vec<&LayerWeights> {
+            scales
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| pick(*k))
+                .map(|(_, l)| l)
+                .collect()
+        };
+        let groups = [
+            group(&|k| k == 0),
+            group(&|k| k == 1),
+            group(&|k| k >= 2 && k % 2 == 0),
+            group(&|k| k >= 2 && k % 2 == 1),
+        ];
+        let mut row = vec![display(&file)];
+        for g in &groups {
+            let mean = mean_abs(g);
+            let start = g
+                .first()
+                .map_or(f64::NAN, |l| sigma_0 / (l.inputs as f64).sqrt());
+            row.push(format!("{mean:.5}"));
+            row.push(format!("{:.3}", mean / start));
+        }
+        println!("{}", row.join(","));
+    }
+    Ok(())
+}
+
+fn display(p: &Path) -> String {
+    p.parent()
+        .and_then(|d| d.file_name())
+        .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into())
+}
