@@ -40,6 +40,17 @@
 //! the seven matmul calls it saves), and the branch output layers as one batched matmul of
 //! padded, stacked weights were slower than seven small matmuls.
 //!
+//! # Noisy heads
+//!
+//! A network may carry NoisyNet's learnable noise scales on its head layers
+//! ([`BranchingQNet::with_noise_scales`], [`NoisyScales`]; issue 15's noisy-layer lever). The
+//! noisy forward pass ([`BranchingQNet::q_padded_noisy`]) adds, per head layer, factorised
+//! Gaussian noise scaled by them ([`HeadNoise`]); every other pass, and [`layers`], is the
+//! mean network, which is what evaluation, export and the firmware see. Only the learner
+//! ([`super::bdq`], `exploration = { noisy = ... }`) draws noise.
+//!
+//! [`layers`]: BranchingQNet::layers
+//!
 //! [`BranchingQNet::layers`] exports every layer as `f32` vectors (weights row-major
 //! `[out][in]`) in a fixed order, for the int8 exporter; [`BranchingQNet::from_layers`] is its
 //! inverse.
