@@ -1144,12 +1144,13 @@ pub(crate) mod tests {
         for (k, l) in config.head_layers().enumerate() {
             let (f_in, f_out) = &noise.layers[k];
             let (layer, sigma) = (&mut layers[l], &scales[k]);
-            for o in 0..layer.outputs {
-                for i in 0..layer.inputs {
-                    let w = o * layer.inputs + i;
-                    layer.weight[w] += sigma.weight[w] * f_in[i] * f_out[o];
+            let inputs = layer.inputs;
+            for (o, &eps_out) in f_out.iter().enumerate() {
+                for (i, &eps_in) in f_in.iter().enumerate() {
+                    let w = o * inputs + i;
+                    layer.weight[w] += sigma.weight[w] * eps_in * eps_out;
                 }
-                layer.bias[o] += sigma.bias[o] * f_out[o];
+                layer.bias[o] += sigma.bias[o] * eps_out;
             }
         }
         let written = BranchingQNet::from_layers(config.clone(), &layers, &device()).unwrap();
