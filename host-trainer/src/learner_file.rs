@@ -557,14 +557,27 @@ mod tests {
         assert_eq!((b[0].start, b[0].end, b[0].decay_episodes, b[0].decay_steps), (1.0, 0.05, 200, 0));
         assert_eq!((b[1].start, b[1].end, b[1].decay_episodes, b[1].decay_steps), (0.5, 0.01, 0, 900));
         // The levers' own checks run here, before `train` makes a run directory.
-        let e = err("[bdq]\nbranch_epsilon = [{ start = 1.0, end = 0.1 }]");
-        assert!(e.contains("`bdq`: branch_epsilon has 1 schedules for 7 branches"), "{e}");
-        let e = err("[multi.agent]\nexploration = { noisy = { sigma_0 = 0.0 } }");
-        assert!(e.contains("`multi.agent`: exploration.noisy.sigma_0"), "{e}");
-        let e = err("[bdq]\nexploration = { boltzmann = { start = 0.0, end = 1.0 } }");
-        assert!(e.contains("temperatures must be finite and > 0"), "{e}");
-        let e = err("[bdq]\nbranch_epsilon = [{ start = 1.0, ends = 0.1 }]");
-        assert!(e.contains("`bdq.branch_epsilon`") && e.contains("ends"), "{e}");
+        for (text, needle) in [
+            (
+                "[bdq]\nbranch_epsilon = [{ start = 1.0, end = 0.1 }]",
+                "`bdq`: branch_epsilon has 1 schedules for 7 branches",
+            ),
+            (
+                "[multi.agent]\nexploration = { noisy = { sigma_0 = 0.0 } }",
+                "`multi.agent`: exploration.noisy.sigma_0",
+            ),
+            (
+                "[bdq]\nexploration = { boltzmann = { start = 0.0, end = 1.0 } }",
+                "temperatures must be finite and > 0",
+            ),
+            (
+                "[bdq]\nbranch_epsilon = [{ start = 1.0, ends = 0.1 }]",
+                "`bdq.branch_epsilon`: unknown field `ends`",
+            ),
+        ] {
+            let e = err(text);
+            assert!(e.contains(needle), "{text}: {e}");
+        }
     }
 
     #[test]
