@@ -706,6 +706,13 @@ impl BranchingQNet {
         noise: Option<&HeadNoise>,
     ) -> Streams {
         let noisy = self.noise.as_ref().zip(noise);
+        if let Some((scales, noise)) = noisy {
+            assert_eq!(
+                scales.layers.len(),
+                noise.layers.len(),
+                "noise drawn for another network's heads"
+            );
+        }
         // Head layer `k` (value hidden 0, value out 1, branch d's hidden 2 + 2d, out 3 + 2d).
         let head = |k: usize, layer: &Linear, x: Tensor<2>| match noisy {
             Some((scales, noise)) => noisy_forward(layer, &scales.layers[k], &noise.layers[k], x),
@@ -768,6 +775,10 @@ impl BranchingQNet {
     /// [`q_padded`](Self::q_padded) with the head layers' noise (NoisyNet): `noise` times the
     /// network's noise scales added to the mean weights, one draw for the whole batch. With
     /// `None`, or a network without noise scales, the mean weights alone: `q_padded`.
+    ///
+    /// # Panics
+    ///
+    /// If `noise` was drawn ([`HeadNoise::draw`]) for a network of other sizes.
     pub fn q_padded_noisy(
         &self,
         x: Tensor<2>,
