@@ -57,12 +57,12 @@ KINDS = {
     "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
     "X4": "MA-T, no demonstrations, NoisyNet exploration (sigma_0 0.5)",
 }
-# The ablation rows: trained, evaluated on held-out training-side missions only.
-ABLATION = ("B", "T", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "X5",
-            "C", "D", "U", "V", "Y", "Z", "X4")
 # The lever rows beside their baseline B, in table order.
 LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "X5", "C",
           "U", "V", "Y", "Z", "X4")
+# The ablation rows: trained, evaluated on held-out training-side missions only: the levers
+# and T (issue 22's recipe, a row of its own table).
+ABLATION = LEVERS + ("T",)
 
 
 def finished(d):
@@ -178,9 +178,8 @@ def lever_table(out, found):
           "rule + 1 | best fixed rule, same missions | selected after (missions) | "
           "training wall time (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for (kind, s), dirs in sorted(found.items(), key=lambda kv: (kv[0][1], LEVERS.index(kv[0][0]) if kv[0][0] in LEVERS else -1)):
-        if kind not in LEVERS:
-            continue
+    levers = [(key, dirs) for key, dirs in found.items() if key[0] in LEVERS]
+    for (kind, s), dirs in sorted(levers, key=lambda kv: (kv[0][1], LEVERS.index(kv[0][0]))):
         done = [d for d in dirs if os.path.exists(os.path.join(d, "heldout.json"))]
         if not done:
             continue

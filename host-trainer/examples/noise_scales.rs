@@ -49,21 +49,12 @@ fn main() -> Result<()> {
         let Some(scales) = net.noise_scales() else {
             bail!("{}: not a NoisyNet model (no noise scales)", file.display());
         };
-        // Head layers: value hidden, value out, then each branch's hidden and out.
-        let group = |pick: &dyn Fn(usize) -> bool| -> Vec<&LayerWeights> {
-            scales
-                .iter()
-                .enumerate()
-                .filter(|(k, _)| pick(*k))
-                .map(|(_, l)| l)
-                .collect()
-        };
-        let groups = [
-            group(&|k| k == 0),
-            group(&|k| k == 1),
-            group(&|k| k >= 2 && k % 2 == 0),
-            group(&|k| k >= 2 && k % 2 == 1),
-        ];
+        // Head layers: value hidden 0, value out 1, then each branch's hidden (even) and
+        // out (odd): the four groups of the columns, in that order.
+        let mut groups: [Vec<&LayerWeights>; 4] = Default::default();
+        for (k, l) in scales.iter().enumerate() {
+            groups[if k < 2 { k } else { 2 + k % 2 }].push(l);
+        }
         let mut row = vec![display(&file)];
         for g in &groups {
             let mean = mean_abs(g);

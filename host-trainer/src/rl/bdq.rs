@@ -1478,21 +1478,22 @@ impl Learner for Bdq {
             boltzmann_draw(&q, sub_actions, mask, tau, &mut self.explore_rng, action);
             return;
         }
-        let eps = self.epsilon() as f64;
+        let (step, episodes) = (self.steps, self.episodes);
+        let shared = &self.config.epsilon;
         let mut any_greedy = false;
         match self.config.exploration {
             Exploration::PerBranch => {
+                // Branch `d`'s own schedule, or the shared one (`Bdq::new` admits
+                // `branch_epsilon` only empty or with one schedule per branch).
                 let schedules = &self.config.branch_epsilon;
                 for (d, e) in self.explore.iter_mut().enumerate() {
-                    let eps = match schedules.get(d) {
-                        Some(b) => f64::from(b.value(self.steps, self.episodes)),
-                        None => eps,
-                    };
-                    *e = self.explore_rng.chance(eps);
+                    let eps = schedules.get(d).unwrap_or(shared).value(step, episodes);
+                    *e = self.explore_rng.chance(f64::from(eps));
                     any_greedy |= !*e;
                 }
             }
             Exploration::Joint => {
+                let eps = f64::from(shared.value(step, episodes));
                 let explore = self.explore_rng.chance(eps);
                 self.explore.fill(explore);
                 any_greedy = !explore;

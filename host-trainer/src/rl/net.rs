@@ -389,7 +389,7 @@ pub struct BranchingQNet {
     value_out: Linear,
     branch_hidden: Vec<Linear>,
     branch_out: Vec<Linear>,
-    /// NoisyNet's noise scales of the head layers, when the configuration is `noisy`.
+    /// NoisyNet's noise scales of the head layers, if any ([`BranchingQNet::with_noise_scales`]).
     noise: Option<NoisyScales>,
     #[module(skip)]
     config: BranchingNetConfig,
@@ -552,18 +552,14 @@ struct NetMeta {
 }
 
 impl NoisyScales {
-    /// Scales for every head layer of `config`, each entry `value(p)` for a layer of `p`
-    /// inputs.
-    fn constant(
-        config: &BranchingNetConfig,
-        value: impl Fn(usize) -> f32,
-        device: &Device,
-    ) -> Self {
+    /// Scales for every head layer of `config` at the factorised initial value
+    /// `sigma_0 / sqrt(p)`, `p` the layer's inputs.
+    fn initial(config: &BranchingNetConfig, sigma_0: f32, device: &Device) -> Self {
         let shapes = config.layer_shapes();
         let layers = shapes[config.head_layers()]
             .iter()
             .map(|&(inputs, outputs)| {
-                let v = value(inputs);
+                let v = sigma_0 / (inputs as f32).sqrt();
                 let w = Tensor::<2>::from_data(
                     TensorData::new(vec![v; inputs * outputs], [inputs, outputs]),
                     device,
@@ -636,8 +632,7 @@ impl BranchingQNet {
     /// for `sigma_0`), replacing any it had. The mean weights are unchanged.
     pub fn with_noise_scales(mut self, sigma_0: f32) -> Self {
         let device = self.device();
-        let init = |inputs: usize| sigma_0 / (inputs as f32).sqrt();
-        self.noise = Some(NoisyScales::constant(&self.config, init, &device));
+        self.noise = Some(NoisyScales::initial(&self.config, sigma_0, &device));
         self
     }
 
