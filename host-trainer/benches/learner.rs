@@ -9,6 +9,12 @@
 //! - `learner/bdq_replay_step_batch32`
 //! - `learner/bdq_act_greedy`
 //! - `learner/ma_t_replay_step_batch32`
+//! - `learner/bdq_forward_plain_batch32` and `learner/bdq_forward_backward_batch32`: the parts
+//!   of a replay step, on the same network and a batch of 32 states: one forward pass
+//!   without autodiff (a step makes two, eq. 14's online argmax and the target network), and
+//!   one forward pass with its graph and the backward pass of a loss (the mean of the padded
+//!   Q-values; a step makes one). With Adam, these are where a step's time goes
+//!   (docs/PERFORMANCE.md, "The replay step").
 //!
 //! The unfused network's figures (issue 15) come from this same file built on the commit
 //! before the fusion, run in the same session (docs/PERFORMANCE.md).
@@ -22,6 +28,7 @@ mod cpu_time;
 
 use std::time::Duration;
 
+use burn::tensor::{Device, Tensor, TensorData};
 use criterion::measurement::Measurement;
 use criterion::Criterion;
 use robocluster_shared::action::SUB_ACTIONS;
@@ -33,7 +40,7 @@ use robocluster_trainer::rl::multi::{MultiAgent, MultiConfig};
 use robocluster_trainer::rl::replay::Transition;
 
 fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
-    let device = burn::tensor::Device::flex();
+    let device = Device::flex();
     let mut bdq =
         Bdq::new(BdqConfig::default(), STATE_LEN, &SUB_ACTIONS, &device).expect("learner");
     let mut rng = Rng::new(1);
@@ -75,6 +82,24 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
         b.iter(|| {
             bdq.act_greedy(&s, &mut a);
             a[0]
+        })
+    });
+    let states: Vec<f32> = (0..32 * STATE_LEN).map(|_| rng.next_f64() as f32).collect();
+    let batch = |device: &Device| {
+        Tensor::<2>::from_data(TensorData::new(states.clone(), [32, STATE_LEN]), device)
+    };
+    let plain = device.clone();
+    g.bench_function("bdq_forward_plain_batch32", |b| {
+        b.iter(|| bdq.target().q_padded(batch(&plain), 1.0).into_data())
+    });
+    let autodiff = device.clone().autodiff();
+    let scale = 1.0 / (SUB_ACTIONS.len() as f32 + 1.0);
+    g.bench_function("bdq_forward_backward_batch32", |b| {
+        b.iter(|| {
+            bdq.online()
+                .q_padded(batch(&autodiff), scale)
+                .mean()
+                .backward()
         })
     });
     g.bench_function("ma_t_replay_step_batch32", |b| {
