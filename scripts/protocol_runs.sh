@@ -47,6 +47,9 @@
 #         Z the learning rate decayed linearly to a tenth over the 200 missions (as L)
 #     X4  MA-T, the U recipe with NoisyNet exploration (as X3, every sub-agent), 200 missions
 #     X5  BDQ, the X3 recipe (NoisyNet) for 400 missions
+#     X6  BDQ, `train --protocol robocluster` with NoisyNet exploration (as X3; an ablation
+#         row of the protocol: held-out missions only)
+#     X7  MA-T, the same (`--protocol robocluster`, NoisyNet on every sub-agent)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -109,6 +112,10 @@ lever X2 "$(branch_schedules 80 200)"
 lever X3 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever X5 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever D ''
+printf 'protocol = "robocluster"\n[bdq]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
+  put "$OUT/lever-X6.toml"
+printf 'protocol = "robocluster"\n[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
+  put "$OUT/lever-X7.toml"
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
 lever Y 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }' lever-U
@@ -123,7 +130,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -138,6 +145,8 @@ for job in "$@"; do
         --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
       continue ;;
     R) method=bdq; args=(--protocol robocluster) ;;
+    X6) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-X6.toml") ;;
+    X7) method=ma-t; args=(--protocol robocluster --learner "$OUT/lever-X7.toml") ;;
     M) method=ma-t; args=(--protocol robocluster) ;;
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
