@@ -12,11 +12,12 @@
 //! The first argument is the run's `sigma_0`. Columns: model, then for the value stream's
 //! and the branches' hidden and output layers the mean `|sigma_W|` and its ratio to the
 //! initial value.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use burn::tensor::Device;
-use robocluster_trainer::rl::net::{BranchingQNet, LayerWeights};
+use anyhow::{Context, Result};
+use robocluster_trainer::rl::net::LayerWeights;
+
+mod common;
 
 fn mean_abs(layers: &[&LayerWeights]) -> f64 {
     let (sum, n) = layers.iter().fold((0.0f64, 0usize), |(s, n), l| {
@@ -38,17 +39,10 @@ fn main() -> Result<()> {
          branch_hidden,branch_hidden_ratio,branch_out,branch_out_ratio"
     );
     for arg in args {
-        let path = PathBuf::from(&arg);
-        let file = if path.is_dir() {
-            path.join("model.bpk")
-        } else {
-            path
-        };
-        let net = BranchingQNet::load(&file, &Device::flex())
-            .with_context(|| format!("cannot load {}", file.display()))?;
-        let Some(scales) = net.noise_scales() else {
-            bail!("{}: not a NoisyNet model (no noise scales)", file.display());
-        };
+        let (file, net) = common::load_noisy(&arg)?;
+        let scales = net
+            .noise_scales()
+            .with_context(|| format!("{}: no noise scales", file.display()))?;
         // Head layers: value hidden 0, value out 1, then each branch's hidden (even) and
         // out (odd): the four groups of the columns, in that order.
         let mut groups: [Vec<&LayerWeights>; 4] = Default::default();

@@ -20,13 +20,14 @@
 //! changes branch `d`'s sub-action with probability `eps (1 - 1/n_d)`.
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
-use burn::tensor::Device;
+use anyhow::{Context, Result};
 use robocluster_shared::rng::Rng;
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::mission_env::{MissionEnv, RewardWeights};
 use robocluster_trainer::rl::env::Env;
-use robocluster_trainer::rl::net::{self, greedy_from_q, BranchingQNet, HeadNoise};
+use robocluster_trainer::rl::net::{self, greedy_from_q, HeadNoise};
+
+mod common;
 
 /// Missions whose states are measured, and noise draws per state.
 const MISSIONS: u64 = 20;
@@ -45,17 +46,7 @@ fn main() -> Result<()> {
         "model,states,draws,any_branch_differs,branch_differs,mean_relative_q_change,mean_gap"
     );
     for arg in args {
-        let path = PathBuf::from(&arg);
-        let file = if path.is_dir() {
-            path.join("model.bpk")
-        } else {
-            path
-        };
-        let net = BranchingQNet::load(&file, &Device::flex())
-            .with_context(|| format!("cannot load {}", file.display()))?;
-        if !net.is_noisy() {
-            bail!("{}: not a NoisyNet model (no noise scales)", file.display());
-        }
+        let (file, net) = common::load_noisy(&arg)?;
         let mut env = MissionEnv::new(settings, RewardWeights::default());
         let sub_actions = net.sub_actions().to_vec();
         let branches = sub_actions.len();
