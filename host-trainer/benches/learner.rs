@@ -37,6 +37,7 @@ use robocluster_shared::rng::Rng;
 use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
 use robocluster_trainer::rl::learner::Learner;
 use robocluster_trainer::rl::multi::{MultiAgent, MultiConfig};
+use robocluster_trainer::rl::net::trunk_gradient_scale;
 use robocluster_trainer::rl::replay::Transition;
 
 fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
@@ -93,7 +94,7 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
         b.iter(|| bdq.target().q_padded(batch(&plain), 1.0).into_data())
     });
     let autodiff = device.clone().autodiff();
-    let scale = 1.0 / (SUB_ACTIONS.len() as f32 + 1.0);
+    let scale = trunk_gradient_scale(SUB_ACTIONS.len());
     g.bench_function("bdq_forward_backward_batch32", |b| {
         b.iter(|| {
             bdq.online()

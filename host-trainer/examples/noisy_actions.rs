@@ -16,8 +16,9 @@
 //! its branch's other sub-actions (`|d_a - mean_b d_b|` with `d = Q_noisy - Q`: how far the
 //! noise moves what the argmax compares; a shift common to a branch, such as the value
 //! stream's noise, moves nothing) and the mean gap between the two best sub-actions of a
-//! branch in the mean network (how far it would have to move them). For comparison: epsilon-greedy at rate `eps`
-//! changes branch `d`'s sub-action with probability `eps (1 - 1/n_d)`.
+//! branch in the mean network (how far it would have to move them). For comparison:
+//! epsilon-greedy at rate `eps` changes branch `d`'s sub-action with probability
+//! `eps (1 - 1/n_d)`.
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -95,12 +96,11 @@ fn main() -> Result<()> {
 fn relative_change(noisy: &[f32], mean: &[f32], sub_actions: &[usize]) -> f64 {
     let (mut sum, mut count, mut offset) = (0.0f64, 0usize, 0usize);
     for &n in sub_actions {
-        let d: Vec<f64> = (offset..offset + n)
-            .map(|i| f64::from(noisy[i]) - f64::from(mean[i]))
-            .collect();
+        let d = |i: usize| f64::from(noisy[i]) - f64::from(mean[i]);
+        let branch = offset..offset + n;
         offset += n;
-        let centre = d.iter().sum::<f64>() / n as f64;
-        sum += d.iter().map(|x| (x - centre).abs()).sum::<f64>();
+        let centre = branch.clone().map(d).sum::<f64>() / n as f64;
+        sum += branch.map(|i| (d(i) - centre).abs()).sum::<f64>();
         count += n;
     }
     sum / count.max(1) as f64

@@ -1170,7 +1170,7 @@ impl Bdq {
 
         // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1), padded form.
         let scale = if self.config.scale_trunk_gradient {
-            1.0 / (dims as f32 + 1.0)
+            net::trunk_gradient_scale(dims)
         } else {
             1.0
         };
@@ -1812,7 +1812,7 @@ mod tests {
             let q = per_branch_forward(
                 &bdq.online,
                 t2(&bdq.batch.states, [b, sl], &ad),
-                1.0 / (dims as f32 + 1.0),
+                net::trunk_gradient_scale(dims),
             );
             let actions = Tensor::<2, Int>::from_data(
                 TensorData::new(bdq.batch.actions.clone(), [b, dims]),

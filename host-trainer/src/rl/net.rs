@@ -487,6 +487,12 @@ pub fn dueling_aggregate(value: Tensor<2>, advantages: Tensor<2>) -> Tensor<2> {
     advantages - mean + value
 }
 
+/// BDQ's share of the gradient that flows back into the shared trunk: `1/(N+1)` for `N`
+/// branches, one share per stream (the value stream and each branch).
+pub fn trunk_gradient_scale(branches: usize) -> f32 {
+    1.0 / (branches as f32 + 1.0)
+}
+
 /// The gradient-scaling identity `x * s + detach(x) * (1 - s)`: the same value as `x` in the
 /// forward pass, `s` times the gradient in the backward pass. A no-op (returns `x`) for
 /// `s == 1` and for tensors without autodiff.
@@ -1476,6 +1482,13 @@ pub(crate) mod tests {
         ));
         let first = tensor_to_vec(first.into_data());
         assert!((first[0] - h0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn trunk_gradient_scale_is_one_share_per_stream() {
+        // 7 branches and the value stream: 8 streams, 1/8 each.
+        assert_eq!(trunk_gradient_scale(7), 0.125);
+        assert_eq!(trunk_gradient_scale(1), 0.5);
     }
 
     #[test]
