@@ -9,6 +9,11 @@
 //! - `learner/bdq_replay_step_batch32`
 //! - `learner/bdq_act_greedy`
 //! - `learner/ma_t_replay_step_batch32`
+//! - `learner/adam_reference_net_t1000` and `learner/adam_reference_net_t20000`: the Adam
+//!   update alone (`rl::adam`) over parameter tensors of the reference network's sizes, at a
+//!   step where the first moment's bias correction has rounded to 1 and at one where both
+//!   have (a replay step's Adam runs in the first regime from its 165th step and in the
+//!   second from its 17 321st).
 //! - `learner/bdq_forward_plain_batch32` and `learner/bdq_forward_backward_batch32`: the parts
 //!   of a replay step, on the same network and a batch of 32 states: one forward pass
 //!   without autodiff (a step makes two, eq. 14's online argmax and the target network), and
@@ -34,6 +39,7 @@ use criterion::Criterion;
 use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::Rng;
+use robocluster_trainer::rl::adam::{Adam, AdamConfig, AdamState, Moments};
 use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
 use robocluster_trainer::rl::learner::Learner;
 use robocluster_trainer::rl::multi::{MultiAgent, MultiConfig};
@@ -111,6 +117,50 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
                 .sum::<f32>()
         })
     });
+    // The reference network's parameter tensors (weights and biases): trunk 43-512-256, the
+    // value and seven branch hidden layers of 128, the value's output and the branches'.
+    let mut lengths = vec![43 * 512, 512, 512 * 256, 256];
+    for _ in 0..8 {
+        lengths.extend([256 * 128, 128]);
+    }
+    for outputs in std::iter::once(1).chain(SUB_ACTIONS.iter().copied()) {
+        lengths.extend([128 * outputs, outputs]);
+    }
+    let random = |n: usize, rng: &mut Rng| -> Vec<f32> {
+        (0..n)
+            .map(|_| (rng.next_f64() - 0.5) as f32 * 1e-2)
+            .collect()
+    };
+    let params: Vec<Vec<f32>> = lengths.iter().map(|&n| random(n, &mut rng)).collect();
+    let grads: Vec<Vec<f32>> = lengths.iter().map(|&n| random(n, &mut rng)).collect();
+    for t in [1000, 20_000] {
+        let start = AdamState {
+            tensors: lengths
+                .iter()
+                .map(|&n| Moments {
+                    time: t,
+                    m: random(n, &mut rng),
+                    v: random(n, &mut rng).iter().map(|x| x * x).collect(),
+                })
+                .collect(),
+        };
+        let mut adam = Adam::new(AdamConfig::new(1e-8, 10.0));
+        let (mut ps, mut gs) = (params.clone(), grads.clone());
+        let mut steps = 0u32;
+        g.bench_function(format!("adam_reference_net_t{t}"), |b| {
+            b.iter(|| {
+                // Back to step `t` every 1000 updates, so that the bench stays in its regime
+                // (the copy costs about one update per thousand).
+                if steps % 1000 == 0 {
+                    adam.set_state(start.clone());
+                }
+                steps += 1;
+                for (i, (p, g)) in ps.iter_mut().zip(gs.iter_mut()).enumerate() {
+                    adam.update(i, 1e-4, p, g);
+                }
+            })
+        });
+    }
     g.finish();
 }
 

@@ -210,20 +210,42 @@ impl Adam {
         }
         slot.time += 1;
         let t = slot.time as i32;
-        let bias_1 = 1.0 - c.beta_1.powi(t);
-        let bias_2 = 1.0 - c.beta_2.powi(t);
-        let (b1, b2, f1, f2) = (c.beta_1, c.beta_2, 1.0 - c.beta_1, 1.0 - c.beta_2);
-        for (((p, g), m), v) in p
-            .iter_mut()
-            .zip(g.iter())
-            .zip(slot.m.iter_mut())
-            .zip(slot.v.iter_mut())
-        {
-            let g = flush(*g, G_FLUSH);
-            *m = flush(b1 * *m + f1 * g, M_FLUSH);
-            *v = flush(b2 * *v + f2 * (g * g), V_FLUSH);
-            *p -= lr * (*m / bias_1) / ((*v / bias_2).sqrt() + c.epsilon);
+        let bias = [1.0 - c.beta_1.powi(t), 1.0 - c.beta_2.powi(t)];
+        let (m, v) = (&mut slot.m[..], &mut slot.v[..]);
+        // A bias correction that has rounded to exactly 1 (from step 165 for the first
+        // moment and 17 321 for the second, with Kingma and Ba's betas) divides by 1, which
+        // leaves every bit as it is: the loops without that division compute the same
+        // numbers, and the divisions are much of the loop's cost.
+        match (bias[0] == 1.0, bias[1] == 1.0) {
+            (false, false) => adam_loop::<true, true>(c, lr, bias, p, g, m, v),
+            (true, false) => adam_loop::<false, true>(c, lr, bias, p, g, m, v),
+            (false, true) => adam_loop::<true, false>(c, lr, bias, p, g, m, v),
+            (true, true) => adam_loop::<false, false>(c, lr, bias, p, g, m, v),
         }
+    }
+}
+
+/// Steps 2 and 3 of the module documentation over one tensor, `bias` being `1 - b1^t` and
+/// `1 - b2^t`; `DIVIDE_1` and `DIVIDE_2` say whether to divide the moments by them (a caller
+/// leaves out a division only by exactly 1, which changes no bit).
+#[inline(always)]
+fn adam_loop<const DIVIDE_1: bool, const DIVIDE_2: bool>(
+    c: AdamConfig,
+    lr: f32,
+    bias: [f32; 2],
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) {
+    let (b1, b2, f1, f2) = (c.beta_1, c.beta_2, 1.0 - c.beta_1, 1.0 - c.beta_2);
+    for (((p, g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
+        let g = flush(*g, G_FLUSH);
+        *m = flush(b1 * *m + f1 * g, M_FLUSH);
+        *v = flush(b2 * *v + f2 * (g * g), V_FLUSH);
+        let m_hat = if DIVIDE_1 { *m / bias[0] } else { *m };
+        let v_hat = if DIVIDE_2 { *v / bias[1] } else { *v };
+        *p -= lr * m_hat / (v_hat.sqrt() + c.epsilon);
     }
 }
 
@@ -318,6 +340,44 @@ mod tests {
         let v_hat = 0.000_499_75f64 / (1.0 - 0.999f64 * 0.999);
         let want = 0.9 - 0.1 * m_hat / (v_hat.sqrt() + 1e-8);
         assert!((f64::from(p[0]) - want).abs() < 1e-6, "{} vs {want}", p[0]);
+    }
+
+    #[test]
+    fn bias_corrections_round_to_one_where_the_comment_says() {
+        // The first step at which `1 - beta^t` is exactly 1 in f32, for each beta.
+        let first_one = |beta: f32| (1..100_000).find(|&t| 1.0 - beta.powi(t) == 1.0);
+        assert_eq!(first_one(0.9), Some(165));
+        assert_eq!(first_one(0.999), Some(17_321));
+        // And it stays 1 from there (powi only falls).
+        assert!((165..1_000).all(|t| 1.0 - 0.9f32.powi(t) == 1.0));
+        assert!((17_321..20_000).all(|t| 1.0 - 0.999f32.powi(t) == 1.0));
+    }
+
+    #[test]
+    fn leaving_out_a_division_by_one_changes_no_bit() {
+        // The update against Algorithm 1 written out with both divisions at every step, past
+        // both steps where a bias correction becomes 1 (165 and 17 321), on gradients that
+        // keep changing sign and size.
+        let c = AdamConfig::new(1e-8, 0.0);
+        let mut adam = Adam::new(c);
+        let mut rng = robocluster_shared::rng::Rng::new(7);
+        let (mut p, mut p_ref) = ([0.5f32; 9], [0.5f32; 9]);
+        let (mut m, mut v) = ([0.0f32; 9], [0.0f32; 9]);
+        for t in 1..=17_400 {
+            let mut g = [0.0f32; 9];
+            g.iter_mut()
+                .for_each(|x| *x = (rng.next_f64() - 0.5) as f32 * 1e-2);
+            let (bias_1, bias_2) = (1.0 - c.beta_1.powi(t), 1.0 - c.beta_2.powi(t));
+            for i in 0..9 {
+                let gi = flush(g[i], G_FLUSH);
+                m[i] = flush(c.beta_1 * m[i] + (1.0 - c.beta_1) * gi, M_FLUSH);
+                v[i] = flush(c.beta_2 * v[i] + (1.0 - c.beta_2) * (gi * gi), V_FLUSH);
+                p_ref[i] -= 1e-3 * (m[i] / bias_1) / ((v[i] / bias_2).sqrt() + c.epsilon);
+            }
+            adam.update(0, 1e-3, &mut p, &mut g);
+            let bits = |x: &[f32; 9]| x.map(f32::to_bits);
+            assert_eq!(bits(&p), bits(&p_ref), "step {t}");
+        }
     }
 
     #[test]
