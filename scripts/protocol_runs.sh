@@ -47,9 +47,13 @@
 #         Z the learning rate decayed linearly to a tenth over the 200 missions (as L)
 #     X4  MA-T, the U recipe with NoisyNet exploration (as X3, every sub-agent), 200 missions
 #     X5  BDQ, the X3 recipe (NoisyNet) for 400 missions
+#     X8  MA-T, the X4 recipe (NoisyNet) for 400 missions
 #     X6  BDQ, `train --protocol robocluster` with NoisyNet exploration (as X3; an ablation
 #         row of the protocol: held-out missions only)
 #     X7  MA-T, the same (`--protocol robocluster`, NoisyNet on every sub-agent)
+#     X9 X10  BDQ, X6 with NoisyNet's noise at the demonstrations' scale: sigma_0 = 2 (on the
+#         pre-trained networks the noise then moves relative Q-values by about half the
+#         margin, 0.8) and sigma_0 = 4 (by about the margin; examples/noisy_actions --sigma-0)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
 # Then: python3 scripts/protocol_summary.py OUT_DIR
@@ -112,8 +116,10 @@ lever X2 "$(branch_schedules 80 200)"
 lever X3 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever X5 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever D ''
-printf 'protocol = "robocluster"\n[bdq]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
-  put "$OUT/lever-X6.toml"
+for k in X6:0.5 X9:2.0 X10:4.0; do
+  printf 'protocol = "robocluster"\n[bdq]\nexploration = { noisy = { sigma_0 = %s } }\n' "${k#*:}" |
+    put "$OUT/lever-${k%%:*}.toml"
+done
 printf 'protocol = "robocluster"\n[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
   put "$OUT/lever-X7.toml"
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
@@ -121,6 +127,7 @@ lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
 lever Y 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }' lever-U
 lever Z 'lr_decay = { final_fraction = 0.1, episodes_to_final = 200 }' lever-U
 lever X4 'exploration = { noisy = { sigma_0 = 0.5 } }' lever-U
+lever X8 'exploration = { noisy = { sigma_0 = 0.5 } }' lever-U
 lever C 'exploration = "joint"
 lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }'
 run() { echo "+ robocluster $*" >>"$OUT/commands.log"; $RC "$@"; }
@@ -130,7 +137,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|X8|X9|X10|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -145,7 +152,7 @@ for job in "$@"; do
         --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
       continue ;;
     R) method=bdq; args=(--protocol robocluster) ;;
-    X6) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-X6.toml") ;;
+    X6|X9|X10) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
     X7) method=ma-t; args=(--protocol robocluster --learner "$OUT/lever-X7.toml") ;;
     M) method=ma-t; args=(--protocol robocluster) ;;
     A) method=ma-s; args=(--protocol robocluster) ;;
@@ -157,8 +164,8 @@ for job in "$@"; do
        args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     U|Y|Z|X4) method=ma-t
        args=(--learner "$OUT/lever-$kind.toml" --missions 200 --select-every 20 --select-missions 100) ;;
-    V) method=ma-t
-       args=(--learner "$OUT/lever-V.toml" --missions 400 --select-every 20 --select-missions 100) ;;
+    V|X8) method=ma-t
+       args=(--learner "$OUT/lever-$kind.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     T) method=bdq
        args=(--learner "$OUT/table-vii-target.toml" --missions 400 --select-every 20 --select-missions 100) ;;
     *) echo "unknown job $job" >&2; exit 2 ;;

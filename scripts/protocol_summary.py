@@ -56,15 +56,18 @@ KINDS = {
     "Y": "MA-T, no demonstrations, Boltzmann exploration",
     "Z": "MA-T, no demonstrations, learning rate decayed to a tenth",
     "X4": "MA-T, no demonstrations, NoisyNet exploration (sigma_0 0.5)",
+    "X8": "MA-T, no demonstrations, NoisyNet exploration, 400 missions",
     "X6": "BDQ, robocluster protocol, NoisyNet exploration (sigma_0 0.5)",
     "X7": "MA-T, robocluster protocol, NoisyNet exploration (sigma_0 0.5)",
+    "X9": "BDQ, robocluster protocol, NoisyNet exploration (sigma_0 2)",
+    "X10": "BDQ, robocluster protocol, NoisyNet exploration (sigma_0 4)",
 }
 # The lever rows beside their baseline B, in table order.
 LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "X5", "C",
-          "U", "V", "Y", "Z", "X4")
+          "U", "V", "Y", "Z", "X4", "X8")
 # The ablation rows: trained, evaluated on held-out training-side missions only: the levers,
-# T (issue 22's recipe, a row of its own table), X6 and X7 (the protocol with NoisyNet).
-ABLATION = LEVERS + ("T", "X6", "X7")
+# T (issue 22's recipe, a row of its own table), X6, X7, X9 and X10 (the protocol with NoisyNet).
+ABLATION = LEVERS + ("T", "X6", "X7", "X9", "X10")
 
 
 def finished(d):

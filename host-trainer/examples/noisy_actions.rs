@@ -5,8 +5,13 @@
 //! explores with that network: NoisyNet has no epsilon to read it from.
 //!
 //! ```text
-//! cargo run --release -p robocluster-trainer --example noisy_actions -- SET MODEL...
+//! cargo run --release -p robocluster-trainer --example noisy_actions -- [--sigma-0 S] SET MODEL...
 //! ```
+//!
+//! With `--sigma-0 S` every model's noise scales are first set to NoisyNet's initial value for
+//! `sigma_0 = S` (`sigma_0 / sqrt(p)`, `BranchingQNet::with_noise_scales`), and a model
+//! without noise (any BDQ checkpoint) is taken too: what a NoisyNet started with that
+//! `sigma_0` would explore on that network, such as a `robocluster` protocol's pre-trained one.
 //!
 //! The states are those of 20 missions of task set SET (the paper's settings, mission seeds
 //! 1 to 20) played greedily by the model; at each state, 8 noise draws (a generator seeded
@@ -35,10 +40,26 @@ const MISSIONS: u64 = 20;
 const DRAWS: usize = 8;
 
 fn main() -> Result<()> {
-    let mut args = std::env::args().skip(1);
+    let mut args = std::env::args().skip(1).peekable();
+    let usage = "usage: noisy_actions [--sigma-0 S] SET MODEL...";
+    let sigma_0 = if args.peek().map(String::as_str) == Some("--sigma-0") {
+        args.next();
+        let s: f32 = args
+            .next()
+            .context(usage)?
+            .parse()
+            .context("--sigma-0 must be a number")?;
+        anyhow::ensure!(
+            s.is_finite() && s > 0.0,
+            "--sigma-0 must be positive, not {s}"
+        );
+        Some(s)
+    } else {
+        None
+    };
     let set: u8 = args
         .next()
-        .context("usage: noisy_actions SET MODEL...")?
+        .context(usage)?
         .parse()
         .context("SET must be 1, 2 or 3")?;
     let task_set = TaskSet::try_from(set).map_err(|e| anyhow::anyhow!("SET {set}: {e:?}"))?;
@@ -47,7 +68,13 @@ fn main() -> Result<()> {
         "model,states,draws,any_branch_differs,branch_differs,mean_relative_q_change,mean_gap"
     );
     for arg in args {
-        let (file, net) = common::load_noisy(&arg)?;
+        let (file, net) = match sigma_0 {
+            None => common::load_noisy(&arg)?,
+            Some(s) => {
+                let (file, net) = common::load_any(&arg)?;
+                (file, net.with_noise_scales(s))
+            }
+        };
         let mut env = MissionEnv::new(settings, RewardWeights::default());
         let sub_actions = net.sub_actions().to_vec();
         let branches = sub_actions.len();

@@ -9,6 +9,16 @@ use robocluster_trainer::rl::net::BranchingQNet;
 /// The BDQ network of `arg` (a checkpoint `model.bpk`, or a directory holding one) and its
 /// file, refused unless it is a NoisyNet model (one with noise scales).
 pub fn load_noisy(arg: &str) -> Result<(PathBuf, BranchingQNet)> {
+    let (file, net) = load_any(arg)?;
+    if !net.is_noisy() {
+        bail!("{}: not a NoisyNet model (no noise scales)", file.display());
+    }
+    Ok((file, net))
+}
+
+/// The BDQ network of `arg` (a checkpoint `model.bpk`, or a directory holding one) and its
+/// file, with or without noise scales.
+pub fn load_any(arg: &str) -> Result<(PathBuf, BranchingQNet)> {
     let path = PathBuf::from(arg);
     let file = if path.is_dir() {
         path.join("model.bpk")
@@ -17,8 +27,5 @@ pub fn load_noisy(arg: &str) -> Result<(PathBuf, BranchingQNet)> {
     };
     let net = BranchingQNet::load(&file, &Device::flex())
         .with_context(|| format!("cannot load {}", file.display()))?;
-    if !net.is_noisy() {
-        bail!("{}: not a NoisyNet model (no noise scales)", file.display());
-    }
     Ok((file, net))
 }
