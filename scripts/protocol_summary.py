@@ -133,6 +133,8 @@ def main(out):
     print()
     lever_table(out, found)
     print()
+    training_table(out, found)
+    print()
     print("| set | learner | seeds | failed, 1000 evaluation missions: mean (min-max) | per seed | "
           "spread | best fixed rule | goal: at most rule + 1, spread at most 5 | "
           "selected after (missions) | last model, same missions |")
@@ -202,6 +204,48 @@ def lever_table(out, found):
         rule_txt = "-" if rule is None else f"{100 * rule:.1f}"
         print(f"| {s} | {KINDS[kind]} | {len(done)} | {spread(held)} | {per_seed} | "
               f"{within} of {len(done)} | {rule_txt} | {', '.join(picked)} | {', '.join(walls)} |")
+
+
+# The protocol's rows whose training itself is compared (exploration after demonstrations).
+TRAINING = ("R", "X6", "X7", "X9", "X10")
+
+
+def training_table(out, found):
+    """How the protocol's trainings went: training missions failed, the training log's mean
+    gap between a branch's two best sub-actions after the first and the last mission, how
+    many selections have another greedy outcome (failure rate, mean length) than mission 0's,
+    the held-out missions per seed, and the last model on them where `last-heldout.json`
+    exists (`evaluate --pick last --seed 99`)."""
+    print("| set | row | seeds | training missions failed (per seed) | mean gap after the first / "
+          "last mission | selections with another greedy outcome than mission 0's (per seed) | "
+          "held-out failure, per seed | seeds within the rule + 1 | last model, held-out |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    rows = [(key, dirs) for key, dirs in found.items() if key[0] in TRAINING]
+    for (kind, s), dirs in sorted(rows, key=lambda kv: (kv[0][1], TRAINING.index(kv[0][0]))):
+        failed, gaps, changed, held, lasts = [], [], [], [], []
+        for d in dirs:
+            with open(os.path.join(d, "train_log.csv")) as f:
+                log = list(csv.DictReader(f))
+            failed.append(sum(r["success"] != "true" for r in log))
+            gaps.append((float(log[0]["mean_q_gap"]), float(log[-1]["mean_q_gap"])))
+            sel = selections(d)
+            outcome = lambda r: (r["failure_rate"], r["mean_iterations"])
+            changed.append(sum(outcome(r) != outcome(sel[0]) for r in sel[1:]))
+            if os.path.exists(os.path.join(d, "heldout.json")):
+                held.append((d.rsplit("-s", 1)[1], failure(os.path.join(d, "heldout.json"))))
+            if os.path.exists(os.path.join(d, "last-heldout.json")):
+                lasts.append(failure(os.path.join(d, "last-heldout.json")))
+        n = len(dirs)
+        mean = lambda xs: sum(xs) / len(xs)
+        rule_path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
+        rule = failure(rule_path) if os.path.exists(rule_path) else None
+        within = "-" if rule is None or not held else str(sum(100 * h <= 100 * rule + 1.0 for _, h in held))
+        last_txt = (spread(lasts) + ("" if len(lasts) == n else f" ({len(lasts)} seeds)")) if lasts else "-"
+        print(f"| {s} | {KINDS[kind]} | {n} | {mean(failed):.1f} ({', '.join(map(str, failed))}) | "
+              f"{mean([g[0] for g in gaps]):.2f} / {mean([g[1] for g in gaps]):.2f} | "
+              f"{mean(changed):.1f} ({', '.join(map(str, changed))}) | "
+              f"{', '.join(f'{k}: {100 * h:.1f}' for k, h in held) or '-'} | "
+              f"{within if not held else f'{within} of {len(held)}'} | {last_txt} |")
 
 
 if __name__ == "__main__":
