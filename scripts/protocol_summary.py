@@ -180,20 +180,30 @@ def wall_seconds(log):
     return f"{float(m[1]):.0f}" if m else "-"
 
 
+def rows_of(found, kinds):
+    """The runs of `kinds` in `found`, by set and then in the order of `kinds`."""
+    rows = [(key, dirs) for key, dirs in found.items() if key[0] in kinds]
+    return sorted(rows, key=lambda kv: (kv[0][1], kinds.index(kv[0][0])))
+
+
+def heldout_rule(out, s):
+    """The best fixed rule's failure rate on set `s`'s held-out missions, if measured."""
+    path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
+    return failure(path) if os.path.exists(path) else None
+
+
 def lever_table(out, found):
     print("| set | row | seeds | held-out failure: mean (min-max) | per seed | seeds within the "
           "rule + 1 | best fixed rule, same missions | selected after (missions) | "
           "training wall time (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    levers = [(key, dirs) for key, dirs in found.items() if key[0] in LEVERS]
-    for (kind, s), dirs in sorted(levers, key=lambda kv: (kv[0][1], LEVERS.index(kv[0][0]))):
+    for (kind, s), dirs in rows_of(found, LEVERS):
         done = [d for d in dirs if os.path.exists(os.path.join(d, "heldout.json"))]
         if not done:
             continue
         held = [failure(os.path.join(d, "heldout.json")) for d in done]
         per_seed = ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(done, held))
-        rule_path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
-        rule = failure(rule_path) if os.path.exists(rule_path) else None
+        rule = heldout_rule(out, s)
         within = "-" if rule is None else str(sum(100 * h <= 100 * rule + 1.0 for h in held))
         picked, walls = [], []
         for d in done:
@@ -220,8 +230,7 @@ def training_table(out, found):
           "last mission | selections with another greedy outcome than mission 0's (per seed) | "
           "held-out failure, per seed | seeds within the rule + 1 | last model, held-out |")
     print("|---|---|---|---|---|---|---|---|---|")
-    rows = [(key, dirs) for key, dirs in found.items() if key[0] in TRAINING]
-    for (kind, s), dirs in sorted(rows, key=lambda kv: (kv[0][1], TRAINING.index(kv[0][0]))):
+    for (kind, s), dirs in rows_of(found, TRAINING):
         failed, gaps, changed, held, lasts = [], [], [], [], []
         for d in dirs:
             with open(os.path.join(d, "train_log.csv")) as f:
@@ -237,8 +246,7 @@ def training_table(out, found):
                 lasts.append(failure(os.path.join(d, "last-heldout.json")))
         n = len(dirs)
         mean = lambda xs: sum(xs) / len(xs)
-        rule_path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
-        rule = failure(rule_path) if os.path.exists(rule_path) else None
+        rule = heldout_rule(out, s)
         within = "-" if rule is None or not held else str(sum(100 * h <= 100 * rule + 1.0 for _, h in held))
         last_txt = (spread(lasts) + ("" if len(lasts) == n else f" ({len(lasts)} seeds)")) if lasts else "-"
         print(f"| {s} | {KINDS[kind]} | {n} | {mean(failed):.1f} ({', '.join(map(str, failed))}) | "
