@@ -117,15 +117,14 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
                 .sum::<f32>()
         })
     });
-    // The reference network's parameter tensors (weights and biases): trunk 43-512-256, the
-    // value and seven branch hidden layers of 128, the value's output and the branches'.
-    let mut lengths = vec![43 * 512, 512, 512 * 256, 256];
-    for _ in 0..8 {
-        lengths.extend([256 * 128, 128]);
-    }
-    for outputs in std::iter::once(1).chain(SUB_ACTIONS.iter().copied()) {
-        lengths.extend([128 * outputs, outputs]);
-    }
+    // The reference network's parameter tensors (each layer's weights and biases), read from
+    // the learner's own network.
+    let lengths: Vec<usize> = bdq
+        .target()
+        .layers()
+        .iter()
+        .flat_map(|l| [l.weight.len(), l.bias.len()])
+        .collect();
     let random = |n: usize, rng: &mut Rng| -> Vec<f32> {
         (0..n)
             .map(|_| (rng.next_f64() - 0.5) as f32 * 1e-2)
