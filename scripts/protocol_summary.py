@@ -144,7 +144,7 @@ def main(out):
             continue
         done = [d for d in dirs if os.path.exists(os.path.join(d, "eval.json"))]
         evals = [failure(os.path.join(d, "eval.json")) for d in done]
-        per_seed = ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(done, evals))
+        per_seed = seeds_text(done, evals)
         rule_path = os.path.join(out, f"S-set{s}-s0", "eval.json")
         rule = failure(rule_path) if os.path.exists(rule_path) else None
         if not evals:
@@ -186,6 +186,16 @@ def rows_of(found, kinds):
     return sorted(rows, key=lambda kv: (kv[0][1], kinds.index(kv[0][0])))
 
 
+def seeds_text(dirs, rates):
+    """`seed: rate %` for each run directory (`...-sK`) and its failure rate."""
+    return ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(dirs, rates))
+
+
+def within_bound(rule, rates):
+    """How many of `rates` are at most the rule's rate plus 1 point ("-" without a rule)."""
+    return "-" if rule is None else str(sum(100 * h <= 100 * rule + 1.0 for h in rates))
+
+
 def heldout_rule(out, s):
     """The best fixed rule's failure rate on set `s`'s held-out missions, if measured."""
     path = os.path.join(out, f"S-set{s}-s0", "heldout.json")
@@ -202,9 +212,9 @@ def lever_table(out, found):
         if not done:
             continue
         held = [failure(os.path.join(d, "heldout.json")) for d in done]
-        per_seed = ", ".join(f"{d.rsplit('-s', 1)[1]}: {100 * e:.1f}" for d, e in zip(done, held))
+        per_seed = seeds_text(done, held)
         rule = heldout_rule(out, s)
-        within = "-" if rule is None else str(sum(100 * h <= 100 * rule + 1.0 for h in held))
+        within = within_bound(rule, held)
         picked, walls = [], []
         for d in done:
             with open(os.path.join(d, "train.json")) as f:
@@ -231,7 +241,7 @@ def training_table(out, found):
           "held-out failure, per seed | seeds within the rule + 1 | last model, held-out |")
     print("|---|---|---|---|---|---|---|---|---|")
     for (kind, s), dirs in rows_of(found, TRAINING):
-        failed, gaps, changed, held, lasts = [], [], [], [], []
+        failed, gaps, changed, held_dirs, lasts = [], [], [], [], []
         for d in dirs:
             with open(os.path.join(d, "train_log.csv")) as f:
                 log = list(csv.DictReader(f))
@@ -241,19 +251,18 @@ def training_table(out, found):
             outcome = lambda r: (r["failure_rate"], r["mean_iterations"])
             changed.append(sum(outcome(r) != outcome(sel[0]) for r in sel[1:]))
             if os.path.exists(os.path.join(d, "heldout.json")):
-                held.append((d.rsplit("-s", 1)[1], failure(os.path.join(d, "heldout.json"))))
+                held_dirs.append(d)
             if os.path.exists(os.path.join(d, "last-heldout.json")):
                 lasts.append(failure(os.path.join(d, "last-heldout.json")))
         n = len(dirs)
         mean = lambda xs: sum(xs) / len(xs)
-        rule = heldout_rule(out, s)
-        within = "-" if rule is None or not held else str(sum(100 * h <= 100 * rule + 1.0 for _, h in held))
+        held = [failure(os.path.join(d, "heldout.json")) for d in held_dirs]
+        within = f"{within_bound(heldout_rule(out, s), held)} of {len(held)}" if held else "-"
         last_txt = (spread(lasts) + ("" if len(lasts) == n else f" ({len(lasts)} seeds)")) if lasts else "-"
         print(f"| {s} | {KINDS[kind]} | {n} | {mean(failed):.1f} ({', '.join(map(str, failed))}) | "
               f"{mean([g[0] for g in gaps]):.2f} / {mean([g[1] for g in gaps]):.2f} | "
               f"{mean(changed):.1f} ({', '.join(map(str, changed))}) | "
-              f"{', '.join(f'{k}: {100 * h:.1f}' for k, h in held) or '-'} | "
-              f"{within if not held else f'{within} of {len(held)}'} | {last_txt} |")
+              f"{seeds_text(held_dirs, held) or '-'} | {within} | {last_txt} |")
 
 
 if __name__ == "__main__":
