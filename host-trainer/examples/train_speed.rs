@@ -9,17 +9,20 @@
 //! ```
 //!
 //! Options: `--missions N` (default 40), `--set K` (1 to 3, default 1), `--seed S` (default
-//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted). Prints one line per
-//! learner: wall time and the thread's CPU time, missions per second by each, auctions
-//! (learner iterations) and learning steps, and the CPU time per learning step (everything
-//! included: acting, the simulator). On a machine shared with other work the CPU-time
-//! figure is what one free core would give.
+//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--target-pass
+//! auto|same-thread|own-thread` (where the learning steps run the target network's pass,
+//! [`TargetPass`]; default `auto`, as `train` runs: on a thread of its own when the machine
+//! has a second core). Prints one line per learner: wall time, the calling thread's CPU time
+//! and the process's, missions per second by each, auctions (learner iterations) and
+//! learning steps, and the CPU time per learning step (everything included: acting, the
+//! simulator). On a machine shared with other work the CPU-time figures are what free cores
+//! would give; with the target pass on its own thread the process's CPU time includes it.
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::mission_env::MissionEnv;
-use robocluster_trainer::rl::bdq::Bdq;
+use robocluster_trainer::rl::bdq::{Bdq, TargetPass};
 use robocluster_trainer::rl::learner::{self, Learner};
 use robocluster_trainer::rl::multi::MultiAgent;
 use robocluster_trainer::train::{LearnerKind, TrainPlan};
@@ -27,6 +30,7 @@ use robocluster_trainer::train::{LearnerKind, TrainPlan};
 fn main() -> Result<()> {
     let (mut missions, mut set, mut seed) = (40usize, 1u8, 1u64);
     let mut methods = vec![LearnerKind::Bdq, LearnerKind::MaT];
+    let mut pass = TargetPass::Auto;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().with_context(|| format!("{a} needs a value"));
@@ -45,12 +49,21 @@ fn main() -> Result<()> {
                     })
                     .collect::<Result<_>>()?
             }
+            "--target-pass" => {
+                pass = match value()?.as_str() {
+                    "auto" => TargetPass::Auto,
+                    "same-thread" => TargetPass::SameThread,
+                    "own-thread" => TargetPass::OwnThread,
+                    other => bail!("--target-pass {other}: auto, same-thread or own-thread"),
+                }
+            }
             other => bail!("unknown option {other}"),
         }
     }
     let task_set = TaskSet::try_from(set).map_err(|e| anyhow::anyhow!("--set {set}: {e:?}"))?;
     println!(
-        "training throughput: set {set}, seed {seed}, {missions} missions per learner, one thread"
+        "training throughput: set {set}, seed {seed}, {missions} missions per learner, the \
+         target pass {pass:?}"
     );
     for method in methods {
         let plan = TrainPlan::new(
@@ -60,24 +73,29 @@ fn main() -> Result<()> {
             seed,
         );
         let mut env = MissionEnv::new(plan.settings, plan.reward);
-        let (t, cpu) = (Instant::now(), thread_cpu_seconds());
+        let (t, cpu, all) = (Instant::now(), thread_cpu_seconds(), process_cpu_seconds());
         let (auctions, updates) = match method {
             LearnerKind::Bdq => {
                 let mut l = Bdq::for_env(plan.bdq.clone(), &env)?;
+                l.set_target_pass(pass);
                 learner::train(&mut l, &mut env, missions, |_| ());
                 (l.steps(), l.updates())
             }
             LearnerKind::MaT | LearnerKind::MaS => {
                 let mut l = MultiAgent::for_env(plan.multi.clone(), &env)?;
+                l.agents_mut()
+                    .iter_mut()
+                    .for_each(|a| a.set_target_pass(pass));
                 learner::train(&mut l, &mut env, missions, |_| ());
                 (l.steps(), l.updates())
             }
         };
-        let (secs, cpu) = (t.elapsed().as_secs_f64(), thread_cpu_seconds() - cpu);
+        let secs = t.elapsed().as_secs_f64();
+        let (cpu, all) = (thread_cpu_seconds() - cpu, process_cpu_seconds() - all);
         println!(
             "{:<4} {missions} missions: wall {secs:.2} s ({:.2} missions/s), CPU {cpu:.2} s \
-             ({:.2} missions/s); {auctions} auctions, {updates} learning steps ({:.3} ms of CPU \
-             per learning step, all included)",
+             ({:.2} missions/s), process CPU {all:.2} s; {auctions} auctions, {updates} \
+             learning steps ({:.3} ms of the thread's CPU per learning step, all included)",
             method.name(),
             missions as f64 / secs,
             missions as f64 / cpu,
@@ -89,6 +107,18 @@ fn main() -> Result<()> {
 
 /// The calling thread's CPU time, in seconds.
 fn thread_cpu_seconds() -> f64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    seconds(rustix::time::clock_gettime(
+        rustix::time::ClockId::ThreadCPUTime,
+    ))
+}
+
+/// The process's CPU time (all its threads), in seconds.
+fn process_cpu_seconds() -> f64 {
+    seconds(rustix::time::clock_gettime(
+        rustix::time::ClockId::ProcessCPUTime,
+    ))
+}
+
+fn seconds(t: rustix::time::Timespec) -> f64 {
     t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }

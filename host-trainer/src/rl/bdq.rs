@@ -19,7 +19,8 @@
 //!    2. **TD target, eq. 14** ([`mean_td_target`]), double Q with the 'mean' operator:
 //!       `y = r + gamma * (1 - done) * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))` — the
 //!       online network chooses each branch's next sub-action, the target network evaluates
-//!       it, and the N branches' values are averaged into one shared target;
+//!       it, and the N branches' values are averaged into one shared target (the target
+//!       network's pass may run on a second thread beside the online network's: [`TargetPass`]);
 //!    3. **Q-values, eq. 13**: `Q_d(s, ·) = V(s) + (A_d(s, ·) - mean A_d(s, ·))`
 //!       ([`dueling_aggregate`]), computed with the trunk's gradient scaled by `1/(N+1)`
 //!       (one share per stream: N advantage branches and the value stream), by the identity
@@ -876,6 +877,25 @@ struct ResumeState {
 const RESUME_FORMAT: &str = "robocluster-bdq-resume/1";
 
 /// A host buffer of the batch as a `shape` tensor on `device`.
+/// Step 3.2's online argmax (eq. 14): each branch's best allowed sub-action of `policy` on
+/// the next states `next` (`[B, inputs]`), `[N, B, 1]`, with the head layers' `noise` if any.
+/// The padding and the masked sub-actions are excluded by one mask.
+fn next_argmax(
+    policy: &BranchingQNet,
+    next: Tensor<2>,
+    mask: Option<&[Vec<bool>]>,
+    noise: Option<&net::HeadNoise>,
+    plain: &Device,
+) -> Tensor<3, Int> {
+    let [b, _] = next.dims();
+    let (n, width) = (policy.sub_actions().len(), policy.padded_width());
+    let excluded = policy.padding_mask(mask, plain).expand([n, b, width]);
+    policy
+        .q_padded_noisy(next, 1.0, noise)
+        .mask_fill(excluded, f32::NEG_INFINITY)
+        .argmax(2)
+}
+
 fn host_tensor(v: &[f32], shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
 }
@@ -928,6 +948,50 @@ pub struct Bdq {
     updates: u64,
     /// Diagnostics of the learning steps since the last `take_learn_stats` (not state).
     stats: LearnStats,
+    /// Where a learning step runs the target network's pass (not state: no number depends
+    /// on it).
+    target_pass: TargetPass,
+}
+
+/// Where a learning step runs the target network's forward pass on `s'` (eq. 14's
+/// evaluation), which depends on nothing else in the step. On its own thread it runs beside
+/// the online network's two passes (eq. 14's argmax on `s'`, eq. 13 on `s` with its graph).
+/// The numbers are the same bits either way: the pass reads only the target network, which
+/// the step does not change, and its noise (NoisyNet) is drawn before it starts, in the same
+/// order (`tests::target_pass_thread_changes_no_bit`).
+///
+/// Only the target pass moves: the online network's passes stay on the learner's thread,
+/// because the optimizer then writes the parameters those passes read, and on this machine
+/// the cache traffic of parameters read on one core and written on the other cost more than
+/// the overlap saved (docs/PERFORMANCE.md, "The target network's pass on the second core").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TargetPass {
+    /// On a thread of its own when a second core is likely free: the process may use more
+    /// than one core and the step does not run on a worker of a rayon pool, whose other
+    /// workers (`reproduce`'s other trainings, say) then hold the other cores.
+    #[default]
+    Auto,
+    /// On the learner's thread: a step on one core.
+    SameThread,
+    /// Always on a thread of its own (a scoped thread per step).
+    OwnThread,
+}
+
+impl TargetPass {
+    /// Whether a step now runs the target pass on its own thread.
+    fn own_thread(self) -> bool {
+        match self {
+            TargetPass::SameThread => false,
+            TargetPass::OwnThread => true,
+            TargetPass::Auto => rayon::current_thread_index().is_none() && spare_core(),
+        }
+    }
+}
+
+/// Whether this process may run on more than one core (read once).
+fn spare_core() -> bool {
+    static MANY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *MANY.get_or_init(|| std::thread::available_parallelism().is_ok_and(|n| n.get() > 1))
 }
 
 impl std::fmt::Debug for Bdq {
@@ -993,6 +1057,7 @@ impl Bdq {
             episodes: 0,
             updates: 0,
             stats: LearnStats::default(),
+            target_pass: TargetPass::default(),
         })
     }
 
@@ -1071,6 +1136,12 @@ impl Bdq {
     /// ([`BranchingQNet::layers`]). Cached until the next learning step.
     pub fn policy(&mut self) -> &BranchingQNet {
         acting_snapshot(&mut self.acting, &self.online)
+    }
+
+    /// Where the learning steps run the target network's pass ([`TargetPass`]; no number
+    /// depends on it).
+    pub fn set_target_pass(&mut self, pass: TargetPass) {
+        self.target_pass = pass;
     }
 
     /// One learning step on a batch drawn from the replay memory (step 3 of the module
@@ -1166,17 +1237,42 @@ impl Bdq {
         weights: Option<&[f32]>,
     ) -> (Tensor<1>, Tensor<1>, Option<Tensor<2>>) {
         let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
-        let y = self.td_target(demo_rows);
-
+        // The three forward passes' noise (NoisyNet; `None` otherwise), drawn in one order
+        // whichever thread runs which pass: eq. 14's online argmax, its target evaluation,
+        // eq. 13's online pass.
+        let (online_noise, target_noise) = (self.draw_noise(), self.draw_noise());
+        let noise = self.draw_noise();
+        let next = host_tensor(&self.batch.next_states, [b, sl], &self.plain);
+        let states = host_tensor(&self.batch.states, [b, sl], &self.device);
         // 3.3 eq. 13 with the trunk's gradient scaled by 1/(N+1), padded form.
         let scale = if self.config.scale_trunk_gradient {
             net::trunk_gradient_scale(dims)
         } else {
             1.0
         };
-        let states = host_tensor(&self.batch.states, [b, sl], &self.device);
-        let noise = self.draw_noise();
-        let q = self.online.q_padded_noisy(states, scale, noise.as_ref());
+        let target = &self.target;
+        let target_pass = |next: Tensor<2>| target.q_padded_noisy(next, 1.0, target_noise.as_ref());
+        let (online, mask, plain) = (&self.online, self.mask.as_deref(), &self.plain);
+        let policy = acting_snapshot(&mut self.acting, online);
+        let online_passes = |next: Tensor<2>| {
+            let best = next_argmax(policy, next, mask, online_noise.as_ref(), plain);
+            (best, online.q_padded_noisy(states, scale, noise.as_ref()))
+        };
+        let (target_q, (best, q)) = if self.target_pass.own_thread() {
+            std::thread::scope(|scope| {
+                let next_target = next.clone();
+                let target_q = scope.spawn(move || target_pass(next_target));
+                let online = online_passes(next);
+                let target_q = target_q
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e));
+                (target_q, online)
+            })
+        } else {
+            let online = online_passes(next.clone());
+            (target_pass(next), online)
+        };
+        let y = self.td_target(target_q, best, demo_rows);
 
         // 3.4 the loss of the sub-actions taken, mean over the batch then over branches (one
         // mean over the `[N, B]` errors: every branch has B of them).
@@ -1211,36 +1307,17 @@ impl Bdq {
     }
 
     /// Step 3.2 on the batch in `self.batch` (whose last `demo_rows` rows are
-    /// demonstrations): the TD target `y`, `[B, 1]`, on the device without autodiff.
-    fn td_target(&mut self, demo_rows: usize) -> Tensor<2> {
-        let (b, sl, dims) = (self.batch.size(), self.batch.state_len(), self.batch.dims());
-        let plain = self.plain.clone();
-
-        // 3.2 eq. 14: online argmax (over allowed sub-actions), target evaluation, mean over
-        // branches (no gradient). Both networks in the padded form, Q-values `[N, B, W]`
-        // (`BranchingQNet::q_padded`): the padding and the masked sub-actions are excluded
-        // from the argmax by one mask.
-        let next = host_tensor(&self.batch.next_states, [b, sl], &plain);
-        let width = self.online.padded_width();
-        let excluded = self
-            .online
-            .padding_mask(self.mask.as_deref(), &plain)
-            .expand([dims, b, width]);
-        let (online_noise, target_noise) = (self.draw_noise(), self.draw_noise());
-        let best = self
-            .policy()
-            .q_padded_noisy(next.clone(), 1.0, online_noise.as_ref())
-            .mask_fill(excluded, f32::NEG_INFINITY)
-            .argmax(2);
-        let next_value = self
-            .target
-            .q_padded_noisy(next, 1.0, target_noise.as_ref())
-            .gather(2, best)
-            .sum_dim(0)
-            .reshape([b, 1]);
-        let reward = host_tensor(&self.batch.rewards, [b, 1], &plain);
+    /// demonstrations): the TD target `y`, `[B, 1]`, on the device without autodiff, from the
+    /// target network's padded Q-values on `s'` (`[N, B, W]`) and the online network's
+    /// argmax there (`[N, B, 1]`, [`next_argmax`]): eq. 14, the mean over branches of the
+    /// target's value of the online network's choice.
+    fn td_target(&self, target_q: Tensor<3>, best: Tensor<3, Int>, demo_rows: usize) -> Tensor<2> {
+        let (b, dims) = (self.batch.size(), self.batch.dims());
+        let plain = &self.plain;
+        let next_value = target_q.gather(2, best).sum_dim(0).reshape([b, 1]);
+        let reward = host_tensor(&self.batch.rewards, [b, 1], plain);
         if self.config.n_step == 1 {
-            let not_done = host_tensor(&self.batch.not_done, [b, 1], &plain);
+            let not_done = host_tensor(&self.batch.not_done, [b, 1], plain);
             reward + not_done * next_value.mul_scalar(self.config.gamma / dims as f32)
         } else {
             // n-step rows bootstrap with gamma^n, the demonstration rows (the last
@@ -1253,7 +1330,7 @@ impl Bdq {
                     self.batch.not_done[row] * discount / dims as f32
                 })
                 .collect();
-            reward + host_tensor(&bootstrap, [b, 1], &plain) * next_value
+            reward + host_tensor(&bootstrap, [b, 1], plain) * next_value
         }
     }
 
@@ -2611,6 +2688,67 @@ mod tests {
             (stats, bdq.policy().layers())
         };
         assert_eq!(run(), run());
+    }
+
+    /// The target network's pass on a thread of its own gives the same run, bit for bit, as
+    /// on the learner's thread: with epsilon-greedy exploration, with NoisyNet (whose noise
+    /// is drawn before the passes start), and with an action mask and 3-step returns. Each
+    /// run crosses target updates (every 40 iterations).
+    #[test]
+    fn target_pass_thread_changes_no_bit() {
+        let configs = [
+            small_config(9),
+            BdqConfig {
+                exploration: Exploration::Noisy { sigma_0: 0.5 },
+                ..small_config(4)
+            },
+            BdqConfig {
+                n_step: 3,
+                ..small_config(5)
+            },
+        ];
+        for (k, config) in configs.into_iter().enumerate() {
+            let run = |pass: TargetPass| {
+                let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
+                let mut bdq = Bdq::for_env(config.clone(), &env).unwrap();
+                if k == 2 {
+                    let mask = vec![vec![true, false, true], vec![true; 4], vec![false, true]];
+                    bdq.set_action_mask(Some(mask)).unwrap();
+                }
+                bdq.set_target_pass(pass);
+                let stats = train(&mut bdq, &mut env, 60, |_| {});
+                let (updates, steps) = (bdq.updates(), bdq.steps());
+                assert!(
+                    updates > 50 && steps > 80,
+                    "config {k}: {updates} updates, {steps} steps"
+                );
+                (
+                    stats,
+                    bdq.policy().layers(),
+                    bdq.target().layers(),
+                    bdq.online.noise_scales(),
+                )
+            };
+            assert_eq!(
+                run(TargetPass::SameThread),
+                run(TargetPass::OwnThread),
+                "config {k}"
+            );
+        }
+    }
+
+    /// `TargetPass::Auto` keeps the pass on the learner's thread inside a rayon pool's
+    /// worker (whose pool holds the other cores), and moves it off when a second core may be
+    /// free.
+    #[test]
+    fn automatic_target_pass_stays_home_in_a_pool() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        assert!(!pool.install(|| TargetPass::Auto.own_thread()));
+        assert_eq!(TargetPass::Auto.own_thread(), spare_core());
+        assert!(TargetPass::OwnThread.own_thread() && !TargetPass::SameThread.own_thread());
     }
 
     /// Save, load, same Q-values (bit for bit) and counters.
