@@ -6,9 +6,9 @@
 //! one learning step of each of its three sub-agents (single-branch networks of 159, 42 and
 //! 45 allowed joint sub-actions out of 343, 42 and 81), memories filled the same way.
 //!
-//! - `learner/bdq_replay_step_batch32` (on one core: `TargetPass::SameThread`)
+//! - `learner/bdq_replay_step_batch32` (on one core: `Threads::One`)
 //! - `learner/bdq_replay_step_batch32_target_thread`: the same step with the target
-//!   network's pass on a thread of its own (`TargetPass::OwnThread`), beside the online
+//!   network's pass on a thread of its own (`Threads::Two`), beside the online
 //!   network's passes; wall clock, so on two cores (with `BENCH_CPU_TIME=1` it would count
 //!   the learner's thread only)
 //! - `learner/bdq_act_greedy`
@@ -44,11 +44,12 @@ use robocluster_shared::action::SUB_ACTIONS;
 use robocluster_shared::observation::STATE_LEN;
 use robocluster_shared::rng::Rng;
 use robocluster_trainer::rl::adam::{Adam, AdamConfig, AdamState, Moments};
-use robocluster_trainer::rl::bdq::{Bdq, BdqConfig, TargetPass};
+use robocluster_trainer::rl::bdq::{Bdq, BdqConfig};
 use robocluster_trainer::rl::learner::Learner;
 use robocluster_trainer::rl::multi::{MultiAgent, MultiConfig};
 use robocluster_trainer::rl::net::trunk_gradient_scale;
 use robocluster_trainer::rl::replay::Transition;
+use robocluster_trainer::rl::threads::Threads;
 
 fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let device = Device::flex();
@@ -89,14 +90,14 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
     let mut g = c.benchmark_group("learner");
     g.sample_size(30);
     // One core, as issue 15's target says; then the target network's pass on a thread of
-    // its own (`TargetPass`, what `train` does on a machine with a second core).
-    bdq.set_target_pass(TargetPass::SameThread);
+    // its own (`Threads::Two`, what `train` does on a machine with a second core).
+    bdq.set_threads(Threads::One);
     g.bench_function("bdq_replay_step_batch32", |b| b.iter(|| bdq.learn_step()));
-    bdq.set_target_pass(TargetPass::OwnThread);
+    bdq.set_threads(Threads::Two);
     g.bench_function("bdq_replay_step_batch32_target_thread", |b| {
         b.iter(|| bdq.learn_step())
     });
-    bdq.set_target_pass(TargetPass::SameThread);
+    bdq.set_threads(Threads::One);
     g.bench_function("bdq_act_greedy", |b| {
         b.iter(|| {
             bdq.act_greedy(&s, &mut a);
@@ -121,9 +122,7 @@ fn learner<M: Measurement<Value = Duration>>(c: &mut Criterion<M>, _clock: &M) {
                 .backward()
         })
     });
-    for agent in ma_t.agents_mut() {
-        agent.set_target_pass(TargetPass::SameThread);
-    }
+    ma_t.set_threads(Threads::One);
     g.bench_function("ma_t_replay_step_batch32", |b| {
         b.iter(|| {
             ma_t.agents_mut()

@@ -9,28 +9,29 @@
 //! ```
 //!
 //! Options: `--missions N` (default 40), `--set K` (1 to 3, default 1), `--seed S` (default
-//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--target-pass
-//! auto|same-thread|own-thread` (where the learning steps run the target network's pass,
-//! [`TargetPass`]; default `auto`, as `train` runs: on a thread of its own when the machine
-//! has a second core). Prints one line per learner: wall time, the calling thread's CPU time
+//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--threads
+//! auto|1|2` ([`Threads`]: with two, BDQ runs the target network's pass of each learning
+//! step on a second thread, MA-T and MA-S split their sub-agents over two; default `auto`, as
+//! `train` runs: two when the machine has a second core). Prints one line per learner: wall time, the calling thread's CPU time
 //! and the process's, missions per second by each, auctions (learner iterations) and
 //! learning steps, and the CPU time per learning step (everything included: acting, the
 //! simulator). On a machine shared with other work the CPU-time figures are what free cores
-//! would give; with the target pass on its own thread the process's CPU time includes it.
+//! would give; with two threads the process's CPU time includes the second.
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use robocluster_shared::settings::{Settings, TaskSet};
 use robocluster_trainer::mission_env::MissionEnv;
-use robocluster_trainer::rl::bdq::{Bdq, TargetPass};
+use robocluster_trainer::rl::bdq::Bdq;
 use robocluster_trainer::rl::learner::{self, Learner};
 use robocluster_trainer::rl::multi::MultiAgent;
+use robocluster_trainer::rl::threads::Threads;
 use robocluster_trainer::train::{LearnerKind, TrainPlan};
 
 fn main() -> Result<()> {
     let (mut missions, mut set, mut seed) = (40usize, 1u8, 1u64);
     let mut methods = vec![LearnerKind::Bdq, LearnerKind::MaT];
-    let mut pass = TargetPass::Auto;
+    let mut threads = Threads::Auto;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().with_context(|| format!("{a} needs a value"));
@@ -49,12 +50,12 @@ fn main() -> Result<()> {
                     })
                     .collect::<Result<_>>()?
             }
-            "--target-pass" => {
-                pass = match value()?.as_str() {
-                    "auto" => TargetPass::Auto,
-                    "same-thread" => TargetPass::SameThread,
-                    "own-thread" => TargetPass::OwnThread,
-                    other => bail!("--target-pass {other}: auto, same-thread or own-thread"),
+            "--threads" => {
+                threads = match value()?.as_str() {
+                    "auto" => Threads::Auto,
+                    "1" => Threads::One,
+                    "2" => Threads::Two,
+                    other => bail!("--threads {other}: auto, 1 or 2"),
                 }
             }
             other => bail!("unknown option {other}"),
@@ -62,8 +63,8 @@ fn main() -> Result<()> {
     }
     let task_set = TaskSet::try_from(set).map_err(|e| anyhow::anyhow!("--set {set}: {e:?}"))?;
     println!(
-        "training throughput: set {set}, seed {seed}, {missions} missions per learner, the \
-         target pass {pass:?}"
+        "training throughput: set {set}, seed {seed}, {missions} missions per learner, threads \
+         {threads:?}"
     );
     for method in methods {
         let plan = TrainPlan::new(
@@ -77,15 +78,13 @@ fn main() -> Result<()> {
         let (auctions, updates) = match method {
             LearnerKind::Bdq => {
                 let mut l = Bdq::for_env(plan.bdq.clone(), &env)?;
-                l.set_target_pass(pass);
+                l.set_threads(threads);
                 learner::train(&mut l, &mut env, missions, |_| ());
                 (l.steps(), l.updates())
             }
             LearnerKind::MaT | LearnerKind::MaS => {
                 let mut l = MultiAgent::for_env(plan.multi.clone(), &env)?;
-                l.agents_mut()
-                    .iter_mut()
-                    .for_each(|a| a.set_target_pass(pass));
+                l.set_threads(threads);
                 learner::train(&mut l, &mut env, missions, |_| ());
                 (l.steps(), l.updates())
             }

@@ -20,7 +20,7 @@
 //!       `y = r + gamma * (1 - done) * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))` — the
 //!       online network chooses each branch's next sub-action, the target network evaluates
 //!       it, and the N branches' values are averaged into one shared target (the target
-//!       network's pass may run on a second thread beside the online network's: [`TargetPass`]);
+//!       network's pass may run on a second thread beside the online network's: [`Bdq::set_threads`]);
 //!    3. **Q-values, eq. 13**: `Q_d(s, ·) = V(s) + (A_d(s, ·) - mean A_d(s, ·))`
 //!       ([`dueling_aggregate`]), computed with the trunk's gradient scaled by `1/(N+1)`
 //!       (one share per stream: N advantage branches and the value stream), by the identity
@@ -85,6 +85,7 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use robocluster_shared::rng::{derive_seed, Rng};
 
 use super::adam::{Adam, AdamConfig, AdamState};
+use super::threads::Threads;
 use serde::{Deserialize, Serialize};
 
 use super::env::Env;
@@ -948,50 +949,9 @@ pub struct Bdq {
     updates: u64,
     /// Diagnostics of the learning steps since the last `take_learn_stats` (not state).
     stats: LearnStats,
-    /// Where a learning step runs the target network's pass (not state: no number depends
-    /// on it).
-    target_pass: TargetPass,
-}
-
-/// Where a learning step runs the target network's forward pass on `s'` (eq. 14's
-/// evaluation), which depends on nothing else in the step. On its own thread it runs beside
-/// the online network's two passes (eq. 14's argmax on `s'`, eq. 13 on `s` with its graph).
-/// The numbers are the same bits either way: the pass reads only the target network, which
-/// the step does not change, and its noise (NoisyNet) is drawn before it starts, in the same
-/// order (`tests::target_pass_thread_changes_no_bit`).
-///
-/// Only the target pass moves: the online network's passes stay on the learner's thread,
-/// because the optimizer then writes the parameters those passes read, and on this machine
-/// the cache traffic of parameters read on one core and written on the other cost more than
-/// the overlap saved (docs/PERFORMANCE.md, "The target network's pass on the second core").
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum TargetPass {
-    /// On a thread of its own when a second core is likely free: the process may use more
-    /// than one core and the step does not run on a worker of a rayon pool, whose other
-    /// workers (`reproduce`'s other trainings, say) then hold the other cores.
-    #[default]
-    Auto,
-    /// On the learner's thread: a step on one core.
-    SameThread,
-    /// Always on a thread of its own (a scoped thread per step).
-    OwnThread,
-}
-
-impl TargetPass {
-    /// Whether a step now runs the target pass on its own thread.
-    fn own_thread(self) -> bool {
-        match self {
-            TargetPass::SameThread => false,
-            TargetPass::OwnThread => true,
-            TargetPass::Auto => rayon::current_thread_index().is_none() && spare_core(),
-        }
-    }
-}
-
-/// Whether this process may run on more than one core (read once).
-fn spare_core() -> bool {
-    static MANY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *MANY.get_or_init(|| std::thread::available_parallelism().is_ok_and(|n| n.get() > 1))
+    /// Whether a learning step runs the target network's pass on a second thread (not
+    /// state: no number depends on it; [`Bdq::set_threads`]).
+    threads: Threads,
 }
 
 impl std::fmt::Debug for Bdq {
@@ -1057,7 +1017,7 @@ impl Bdq {
             episodes: 0,
             updates: 0,
             stats: LearnStats::default(),
-            target_pass: TargetPass::default(),
+            threads: Threads::default(),
         })
     }
 
@@ -1138,10 +1098,21 @@ impl Bdq {
         acting_snapshot(&mut self.acting, &self.online)
     }
 
-    /// Where the learning steps run the target network's pass ([`TargetPass`]; no number
-    /// depends on it).
-    pub fn set_target_pass(&mut self, pass: TargetPass) {
-        self.target_pass = pass;
+    /// Whether the learning steps may use a second thread ([`Threads`]; no number depends
+    /// on it). With two, the target network's forward pass on `s'` (eq. 14's evaluation),
+    /// which depends on nothing else in the step, runs on a scoped thread of its own beside
+    /// the online network's two passes (eq. 14's argmax on `s'`, eq. 13 on `s` with its
+    /// graph). It reads only the target network, which the step does not change, and its
+    /// noise (NoisyNet) is drawn before it starts, in the same order
+    /// (`tests::second_thread_changes_no_bit`).
+    ///
+    /// Only the target pass moves: the online network's passes stay on the learner's
+    /// thread, because the optimizer then writes the parameters those passes read, and the
+    /// cache traffic of parameters read on one core and written on the other cost more than
+    /// the overlap saved (docs/PERFORMANCE.md, "The target network's pass on the second
+    /// core, and the sub-agents split").
+    pub fn set_threads(&mut self, threads: Threads) {
+        self.threads = threads;
     }
 
     /// One learning step on a batch drawn from the replay memory (step 3 of the module
@@ -1258,7 +1229,7 @@ impl Bdq {
             let best = next_argmax(policy, next, mask, online_noise.as_ref(), plain);
             (best, online.q_padded_noisy(states, scale, noise.as_ref()))
         };
-        let (target_q, (best, q)) = if self.target_pass.own_thread() {
+        let (target_q, (best, q)) = if self.threads.two() {
             std::thread::scope(|scope| {
                 let next_target = next.clone();
                 let target_q = scope.spawn(move || target_pass(next_target));
@@ -2695,7 +2666,7 @@ mod tests {
     /// is drawn before the passes start), and with an action mask and 3-step returns. Each
     /// run crosses target updates (every 40 iterations).
     #[test]
-    fn target_pass_thread_changes_no_bit() {
+    fn second_thread_changes_no_bit() {
         let configs = [
             small_config(9),
             BdqConfig {
@@ -2708,14 +2679,14 @@ mod tests {
             },
         ];
         for (k, config) in configs.into_iter().enumerate() {
-            let run = |pass: TargetPass| {
+            let run = |threads: Threads| {
                 let mut env = SyntheticBandits::new(vec![3, 4, 2], 3, 2, 8);
                 let mut bdq = Bdq::for_env(config.clone(), &env).unwrap();
                 if k == 2 {
                     let mask = vec![vec![true, false, true], vec![true; 4], vec![false, true]];
                     bdq.set_action_mask(Some(mask)).unwrap();
                 }
-                bdq.set_target_pass(pass);
+                bdq.set_threads(threads);
                 let stats = train(&mut bdq, &mut env, 60, |_| {});
                 let (updates, steps) = (bdq.updates(), bdq.steps());
                 assert!(
@@ -2729,26 +2700,8 @@ mod tests {
                     bdq.online.noise_scales(),
                 )
             };
-            assert_eq!(
-                run(TargetPass::SameThread),
-                run(TargetPass::OwnThread),
-                "config {k}"
-            );
+            assert_eq!(run(Threads::One), run(Threads::Two), "config {k}");
         }
-    }
-
-    /// `TargetPass::Auto` keeps the pass on the learner's thread inside a rayon pool's
-    /// worker (whose pool holds the other cores), and moves it off when a second core may be
-    /// free.
-    #[test]
-    fn automatic_target_pass_stays_home_in_a_pool() {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .build()
-            .unwrap();
-        assert!(!pool.install(|| TargetPass::Auto.own_thread()));
-        assert_eq!(TargetPass::Auto.own_thread(), spare_core());
-        assert!(TargetPass::OwnThread.own_thread() && !TargetPass::SameThread.own_thread());
     }
 
     /// Save, load, same Q-values (bit for bit) and counters.

@@ -12,6 +12,7 @@
 //! | [`bdq`] | IV-B-1, eqs. 13-14, Table VII | the BDQ learner |
 //! | [`multi`] | IV-B-2, Figs. 7-8, Table VII | MA-S and MA-T: one dueling double DQN per group of dimensions |
 //! | [`synthetic`] | — | independent contextual bandits for testing learners |
+//! | [`threads`] | — | whether a learner may use a second core ([`Threads`](threads::Threads)) |
 
 #[cfg(feature = "learn")]
 pub mod adam;
@@ -28,6 +29,8 @@ pub mod net;
 pub mod priority;
 pub mod replay;
 pub mod synthetic;
+#[cfg(feature = "learn")]
+pub mod threads;
 
 /// A saved learner state (replay memory, optimizer moments) that does not fit the learner
 /// reading it; the message says how.

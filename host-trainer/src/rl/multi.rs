@@ -85,6 +85,7 @@ use super::env::Env;
 use super::learner::Learner;
 use super::net::{self, BranchingQNet, NetError, NetHealth};
 use super::replay::{ReplayMemory, Transition};
+use super::threads::Threads;
 
 /// Table VII's discount factor for the multi-agent learners.
 pub const MULTI_GAMMA: f32 = 0.90;
@@ -515,6 +516,9 @@ pub struct MultiAgent {
     agents: Vec<Bdq>,
     joints: Vec<usize>,
     episodes: u64,
+    /// Whether the sub-agents' iterations are split over two threads (not state: no number
+    /// depends on it; [`MultiAgent::set_threads`]).
+    threads: Threads,
 }
 
 impl MultiAgent {
@@ -559,9 +563,49 @@ impl MultiAgent {
             config,
             grouping,
             state_len,
-            agents,
+            agents: on_one_thread(agents),
             episodes: 0,
+            threads: Threads::default(),
         })
+    }
+
+    /// Whether the sub-agents' iterations (storing, learning steps, target copies) and their
+    /// pre-training may be split over two threads ([`Threads`]; no number depends on it): the
+    /// first half of the sub-agents on a scoped thread, the rest on the learner's thread,
+    /// the same halves every time. The sub-agents share nothing (each has its networks,
+    /// memory, optimizer and generators), and their losses are summed in group order, so
+    /// the run is the same bit for bit (`tests::second_thread_changes_no_bit`). Each
+    /// sub-agent's parameters are read and written by one thread, which is what made the
+    /// split pay where moving a pass of one network to the other core did not
+    /// (docs/PERFORMANCE.md, "The target network's pass on the second core, and the
+    /// sub-agents split"). The sub-agents themselves then use one thread each.
+    pub fn set_threads(&mut self, threads: Threads) {
+        self.threads = threads;
+    }
+
+    /// Run `work` on every sub-agent, in group order, the first half on a second thread when
+    /// [`set_threads`](Self::set_threads) allows one; each result lands in `out` at its
+    /// sub-agent's place.
+    fn each_agent<T: Send>(&mut self, out: &mut [T], work: impl Fn(usize, &mut Bdq) -> T + Sync) {
+        let run = |first: usize, agents: &mut [Bdq], out: &mut [T]| {
+            for (g, (agent, o)) in agents.iter_mut().zip(out).enumerate() {
+                *o = work(first + g, agent);
+            }
+        };
+        let half = self.agents.len() / 2;
+        if half > 0 && self.threads.two() {
+            let (early, late) = self.agents.split_at_mut(half);
+            let (out_early, out_late) = out.split_at_mut(half);
+            std::thread::scope(|scope| {
+                let helper = scope.spawn(|| run(0, early, out_early));
+                run(half, late, out_late);
+                helper
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e));
+            });
+        } else {
+            run(0, &mut self.agents, out);
+        }
     }
 
     /// The settings.
@@ -676,10 +720,31 @@ impl MultiAgent {
             config: meta.config,
             grouping: meta.grouping,
             state_len: meta.state_len,
-            agents,
+            agents: on_one_thread(agents),
             episodes: meta.episodes,
+            threads: Threads::default(),
         })
     }
+}
+
+/// Every sub-agent on one thread of its own: the multi-agent learner splits the sub-agents
+/// instead ([`MultiAgent::set_threads`]).
+fn on_one_thread(mut agents: Vec<Bdq>) -> Vec<Bdq> {
+    for agent in &mut agents {
+        agent.set_threads(Threads::One);
+    }
+    agents
+}
+
+/// The mean of the sub-agents' losses of one iteration, over those that learned (in group
+/// order, in f64).
+fn mean_loss(losses: &[Option<f32>]) -> Option<f32> {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for l in losses.iter().flatten() {
+        sum += *l as f64;
+        n += 1;
+    }
+    (n > 0).then(|| (sum / n as f64) as f32)
 }
 
 /// A frozen multi-agent policy for evaluation: one network per group, each choosing its
@@ -814,18 +879,22 @@ impl Learner for MultiAgent {
     /// If `action` has a masked joint sub-action for some group, or the wrong length.
     fn observe(&mut self, t: Transition<'_>) -> Option<f32> {
         self.grouping.encode_all(t.action, &mut self.joints);
-        let (mut sum, mut n) = (0.0f64, 0usize);
-        for (g, (agent, &j)) in self.agents.iter_mut().zip(&self.joints).enumerate() {
+        for (g, &j) in self.joints.iter().enumerate() {
             assert!(
                 self.grouping.is_allowed(g, j),
                 "group {g}: joint sub-action {j} is masked"
             );
-            if let Some(l) = agent.observe(Transition { action: &[j], ..t }) {
-                sum += l as f64;
-                n += 1;
-            }
         }
-        (n > 0).then(|| (sum / n as f64) as f32)
+        let joints = std::mem::take(&mut self.joints);
+        let mut losses = vec![None; joints.len()];
+        self.each_agent(&mut losses, |g, agent| {
+            agent.observe(Transition {
+                action: &joints[g..=g],
+                ..t
+            })
+        });
+        self.joints = joints;
+        mean_loss(&losses)
     }
 
     /// Keep `demos` (transitions with the environment's full actions) as every sub-agent's
@@ -868,11 +937,9 @@ impl Learner for MultiAgent {
     /// Every sub-agent's pre-training (the [`Learner::pretrain`] of each [`Bdq`]); the mean
     /// of their mean losses.
     fn pretrain(&mut self) -> Option<f32> {
-        let losses: Vec<f32> = self
-            .agents
-            .iter_mut()
-            .filter_map(Learner::pretrain)
-            .collect();
+        let mut losses = vec![None; self.agents.len()];
+        self.each_agent(&mut losses, |_, agent| Learner::pretrain(agent));
+        let losses: Vec<f32> = losses.into_iter().flatten().collect();
         (!losses.is_empty()).then(|| losses.iter().sum::<f32>() / losses.len() as f32)
     }
 
@@ -1529,6 +1596,50 @@ mod tests {
         let (s1, l1) = run();
         assert_eq!((s1.clone(), l1.clone()), run());
         assert_ne!(l1[1][0], l1[2][0], "own initialisation per sub-agent");
+    }
+
+    /// The sub-agents split over two threads give the same run, bit for bit, as on one:
+    /// MA-T (3 sub-agents: 1 beside 2) and MA-S (7: 3 beside 4), each pre-trained on
+    /// demonstrations first.
+    #[test]
+    fn second_thread_changes_no_bit() {
+        for kind in [MultiKind::MaTUnmasked, MultiKind::MaS] {
+            let run = |threads: Threads| {
+                let mut env = SyntheticBandits::new(vec![3, 4, 2, 3, 2, 2, 3], 3, 2, 8);
+                let mut config = small(kind.clone(), 9, 50);
+                config.agent.demo.pretrain_steps = 20;
+                config.agent.demo.margin_weight = 1.0;
+                let mut ma = MultiAgent::for_env(config, &env).unwrap();
+                ma.set_threads(threads);
+                let mut demos = ReplayMemory::new(16, env.state_len(), 7);
+                let mut rng = Rng::new(4);
+                for i in 0..16 {
+                    let s: Vec<f32> = (0..env.state_len())
+                        .map(|_| rng.next_f64() as f32)
+                        .collect();
+                    let a: Vec<usize> = [3, 4, 2, 3, 2, 2, 3].iter().map(|&n| i % n).collect();
+                    demos.push(Transition {
+                        state: &s,
+                        action: &a,
+                        reward: rng.next_f64() as f32,
+                        next_state: &s,
+                        done: i % 4 == 3,
+                    });
+                }
+                ma.set_demonstrations(&demos).unwrap();
+                let pretrained = ma.pretrain();
+                assert!(pretrained.is_some());
+                let stats = train(&mut ma, &mut env, 40, |_| {});
+                assert!(ma.updates() > 100, "{kind:?}: {} updates", ma.updates());
+                let layers: Vec<_> = ma
+                    .agents_mut()
+                    .iter_mut()
+                    .map(|a| (a.policy().layers(), a.target().layers()))
+                    .collect();
+                (pretrained, stats, layers)
+            };
+            assert_eq!(run(Threads::One), run(Threads::Two), "{kind:?}");
+        }
     }
 
     /// [`Bdq::set_action_mask`] rejects a mask of the wrong shape or allowing nothing, and
