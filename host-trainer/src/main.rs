@@ -134,6 +134,12 @@ struct TrainArgs {
     /// it, a directory holding another run is refused.
     #[arg(long)]
     force: bool,
+    /// Threads (default: all cores, or RAYON_NUM_THREADS): model selection's missions, the
+    /// demonstrator search, and with two or more a second thread for the learner (BDQ's
+    /// target-network pass, the multi-agent learners' sub-agents; docs/PERFORMANCE.md). 1
+    /// keeps the run on one core. Results do not depend on it; allowed with --resume.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    threads: Option<u64>,
 }
 
 #[derive(Args, Debug)]
@@ -509,6 +515,12 @@ fn train_protocol(args: &TrainArgs, learner: Option<&LearnerFile>) -> Result<Pro
 
 fn train_cmd(args: &TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
+    if let Some(t) = args.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t as usize)
+            .build_global()
+            .context("thread pool")?;
+    }
     let (plan, rows, out) = match (&args.resume, args.method, &args.out) {
         (Some(dir), _, _) => {
             let (plan, rows) = train::resume(dir, true)?;

@@ -14,8 +14,9 @@
 /// How many threads a learner's iteration may use.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Threads {
-    /// Two when a second core is likely free: the process may use more than one core and
-    /// the learner does not run on a worker of a rayon pool, whose other workers
+    /// Two when a second core is likely free: rayon's global pool has more than one thread
+    /// (it has one per core unless `RAYON_NUM_THREADS` or `train --threads` says otherwise)
+    /// and the learner does not run on a worker of a rayon pool, whose other workers
     /// (`reproduce`'s other trainings, say) then hold the other cores. `train` runs this way.
     #[default]
     Auto,
@@ -31,15 +32,11 @@ impl Threads {
         match self {
             Threads::One => false,
             Threads::Two => true,
-            Threads::Auto => rayon::current_thread_index().is_none() && many_cores(),
+            Threads::Auto => {
+                rayon::current_thread_index().is_none() && rayon::current_num_threads() > 1
+            }
         }
     }
-}
-
-/// Whether this process may run on more than one core (read once).
-fn many_cores() -> bool {
-    static MANY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *MANY.get_or_init(|| std::thread::available_parallelism().is_ok_and(|n| n.get() > 1))
 }
 
 #[cfg(test)]
@@ -47,7 +44,7 @@ mod tests {
     use super::*;
 
     /// `Auto` stays on one thread inside a rayon pool's worker (whose pool holds the other
-    /// cores) and takes two outside one when the process has a second core.
+    /// cores) and takes two outside one when the global pool has a second thread.
     #[test]
     fn automatic_threads_stay_home_in_a_pool() {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -55,7 +52,7 @@ mod tests {
             .build()
             .unwrap();
         assert!(!pool.install(|| Threads::Auto.two()));
-        assert_eq!(Threads::Auto.two(), many_cores());
+        assert_eq!(Threads::Auto.two(), rayon::current_num_threads() > 1);
         assert!(Threads::Two.two() && !Threads::One.two());
     }
 }
