@@ -55,7 +55,9 @@
 #         pre-trained networks the noise then moves relative Q-values by about half the
 #         margin, 0.8) and sigma_0 = 4 (by about the margin; examples/noisy_actions --sigma-0)
 #     S   the best fixed rule of SET (SEED ignored)
-#   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs.
+#   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs;
+#   then RAYON_NUM_THREADS=1 keeps each on one core (`train` otherwise takes a second thread
+#   for its learner when it can: docs/PERFORMANCE.md).
 # Then: python3 scripts/protocol_summary.py OUT_DIR
 set -euo pipefail
 OUT=${1:?usage: protocol_runs.sh OUT_DIR JOB...}
