@@ -20,7 +20,8 @@
 //!       `y = r + gamma * (1 - done) * (1/N) * sum_d Q_d^-(s', argmax_a Q_d(s', a))` — the
 //!       online network chooses each branch's next sub-action, the target network evaluates
 //!       it, and the N branches' values are averaged into one shared target (the target
-//!       network's pass may run on a second thread beside the online network's: [`Bdq::set_threads`]);
+//!       network's pass may run on a second thread beside the online network's passes:
+//!       [`Bdq::set_threads`]);
 //!    3. **Q-values, eq. 13**: `Q_d(s, ·) = V(s) + (A_d(s, ·) - mean A_d(s, ·))`
 //!       ([`dueling_aggregate`]), computed with the trunk's gradient scaled by `1/(N+1)`
 //!       (one share per stream: N advantage branches and the value stream), by the identity
@@ -877,7 +878,6 @@ struct ResumeState {
 
 const RESUME_FORMAT: &str = "robocluster-bdq-resume/1";
 
-/// A host buffer of the batch as a `shape` tensor on `device`.
 /// Step 3.2's online argmax (eq. 14): each branch's best allowed sub-action of `policy` on
 /// the next states `next` (`[B, inputs]`), `[N, B, 1]`, with the head layers' `noise` if any.
 /// The padding and the masked sub-actions are excluded by one mask.
@@ -897,6 +897,7 @@ fn next_argmax(
         .argmax(2)
 }
 
+/// A host buffer of the batch as a `shape` tensor on `device`.
 fn host_tensor(v: &[f32], shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), device)
 }
@@ -1221,6 +1222,9 @@ impl Bdq {
         } else {
             1.0
         };
+        // 3.2 eq. 14's passes on s' (the online argmax over allowed sub-actions, the target's
+        // evaluation; no gradient) and 3.3's online pass on s, the target's on a second
+        // thread if allowed; both networks in the padded form, Q-values `[N, B, W]`.
         let target = &self.target;
         let target_pass = |next: Tensor<2>| target.q_padded_noisy(next, 1.0, target_noise.as_ref());
         let (online, mask, plain) = (&self.online, self.mask.as_deref(), &self.plain);
