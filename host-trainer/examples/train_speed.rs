@@ -9,13 +9,13 @@
 //! ```
 //!
 //! Options: `--missions N` (default 40), `--set K` (1 to 3, default 1), `--seed S` (default
-//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--threads
-//! auto|1|2` ([`Threads`]: with two, BDQ runs the target network's pass of each learning
-//! step on a second thread, MA-T and MA-S split their sub-agents over two; default `auto`, as
-//! `train` runs: two when the machine has a second core). Prints one line per learner: wall time, the calling thread's CPU time
-//! and the process's, missions per second by each, auctions (learner iterations) and
-//! learning steps, and the CPU time per learning step (everything included: acting, the
-//! simulator). On a machine shared with other work the CPU-time figures are what free cores
+//! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--threads auto|1|2`
+//! ([`Threads`]: with two, BDQ runs the target network's pass of each learning step on a
+//! second thread, MA-T and MA-S split their sub-agents over two; default `auto`, as `train`
+//! runs: two when the machine has a second core). Prints one line per learner: wall time,
+//! the calling thread's CPU time and the process's, missions per second by each, auctions
+//! (learner iterations) and learning steps, and the CPU time per learning step (everything
+//! included: acting, the simulator). On a machine shared with other work the CPU-time figures are what free cores
 //! would give; with two threads the process's CPU time includes the second.
 use std::time::Instant;
 

@@ -384,11 +384,7 @@ fn evaluate_checks(args: &EvaluateArgs, settings: &Settings) -> Result<Faults> {
         );
     }
     if let Some(t) = args.threads {
-        anyhow::ensure!(t >= 1, "--threads must be at least 1");
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build_global()
-            .context("thread pool")?;
+        global_threads(t)?;
     }
     check_method_options(args)?;
     Ok(faults)
@@ -513,13 +509,19 @@ fn train_protocol(args: &TrainArgs, learner: Option<&LearnerFile>) -> Result<Pro
     }
 }
 
+/// `--threads T` of a verb: rayon's global pool with `T` threads (at least 1).
+fn global_threads(t: usize) -> Result<()> {
+    anyhow::ensure!(t >= 1, "--threads must be at least 1");
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(t)
+        .build_global()
+        .context("thread pool")
+}
+
 fn train_cmd(args: &TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     if let Some(t) = args.threads {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(t as usize)
-            .build_global()
-            .context("thread pool")?;
+        global_threads(t as usize)?;
     }
     let (plan, rows, out) = match (&args.resume, args.method, &args.out) {
         (Some(dir), _, _) => {
