@@ -583,31 +583,6 @@ impl MultiAgent {
         self.threads = threads;
     }
 
-    /// Run `work` on every sub-agent, in group order, the first half on a second thread when
-    /// [`set_threads`](Self::set_threads) allows one; each result lands in `out` at its
-    /// sub-agent's place.
-    fn each_agent<T: Send>(&mut self, out: &mut [T], work: impl Fn(usize, &mut Bdq) -> T + Sync) {
-        let run = |first: usize, agents: &mut [Bdq], out: &mut [T]| {
-            for (g, (agent, o)) in agents.iter_mut().zip(out).enumerate() {
-                *o = work(first + g, agent);
-            }
-        };
-        let half = self.agents.len() / 2;
-        if half > 0 && self.threads.two() {
-            let (early, late) = self.agents.split_at_mut(half);
-            let (out_early, out_late) = out.split_at_mut(half);
-            std::thread::scope(|scope| {
-                let helper = scope.spawn(|| run(0, early, out_early));
-                run(half, late, out_late);
-                helper
-                    .join()
-                    .unwrap_or_else(|e| std::panic::resume_unwind(e));
-            });
-        } else {
-            run(0, &mut self.agents, out);
-        }
-    }
-
     /// The settings.
     pub fn config(&self) -> &MultiConfig {
         &self.config
@@ -724,6 +699,36 @@ impl MultiAgent {
             episodes: meta.episodes,
             threads: Threads::default(),
         })
+    }
+}
+
+/// Run `work` on every sub-agent of `agents`, in group order, the first half on a second
+/// thread when `threads` allows one ([`MultiAgent::set_threads`]); each result lands in `out`
+/// at its sub-agent's place.
+fn each_agent<T: Send>(
+    agents: &mut [Bdq],
+    threads: Threads,
+    out: &mut [T],
+    work: impl Fn(usize, &mut Bdq) -> T + Sync,
+) {
+    let run = |first: usize, agents: &mut [Bdq], out: &mut [T]| {
+        for (g, (agent, o)) in agents.iter_mut().zip(out).enumerate() {
+            *o = work(first + g, agent);
+        }
+    };
+    let half = agents.len() / 2;
+    if half > 0 && threads.two() {
+        let (early, late) = agents.split_at_mut(half);
+        let (out_early, out_late) = out.split_at_mut(half);
+        std::thread::scope(|scope| {
+            let helper = scope.spawn(|| run(0, early, out_early));
+            run(half, late, out_late);
+            helper
+                .join()
+                .unwrap_or_else(|e| std::panic::resume_unwind(e));
+        });
+    } else {
+        run(0, agents, out);
     }
 }
 
@@ -885,15 +890,14 @@ impl Learner for MultiAgent {
                 "group {g}: joint sub-action {j} is masked"
             );
         }
-        let joints = std::mem::take(&mut self.joints);
-        let mut losses = vec![None; joints.len()];
-        self.each_agent(&mut losses, |g, agent| {
+        let mut losses = vec![None; self.agents.len()];
+        let joints = &self.joints;
+        each_agent(&mut self.agents, self.threads, &mut losses, |g, agent| {
             agent.observe(Transition {
                 action: &joints[g..=g],
                 ..t
             })
         });
-        self.joints = joints;
         mean_loss(&losses)
     }
 
@@ -938,7 +942,9 @@ impl Learner for MultiAgent {
     /// of their mean losses.
     fn pretrain(&mut self) -> Option<f32> {
         let mut losses = vec![None; self.agents.len()];
-        self.each_agent(&mut losses, |_, agent| Learner::pretrain(agent));
+        each_agent(&mut self.agents, self.threads, &mut losses, |_, agent| {
+            Learner::pretrain(agent)
+        });
         let losses: Vec<f32> = losses.into_iter().flatten().collect();
         (!losses.is_empty()).then(|| losses.iter().sum::<f32>() / losses.len() as f32)
     }
