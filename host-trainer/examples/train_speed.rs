@@ -12,11 +12,13 @@
 //! 1), `--methods bdq,ma-t` (default both; `ma-s` also accepted), `--threads auto|1|2`
 //! ([`Threads`]: with two, BDQ runs the target network's pass of each learning step on a
 //! second thread, MA-T and MA-S split their sub-agents over two; default `auto`, as `train`
-//! runs: two when the machine has a second core). Prints one line per learner: wall time,
-//! the calling thread's CPU time and the process's, missions per second by each, auctions
-//! (learner iterations) and learning steps, and the CPU time per learning step (everything
-//! included: acting, the simulator). On a machine shared with other work the CPU-time figures are what free cores
-//! would give; with two threads the process's CPU time includes the second.
+//! runs: two when the machine has a second core), `--train-every N` (one learning step every
+//! `N` auctions, the learner file's `train_every`; default 1, the paper's). Prints one line
+//! per learner: wall time, the calling thread's CPU time and the process's, missions per
+//! second by each, auctions (learner iterations) and learning steps, and the CPU time per
+//! learning step (everything included: acting, the simulator). On a machine shared with
+//! other work the CPU-time figures are what free cores would give; with two threads the
+//! process's CPU time includes the second.
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -32,13 +34,14 @@ fn main() -> Result<()> {
     let (mut missions, mut set, mut seed) = (40usize, 1u8, 1u64);
     let mut methods = vec![LearnerKind::Bdq, LearnerKind::MaT];
     let mut threads = Threads::Auto;
+    let mut train_every = 1u64;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().with_context(|| format!("{a} needs a value"));
         match a.as_str() {
-            "--missions" => missions = value()?.parse()?,
-            "--set" => set = value()?.parse()?,
-            "--seed" => seed = value()?.parse()?,
+            "--missions" => missions = number(&a, value()?)?,
+            "--set" => set = number(&a, value()?)?,
+            "--seed" => seed = number(&a, value()?)?,
             "--methods" => {
                 methods = value()?
                     .split(',')
@@ -58,21 +61,29 @@ fn main() -> Result<()> {
                     other => bail!("--threads {other}: auto, 1 or 2"),
                 }
             }
+            "--train-every" => {
+                train_every = number(&a, value()?)?;
+                if train_every == 0 {
+                    bail!("--train-every 0: at least 1");
+                }
+            }
             other => bail!("unknown option {other}"),
         }
     }
     let task_set = TaskSet::try_from(set).map_err(|e| anyhow::anyhow!("--set {set}: {e:?}"))?;
     println!(
         "training throughput: set {set}, seed {seed}, {missions} missions per learner, threads \
-         {threads:?}"
+         {threads:?}, a learning step every {train_every} auction(s)"
     );
     for method in methods {
-        let plan = TrainPlan::new(
+        let mut plan = TrainPlan::new(
             method,
             Settings::paper(task_set).validate()?,
             missions,
             seed,
         );
+        plan.bdq.train_every = train_every;
+        plan.multi.agent.train_every = train_every;
         let mut env = MissionEnv::new(plan.settings, plan.reward);
         let (t, cpu, all) = (Instant::now(), thread_cpu_seconds(), process_cpu_seconds());
         let (auctions, updates) = match method {
@@ -102,6 +113,12 @@ fn main() -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `v`, the value of option `a`, as a whole number.
+fn number<T: std::str::FromStr>(a: &str, v: String) -> Result<T> {
+    v.parse()
+        .map_err(|_| anyhow::anyhow!("{a} {v}: not a whole number in range"))
 }
 
 /// The calling thread's CPU time, in seconds.
