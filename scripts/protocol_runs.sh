@@ -51,6 +51,9 @@
 #     X6  BDQ, `train --protocol robocluster` with NoisyNet exploration (as X3; an ablation
 #         row of the protocol: held-out missions only)
 #     X7  MA-T, the same (`--protocol robocluster`, NoisyNet on every sub-agent)
+#     X11 X12  BDQ and MA-T (every sub-agent), `train --protocol robocluster` with one
+#         learning step every 4th auction (`train_every = 4`, Mnih et al.'s update frequency;
+#         the protocol's is 1): the protocol's cost against its learning (ablation rows)
 #     X9 X10  BDQ, X6 with NoisyNet's noise at the demonstrations' scale: sigma_0 = 2 (on the
 #         pre-trained networks the noise then moves relative Q-values by about half the
 #         margin, 0.8) and sigma_0 = 4 (by about the margin; examples/noisy_actions --sigma-0)
@@ -124,6 +127,8 @@ for k in X6:0.5 X9:2.0 X10:4.0; do
 done
 printf 'protocol = "robocluster"\n[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
   put "$OUT/lever-X7.toml"
+printf 'protocol = "robocluster"\n[bdq]\ntrain_every = 4\n' | put "$OUT/lever-X11.toml"
+printf 'protocol = "robocluster"\n[multi.agent]\ntrain_every = 4\n' | put "$OUT/lever-X12.toml"
 sed 's/^\[bdq\]$/[multi.agent]/' "$OUT/no-demos.toml" | put "$OUT/lever-U.toml"
 lever V 'lr_decay = { final_fraction = 0.1, episodes_to_final = 400 }' lever-U
 lever Y 'exploration = { boltzmann = { start = 1.0, end = 0.01 } }' lever-U
@@ -139,7 +144,7 @@ for job in "$@"; do
   dir="$OUT/$kind-set$set-s$seed"
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
-  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|X8|X9|X10|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
+  case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|X8|X9|X10|X11|X12|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
   [ -f "$dir/heldout.json" ] && $ablation && continue
   case $kind in
     S)
@@ -154,8 +159,8 @@ for job in "$@"; do
         --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
       continue ;;
     R) method=bdq; args=(--protocol robocluster) ;;
-    X6|X9|X10) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
-    X7) method=ma-t; args=(--protocol robocluster --learner "$OUT/lever-X7.toml") ;;
+    X6|X9|X10|X11) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
+    X7|X12) method=ma-t; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
     M) method=ma-t; args=(--protocol robocluster) ;;
     A) method=ma-s; args=(--protocol robocluster) ;;
     B) method=bdq
@@ -187,6 +192,14 @@ for job in "$@"; do
   [ -f "$dir/heldout.json" ] ||
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --seed 99 \
       --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
+  # The protocol's ablation rows: their last model on the same held-out missions, what the
+  # learning after the pre-trained model gave.
+  case $kind in
+    X6|X7|X9|X10|X11|X12)
+      [ -f "$dir/last-heldout.json" ] ||
+        run evaluate --method "$method" --model "$dir" --pick last --set "$set" --missions 1000 \
+          --seed 99 --threads 1 --out "$dir/last-heldout.json" >>"$dir.log" 2>&1 ;;
+  esac
   $ablation && continue   # ablation rows: no evaluation missions
   [ -f "$dir/eval.json" ] ||
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \

@@ -61,13 +61,16 @@ KINDS = {
     "X7": "MA-T, robocluster protocol, NoisyNet exploration (sigma_0 0.5)",
     "X9": "BDQ, robocluster protocol, NoisyNet exploration (sigma_0 2)",
     "X10": "BDQ, robocluster protocol, NoisyNet exploration (sigma_0 4)",
+    "X11": "BDQ, robocluster protocol, a learning step every 4th auction",
+    "X12": "MA-T, robocluster protocol, a learning step every 4th auction",
 }
 # The lever rows beside their baseline B, in table order.
 LEVERS = ("B", "N", "G", "L", "J", "K", "P", "Q", "W", "F", "E", "H", "I", "O", "X1", "X2", "X3", "D", "X5", "C",
           "U", "V", "Y", "Z", "X4", "X8")
 # The ablation rows: trained, evaluated on held-out training-side missions only: the levers,
-# T (issue 22's recipe, a row of its own table), X6, X7, X9 and X10 (the protocol with NoisyNet).
-ABLATION = LEVERS + ("T", "X6", "X7", "X9", "X10")
+# T (issue 22's recipe, a row of its own table), X6, X7, X9 and X10 (the protocol with NoisyNet),
+# X11 and X12 (the protocol learning every 4th auction).
+ABLATION = LEVERS + ("T", "X6", "X7", "X9", "X10", "X11", "X12")
 
 
 def finished(d):
@@ -227,7 +230,7 @@ def lever_table(out, found):
 
 
 # The protocol's rows whose training itself is compared (exploration after demonstrations).
-TRAINING = ("R", "X6", "X7", "X9", "X10")
+TRAINING = ("R", "M", "X6", "X7", "X9", "X10", "X11", "X12")
 
 
 def training_table(out, found):
