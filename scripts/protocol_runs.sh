@@ -51,12 +51,12 @@
 #     X6  BDQ, `train --protocol robocluster` with NoisyNet exploration (as X3; an ablation
 #         row of the protocol: held-out missions only)
 #     X7  MA-T, the same (`--protocol robocluster`, NoisyNet on every sub-agent)
-#     X11 X12  BDQ and MA-T (every sub-agent), `train --protocol robocluster` with one
-#         learning step every 4th auction (`train_every = 4`, Mnih et al.'s update frequency;
-#         the protocol's is 1): the protocol's cost against its learning (ablation rows)
 #     X9 X10  BDQ, X6 with NoisyNet's noise at the demonstrations' scale: sigma_0 = 2 (on the
 #         pre-trained networks the noise then moves relative Q-values by about half the
 #         margin, 0.8) and sigma_0 = 4 (by about the margin; examples/noisy_actions --sigma-0)
+#     X11 X12  BDQ and MA-T (every sub-agent), `train --protocol robocluster` with one
+#         learning step every 4th auction (`train_every = 4`, Mnih et al.'s update frequency;
+#         the protocol's is 1): the protocol's cost against its learning (ablation rows)
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs;
 #   then RAYON_NUM_THREADS=1 keeps each on one core (`train` otherwise takes a second thread
@@ -145,7 +145,11 @@ for job in "$@"; do
   [ -f "$dir/eval.json" ] && { [ -f "$dir/last-eval.json" ] || { [ "$kind" = S ] && [ -f "$dir/heldout.json" ]; }; } && continue
   ablation=false
   case $kind in T|B|N|G|L|J|K|F|E|H|I|O|X1|X2|X3|X4|X5|X6|X7|X8|X9|X10|X11|X12|P|Q|W|C|D|U|V|Y|Z) ablation=true ;; esac
-  [ -f "$dir/heldout.json" ] && $ablation && continue
+  # The protocol's ablation rows also evaluate their last model (below).
+  protocol_ablation=false
+  case $kind in X6|X7|X9|X10|X11|X12) protocol_ablation=true ;; esac
+  [ -f "$dir/heldout.json" ] && $ablation &&
+    { ! $protocol_ablation || [ -f "$dir/last-heldout.json" ]; } && continue
   case $kind in
     S)
       mkdir -p "$dir"
@@ -194,12 +198,10 @@ for job in "$@"; do
       --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
   # The protocol's ablation rows: their last model on the same held-out missions, what the
   # learning after the pre-trained model gave.
-  case $kind in
-    X6|X7|X9|X10|X11|X12)
-      [ -f "$dir/last-heldout.json" ] ||
-        run evaluate --method "$method" --model "$dir" --pick last --set "$set" --missions 1000 \
-          --seed 99 --threads 1 --out "$dir/last-heldout.json" >>"$dir.log" 2>&1 ;;
-  esac
+  if $protocol_ablation && [ ! -f "$dir/last-heldout.json" ]; then
+    run evaluate --method "$method" --model "$dir" --pick last --set "$set" --missions 1000 \
+      --seed 99 --threads 1 --out "$dir/last-heldout.json" >>"$dir.log" 2>&1
+  fi
   $ablation && continue   # ablation rows: no evaluation missions
   [ -f "$dir/eval.json" ] ||
     run evaluate --method "$method" --model "$dir" --set "$set" --missions 1000 --threads 1 \
