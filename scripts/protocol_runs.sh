@@ -8,9 +8,11 @@
 #
 # Usage: scripts/protocol_runs.sh OUT_DIR JOB...
 #   JOB = KIND:SET:SEED, KIND one of
-#     R   BDQ, `train --protocol robocluster`
-#     M   MA-T, `train --protocol robocluster`
-#     A   MA-S, `train --protocol robocluster`
+#     R   BDQ, `train --protocol robocluster` as it was measured in docs/results.md: a
+#         learning step at every auction (`train_every = 1`, pinned by a learner file; the
+#         protocol learns every 4th auction since kinds X11 and X12 measured that)
+#     M   MA-T, the same
+#     A   MA-S, the same
 #     B   BDQ, the robocluster recipe without demonstrations (learner file below)
 #     T   BDQ, issue 22's combined recipe with Table VII's memory and target period, 400
 #         missions (learner file below; trained, not evaluated: an ablation row)
@@ -49,14 +51,17 @@
 #     X5  BDQ, the X3 recipe (NoisyNet) for 400 missions
 #     X8  MA-T, the X4 recipe (NoisyNet) for 400 missions
 #     X6  BDQ, `train --protocol robocluster` with NoisyNet exploration (as X3; an ablation
-#         row of the protocol: held-out missions only)
+#         row of the protocol: held-out missions only). X6, X7, X9 and X10 learn at every
+#         auction, as R does
 #     X7  MA-T, the same (`--protocol robocluster`, NoisyNet on every sub-agent)
 #     X9 X10  BDQ, X6 with NoisyNet's noise at the demonstrations' scale: sigma_0 = 2 (on the
 #         pre-trained networks the noise then moves relative Q-values by about half the
 #         margin, 0.8) and sigma_0 = 4 (by about the margin; examples/noisy_actions --sigma-0)
 #     X11 X12  BDQ and MA-T (every sub-agent), `train --protocol robocluster` with one
 #         learning step every 4th auction (`train_every = 4`, Mnih et al.'s update frequency;
-#         the protocol's is 1): the protocol's cost against its learning (ablation rows)
+#         R's is 1): the protocol's cost against its learning (ablation rows). This is
+#         now the protocol's own setting: X11 and X12 are what `--protocol robocluster`
+#         trains today
 #     S   the best fixed rule of SET (SEED ignored)
 #   ROBOCLUSTER=path/to/binary to reuse a build. Run several in parallel on different jobs;
 #   then RAYON_NUM_THREADS=1 keeps each on one core (`train` otherwise takes a second thread
@@ -121,11 +126,15 @@ lever X2 "$(branch_schedules 80 200)"
 lever X3 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever X5 'exploration = { noisy = { sigma_0 = 0.5 } }'
 lever D ''
+# R, M, A and the protocol's NoisyNet rows: the protocol learning at every auction, as their
+# rows in docs/results.md were measured.
+printf 'protocol = "robocluster"\n[bdq]\ntrain_every = 1\n' | put "$OUT/every-auction-bdq.toml"
+printf 'protocol = "robocluster"\n[multi.agent]\ntrain_every = 1\n' | put "$OUT/every-auction-multi.toml"
 for k in X6:0.5 X9:2.0 X10:4.0; do
-  printf 'protocol = "robocluster"\n[bdq]\nexploration = { noisy = { sigma_0 = %s } }\n' "${k#*:}" |
+  printf 'protocol = "robocluster"\n[bdq]\ntrain_every = 1\nexploration = { noisy = { sigma_0 = %s } }\n' "${k#*:}" |
     put "$OUT/lever-${k%%:*}.toml"
 done
-printf 'protocol = "robocluster"\n[multi.agent]\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
+printf 'protocol = "robocluster"\n[multi.agent]\ntrain_every = 1\nexploration = { noisy = { sigma_0 = 0.5 } }\n' |
   put "$OUT/lever-X7.toml"
 printf 'protocol = "robocluster"\n[bdq]\ntrain_every = 4\n' | put "$OUT/lever-X11.toml"
 printf 'protocol = "robocluster"\n[multi.agent]\ntrain_every = 4\n' | put "$OUT/lever-X12.toml"
@@ -162,11 +171,11 @@ for job in "$@"; do
       run evaluate --method static --action "$action" --set "$set" --missions 1000 --seed 99 \
         --threads 1 --out "$dir/heldout.json" >>"$dir.log" 2>&1
       continue ;;
-    R) method=bdq; args=(--protocol robocluster) ;;
+    R) method=bdq; args=(--protocol robocluster --learner "$OUT/every-auction-bdq.toml") ;;
     X6|X9|X10|X11) method=bdq; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
     X7|X12) method=ma-t; args=(--protocol robocluster --learner "$OUT/lever-$kind.toml") ;;
-    M) method=ma-t; args=(--protocol robocluster) ;;
-    A) method=ma-s; args=(--protocol robocluster) ;;
+    M) method=ma-t; args=(--protocol robocluster --learner "$OUT/every-auction-multi.toml") ;;
+    A) method=ma-s; args=(--protocol robocluster --learner "$OUT/every-auction-multi.toml") ;;
     B) method=bdq
        args=(--learner "$OUT/no-demos.toml" --missions 200 --select-every 20 --select-missions 100) ;;
     N|G|L|J|K|F|E|H|I|O|X1|X2|X3|P|Q|W) method=bdq

@@ -595,6 +595,21 @@ mod tests {
     }
 
     #[test]
+    fn a_learner_file_overrides_the_protocols_learning_period() {
+        // scripts/protocol_runs.sh's R, M and A kinds: the protocol at every auction.
+        let mut r = plan();
+        crate::protocol::Protocol::Robocluster.apply(&mut r);
+        assert_eq!((r.bdq.train_every, r.multi.agent.train_every), (4, 4));
+        apply(
+            &mut r,
+            "protocol = \"robocluster\"\n[bdq]\ntrain_every = 1\n[multi.agent]\ntrain_every = 1",
+        )
+        .unwrap();
+        assert_eq!((r.bdq.train_every, r.multi.agent.train_every), (1, 1));
+        assert_eq!(r.bdq.memory_capacity, crate::protocol::ROBOCLUSTER_MEMORY);
+    }
+
+    #[test]
     fn the_demonstrator_table_sets_checks_and_clears_demonstrations() {
         let mut p = plan();
         apply(

@@ -12,7 +12,8 @@
 //!   1e-4, the Huber TD loss, Xavier-uniform weights with zero biases and learning from the
 //!   1000th transition (the BDQ reference's values, issue 22's ablation); a replay memory of
 //!   [`ROBOCLUSTER_MEMORY`] transitions; the target network copied every
-//!   [`ROBOCLUSTER_TARGET_EVERY`] iterations; demonstrations, DQfD's way
+//!   [`ROBOCLUSTER_TARGET_EVERY`] iterations; one learning step every
+//!   [`ROBOCLUSTER_TRAIN_EVERY`] iterations; demonstrations, DQfD's way
 //!   ([`crate::demos`], [`crate::rl::bdq::DemoConfig`]): [`ROBOCLUSTER_DEMO_MISSIONS`]
 //!   missions of the best fixed rule `tune-static` finds on the run's training side,
 //!   [`ROBOCLUSTER_PRETRAIN_STEPS`] pre-training steps on them, then a quarter of every batch
@@ -66,6 +67,13 @@ pub const ROBOCLUSTER_PRETRAIN_STEPS: u64 = 2000;
 /// curve's step (issue 15: every 20 missions).
 pub const ROBOCLUSTER_SELECT_EVERY: usize = 20;
 
+/// The `robocluster` protocol's learning period, in environment iterations: one replay step
+/// every 4th auction (Table VII: every auction; Mnih et al.'s update frequency of 4). At this
+/// period every selected model of 30 trainings on training seeds was the same as at every
+/// auction, and a training costs 0.59-0.72 of one at every auction (docs/results.md, "A
+/// learning step every 4th auction").
+pub const ROBOCLUSTER_TRAIN_EVERY: u64 = 4;
+
 /// Greedy training-side missions per evaluation of the `robocluster` protocol. Issue 15's
 /// curve asks for 100 held-out missions; at 100, a model failing 2-4 % of the evaluation
 /// missions failed none of them and was selected (docs/results.md, "Model selection's
@@ -117,6 +125,7 @@ impl Protocol {
             c.learning_starts = 1000;
             c.memory_capacity = ROBOCLUSTER_MEMORY;
             c.target_update_every = ROBOCLUSTER_TARGET_EVERY;
+            c.train_every = ROBOCLUSTER_TRAIN_EVERY;
             c.demo = DemoConfig {
                 margin_weight: 1.0,
                 margin: 0.8,
@@ -211,6 +220,7 @@ mod tests {
                 // Exploration decays over 4/5 of the 200 missions, counted in missions.
                 assert_eq!(c.epsilon.decay_episodes, 160);
                 assert_eq!(c.target_update_every, 2000);
+                assert_eq!(c.train_every, 4);
                 assert_eq!(c.demo.pretrain_steps, 2000);
                 assert_eq!(c.seed, 3);
             }

@@ -477,7 +477,7 @@ fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
     }
     let rc = p.robocluster;
     writeln!(r, "### The learners under the `robocluster` protocol (issue 15)\n")?;
-    writeln!(r, "Each learner trained as `train --protocol robocluster` does ({} training missions; its demonstrator, the best fixed action of a coordinate descent on the training seed's own missions at {} missions per trial; {} pre-training steps; model selection on {} training-side missions), with the training seeds above, then evaluated on the evaluation missions. Issue 15's goal: each learner fails at most the tuned static rule plus 1 point on every set, with a spread over the training seeds (max - min) of at most 5 points. Failure rate (%):\n", rc.missions, rc.search_missions, rc.pretrain_steps, rc.select_missions)?;
+    writeln!(r, "Each learner trained as `train --protocol robocluster` does ({} training missions; its demonstrator, the best fixed action of a coordinate descent on the training seed's own missions at {} missions per trial; {} pre-training steps; one learning step per {} auctions; model selection on {} training-side missions), with the training seeds above, then evaluated on the evaluation missions. Issue 15's goal: each learner fails at most the tuned static rule plus 1 point on every set, with a spread over the training seeds (max - min) of at most 5 points. Failure rate (%):\n", rc.missions, rc.search_missions, rc.pretrain_steps, crate::protocol::ROBOCLUSTER_TRAIN_EVERY, rc.select_missions)?;
     let mut table = protocol_table(cx.rep, Protocol::Robocluster);
     table.retain(|(m, _), _| {
         matches!(m, Method::Market | Method::Static | Method::Bdq | Method::MaT | Method::MaS)
