@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::mission_env::MissionEnv;
 use crate::rl::env::Env;
 use crate::rl::replay::{ReplayMemory, Transition};
-use crate::static_search::{self, Budget, SearchResult};
+use crate::static_search::{self, Budget, Cut, SearchResult};
 use robocluster_shared::settings::ValidSettings;
 use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
@@ -126,7 +126,7 @@ pub fn resolve(
             .context("the learner's mask allows no action")?;
         let start = Action::new(start).context("internal: the nearest allowed action")?;
         let inside =
-            static_search::search_within(settings, search_seed, budget, start, allowed, |_| {})
+            static_search::search_within_cut(settings, search_seed, budget, start, allowed, Cut::Early, |_| {})
                 .context("the demonstrator's static search inside the learner's mask")?;
         log::info!(
             "demonstrator: {levels:?} is outside the learner's mask; from the nearest allowed \
@@ -175,8 +175,16 @@ fn search_once(settings: &ValidSettings, seed: u64, budget: &Budget) -> Result<S
         })
     };
     cell.get_or_init(|| {
-        static_search::search_with_budget(settings, seed, budget, |_| {})
-            .map_err(|e| format!("{e:#}"))
+        static_search::search_within_cut(
+            settings,
+            seed,
+            budget,
+            Action::KEEP_ALL,
+            |_| true,
+            Cut::Early,
+            |_| {},
+        )
+        .map_err(|e| format!("{e:#}"))
     })
     .clone()
     .map_err(anyhow::Error::msg)

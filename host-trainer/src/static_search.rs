@@ -17,7 +17,7 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{run_missions, summarize, Runner};
+use crate::eval::{run_missions, run_policy_missions_range, summarize, Runner};
 
 /// Seeds of the search are derived from the run's seed with this tag, so they never
 /// coincide with evaluation seeds (which use the run's seed directly).
@@ -32,6 +32,36 @@ pub struct Trial {
     pub failure_rate: f64,
     /// Mean iterations over successful search missions.
     pub mean_iterations: f64,
+    /// Missions played when the trial was cut short ([`Cut::Early`]): the two figures above
+    /// are then of those missions only, whose failures already outnumber the incumbent's
+    /// over the whole budget. `None` (and left out of JSON) for a trial played in full.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cut_after: Option<usize>,
+}
+
+/// Whether a search may stop a trial once it has lost ([`search_within_cut`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cut {
+    /// Every trial plays all its missions (`tune-static`, whose JSON lists every trial's
+    /// figures).
+    Never,
+    /// A trial stops after any block of [`CUT_BLOCK`] missions in which its failures so far
+    /// exceed the failures of the point it must beat over the whole budget: it can no
+    /// longer beat it, so the search takes the same path and finds the same action.
+    Early,
+}
+
+/// Missions per block of a trial that may be cut ([`Cut::Early`]): two lockstep chunks,
+/// so that two threads share a block.
+pub const CUT_BLOCK: usize = 2 * crate::eval::LOCKSTEP_MISSIONS;
+
+/// A point's score, as a descent's scoring function returns it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Scored {
+    /// The full score (failure rate, mean iterations).
+    Exact((f64, f64)),
+    /// Stopped early: worse than the bound it was given; the score of what was played.
+    Worse((f64, f64)),
 }
 
 /// The search's result.
@@ -45,15 +75,42 @@ pub struct SearchResult {
     pub passes: usize,
 }
 
-fn score(settings: &ValidSettings, action: Action, missions: usize, seed: u64) -> Result<Trial> {
+/// `action`'s trial: `missions` missions of the search seed `seed`, all of them when `beat`
+/// is `None`, else by blocks of [`CUT_BLOCK`] until its failures exceed `beat`'s (a failure
+/// rate over the same `missions`). A trial played in full has the same figures either way:
+/// its rows are the same missions in the same order.
+fn score(
+    settings: &ValidSettings,
+    action: Action,
+    missions: usize,
+    seed: u64,
+    beat: Option<f64>,
+) -> Result<Trial> {
     let make = move || Box::new(Market { action }) as Box<dyn Policy + Send>;
-    let rows = run_missions(settings, &Runner::Policy(&make), missions, seed, None)?;
-    let s = summarize(&rows);
-    Ok(Trial {
-        levels: action.levels(),
-        failure_rate: s.failure_rate,
-        mean_iterations: s.mean_iterations,
-    })
+    let trial = |rows: &[crate::eval::MissionRow], cut_after| {
+        let s = summarize(rows);
+        Trial {
+            levels: action.levels(),
+            failure_rate: s.failure_rate,
+            mean_iterations: s.mean_iterations,
+            cut_after,
+        }
+    };
+    let Some(beat) = beat else {
+        let rows = run_missions(settings, &Runner::Policy(&make), missions, seed, None)?;
+        return Ok(trial(&rows, None));
+    };
+    // The incumbent's failures over the whole budget (its rate is a count over `missions`).
+    let to_beat = (beat * missions as f64).round() as usize;
+    let mut rows = Vec::with_capacity(missions);
+    while rows.len() < missions {
+        let block = rows.len()..missions.min(rows.len() + CUT_BLOCK);
+        rows.extend(run_policy_missions_range(settings, &make, block, seed)?);
+        if rows.iter().filter(|r| !r.success).count() > to_beat && rows.len() < missions {
+            return Ok(trial(&rows, Some(rows.len())));
+        }
+    }
+    Ok(trial(&rows, None))
 }
 
 /// How much a search may spend.
@@ -120,25 +177,69 @@ pub fn coordinate_descent_within(
     allowed: impl Fn(&[u8]) -> bool,
     mut score: impl FnMut(&[u8]) -> Result<(f64, f64)>,
 ) -> Result<Descent> {
+    coordinate_descent_cut(sizes, start, budget, restart_seed, allowed, |p, _| {
+        score(p).map(Scored::Exact)
+    })
+}
+
+/// A scored point of [`coordinate_descent_cut`]'s cache.
+#[derive(Clone, Copy)]
+enum Known {
+    /// Its full score.
+    Exact((f64, f64)),
+    /// Worse than this bound (it was cut).
+    WorseThan((f64, f64)),
+}
+
+/// [`coordinate_descent_within`] with a scoring function that is told what a point must
+/// beat (`None` for a start, which needs its full score) and may stop early with
+/// [`Scored::Worse`] once the point cannot beat it. A stopped point never changes the
+/// descent's path: the full descent would not have moved to it either. A point cut
+/// against one bound and met again against a worse one (after a restart) is scored again;
+/// it stays one trial of the budget, and `Descent::scored` keeps its last score.
+pub fn coordinate_descent_cut(
+    sizes: &[usize],
+    start: &[u8],
+    budget: &Budget,
+    restart_seed: u64,
+    allowed: impl Fn(&[u8]) -> bool,
+    mut score: impl FnMut(&[u8], Option<(f64, f64)>) -> Result<Scored>,
+) -> Result<Descent> {
     anyhow::ensure!(
         allowed(start),
         "the search's start {start:?} is outside the points it may use"
     );
-    let mut cache: std::collections::HashMap<Vec<u8>, (f64, f64)> = Default::default();
+    let mut cache: std::collections::HashMap<Vec<u8>, (Known, usize)> = Default::default();
     let mut scored = Vec::new();
-    let mut eval =
-        |p: &[u8], scored: &mut Vec<(Vec<u8>, (f64, f64))>| -> Result<Option<(f64, f64)>> {
-            if let Some(&v) = cache.get(p) {
-                return Ok(Some(v));
+    // `Ok(None)`: the budget is spent; `Ok(Some(None))`: the point is worse than `bound`.
+    let mut eval = |p: &[u8],
+                    bound: Option<(f64, f64)>,
+                    scored: &mut Vec<(Vec<u8>, (f64, f64))>|
+     -> Result<Option<Option<(f64, f64)>>> {
+        let slot = match cache.get(p) {
+            Some(&(Known::Exact(v), _)) => return Ok(Some(Some(v))),
+            Some(&(Known::WorseThan(b), _)) if bound.is_some_and(|x| x <= b) => {
+                return Ok(Some(None))
             }
-            if scored.len() >= budget.max_trials {
-                return Ok(None);
-            }
-            let v = score(p)?;
-            cache.insert(p.to_vec(), v);
-            scored.push((p.to_vec(), v));
-            Ok(Some(v))
+            Some(&(_, i)) => Some(i),
+            None if scored.len() >= budget.max_trials => return Ok(None),
+            None => None,
         };
+        let (known, seen, out) = match score(p, bound)? {
+            Scored::Exact(v) => (Known::Exact(v), v, Some(v)),
+            Scored::Worse(v) => {
+                let b = bound.context("internal: a point without a bound was cut")?;
+                (Known::WorseThan(b), v, None)
+            }
+        };
+        let i = slot.unwrap_or_else(|| {
+            scored.push((p.to_vec(), seen));
+            scored.len() - 1
+        });
+        scored[i].1 = seen;
+        cache.insert(p.to_vec(), (known, i));
+        Ok(Some(out))
+    };
     let mut rng = robocluster_shared::rng::Rng::new(restart_seed);
     let mut best: Option<(Vec<u8>, (f64, f64))> = None;
     let mut passes = 0;
@@ -149,9 +250,10 @@ pub fn coordinate_descent_within(
             log::warn!("restart {r}: no allowed point in {RESTART_DRAWS} random draws");
             continue;
         };
-        let Some(mut current) = eval(&point, &mut scored)? else {
+        let Some(current) = eval(&point, None, &mut scored)? else {
             break;
         };
+        let mut current = current.context("internal: a start was cut")?;
         'passes: for _ in 0..budget.passes {
             passes += 1;
             let mut changed = false;
@@ -163,10 +265,10 @@ pub fn coordinate_descent_within(
                     if !allowed(&p) {
                         continue;
                     }
-                    let Some(v) = eval(&p, &mut scored)? else {
+                    let Some(v) = eval(&p, Some(best_here.1), &mut scored)? else {
                         break 'passes;
                     };
-                    if v < best_here.1 {
+                    if let Some(v) = v.filter(|v| *v < best_here.1) {
                         best_here = (p, v);
                     }
                 }
@@ -282,35 +384,60 @@ pub fn search_within(
     budget: &Budget,
     start: Action,
     allowed: impl Fn(&[u8]) -> bool,
+    on_trial: impl FnMut(&Trial),
+) -> Result<SearchResult> {
+    search_within_cut(settings, seed, budget, start, allowed, Cut::Never, on_trial)
+}
+
+/// [`search_within`], whose trials may stop once lost (`cut`, [`Cut::Early`]: the same
+/// best action, passes and trial count, for fewer missions; the demonstrator search,
+/// [`crate::demos`]). A cut trial is listed with the figures of the missions it played
+/// ([`Trial::cut_after`]).
+pub fn search_within_cut(
+    settings: &ValidSettings,
+    seed: u64,
+    budget: &Budget,
+    start: Action,
+    allowed: impl Fn(&[u8]) -> bool,
+    cut: Cut,
     mut on_trial: impl FnMut(&Trial),
 ) -> Result<SearchResult> {
     let search_seed = derive_seed(seed, SEARCH_SEED_TAG);
-    let d = coordinate_descent_within(
+    let mut played: std::collections::HashMap<Vec<u8>, Trial> = Default::default();
+    let d = coordinate_descent_cut(
         &SUB_ACTIONS,
         &start.levels(),
         budget,
         derive_seed(search_seed, 1),
         allowed,
-        |p| {
+        |p, bound| {
             let action = Action::from_indices(&p.iter().map(|&l| l as usize).collect::<Vec<_>>())?;
-            let t = score(settings, action, budget.missions, search_seed)?;
+            let beat = bound.filter(|_| cut == Cut::Early).map(|(f, _)| f);
+            let t = score(settings, action, budget.missions, search_seed, beat)?;
             on_trial(&t);
-            Ok((t.failure_rate, t.mean_iterations))
+            let v = (t.failure_rate, t.mean_iterations);
+            let cut_short = t.cut_after.is_some();
+            played.insert(p.to_vec(), t);
+            Ok(if cut_short {
+                Scored::Worse(v)
+            } else {
+                Scored::Exact(v)
+            })
         },
     )?;
-    let trial = |(p, (f, m)): &(Vec<u8>, (f64, f64))| -> Result<Trial> {
-        Ok(Trial {
-            levels: p
-                .as_slice()
-                .try_into()
-                .with_context(|| format!("internal: a point of {} levels", p.len()))?,
-            failure_rate: *f,
-            mean_iterations: *m,
-        })
+    let trial = |p: &Vec<u8>| -> Result<Trial> {
+        played
+            .get(p)
+            .cloned()
+            .with_context(|| format!("internal: no trial of {p:?}"))
     };
     Ok(SearchResult {
-        best: trial(&d.best)?,
-        trials: d.scored.iter().map(trial).collect::<Result<_>>()?,
+        best: trial(&d.best.0)?,
+        trials: d
+            .scored
+            .iter()
+            .map(|(p, _)| trial(p))
+            .collect::<Result<_>>()?,
         passes: d.passes,
     })
 }
@@ -409,6 +536,112 @@ mod tests {
         let a = coordinate_descent(&[5, 5], &[0, 0], &budget, 7, score).unwrap();
         let b = coordinate_descent_within(&[5, 5], &[0, 0], &budget, 7, |_| true, score).unwrap();
         assert_eq!(a, b);
+    }
+
+    /// Cutting changes no path: on a 4 x 4 x 4 grid of scores drawn at random, with
+    /// restarts (so that a point cut against one start's bound is met again against a
+    /// worse one), a descent whose scoring stops every point worse than its bound finds
+    /// the same best point, passes and points, in the same order, as the full descent; the
+    /// points it stopped are those it did not move to.
+    #[test]
+    fn a_cut_descent_takes_the_full_descents_path() {
+        let mut rng = robocluster_shared::rng::Rng::new(11);
+        for _ in 0..20 {
+            let table: Vec<(f64, f64)> = (0..64)
+                .map(|_| (rng.below(5) as f64 / 4.0, rng.below(3) as f64))
+                .collect();
+            let at = |p: &[u8]| {
+                table[usize::from(p[0]) * 16 + usize::from(p[1]) * 4 + usize::from(p[2])]
+            };
+            let budget = Budget {
+                missions: 1,
+                passes: 4,
+                restarts: 3,
+                max_trials: 40,
+            };
+            let full =
+                coordinate_descent(&[4, 4, 4], &[0, 0, 0], &budget, 5, |p| Ok(at(p))).unwrap();
+            let mut cuts = 0;
+            let cut = coordinate_descent_cut(
+                &[4, 4, 4],
+                &[0, 0, 0],
+                &budget,
+                5,
+                |_| true,
+                |p, bound| {
+                    let v = at(p);
+                    Ok(match bound {
+                        Some(b) if v.0 > b.0 => {
+                            cuts += 1;
+                            Scored::Worse((b.0 + 0.01, 0.0))
+                        }
+                        _ => Scored::Exact(v),
+                    })
+                },
+            )
+            .unwrap();
+            assert_eq!(cut.best, full.best);
+            assert_eq!(cut.passes, full.passes);
+            let points = |d: &Descent| d.scored.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
+            assert_eq!(points(&cut), points(&full));
+            assert!(cuts > 0);
+        }
+    }
+
+    /// On real missions, 256 per trial (two blocks of [`CUT_BLOCK`]): the search that cuts
+    /// finds the action the full search finds, with the same passes and trials; its full
+    /// trials have the full search's figures, and each cut trial played one block and
+    /// had already failed more missions than a trial before it did in all 256.
+    #[test]
+    fn a_search_that_cuts_finds_the_full_searchs_action() {
+        let s = Settings {
+            max_iterations: 200,
+            ..Settings::paper(TaskSet::Set1)
+        }
+        .validate()
+        .unwrap();
+        let budget = Budget {
+            missions: 2 * CUT_BLOCK,
+            passes: 1,
+            restarts: 0,
+            max_trials: 8,
+        };
+        let full = search_with_budget(&s, 3, &budget, |_| {}).unwrap();
+        let cut = search_within_cut(
+            &s,
+            3,
+            &budget,
+            Action::KEEP_ALL,
+            |_| true,
+            Cut::Early,
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(cut.best, full.best);
+        assert_eq!(
+            (cut.passes, cut.trials.len()),
+            (full.passes, full.trials.len())
+        );
+        let mut cuts = 0;
+        let failures = |t: &Trial, n: usize| (t.failure_rate * n as f64).round() as usize;
+        for (k, (c, f)) in cut.trials.iter().zip(&full.trials).enumerate() {
+            assert_eq!(c.levels, f.levels);
+            match c.cut_after {
+                None => assert_eq!(c, f),
+                Some(n) => {
+                    cuts += 1;
+                    assert_eq!(n, CUT_BLOCK);
+                    // Cut against a trial before it, which it had already lost to.
+                    let lost_to = full.trials[..k]
+                        .iter()
+                        .any(|t| failures(c, n) > failures(t, budget.missions));
+                    assert!(lost_to, "{c:?} beat every trial before it");
+                    assert!(failures(f, budget.missions) >= failures(c, n));
+                }
+            }
+        }
+        assert!(cuts > 0, "no trial was cut: {:?}", cut.trials);
+        assert!(full.trials.iter().all(|t| t.cut_after.is_none()));
     }
 
     #[test]

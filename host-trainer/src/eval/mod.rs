@@ -484,33 +484,7 @@ pub fn run_missions_with_faults(
             .into_par_iter()
             .map(|i| one(None, i))
             .collect(),
-        // LOCKSTEP_MISSIONS missions at a time per thread, in lockstep for a policy that
-        // decides in batches: the same rows as one mission at a time (`Policy::decide_batch`
-        // decides each book as `decide` would).
-        Runner::Policy(make) => {
-            let chunks: Vec<Vec<MissionRow>> = (0..missions.div_ceil(LOCKSTEP_MISSIONS))
-                .into_par_iter()
-                .map_init(make, |p, c| {
-                    let first = c * LOCKSTEP_MISSIONS;
-                    let ids: Vec<usize> =
-                        (first..missions.min(first + LOCKSTEP_MISSIONS)).collect();
-                    let seeds: Vec<u64> = ids.iter().map(|&i| run.seed_of(i)).collect();
-                    let metrics = if p.batches() {
-                        run_missions_lockstep(settings, &seeds, p.as_mut())
-                    } else {
-                        seeds
-                            .iter()
-                            .map(|&s| run_mission(settings, s, p.as_mut()))
-                            .collect()
-                    };
-                    ids.iter()
-                        .zip(seeds.iter().zip(&metrics))
-                        .map(|(&i, (&s, m))| run.row(i, s, m))
-                        .collect()
-                })
-                .collect();
-            Ok(chunks.into_iter().flatten().collect())
-        }
+        Runner::Policy(make) => run.policy_rows(*make, 0..missions),
         // No fault: the auctioneer alone decides, as any policy.
         Runner::Replicated(make) => (0..missions)
             .into_par_iter()
@@ -520,6 +494,26 @@ pub fn run_missions_with_faults(
             )
             .collect(),
     }
+}
+
+/// Missions `range` of the run [`run_missions`] makes with `make`'s policies and `seed`
+/// (mission `i` seeded `derive_seed(seed, i)`, no fault): the same rows it gives for those
+/// indices, so that a run can be played in parts and stopped between them (the demonstrator
+/// search's cut trials, [`crate::static_search`]).
+pub fn run_policy_missions_range(
+    settings: &ValidSettings,
+    make: &(dyn Fn() -> Box<dyn Policy + Send> + Sync),
+    range: std::ops::Range<usize>,
+    seed: u64,
+) -> Result<Vec<MissionRow>> {
+    let run = Missions {
+        settings,
+        faults: &Faults::NONE,
+        missions: range.end,
+        seed,
+        pb: None,
+    };
+    run.policy_rows(make, range)
 }
 
 /// Runs one distributed mission per seed with `policy`, the missions in lockstep: at every
@@ -579,6 +573,39 @@ impl Missions<'_> {
         } else {
             MissionRow::new(i, s, m)
         }
+    }
+
+    /// Missions `range` with the policies `make` builds, in mission order:
+    /// [`LOCKSTEP_MISSIONS`] at a time per thread from `range.start`, in lockstep for a
+    /// policy that decides in batches (the same rows as one mission at a time:
+    /// `Policy::decide_batch` decides each book as `decide` would).
+    fn policy_rows(
+        &self,
+        make: &(dyn Fn() -> Box<dyn Policy + Send> + Sync),
+        range: std::ops::Range<usize>,
+    ) -> Result<Vec<MissionRow>> {
+        let settings = self.settings;
+        let chunks: Vec<Vec<MissionRow>> = (0..range.len().div_ceil(LOCKSTEP_MISSIONS))
+            .into_par_iter()
+            .map_init(make, |p, c| {
+                let first = range.start + c * LOCKSTEP_MISSIONS;
+                let ids: Vec<usize> = (first..range.end.min(first + LOCKSTEP_MISSIONS)).collect();
+                let seeds: Vec<u64> = ids.iter().map(|&i| self.seed_of(i)).collect();
+                let metrics = if p.batches() {
+                    run_missions_lockstep(settings, &seeds, p.as_mut())
+                } else {
+                    seeds
+                        .iter()
+                        .map(|&s| run_mission(settings, s, p.as_mut()))
+                        .collect()
+                };
+                ids.iter()
+                    .zip(seeds.iter().zip(&metrics))
+                    .map(|(&i, (&s, m))| self.row(i, s, m))
+                    .collect()
+            })
+            .collect();
+        Ok(chunks.into_iter().flatten().collect())
     }
 
     /// The missions when some fault is injected (`faults.any()`).
