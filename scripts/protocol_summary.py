@@ -27,6 +27,8 @@ import re
 import sys
 
 KINDS = {
+    # R, M, A and X6-X10: the protocol as measured in docs/results.md, a learning step at
+    # every auction (protocol_runs.sh pins it); X11 and X12 are the protocol since dcd1275.
     "R": "BDQ, robocluster protocol",
     "M": "MA-T, robocluster protocol",
     "A": "MA-S, robocluster protocol",
