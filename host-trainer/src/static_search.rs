@@ -17,7 +17,7 @@ use robocluster_shared::rng::derive_seed;
 use robocluster_shared::settings::ValidSettings;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{run_missions, run_policy_missions_range, summarize, Runner};
+use crate::eval::{run_policy_missions_range, summarize};
 
 /// Seeds of the search are derived from the run's seed with this tag, so they never
 /// coincide with evaluation seeds (which use the run's seed directly).
@@ -96,17 +96,20 @@ fn score(
             cut_after,
         }
     };
-    let Some(beat) = beat else {
-        let rows = run_missions(settings, &Runner::Policy(&make), missions, seed, None)?;
-        return Ok(trial(&rows, None));
+    // Uncut, the trial is one block; cut, it stops after the first block whose failures so
+    // far outnumber the incumbent's over the whole budget (its rate is a count over `missions`).
+    let (block, to_beat) = match beat {
+        None => (missions.max(1), usize::MAX),
+        Some(beat) => (CUT_BLOCK, (beat * missions as f64).round() as usize),
     };
-    // The incumbent's failures over the whole budget (its rate is a count over `missions`).
-    let to_beat = (beat * missions as f64).round() as usize;
     let mut rows = Vec::with_capacity(missions);
+    let mut failures = 0;
     while rows.len() < missions {
-        let block = rows.len()..missions.min(rows.len() + CUT_BLOCK);
-        rows.extend(run_policy_missions_range(settings, &make, block, seed)?);
-        if rows.iter().filter(|r| !r.success).count() > to_beat && rows.len() < missions {
+        let next = rows.len()..missions.min(rows.len() + block);
+        let played = run_policy_missions_range(settings, &make, next, seed)?;
+        failures += played.iter().filter(|r| !r.success).count();
+        rows.extend(played);
+        if failures > to_beat && rows.len() < missions {
             return Ok(trial(&rows, Some(rows.len())));
         }
     }
@@ -191,6 +194,56 @@ enum Known {
     WorseThan((f64, f64)),
 }
 
+/// What a descent knows of the points it scored: each point's [`Known`] and its index in
+/// `scored` (every distinct point, in the order first scored, with its last score).
+#[derive(Default)]
+struct Scores {
+    known: std::collections::HashMap<Vec<u8>, (Known, usize)>,
+    scored: Vec<(Vec<u8>, (f64, f64))>,
+}
+
+impl Scores {
+    /// `p`'s score against `bound`, scoring it when nothing known settles it: `Ok(None)` when
+    /// it is a new point and `max_trials` points are scored already, `Ok(Some(None))` when
+    /// it is worse than `bound`.
+    fn get(
+        &mut self,
+        p: &[u8],
+        bound: Option<(f64, f64)>,
+        max_trials: usize,
+        score: &mut impl FnMut(&[u8], Option<(f64, f64)>) -> Result<Scored>,
+    ) -> Result<Option<Option<(f64, f64)>>> {
+        let slot = match self.known.get(p) {
+            Some(&(Known::Exact(v), _)) => return Ok(Some(Some(v))),
+            Some(&(Known::WorseThan(b), _)) if bound.is_some_and(|x| x <= b) => {
+                return Ok(Some(None))
+            }
+            Some(&(_, i)) => Some(i),
+            None if self.scored.len() >= max_trials => return Ok(None),
+            None => None,
+        };
+        let (known, seen, out) = match score(p, bound)? {
+            Scored::Exact(v) => (Known::Exact(v), v, Some(v)),
+            Scored::Worse(v) => {
+                let b = bound.context("internal: a point without a bound was cut")?;
+                (Known::WorseThan(b), v, None)
+            }
+        };
+        let i = match slot {
+            Some(i) => {
+                self.scored[i].1 = seen;
+                i
+            }
+            None => {
+                self.scored.push((p.to_vec(), seen));
+                self.scored.len() - 1
+            }
+        };
+        self.known.insert(p.to_vec(), (known, i));
+        Ok(Some(out))
+    }
+}
+
 /// [`coordinate_descent_within`] with a scoring function that is told what a point must
 /// beat (`None` for a start, which needs its full score) and may stop early with
 /// [`Scored::Worse`] once the point cannot beat it. A stopped point never changes the
@@ -209,37 +262,7 @@ pub fn coordinate_descent_cut(
         allowed(start),
         "the search's start {start:?} is outside the points it may use"
     );
-    let mut cache: std::collections::HashMap<Vec<u8>, (Known, usize)> = Default::default();
-    let mut scored = Vec::new();
-    // `Ok(None)`: the budget is spent; `Ok(Some(None))`: the point is worse than `bound`.
-    let mut eval = |p: &[u8],
-                    bound: Option<(f64, f64)>,
-                    scored: &mut Vec<(Vec<u8>, (f64, f64))>|
-     -> Result<Option<Option<(f64, f64)>>> {
-        let slot = match cache.get(p) {
-            Some(&(Known::Exact(v), _)) => return Ok(Some(Some(v))),
-            Some(&(Known::WorseThan(b), _)) if bound.is_some_and(|x| x <= b) => {
-                return Ok(Some(None))
-            }
-            Some(&(_, i)) => Some(i),
-            None if scored.len() >= budget.max_trials => return Ok(None),
-            None => None,
-        };
-        let (known, seen, out) = match score(p, bound)? {
-            Scored::Exact(v) => (Known::Exact(v), v, Some(v)),
-            Scored::Worse(v) => {
-                let b = bound.context("internal: a point without a bound was cut")?;
-                (Known::WorseThan(b), v, None)
-            }
-        };
-        let i = slot.unwrap_or_else(|| {
-            scored.push((p.to_vec(), seen));
-            scored.len() - 1
-        });
-        scored[i].1 = seen;
-        cache.insert(p.to_vec(), (known, i));
-        Ok(Some(out))
-    };
+    let mut scores = Scores::default();
     let mut rng = robocluster_shared::rng::Rng::new(restart_seed);
     let mut best: Option<(Vec<u8>, (f64, f64))> = None;
     let mut passes = 0;
@@ -250,7 +273,7 @@ pub fn coordinate_descent_cut(
             log::warn!("restart {r}: no allowed point in {RESTART_DRAWS} random draws");
             continue;
         };
-        let Some(current) = eval(&point, None, &mut scored)? else {
+        let Some(current) = scores.get(&point, None, budget.max_trials, &mut score)? else {
             break;
         };
         let mut current = current.context("internal: a start was cut")?;
@@ -265,7 +288,9 @@ pub fn coordinate_descent_cut(
                     if !allowed(&p) {
                         continue;
                     }
-                    let Some(v) = eval(&p, Some(best_here.1), &mut scored)? else {
+                    let Some(v) =
+                        scores.get(&p, Some(best_here.1), budget.max_trials, &mut score)?
+                    else {
                         break 'passes;
                     };
                     if let Some(v) = v.filter(|v| *v < best_here.1) {
@@ -288,7 +313,7 @@ pub fn coordinate_descent_cut(
     let best = best.context("the search budget allows no trial")?;
     Ok(Descent {
         best,
-        scored,
+        scored: scores.scored,
         passes,
     })
 }
