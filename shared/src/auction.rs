@@ -398,13 +398,24 @@ pub fn sort_key(x: f64) -> i64 {
 /// Never panics; indices that do not point into the book are skipped (a validated book has
 /// none).
 pub fn run_auction(book: &Book, action: &Action) -> Allocation {
+    let mut alloc = Allocation::default();
+    run_auction_into(book, action, &mut alloc);
+    alloc
+}
+
+/// [`run_auction`] into `alloc`, which is cleared first: an [`Allocation`] is sized by the
+/// build's capacity (8 KB at 256 USVs), and a simulator that keeps one buffer saves copying
+/// it out at every auction.
+pub fn run_auction_into(book: &Book, action: &Action, alloc: &mut Allocation) {
     // 1. Filter.
-    let mut alloc = filter_tasks(book, action);
+    filter_tasks(book, action, alloc);
 
     // 2. Sort offers (price desc, then task, then book order) and bids (value desc, then USV,
-    //    rank), prices and values compared in millionths ([`sort_key`]). Both buffers are
+    //    rank, then book order), prices and values compared in millionths ([`sort_key`]),
+    //    each key computed once per entry rather than at every comparison. Both buffers are
     //    sized by the build's capacity, so they stay here rather than be returned by value.
-    let mut offers: Vec<(FleetIndex, f64, u16), MAX_OFFERS> = Vec::new();
+    // (price key, task, index in book.offers)
+    let mut offers: Vec<(i64, FleetIndex, u16), MAX_OFFERS> = Vec::new();
     for (i, o) in book.offers.iter().enumerate() {
         let live = alloc
             .tasks
@@ -412,43 +423,37 @@ pub fn run_auction(book: &Book, action: &Action) -> Allocation {
             .is_some_and(|t| t.status == TaskStatus::Cancelled);
         // Cannot fail: `offers` has the capacity of `book.offers`, MAX_OFFERS, and takes at
         // most one entry per offer of the book.
-        if live && offers.push((o.task, o.price, i as u16)).is_err() {
+        if live && offers.push((sort_key(o.price), o.task, i as u16)).is_err() {
             break;
         }
     }
-    offers.sort_unstable_by(|a, b| {
-        sort_key(b.1)
-            .cmp(&sort_key(a.1))
-            .then(a.0.cmp(&b.0))
-            .then(a.2.cmp(&b.2))
-    });
-    // (value, usv, rank, index in book.bids)
-    let mut bids: Vec<(f64, FleetIndex, u8, usize), MAX_BIDS> = Vec::new();
+    offers.sort_unstable_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    // (value key, usv, rank, index in book.bids)
+    let mut bids: Vec<(i64, FleetIndex, u8, usize), MAX_BIDS> = Vec::new();
     for (i, b) in book.bids.iter().enumerate() {
         // Cannot fail: `bids` has the capacity of `book.bids`, MAX_BIDS, one entry per bid.
-        if bids.push((b.value(), b.usv, b.rank, i)).is_err() {
+        if bids.push((sort_key(b.value()), b.usv, b.rank, i)).is_err() {
             break;
         }
     }
     bids.sort_unstable_by(|a, b| {
-        sort_key(b.0)
-            .cmp(&sort_key(a.0))
+        b.0.cmp(&a.0)
             .then(a.1.cmp(&b.1))
             .then(a.2.cmp(&b.2))
+            .then(a.3.cmp(&b.3))
     });
 
     // 3. Match.
-    match_offers(book, action, &offers, &bids, &mut alloc);
+    match_offers(book, action, &offers, &bids, alloc);
     // 4. Cancel what is understaffed.
-    cancel_understaffed(book, &mut alloc);
-    alloc
+    cancel_understaffed(book, alloc);
 }
 
 /// Step 1, the filter: one outcome per task of the book, `DisqualifiedBattery` when its
 /// server's battery is below its listing's threshold, else `DisqualifiedCount` past the
 /// action's count for its type, else `Cancelled` until it is staffed.
-fn filter_tasks(book: &Book, action: &Action) -> Allocation {
-    let mut alloc = Allocation::default();
+fn filter_tasks(book: &Book, action: &Action, alloc: &mut Allocation) {
+    alloc.tasks.clear();
     let mut kept_of_type = [0usize; 5];
     for t in &book.tasks {
         let server_battery = book.usvs.get(t.server as usize).map_or(0.0, |u| u.battery);
@@ -474,7 +479,6 @@ fn filter_tasks(book: &Book, action: &Action) -> Allocation {
             break;
         }
     }
-    alloc
 }
 
 /// Step 3, the match: each offer, in `offers`' order, takes the first bid of `bids`' order
@@ -483,8 +487,8 @@ fn filter_tasks(book: &Book, action: &Action) -> Allocation {
 fn match_offers(
     book: &Book,
     action: &Action,
-    offers: &[(FleetIndex, f64, u16)],
-    bids: &[(f64, FleetIndex, u8, usize)],
+    offers: &[(i64, FleetIndex, u16)],
+    bids: &[(i64, FleetIndex, u8, usize)],
     alloc: &mut Allocation,
 ) {
     // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
@@ -502,8 +506,17 @@ fn match_offers(
     }
     let free = free_all.get_mut(..fleet).unwrap_or(&mut []);
     let on_path = path_all.get_mut(..fleet).unwrap_or(&mut []);
-    let mut used = [false; MAX_BIDS];
-    for &(task, _, _) in offers {
+    // The bids not taken yet, in `bids`' order. A taken bid leaves the list, so each offer
+    // scans only the free ones: the bids, and the order, of a scan over all of them that
+    // skips the taken ones (which was most of an auction's time).
+    let mut open: Vec<usize, MAX_BIDS> = Vec::new();
+    for &(_, _, _, bi) in bids {
+        // Cannot fail: `open` has the capacity of `bids`, MAX_BIDS.
+        if open.push(bi).is_err() {
+            break;
+        }
+    }
+    for &(_, task, _) in offers {
         let Some(req) = book.tasks.get(task as usize) else {
             continue;
         };
@@ -515,41 +528,42 @@ fn match_offers(
         if outcome.workers.is_full() {
             continue;
         }
-        for &(_, _, _, bi) in bids.iter() {
-            let (Some(b), Some(taken)) = (book.bids.get(bi), used.get_mut(bi)) else {
-                continue;
+        let fits = |bi: usize| {
+            let Some(b) = book.bids.get(bi) else {
+                return false;
             };
-            if *taken
-                || b.battery + FIT_EPS < threshold
+            if b.battery + FIT_EPS < threshold
                 || b.usv == req.server
                 || outcome.workers.contains(&b.usv)
             {
-                continue;
+                return false;
             }
-            let Some(path) = on_path.get_mut(b.usv as usize) else {
-                continue;
+            let (Some(&path), Some(room)) = (on_path.get(b.usv as usize), free.get(b.usv as usize))
+            else {
+                return false;
             };
-            if moves && *path {
-                continue;
-            }
-            let Some(room) = free.get_mut(b.usv as usize) else {
-                continue;
-            };
-            if room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem {
-                continue;
-            }
-            // Cannot fail: `outcome.workers` was not full before this loop (checked above), and
-            // the loop ends at its first push. Were it full, the bid would stay free and the
-            // room untouched.
-            if outcome.workers.push(b.usv).is_err() {
-                break;
-            }
+            !(moves && path || room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem)
+        };
+        let Some(pos) = open.iter().position(|&bi| fits(bi)) else {
+            continue;
+        };
+        let Some(b) = open.get(pos).and_then(|&bi| book.bids.get(bi)) else {
+            continue;
+        };
+        // Cannot fail: `outcome.workers` was not full (checked above). Were it full, the bid
+        // would stay free and the room untouched.
+        if outcome.workers.push(b.usv).is_err() {
+            continue;
+        }
+        if let (Some(path), Some(room)) = (
+            on_path.get_mut(b.usv as usize),
+            free.get_mut(b.usv as usize),
+        ) {
             room.0 -= req.needs.cpu;
             room.1 -= req.needs.mem;
             *path |= moves;
-            *taken = true;
-            break;
         }
+        open.remove(pos);
     }
 }
 

@@ -16,7 +16,22 @@ pub fn computing_power_mw(rho: f64) -> f64 {
 ///
 /// `C_T = 0.68 rho^2 + 42.62 rho + 1000 omega + 3485.93 + 22.918 e^(1.127 nu)`
 pub fn power_mw(rho: f64, omega: f64, nu: f64) -> f64 {
-    0.68 * rho * rho + 42.62 * rho + 1000.0 * omega + 3485.93 + 22.918 * libm::exp(1.127 * nu)
+    power_mw_with_engine(rho, omega, engine_power_mw(nu))
+}
+
+/// Eq. 12's engine term alone, `22.918 e^(1.127 nu)` in mW at `nu` km/h.
+///
+/// A mission's USVs move at one of three speeds (cruise, exploration, rescue; Table VI), so
+/// the simulator computes this term once per speed and hands it to [`power_mw_with_engine`]:
+/// the exponential was 8 % of a static mission's time.
+pub fn engine_power_mw(nu: f64) -> f64 {
+    22.918 * libm::exp(1.127 * nu)
+}
+
+/// Eq. 12 with its engine term already computed (`engine_mw`, from [`engine_power_mw`]):
+/// the same operations in the same order as [`power_mw`], so the same bits.
+pub fn power_mw_with_engine(rho: f64, omega: f64, engine_mw: f64) -> f64 {
+    0.68 * rho * rho + 42.62 * rho + 1000.0 * omega + 3485.93 + engine_mw
 }
 
 /// Energy in Wh drawn at `power_mw` for `minutes` (one iteration is 3 minutes, Table VI).
@@ -55,6 +70,17 @@ mod tests {
         // 7 km/h engine term alone: 22.918 e^7.889 = 61.14 W (NOTES.md says 61 W).
         let engine7 = power_mw(0.0, 0.0, 7.0) - 3485.93;
         assert!(close(engine7, 61_140.06, 0.01), "{engine7}");
+    }
+
+    #[test]
+    fn eq12_with_its_engine_term_computed_apart_is_the_same_bits() {
+        // 0.68*900 + 42.62*30 + 2000 + 3485.93 = 7376.53, plus the engine at 6 km/h.
+        for (rho, omega, nu) in [(30.0, 2.0, 6.0), (0.0, 0.0, 0.0), (71.3, 5.0, 7.4)] {
+            let apart = power_mw_with_engine(rho, omega, engine_power_mw(nu));
+            assert_eq!(apart.to_bits(), power_mw(rho, omega, nu).to_bits());
+        }
+        assert!(close(engine_power_mw(6.0), 19_809.61, 0.01));
+        assert!(close(power_mw_with_engine(30.0, 2.0, 0.0), 7376.53, 1e-9));
     }
 
     #[test]

@@ -18,9 +18,9 @@ use heapless::Vec;
 use crate::action::Action;
 use crate::area::Area;
 use crate::auction::{
-    capacity_bids, run_auction, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus,
+    capacity_bids, run_auction_into, Allocation, Book, Offer, TaskRequest, TaskStatus, UsvStatus,
 };
-use crate::energy::{energy_wh, power_mw};
+use crate::energy::{energy_wh, engine_power_mw, power_mw_with_engine};
 use crate::faults::{
     fault_rng, FailureTime, FaultCounts, FaultError, Faults, Replicated, Takeover, Transfer,
 };
@@ -224,6 +224,39 @@ pub struct Mission {
     /// Fleet index of each USV of the book (the live USVs, in fleet order).
     fleet_of_book: Vec<FleetIndex, MAX_USVS>,
     fault: FaultState,
+    /// Eq. 12's engine term at the settings' three speeds, computed once.
+    engine: EnginePower,
+}
+
+/// Eq. 12's engine term ([`engine_power_mw`]) at the speeds of the settings (cruise,
+/// exploration, rescue), computed when the mission is built: a USV moves at one of them, and
+/// the exponential at each USV and iteration was 8 % of a mission's time. A speed not in the
+/// table is computed on the spot, so the result is always that of [`engine_power_mw`].
+#[derive(Clone, Copy, Debug)]
+struct EnginePower {
+    /// `(speed's bits, engine term)` for each of the three speeds.
+    at: [(u64, f64); 3],
+}
+
+impl EnginePower {
+    fn new(settings: &ValidSettings) -> Self {
+        let entry = |nu: f64| (nu.to_bits(), engine_power_mw(nu));
+        EnginePower {
+            at: [
+                entry(settings.speed_cruise_kmh),
+                entry(settings.speed_exploration_kmh),
+                entry(settings.speed_rescue_kmh),
+            ],
+        }
+    }
+
+    fn mw(&self, nu: f64) -> f64 {
+        let bits = nu.to_bits();
+        self.at
+            .iter()
+            .find(|(b, _)| *b == bits)
+            .map_or_else(|| engine_power_mw(nu), |(_, p)| *p)
+    }
 }
 
 impl Mission {
@@ -296,6 +329,7 @@ impl Mission {
             server_milli: (milli(settings.server_cpu), milli(settings.server_mem)),
             local_milli: (milli(settings.local_cpu), milli(settings.local_cpu_path)),
             fleet_of_book: Vec::new(),
+            engine: EnginePower::new(settings),
             fault: FaultState {
                 faults: *faults,
                 rng: frng,
@@ -674,7 +708,8 @@ impl Mission {
             return self.report(before, 0, (0, 0, 0));
         }
         self.book_open = false;
-        let alloc = run_auction(&self.book, action);
+        let mut alloc = Allocation::default();
+        run_auction_into(&self.book, action, &mut alloc);
         let counts = self.apply_allocation(&alloc);
         self.metrics.auctions += 1;
         if self.fault.backup_acting {
@@ -1014,7 +1049,7 @@ impl Mission {
                 let nu = u.path_speed.unwrap_or(self.settings.speed_cruise_kmh);
                 cpu_sum += u.cpu_milli.min(1000) as f64 / 1000.0;
                 mem_sum += u.mem_milli.min(1000) as f64 / 1000.0;
-                power_mw(rho, omega, nu)
+                power_mw_with_engine(rho, omega, self.engine.mw(nu))
             };
             // Cannot fail: `power` has the capacity of `usvs`, MAX_USVS, one entry per USV.
             if power.push(p).is_err() {
@@ -1239,6 +1274,7 @@ pub fn run_local_mission(settings: &ValidSettings, seed: u64) -> Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::auction::run_auction;
     use crate::settings::{Settings, TaskSet};
 
     /// The same seed gives the same mission, bit for bit. The literal was computed on x86-64;
