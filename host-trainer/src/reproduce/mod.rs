@@ -146,6 +146,32 @@ impl ReproducePlan {
             ..Self::full(seed)
         }
     }
+
+    /// The training plan of `job`: seed `derive_seed(seed, 1000 + k)` for training seed `k`;
+    /// the paper protocol at the plan's training missions, or the `robocluster` protocol at
+    /// the plan's [`RoboclusterSizes`] (its demonstrator still to be searched); then the
+    /// learner file, as `train --learner` applies it.
+    pub fn train_plan(&self, job: TrainJob) -> Result<TrainPlan> {
+        let p = self;
+        let seed = derive_seed(p.seed, 1000 + job.seed as u64);
+        let settings = paper_settings(job.set)?;
+        let mut tp = match job.protocol {
+            Protocol::Paper => TrainPlan::new(job.learner, settings, p.train_missions, seed),
+            Protocol::Robocluster => {
+                let sizes = p.robocluster;
+                let mut tp = TrainPlan::with_protocol(job.learner, settings, job.protocol, seed);
+                tp.set_missions(sizes.missions);
+                tp.selection.missions = sizes.select_missions;
+                tp.bdq.demo.pretrain_steps = sizes.pretrain_steps;
+                tp.multi.agent.demo.pretrain_steps = sizes.pretrain_steps;
+                tp
+            }
+        };
+        if let Some(f) = &p.learner_file {
+            train::apply_learner_file(&mut tp, f)?;
+        }
+        Ok(tp)
+    }
 }
 
 /// One training of a reproduction: seed `seed` of `learner` on `set` under `protocol`.
@@ -694,30 +720,9 @@ impl<'a> Run<'a> {
         })
     }
 
-    /// The training plan of `job`: seed `derive_seed(seed, 1000 + k)` for training seed `k`;
-    /// the paper protocol at the plan's training missions, or the `robocluster` protocol at
-    /// the plan's [`RoboclusterSizes`] (its demonstrator still to be searched); then the
-    /// learner file, as `train --learner` applies it.
+    /// The training plan of `job` ([`ReproducePlan::train_plan`]).
     fn train_plan(&self, job: TrainJob) -> Result<TrainPlan> {
-        let p = self.plan;
-        let seed = derive_seed(p.seed, 1000 + job.seed as u64);
-        let settings = paper_settings(job.set)?;
-        let mut tp = match job.protocol {
-            Protocol::Paper => TrainPlan::new(job.learner, settings, p.train_missions, seed),
-            Protocol::Robocluster => {
-                let sizes = p.robocluster;
-                let mut tp = TrainPlan::with_protocol(job.learner, settings, job.protocol, seed);
-                tp.set_missions(sizes.missions);
-                tp.selection.missions = sizes.select_missions;
-                tp.bdq.demo.pretrain_steps = sizes.pretrain_steps;
-                tp.multi.agent.demo.pretrain_steps = sizes.pretrain_steps;
-                tp
-            }
-        };
-        if let Some(f) = &p.learner_file {
-            train::apply_learner_file(&mut tp, f)?;
-        }
-        Ok(tp)
+        self.plan.train_plan(job)
     }
 
     /// The key of training `job` whose plan is `tp`.

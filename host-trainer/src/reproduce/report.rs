@@ -7,7 +7,8 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use super::{paper, Evaluated, Reproduction};
+use super::{paper, Evaluated, Reproduction, TrainJob};
+use crate::train::LearnerKind;
 use crate::eval::Summary;
 use crate::fsutil::write_atomic;
 use crate::method::Method;
@@ -142,7 +143,11 @@ fn header(r: &mut String, rep: &Reproduction) -> Result<()> {
     writeln!(r, "- evaluation missions of set s at battery b are seeded `derive_seed(derive_seed({}, s), bits(b))`, mission i with `derive_seed(that, i)`: every method meets the same missions", p.seed)?;
     writeln!(r, "- training seed k of a learner: `derive_seed({}, 1000 + k)`; static search on seeds tagged `SEARCH_SEED_TAG` (never evaluation seeds)", p.seed)?;
     writeln!(r, "- wall times: `timing.json` (each phase's recorded time; kept out of this report and `summary.json`, which depend on the results only, so a run shared by several workers renders the same bytes)")?;
-    writeln!(r, "- settings: the paper's (Table VI, VIII) and docs/model.md's choices; `robocluster config --default --set N` prints them\n")?;
+    writeln!(r, "- settings: the paper's (Table VI, VIII) and docs/model.md's choices; `robocluster config --default --set N` prints them")?;
+    if let Some(f) = &p.learner_file {
+        writeln!(r, "- learner file: `{}`, applied to every training on top of its protocol, as `train --learner` applies it (a value it sets holds over the protocol's)", f.display())?;
+    }
+    writeln!(r)?;
     writeln!(r, "Learned methods are shown as the mean over training seeds, with the standard deviation across seeds after `±`; each seed's own evaluation is in `summary.json` and `missions/`.\n")?;
     Ok(())
 }
@@ -475,9 +480,8 @@ fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
     if !p.protocols.contains(&Protocol::Robocluster) {
         return Ok(());
     }
-    let rc = p.robocluster;
     writeln!(r, "### The learners under the `robocluster` protocol (issue 15)\n")?;
-    writeln!(r, "Each learner trained as `train --protocol robocluster` does ({} training missions; its demonstrator, the best fixed action of a coordinate descent on the training seed's own missions at {} missions per trial; {} pre-training steps; one learning step per {} auctions; model selection on {} training-side missions), with the training seeds above, then evaluated on the evaluation missions. Issue 15's goal: each learner fails at most the tuned static rule plus 1 point on every set, with a spread over the training seeds (max - min) of at most 5 points. Failure rate (%):\n", rc.missions, rc.search_missions, rc.pretrain_steps, crate::protocol::ROBOCLUSTER_TRAIN_EVERY, rc.select_missions)?;
+    writeln!(r, "{} Issue 15's goal: each learner fails at most the tuned static rule plus 1 point on every set, with a spread over the training seeds (max - min) of at most 5 points. Failure rate (%):\n", robocluster_recipe(p, cx.sets.first().copied().unwrap_or(1))?)?;
     let mut table = protocol_table(cx.rep, Protocol::Robocluster);
     table.retain(|(m, _), _| {
         matches!(m, Method::Market | Method::Static | Method::Bdq | Method::MaT | Method::MaS)
@@ -522,6 +526,19 @@ fn robocluster_protocol(r: &mut String, cx: &Ctx<'_>) -> Result<()> {
     }
     writeln!(r)?;
     Ok(())
+}
+
+/// How the `robocluster` trainings of `p` were made, read off a training's own plan (BDQ's
+/// first seed on `set`; MA-T's and MA-S's sub-agents get the same settings), so that a
+/// learner file's values are the ones stated.
+fn robocluster_recipe(p: &super::ReproducePlan, set: u8) -> Result<String> {
+    let tp = p.train_plan(TrainJob {
+        set,
+        learner: LearnerKind::Bdq,
+        seed: 0,
+        protocol: Protocol::Robocluster,
+    })?;
+    Ok(format!("Each learner trained as `train --protocol robocluster` does ({} training missions; its demonstrator, the best fixed action of a coordinate descent on the training seed's own missions at {} missions per trial; {} pre-training steps; one learning step per {} auctions; model selection on {} training-side missions), with the training seeds above, then evaluated on the evaluation missions.", tp.missions, p.robocluster.search_missions, tp.bdq.demo.pretrain_steps, tp.bdq.train_every, tp.selection.missions))
 }
 
 /// The int8 exports beside their float networks.
@@ -689,4 +706,36 @@ fn write_all_missions(out: &Path, rep: &Reproduction) -> Result<()> {
         w.flush()?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reproduce::ReproducePlan;
+
+    /// The report states the `robocluster` trainings' settings as they were run: the
+    /// protocol's, or a learner file's where it sets them (`--learner`, named in the header).
+    #[test]
+    fn the_report_states_a_learner_files_learning_period() {
+        let mut plan = ReproducePlan::full(0);
+        let own = robocluster_recipe(&plan, 1).unwrap();
+        assert!(own.contains("one learning step per 4 auctions"), "{own}");
+        assert!(own.contains("(200 training missions;"), "{own}");
+
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("every-auction.toml");
+        std::fs::write(&file, "[bdq]\ntrain_every = 1\n[multi.agent]\ntrain_every = 1\n").unwrap();
+        plan.learner_file = Some(file.clone());
+        let filed = robocluster_recipe(&plan, 1).unwrap();
+        assert!(filed.contains("one learning step per 1 auctions"), "{filed}");
+        let rep = Reproduction {
+            plan,
+            evaluations: Vec::new(),
+            exports: Vec::new(),
+            static_actions: BTreeMap::new(),
+        };
+        let mut head = String::new();
+        header(&mut head, &rep).unwrap();
+        assert!(head.contains(&format!("- learner file: `{}`", file.display())), "{head}");
+    }
 }
