@@ -73,14 +73,30 @@ mod tests {
     }
 
     #[test]
-    fn eq12_with_its_engine_term_computed_apart_is_the_same_bits() {
-        // 0.68*900 + 42.62*30 + 2000 + 3485.93 = 7376.53, plus the engine at 6 km/h.
-        for (rho, omega, nu) in [(30.0, 2.0, 6.0), (0.0, 0.0, 0.0), (71.3, 5.0, 7.4)] {
-            let apart = power_mw_with_engine(rho, omega, engine_power_mw(nu));
-            assert_eq!(apart.to_bits(), power_mw(rho, omega, nu).to_bits());
+    fn eq12_in_two_parts_is_the_one_expression_bit_for_bit() {
+        // Eq. 12 as one expression, as the paper writes it (and as `power_mw` was until the
+        // engine term was split out): the split must not move a bit, or every mission moves.
+        let one = |rho: f64, omega: f64, nu: f64| {
+            0.68 * rho * rho
+                + 42.62 * rho
+                + 1000.0 * omega
+                + 3485.93
+                + 22.918 * libm::exp(1.127 * nu)
+        };
+        for (rho, omega, nu) in [
+            (30.0, 2.0, 6.0),
+            (0.0, 0.0, 0.0),
+            (71.3, 5.0, 7.4),
+            (99.9, 7.0, 3.3),
+        ] {
+            assert_eq!(
+                power_mw(rho, omega, nu).to_bits(),
+                one(rho, omega, nu).to_bits()
+            );
         }
-        assert!(close(engine_power_mw(6.0), 19_809.61, 0.01));
+        // By hand: 0.68*900 + 42.62*30 + 2000 + 3485.93 = 7376.53 mW without the engine.
         assert!(close(power_mw_with_engine(30.0, 2.0, 0.0), 7376.53, 1e-9));
+        assert!(close(engine_power_mw(6.0), 19_809.61, 0.01));
     }
 
     #[test]

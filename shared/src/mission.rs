@@ -1275,6 +1275,23 @@ pub fn run_local_mission(settings: &ValidSettings, seed: u64) -> Metrics {
 mod tests {
     use super::*;
     use crate::auction::run_auction;
+
+    /// The engine terms a mission computes once are eq. 12's at each speed of its settings,
+    /// and a speed outside them is computed on the spot.
+    #[test]
+    fn a_missions_engine_table_is_eq12s_engine_term() {
+        let mut raw = Settings::paper(TaskSet::Set1);
+        raw.speed_cruise_kmh = 2.5;
+        raw.speed_rescue_kmh = 6.5;
+        let engine = EnginePower::new(&raw.validate().unwrap());
+        for nu in [2.5, raw.speed_exploration_kmh, 6.5, 4.0] {
+            assert_eq!(
+                engine.mw(nu).to_bits(),
+                engine_power_mw(nu).to_bits(),
+                "{nu} km/h"
+            );
+        }
+    }
     use crate::settings::{Settings, TaskSet};
 
     /// The same seed gives the same mission, bit for bit. The literal was computed on x86-64;
