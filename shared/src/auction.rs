@@ -444,7 +444,7 @@ pub fn run_auction_into(book: &Book, action: &Action, alloc: &mut Allocation) {
     });
 
     // 3. Match.
-    match_offers(book, action, &offers, &bids, alloc);
+    match_offers(book, action, &offers, &mut bids, alloc);
     // 4. Cancel what is understaffed.
     cancel_understaffed(book, alloc);
 }
@@ -483,12 +483,13 @@ fn filter_tasks(book: &Book, action: &Action, alloc: &mut Allocation) {
 
 /// Step 3, the match: each offer, in `offers`' order, takes the first bid of `bids`' order
 /// that passes the listing's threshold, is not the task's server nor one of its workers, is
-/// not on a path when the job follows one, and still has room for the job.
+/// not on a path when the job follows one, and still has room for the job. Taken bids are
+/// removed from `bids`.
 fn match_offers(
     book: &Book,
     action: &Action,
     offers: &[(i64, FleetIndex, u16)],
-    bids: &[(i64, FleetIndex, u8, usize)],
+    bids: &mut Vec<(i64, FleetIndex, u8, usize), MAX_BIDS>,
     alloc: &mut Allocation,
 ) {
     // Per-USV tables cover exactly the fleet: a bid naming a USV outside it finds no entry
@@ -506,16 +507,9 @@ fn match_offers(
     }
     let free = free_all.get_mut(..fleet).unwrap_or(&mut []);
     let on_path = path_all.get_mut(..fleet).unwrap_or(&mut []);
-    // The bids not taken yet, in `bids`' order. A taken bid leaves the list, so each offer
-    // scans only the free ones: the bids, and the order, of a scan over all of them that
-    // skips the taken ones (which was most of an auction's time).
-    let mut open: Vec<usize, MAX_BIDS> = Vec::new();
-    for &(_, _, _, bi) in bids {
-        // Cannot fail: `open` has the capacity of `bids`, MAX_BIDS.
-        if open.push(bi).is_err() {
-            break;
-        }
-    }
+    // A taken bid leaves `bids`, so each offer scans only the free ones: the bids, and the
+    // order, of a scan over all of them that skips the taken ones (which was most of an
+    // auction's time).
     for &(_, task, _) in offers {
         let Some(req) = book.tasks.get(task as usize) else {
             continue;
@@ -544,10 +538,10 @@ fn match_offers(
             };
             !(moves && path || room.0 + FIT_EPS < req.needs.cpu || room.1 + FIT_EPS < req.needs.mem)
         };
-        let Some(pos) = open.iter().position(|&bi| fits(bi)) else {
+        let Some(pos) = bids.iter().position(|&(.., bi)| fits(bi)) else {
             continue;
         };
-        let Some(b) = open.get(pos).and_then(|&bi| book.bids.get(bi)) else {
+        let Some(b) = bids.get(pos).and_then(|&(.., bi)| book.bids.get(bi)) else {
             continue;
         };
         // Cannot fail: `outcome.workers` was not full (checked above). Were it full, the bid
@@ -563,7 +557,7 @@ fn match_offers(
             room.1 -= req.needs.mem;
             *path |= moves;
         }
-        open.remove(pos);
+        bids.remove(pos);
     }
 }
 
